@@ -157,7 +157,8 @@ def _check_jump(max_relative_jump: float) -> float:
 
 
 def _check_pose(pose: object, name: str) -> np.ndarray:
-    t = np.asarray(pose, dtype=np.float64)
+    # A pinocchio.SE3 (or anything else) with a ``homogeneous`` 4 x 4 matrix is accepted as well.
+    t = np.asarray(getattr(pose, "homogeneous", pose), dtype=np.float64)
     if t.shape != (4, 4):
         raise ValueError(f"{name} must be a 4 x 4 homogeneous transform, got shape {t.shape}")
     if not np.isfinite(t).all():
@@ -457,6 +458,9 @@ def camera_twist(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Camera motion from pose a to pose b: ``log6(world_T_camera_a^-1 world_T_camera_b)``.
 
+    Poses: 4 x 4 homogeneous transforms (or objects with a ``homogeneous`` one, e.g. pinocchio.SE3),
+    camera axes OpenCV, metres.
+
     Returns ``(linear (3,), angular (3,))`` in camera frame a's axes, metres and radians per frame
     interval (design.md §2). For a camera moving with a constant twist xi, ``b = a exp(xi)`` and this
     returns xi exactly: the velocity whose motion field :func:`motion_field` computes.
@@ -471,7 +475,10 @@ def camera_twist(
 
 
 def camera_twists(world_T_camera: np.ndarray) -> np.ndarray:
-    """Twists between consecutive poses of a sequence (N, 4, 4): (N - 1, 6), ``[linear, angular]``."""
+    """Twists between consecutive poses of a sequence (N, 4, 4): (N - 1, 6), ``[linear, angular]``.
+
+    Row i is :func:`camera_twist` from pose i to pose i + 1, in camera frame i (m, rad per frame).
+    """
     poses = np.asarray(world_T_camera, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or poses.shape[0] < 2:
         raise ValueError(

@@ -237,6 +237,7 @@ def _atomic_write(path: Path, write) -> None:
     try:
         with os.fdopen(handle, "wb") as stream:
             write(stream)
+        os.chmod(temp, 0o644)  # mkstemp creates 0600; results are for everyone to read
         os.replace(temp, path)
     except BaseException:
         os.unlink(temp)

@@ -529,7 +529,8 @@ def test_se3_exp_then_log_is_identity_and_agrees_with_expm(linear, axis, theta):
     st.tuples(*[st.floats(-2.0, 2.0)] * 6).map(np.array),
 )
 def test_camera_twist_agrees_with_pinocchio_log6(position, rotation_vector, xi):
-    pin = pytest.importorskip("pinocchio")
+    import pinocchio as pin  # tests may use Pinocchio; divergence/ never does
+
     world_T_a = gt.se3_exp(np.concatenate([position, rotation_vector]))
     world_T_b = world_T_a @ gt.se3_exp(xi)
     linear, angular = gt.camera_twist(world_T_a, world_T_b)
@@ -540,6 +541,9 @@ def test_camera_twist_agrees_with_pinocchio_log6(position, rotation_vector, xi):
     np.testing.assert_allclose(
         gt.se3_exp(np.concatenate([linear, angular])), a_T_b.homogeneous, atol=1e-9
     )
+    # pinocchio.SE3 poses are accepted as they are.
+    from_se3 = gt.camera_twist(pin.SE3(world_T_a), pin.SE3(world_T_b))
+    np.testing.assert_array_equal(np.concatenate(from_se3), np.concatenate([linear, angular]))
 
 
 def test_log_near_half_turn_and_identity():
@@ -574,6 +578,45 @@ def test_accumulated_divergence_of_an_approach_is_the_mean_of_v_over_z():
     np.testing.assert_allclose(d, np.mean(step / z[1:-1]), rtol=1e-12)
     d0 = gt.accumulated_divergence(depths, K, twists, PHIS, frames=[0, n - 1])
     np.testing.assert_allclose(d0, np.mean(step / z[[0, n - 1]]), rtol=1e-12)
+
+
+def test_accumulated_truth_is_the_pooled_least_squares_slope_of_a_moment_summing_fit():
+    # What the detector does (design.md §4): fit f_phi = a + b s + c t over a window, with the
+    # moments summed over frames before solving. On the exact field of an approach past a slanted
+    # plane that pooled slope b must be the accumulated ground truth at the window centre.
+    n, step = 7, 0.01
+    q0 = plane(0.5, 0.8, 1.0)
+    twist = np.array([0.002, -0.001, step, 0.002, 0.001, -0.003])
+    poses = [np.eye(4)]
+    for _ in range(n - 1):
+        poses.append(poses[-1] @ gt.se3_exp(twist))
+    depths = []
+    for pose in poses:
+        # The same world plane seen from each pose: q_k . P_k = 1 with P_world = pose P_k.
+        q_k = pose[:3, :3].T @ q0 / (1.0 - q0 @ pose[:3, 3])
+        depths.append(analytic.plane_depth(q_k, K, SHAPE))
+    depths = np.stack(depths)
+    twists = gt.camera_twists(np.stack(poses))
+    phis = np.array([0.0, np.pi / 4, np.pi / 2, 3 * np.pi / 4])
+    truth = gt.accumulated_divergence(depths, K, twists, phis)
+    row, col, half = 12, 16, 2
+    dv, du = np.mgrid[-half : half + 1, -half : half + 1].astype(np.float64)
+    for i, phi in enumerate(phis):
+        e = np.array([np.cos(phi), np.sin(phi)])
+        s_along, t_across = du * e[0] + dv * e[1], -du * e[1] + dv * e[0]
+        design = np.stack([np.ones(du.size), s_along.ravel(), t_across.ravel()], axis=1)
+        normal_matrix, rhs = np.zeros((3, 3)), np.zeros(3)
+        for k in range(1, n - 1):
+            velocity = (twists[k - 1] + twists[k]) / 2
+            flow = gt.motion_field(depths[k], K, velocity[:3], velocity[3:])
+            window = flow[:, row - half : row + half + 1, col - half : col + half + 1]
+            f_phi = (window[0] * e[0] + window[1] * e[1]).ravel()
+            normal_matrix += design.T @ design
+            rhs += design.T @ f_phi
+        slope = np.linalg.solve(normal_matrix, rhs)[1]
+        # On a plane the field is quadratic in the pixel position, and the least-squares slope of a
+        # quadratic over a symmetric window is its derivative at the centre: exact agreement.
+        assert slope == pytest.approx(truth[i, row, col], rel=1e-9)
 
 
 def test_accumulated_velocity_at_a_frame_is_the_central_mean_of_its_twists():
