@@ -68,6 +68,7 @@ __all__ = [
     "se3_exp",
     "se3_log",
     "sphere_radius_px",
+    "spherical_divergence_of_flow",
     "tangent_frames",
 ]
 
@@ -384,6 +385,69 @@ def directional_divergence(
         result = _spherical_divergence(rho, rho_u, rho_v, k, t, p)
     result[:, mask] = np.nan
     return result
+
+
+def spherical_divergence_of_flow(
+    flow: np.ndarray, intrinsics: object, phis: Sequence[float] | np.ndarray
+) -> np.ndarray:
+    """``D_phi`` on the image sphere of a measured perspective flow: (len(phis), H, W), 1 / frame.
+
+    The reprojection that removes the perspective rotation residual (design.md §3 item 1) from any
+    dense flow (e.g. a DIS baseline), without knowing depth or motion. flow: (2, H, W) px / frame
+    in the image. Each pixel's image velocity is mapped exactly to the velocity V of its point
+    ``R_s d`` on the image sphere (a 3-vector tangent at d); D_phi is ``e_phi . dV/ds`` along the
+    sphere direction ``e_phi = cos phi e_x + sin phi e_y`` (:func:`tangent_frames`), which equals
+    the derivative of the field's component along the great circle, since the circle's tangent
+    turns only towards the sphere's normal. dV/ds comes from central differences of V over the
+    pixel grid (second-order one-sided at the border), so the result is exact to second order in
+    the pixel size over R_s and the field's own scale; rotation gives zero to that order. There is
+    no discontinuity mask: a flow jump gives a large value on the pixels beside it.
+    """
+    k = camera_matrix(intrinsics)
+    f = np.asarray(flow, dtype=np.float64)
+    if f.ndim != 3 or f.shape[0] != 2 or f.shape[1] < 2 or f.shape[2] < 2:
+        raise ValueError(f"flow must have shape (2, H, W) with H, W >= 2, got shape {f.shape}")
+    if not np.isfinite(f).all():
+        raise ValueError(f"flow must be finite, got {int((~np.isfinite(f)).sum())} bad values")
+    p = _check_phis(phis)
+    shape = f.shape[1:]
+    a_inv = np.linalg.inv(k[:2, :2])
+    radius = sphere_radius_px(k)
+    xn, yn = _normalised_coordinates(k, shape)
+    m = np.stack([xn, yn, np.ones_like(xn)])
+    norm = np.sqrt((m * m).sum(axis=0))
+    d = m / norm
+
+    def to_sphere(m_dot: np.ndarray) -> np.ndarray:
+        # d = m / |m|  =>  dd = (dm - (d . dm) d) / |m|, for m_dot (3, H, W) with m_dot[2] = 0
+        return radius * (m_dot - (d * m_dot).sum(axis=0) * d) / norm
+
+    m_dot = np.zeros((3, *shape))
+    m_dot[0] = a_inv[0, 0] * f[0] + a_inv[0, 1] * f[1]
+    m_dot[1] = a_inv[1, 0] * f[0] + a_inv[1, 1] * f[1]
+    velocity = to_sphere(m_dot)
+    edge_order = 2 if min(shape) >= 3 else 1
+    d_velocity_dv, d_velocity_du = np.gradient(velocity, axis=(1, 2), edge_order=edge_order)
+    # The sphere point's derivatives along the pixel axes: columns of A^-1 pushed onto the sphere.
+    along_u = np.zeros((3, *shape))
+    along_u[0], along_u[1] = a_inv[0, 0], a_inv[1, 0]
+    along_v = np.zeros((3, *shape))
+    along_v[0], along_v[1] = a_inv[0, 1], a_inv[1, 1]
+    dp_du, dp_dv = to_sphere(along_u), to_sphere(along_v)
+    frames = tangent_frames(k, shape)
+    e_x, e_y = frames[0], frames[1]
+    # G = [[e_x . dp/du, e_x . dp/dv], [e_y . dp/du, e_y . dp/dv]] maps (du, dv) to tangent steps.
+    g00, g01 = (e_x * dp_du).sum(axis=0), (e_x * dp_dv).sum(axis=0)
+    g10, g11 = (e_y * dp_du).sum(axis=0), (e_y * dp_dv).sum(axis=0)
+    det = g00 * g11 - g01 * g10
+    out = np.empty((p.size, *shape))
+    for i, phi in enumerate(p):
+        c, s = np.cos(phi), np.sin(phi)
+        du = (g11 * c - g01 * s) / det  # pixel steps per unit arc length along e_phi
+        dv = (-g10 * c + g00 * s) / det
+        e_phi = c * e_x + s * e_y
+        out[i] = (e_phi * (d_velocity_du * du + d_velocity_dv * dv)).sum(axis=0)
+    return out
 
 
 # --------------------------------------------------------------------------------------------------

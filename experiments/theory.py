@@ -8,6 +8,9 @@ beside the value the theory predicts:
 
 - pan (perspective): the residual's closed form (design.md §3 item 1), below 2 |omega| r / f;
 - pan and roll (spherical), roll (perspective): exactly zero (the paper's ``D_phi f_rot = 0``);
+- pan, the perspective flow reprojected onto the sphere
+  (:func:`divergence.ground_truth.spherical_divergence_of_flow`, finite differences): zero to
+  second order, the reprojection that removes the perspective residual from a measured flow;
 - approach towards a slanted plane (spherical): the paper's ``v_perp / Z`` plus its tan(beta) term
   for the parallel part of the translation at every pixel; (perspective): the same paper value, so
   the row shows how far the perspective image departs from the image sphere at 30 x 20 degrees;
@@ -113,6 +116,11 @@ def rows(s: Settings) -> list[tuple[str, np.ndarray, np.ndarray]]:
     return [
         ("pan, perspective\nvs closed form", computed(zero, pan, "perspective"), pan_closed_form),
         ("pan, spherical\nvs 0", computed(zero, pan, "spherical"), np.zeros((2, *shape))),
+        (
+            "pan, perspective flow\nreprojected to sphere vs 0",
+            gt.spherical_divergence_of_flow(gt.motion_field(depth, k, zero, pan), k, PHIS),
+            np.zeros((2, *shape)),
+        ),
         ("roll, perspective\nvs 0", computed(zero, roll, "perspective"), np.zeros((2, *shape))),
         ("roll, spherical\nvs 0", computed(zero, roll, "spherical"), np.zeros((2, *shape))),
         ("approach, spherical\nvs paper", computed(approach, zero, "spherical"), paper_approach),
@@ -207,11 +215,14 @@ def draw(path: Path, table: list[tuple[str, np.ndarray, np.ndarray]]) -> None:
     fig, axes = plt.subplots(
         len(table), 4, figsize=(12, 2.0 * len(table)), squeeze=False, layout="constrained"
     )
-    # The four rotation rows share the pan residual's scale, so "zero" reads as zero next to it.
-    rotation_scale = max(float(np.nanmax(np.abs(c))) for _, c, _ in table[:4])
+    # The rotation rows share the pan residual's scale, so "zero" reads as zero next to it.
+    rotation = [title.startswith(("pan", "roll")) for title, _, _ in table]
+    rotation_scale = max(
+        float(np.nanmax(np.abs(c))) for (_, c, _), r in zip(table, rotation, strict=True) if r
+    )
     for i, (title, computed, expected) in enumerate(table):
         scale = max(float(np.nanmax(np.abs(computed))), float(np.abs(expected).max()))
-        if i < 4:
+        if rotation[i]:
             scale = rotation_scale
         for j, phi_index in enumerate((0, 1)):
             for m, (name, data) in enumerate((("computed", computed), ("analytic", expected))):

@@ -429,6 +429,52 @@ def test_z_min_bound_holds_on_random_smooth_scenes(
 
 
 # ---------------------------------------------------------------------------------------------
+# Spherical reprojection of a measured flow (removes the perspective rotation residual)
+
+
+@examples(25)
+@given(slant, angle, distance, vector)
+def test_reprojected_rotation_flow_has_no_divergence_on_the_sphere(beta, alpha, z0, angular):
+    depth = analytic.plane_depth(plane(beta, alpha, z0), K, SHAPE)
+    flow = gt.motion_field(depth, K, [0.0, 0.0, 0.0], angular)  # checked against moved points
+    d = gt.spherical_divergence_of_flow(flow, K, PHIS)
+    assert d.shape == (PHIS.size, *SHAPE)
+    # Central differences of a field varying on the scale R_s: error ~ |omega| (1 px / R_s)^2.
+    omega = float(np.linalg.norm(angular))
+    assert np.abs(d).max() <= 10.0 * omega / FOCAL**2 + 1e-15
+    # ... where the perspective image leaves a residual up to 2 |omega| r / f from pan and tilt.
+    perspective = gt.directional_divergence(depth, K, [0.0, 0.0, 0.0], angular, PHIS)
+    if np.hypot(angular[0], angular[1]) >= 0.1 * omega > 0:
+        assert np.abs(perspective).max() > 100.0 * np.abs(d).max()
+
+
+@examples(25)
+@given(slant, angle, distance, vector, vector)
+def test_reprojected_flow_divergence_matches_the_spherical_ground_truth(
+    beta, alpha, z0, linear, angular
+):
+    depth = analytic.plane_depth(plane(beta, alpha, z0), K, SHAPE)
+    flow = gt.motion_field(depth, K, linear, angular)
+    d = gt.spherical_divergence_of_flow(flow, K, PHIS)
+    truth = gt.directional_divergence(depth, K, linear, angular, PHIS, projection="spherical")
+    # Second-order differences: the error scales with the field's curvature, here ~ D (1 px / R_s)
+    # times the plane's inverse-depth variation per pixel (under 2 % at slants <= 75 deg).
+    scale = np.abs(truth).max() + float(np.linalg.norm(angular))
+    np.testing.assert_allclose(d, truth, rtol=0, atol=1e-3 * scale + 1e-15)
+
+
+def test_reprojection_rejects_bad_flow():
+    with pytest.raises(ValueError, match=r"flow must have shape \(2, H, W\)"):
+        gt.spherical_divergence_of_flow(np.zeros((3, *SHAPE)), K, PHIS)
+    bad = np.zeros((2, *SHAPE))
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="flow must be finite"):
+        gt.spherical_divergence_of_flow(bad, K, PHIS)
+    with pytest.raises(ValueError, match="non-empty"):
+        gt.spherical_divergence_of_flow(np.zeros((2, *SHAPE)), K, [])
+
+
+# ---------------------------------------------------------------------------------------------
 # 5. Linearity
 
 

@@ -11,8 +11,13 @@ def test_theory_script_writes_figure_and_metrics_with_exact_residuals(tmp_path):
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp files left
     residuals = metrics["max_abs_residual_per_frame"]
+    settings = metrics["settings"]
     for title, value in residuals.items():
-        if "perspective vs paper (sphere)" not in title:  # the one row that compares projections
+        if "perspective vs paper (sphere)" in title:
+            continue  # the one row that compares two projections, not a computation with its truth
+        if "reprojected" in title:  # finite differences: second order in 1 px / R_s
+            assert value < 10 * settings["rotation_rad_per_frame"] / settings["focal_px"] ** 2
+        else:
             assert value < 1e-12, title
     # The perspective pan residual reaches, and never exceeds, 2 |omega| r / f.
     assert 0.99 < metrics["perspective_pan"]["max_ratio_to_bound_2_omega_r_over_f"] <= 1.0 + 1e-12
