@@ -1,0 +1,685 @@
+r"""The directional-divergence detector (Nelson & Aloimonos 1989, Sec. II end and Sec. III).
+
+It sees grey frames only. For each principal direction phi (``n_directions`` over [0, pi)) it
+estimates ``D_phi`` (1 / frame) from the flow projected on ``e_phi = (cos phi, sin phi)`` at the
+pixels whose gradient lies within ``bin_tolerance_deg`` of ``e_phi``, accumulates this sparse data
+over all frames, and labels hazards with the shared rule :func:`divergence.hazard.label_hazard`.
+
+Method (design.md Sec. 4, with four changes argued and measured below)
+-----------------------------------------------------------------------
+1. Each frame ``I_k`` is smoothed, ``S_k = h * I_k`` (Gaussian, ``smoothing_sigma_px``). The spatial
+   gradient g is the derivative-of-Gaussian of ``I_k`` (change 1: Scharr after the Gaussian
+   attenuates wavenumber k by a further ``sin(k) / k``, which made the flow ``-S_t / g`` 5 % too large
+   at full resolution and 19 % at half resolution; the Gaussian derivative has exactly the
+   attenuation of the temporal difference). The temporal derivative ``S_t`` is the 5-frame central
+   stencil ``(8 (S_{k+1} - S_{k-1}) - (S_{k+2} - S_{k-2})) / 12`` at the central frames
+   k = 2 .. N-3 (change 2: for a motion of r px its relative error is ``(k r)^4 / 30`` instead of
+   the 3-frame ``(k r)^2 / 6``; on a translating texture at 1 px / frame the rms error of D fell
+   from 1.2e-3 to 3.3e-4 / frame). With 3 or 4 frames the 3-frame stencil at k = 1 .. N-2 is used.
+   :func:`central_frames` gives the frames, for the ground truth to be accumulated over.
+2. Coarse-to-fine. A first pass of steps 3-4 on the frames reduced once by ``cv2.pyrDown`` gives
+   a local mean flow ``w`` (the per-direction offsets ``a_phi = e_phi . w`` combined by weighted least
+   squares, upsampled). The fine pass samples frame k+m at ``x + m round(w)``: an integer shift, so
+   exact (cv2.remap quantises sub-pixel positions to 1/32 px, which on a static texture with a
+   0.1 px warp gave D errors of 1e-4 / frame, and a 29 % bias near the focus of expansion); only
+   the residual motion ``u - round(w)``, at most about 0.5 px, is linearised.
+3. Projected flow. In bin phi (gradient within ``bin_tolerance_deg`` of e_phi) brightness
+   constancy, linearised about the shift, reads ``y = g_e f + g_p c`` with
+   ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t`` (s the integer shift), ``f = e_phi . u`` the
+   projected flow, g_e and g_p the gradient along and across e_phi, and c the across-flow left
+   after the smooth flow w. Change 3: c is estimated (a constant per window) instead of ignored.
+   Ignoring it leaves the bin error ``c tan(Delta)`` in every sample (Delta the angle between
+   gradient and e_phi; ``|c| tan(delta)`` at worst); it is zero-mean but tied to the texture, so it
+   does not average over frames when the texture moves slowly: a 0.1 px / frame translation gave
+   D errors of 7.7e-4 / frame with it and 1e-5 without. (The normal flow ``sign(n . e) u_n`` of
+   design.md has the error ``f (cos Delta - 1) + c sin Delta``, a bias of up to ``|flow| sin(delta)``.)
+4. Estimate: least squares of ``y = g_e (a + b_x (x - x_p) + b_y (y - y_p)) + g_p c`` over a
+   ``window_px`` square about each pixel p and over all central frames (in flow units this is the
+   fit of ``f`` with weights ``g_e^2``, and the residual is in grey levels, homoscedastic for the
+   noise). ``D_phi = b_x cos phi + b_y sin phi``, the slope of the projected flow along phi, the
+   paper's ``D_phi f = d f_phi / d r_phi``; a, the slope across phi and c are nuisance parameters.
+   Pixel coordinates do not change between frames, so only per-pixel sums over frames of
+   ``g_e^2, g_e g_p, g_p^2, g_e y, g_p y, y^2`` and the count are kept (change 4 relative to a
+   per-frame fit: the moment images are box-filtered once, after the accumulation; the paper's
+   "accumulating this sparse, approximate data over time").
+
+Error model and the a-priori thresholds
+---------------------------------------
+Assumption: each frame carries independent Gaussian noise of ``noise_sigma_grey`` grey levels per
+pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
+
+- Noise through the filters. With h the 2-D smoothing kernel, d the derivative-of-Gaussian kernel
+  and c the temporal stencil, a gradient component of pure noise has standard deviation
+  ``sigma_g = sigma_n ||d||_2`` and the temporal derivative ``sigma_t = sigma_n ||h||_2 ||c||_2``
+  (``||c||_2^2 = 130 / 144`` for the 5-frame stencil, 1 / 2 for the 3-frame one).
+- Gradient floor: ``g_min = gradient_floor_k * sigma_g``. Pure-noise gradient magnitudes are Rayleigh
+  with scale sigma_g, so ``P(|g| > g_min) = exp(-k^2 / 2)`` (1.1 % for k = 3): below the floor the
+  orientation, hence the bin, is noise.
+- Residual variance: ``s^2 = max(RSS / (n - 4), sigma_t^2)``. The residual carries what the noise
+  model cannot know a priori (bin error ``|u - w| tan Delta`` times ``g . e``, linearisation error,
+  rendering artefacts); the a-priori noise is a floor, so the detector never claims more precision
+  than the noise allows.
+- Correlation factor. Neighbouring samples share noise through h and texture through d, so the
+  n samples of a window are not independent. For a sum ``sum_i (g_i . e) eps_i x_i`` with
+  ``eps`` smoothed noise and ``g`` the gradient of a white texture, both filtered as above,
+  ``var = sigma_t^2 E[(g.e)^2] C sum_i x_i x_i^T`` with ``C = sum_delta rho_d(delta) rho_h(delta)``, the
+  overlap of the two normalised autocorrelations: computed from the kernels, about 4.2 for
+  sigma = 1 px. Hence ``cov(a, b_x, b_y) = C s^2 M^-1``, ``M = sum w [1, x, y]^T [1, x, y]``, and
+  ``stderr(D_phi)^2 = C s^2 e^T (M^-1)_slope e``. Accumulating over frames adds samples: M grows like
+  the number of central frames and the standard error falls like its inverse square root.
+  This treats the stencils of successive frames as independent. They share frames, and the
+  shared noise cancels partly in the sum over frames (entirely for a static scene: the sum of
+  central differences telescopes), so for the noise the model is an upper bound: measured on
+  translating textures with added noise it is 1.4 to 2 times the observed spread
+  (tests/test_detector.py). Errors tied to the texture (the linearisation of the residual motion,
+  a divergence that changes during the sequence) do not average over frames when the texture
+  moves slowly; they enter s^2 but are divided by the number of frames, so for them the
+  standard error is optimistic: on the synthetic approach sequences the rms error was about 5
+  times the reported standard error. The information test below relies on it only at the
+  caution level, where both are small.
+- Data sufficiency: a window and direction is information only with at least
+  ``n_min = min_independent_samples * C`` samples (``min_independent_samples`` independent ones).
+- Detectable divergence: a full window of L^2 pixels with fraction p = 2 delta / pi of them in the
+  bin, all at the gradient floor, over n_c central frames has
+  ``sum w s^2 = g_min^2 p n_c L^2 (L^2 - 1) / 12`` along the slope, so
+  ``D_min = significance * sqrt(C sigma_t^2 / (g_min^2 p n_c L^2 (L^2 - 1) / 12))``; stronger
+  texture lowers it in proportion to ``g_min / |g|``.
+- Bin bias bound: were c not estimated, a sample error of at most ``beta = r tan(delta)`` (r the
+  across-flow left after the shift, at most ``residual_motion``) that changes sign across the
+  window would move the slope by up to ``3 beta / L`` (``sum |s| / sum s^2`` of a uniform window).
+  Estimating c removes its constant part; what is left is the variation of c over the window.
+  Reported, not used to label.
+- Hazard levels (design.md Sec. 4.6, shared with the ground truth): ``D_danger = v / d_danger`` and
+  ``D_caution = v / d_caution`` (1 / frame) from :class:`HazardLevels` and the known forward speed v.
+- Information: a direction is informative at a pixel when it has enough data and its value is
+  decided at the caution level: either significantly nonzero, ``|D| >= z stderr``, or confidently
+  below caution, ``|D| + z stderr < D_caution`` (z = ``significance``). In between the value is
+  noise, and NO_INFORMATION wins over a guess.
+
+Every threshold is returned, with its unit, in ``Detection.thresholds``.
+
+Limits
+------
+Image motion is measured once, globally, on a quarter-resolution copy of the frames,
+``|u|_rms ~ sqrt(2 sum S_t^2 / sum |g|^2)`` (isotropic texture: ``E[(g . u)^2] = |u|^2 E|g|^2 / 2``;
+3-frame differences there, where motion is a quarter); above ``max_image_motion_px`` the detector
+raises ``ValueError``. Locally, pixels whose coarse flow exceeds the limit are NO_INFORMATION.
+The limit is what the half-resolution pass linearises well (at most 1 px there). Windows touching the image border by less than the
+filters' support are NO_INFORMATION. Perspective pan and tilt leave a true residual ``D_phi`` of
+about ``2 |omega| r / f`` (design.md Sec. 3), which the detector measures, as it should.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from divergence import _moments
+from divergence.hazard import HazardLevels, label_hazard
+
+__all__ = ["Detection", "DetectorParams", "detect"]
+
+_DEFAULT_LEVELS = HazardLevels()
+
+
+@dataclass(frozen=True)
+class DetectorParams:
+    """Detector tunables. Defaults: the paper's setting where it gives one (4 directions)."""
+
+    n_directions: int = 4  # [-] principal directions phi = j pi / n over [0, pi)
+    bin_tolerance_deg: float = 22.5  # [deg] max angle between gradient and e_phi (22.5: bins tile)
+    smoothing_sigma_px: float = 1.0  # [px] Gaussian pre-smoothing of every frame
+    window_px: int = 21  # [px] side of the square least-squares window (odd)
+    noise_sigma_grey: float = 1.0  # [grey level] per-pixel image noise std the error model assumes
+    gradient_floor_k: float = 3.0  # [noise gradient std] gradient floor g_min = k sigma_g
+    significance: float = 3.0  # [standard errors] z of the information test
+    min_independent_samples: float = 30.0  # [-] independent samples per window and direction
+    max_image_motion_px: float = 2.0  # [px / frame] image motion handled (coarse-to-fine)
+    coarse_to_fine: bool = True  # [-] shift by a half-resolution flow before the fine pass
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n_directions, int | np.integer) or self.n_directions < 2:
+            raise ValueError(f"n_directions must be an integer >= 2, got {self.n_directions!r}")
+        positive = (
+            "bin_tolerance_deg",
+            "smoothing_sigma_px",
+            "noise_sigma_grey",
+            "gradient_floor_k",
+            "significance",
+            "min_independent_samples",
+            "max_image_motion_px",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+        if self.bin_tolerance_deg >= 45.0:
+            raise ValueError(
+                f"bin_tolerance_deg must be below 45 deg (tan must stay small), got "
+                f"{self.bin_tolerance_deg!r}"
+            )
+        if (
+            not isinstance(self.window_px, int | np.integer)
+            or self.window_px < 5
+            or self.window_px % 2 == 0
+        ):
+            raise ValueError(f"window_px must be an odd integer >= 5, got {self.window_px!r}")
+        if self.smoothing_sigma_px > 5.0:
+            raise ValueError(
+                f"smoothing_sigma_px must be at most 5 px, got {self.smoothing_sigma_px!r}"
+            )
+
+    @property
+    def phis(self) -> np.ndarray:
+        """Principal directions ``(n_directions,)`` in radians, ``j pi / n``."""
+        return np.arange(self.n_directions) * (np.pi / self.n_directions)
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Detector output; the DIS baseline returns the same layout.
+
+    divergence: ``(n_phi, H, W)`` D_phi in 1 / frame (NaN where it could not be fitted).
+    stderr: ``(n_phi, H, W)`` its standard error, 1 / frame.
+    informative: ``(n_phi, H, W)`` bool, the value decides its hazard level (module docstring).
+    labels: ``(H, W)`` uint8 :class:`divergence.hazard.Hazard` codes, NO_INFORMATION kept distinct.
+    phis: ``(n_phi,)`` radians. thresholds: name -> (value, unit) of every derived threshold.
+    frames_used: frames whose data entered the estimate.
+    """
+
+    divergence: np.ndarray
+    stderr: np.ndarray
+    informative: np.ndarray
+    labels: np.ndarray
+    phis: np.ndarray
+    thresholds: dict[str, tuple[float, str]] = field(default_factory=dict)
+    frames_used: int = 0
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def check_frames(frames: object) -> np.ndarray:
+    """Return frames as a float32 ``(N, H, W)`` array or raise ValueError saying why not."""
+    if isinstance(frames, np.ndarray):
+        arr = frames
+    else:
+        try:
+            items = list(frames)  # type: ignore[call-overload]
+        except TypeError:
+            raise ValueError(
+                f"frames must be an (N, H, W) array or a sequence of (H, W) arrays, got "
+                f"{type(frames).__name__}"
+            ) from None
+        items = [np.asarray(f) for f in items]
+        if not items:
+            raise ValueError("frames must hold at least 3 frames, got 0")
+        shapes = {f.shape for f in items}
+        if len(shapes) != 1:
+            raise ValueError(f"all frames must have the same shape, got shapes {sorted(shapes)}")
+        dtypes = {f.dtype for f in items}
+        if len(dtypes) != 1:
+            raise ValueError(
+                f"all frames must have the same dtype, got {sorted(str(d) for d in dtypes)}"
+            )
+        arr = np.stack(items)
+    if arr.ndim != 3:
+        raise ValueError(f"frames must have shape (N, H, W) (grey), got shape {arr.shape}")
+    if arr.shape[0] < 3:
+        raise ValueError(
+            f"frames must hold at least 3 frames (central differences), got {arr.shape[0]}"
+        )
+    if arr.dtype != np.uint8 and not np.issubdtype(arr.dtype, np.floating):
+        raise ValueError(f"frames must be uint8 or floating point, got dtype {arr.dtype}")
+    if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
+        raise ValueError("frames must be finite, got NaN or infinite pixels")
+    return np.ascontiguousarray(arr, dtype=np.float32)
+
+
+def check_intrinsics(intrinsics: object, height: int, width: int) -> np.ndarray:
+    """Return the 3 x 3 K (float64) after checking it is a camera matrix for an H x W frame."""
+    k_matrix = getattr(intrinsics, "K", intrinsics)
+    k_matrix = np.asarray(k_matrix, dtype=np.float64)
+    if k_matrix.shape != (3, 3) or not np.isfinite(k_matrix).all():
+        raise ValueError(f"intrinsics must be a finite 3 x 3 K, got shape {k_matrix.shape}")
+    fx, fy, cx, cy = k_matrix[0, 0], k_matrix[1, 1], k_matrix[0, 2], k_matrix[1, 2]
+    if fx <= 0 or fy <= 0:
+        raise ValueError(f"intrinsics must have fx, fy > 0, got fx={fx}, fy={fy}")
+    for attr, size in (("width", width), ("height", height)):
+        declared = getattr(intrinsics, attr, None)
+        if declared is not None and int(declared) != size:
+            raise ValueError(
+                f"intrinsics are for {attr} {declared} px but the frames have {attr} {size} px"
+            )
+    if not (0.0 <= cx <= width - 1 and 0.0 <= cy <= height - 1):
+        raise ValueError(
+            f"intrinsics do not match the frame size: principal point ({cx}, {cy}) lies outside "
+            f"a {width} x {height} frame"
+        )
+    return k_matrix
+
+
+# ----------------------------------------------------------------------------- error model
+
+
+@dataclass(frozen=True)
+class _ErrorModel:
+    sigma_grad: float  # [grey / px] noise std of one gradient component
+    sigma_t: float  # [grey / frame] noise std of the temporal derivative
+    gradient_floor: float  # [grey / px]
+    correlation: float  # [-] C
+    min_samples: float  # [pixel-frames]
+
+
+def error_model(params: DetectorParams, n_frames: int) -> _ErrorModel:
+    """The a-priori quantities of the module docstring, computed from the filter kernels."""
+    h = _moments.smoothing_kernel_2d(params.smoothing_sigma_px)
+    d = _moments.gradient_kernel_2d(params.smoothing_sigma_px)
+    stencil = STENCILS[temporal_stencil(n_frames)]
+    sigma_grad = params.noise_sigma_grey * float(np.sqrt((d**2).sum()))
+    sigma_t = params.noise_sigma_grey * float(np.sqrt((h**2).sum() * (stencil**2).sum()))
+    rho_h = _moments.autocorrelation(h)
+    rho_d = _moments.autocorrelation(d)
+    # Overlap of the two autocorrelations, aligned on their centres.
+    ph = (rho_d.shape[0] - rho_h.shape[0]) // 2
+    correlation = float((rho_d[ph : ph + rho_h.shape[0], ph : ph + rho_h.shape[1]] * rho_h).sum())
+    return _ErrorModel(
+        sigma_grad=sigma_grad,
+        sigma_t=sigma_t,
+        gradient_floor=params.gradient_floor_k * sigma_grad,
+        correlation=correlation,
+        min_samples=params.min_independent_samples * correlation,
+    )
+
+
+def derived_thresholds(
+    params: DetectorParams,
+    *,
+    speed_m_per_frame: float,
+    levels: HazardLevels,
+    n_frames: int,
+) -> dict[str, tuple[float, str]]:
+    """Every threshold of the module docstring, as name -> (value, unit)."""
+    model = error_model(params, n_frames)
+    d_danger, d_caution = levels.thresholds_per_frame(speed_m_per_frame)
+    tau_danger, tau_caution = levels.tau_frames(speed_m_per_frame)
+    delta = np.deg2rad(params.bin_tolerance_deg)
+    bin_fraction = min(1.0, 2.0 * delta * params.n_directions / np.pi) / params.n_directions
+    side = params.window_px
+    central = len(central_frames(n_frames))
+    slope_info = model.gradient_floor**2 * bin_fraction * central * side**2 * (side**2 - 1) / 12.0
+    d_min = params.significance * np.sqrt(model.correlation * model.sigma_t**2 / slope_info)
+    bin_bias = residual_motion_px(params) * np.tan(delta)
+    return {
+        "noise_sigma_grey": (params.noise_sigma_grey, "grey level"),
+        "noise_gradient_sigma": (model.sigma_grad, "grey level / px"),
+        "noise_temporal_sigma": (model.sigma_t, "grey level / frame"),
+        "gradient_floor": (model.gradient_floor, "grey level / px"),
+        "correlation_factor": (model.correlation, "1"),
+        "min_samples_per_window": (model.min_samples, "pixel-frames"),
+        "bin_fraction": (bin_fraction, "1"),
+        "min_detectable_divergence": (float(d_min), "1 / frame"),
+        "residual_motion": (residual_motion_px(params), "px / frame"),
+        "bin_bias_flow": (float(bin_bias), "px / frame"),
+        "bin_bias_divergence_bound": (float(3.0 * bin_bias / side), "1 / frame"),
+        "significance": (params.significance, "standard errors"),
+        "tau_danger": (tau_danger, "frames"),
+        "tau_caution": (tau_caution, "frames"),
+        "divergence_danger": (d_danger, "1 / frame"),
+        "divergence_caution": (d_caution, "1 / frame"),
+        "max_image_motion": (params.max_image_motion_px, "px / frame"),
+    }
+
+
+def residual_motion_px(params: DetectorParams) -> float:
+    """Motion left to the fine pass at the motion limit (px / frame).
+
+    Without coarse-to-fine it is the limit itself. With it, half a pixel of rounding plus the
+    half-resolution pass's own linearisation error, ``(k u / 2)^4 / 30`` relative at the typical
+    wavenumber ``k = 1 / sigma`` of a texture smoothed at sigma.
+    """
+    u_max = params.max_image_motion_px
+    if not params.coarse_to_fine:
+        return u_max
+    return 0.5 + u_max * (u_max / 2.0 / params.smoothing_sigma_px) ** 4 / 30.0
+
+
+def _border_margin(params: DetectorParams) -> int:
+    """Pixels at the border whose smoothed gradient sees the reflected border (3 sigma + Scharr)."""
+    return int(np.ceil(3.0 * params.smoothing_sigma_px)) + 1
+
+
+def _centred_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    return x - (width - 1) / 2.0, y - (height - 1) / 2.0
+
+
+# Temporal derivative stencils over frames k-2..k+2 (or k-1..k+1), in 1 / frame.
+STENCILS = {
+    5: np.array([1.0, -8.0, 0.0, 8.0, -1.0]) / 12.0,
+    3: np.array([-1.0, 0.0, 1.0]) / 2.0,
+}
+
+
+def temporal_stencil(n_frames: int) -> int:
+    """Frames in the temporal derivative: 5 when there are at least 5 frames, else 3."""
+    return 5 if n_frames >= 5 else 3
+
+
+def central_frames(n_frames: int) -> range:
+    """Indices of the frames k at which the detector measures (and the ground truth must be
+    accumulated): k = 2 .. N-3 with the 5-frame stencil, k = 1 .. N-2 with the 3-frame one."""
+    half = temporal_stencil(n_frames) // 2
+    return range(half, n_frames - half)
+
+
+def _temporal_derivative(prev2, prev1, next1, next2) -> np.ndarray:
+    """dS/dt at frame k (grey / frame) from frames k-2..k+2 (any of prev2/next2 may be None).
+
+    5 frames: ``(8 (S_{k+1} - S_{k-1}) - (S_{k+2} - S_{k-2})) / 12``; for a translation by r px its
+    relative error is ``(k r)^4 / 30`` for a component of wavenumber k, against ``(k r)^2 / 6`` for
+    the 3-frame ``(S_{k+1} - S_{k-1}) / 2``.
+    """
+    if prev2 is None or next2 is None:
+        return (next1 - prev1) * np.float32(0.5)
+    return (next1 - prev1) * np.float32(8.0 / 12.0) - (next2 - prev2) * np.float32(1.0 / 12.0)
+
+
+def _accumulate(
+    raw: np.ndarray,
+    smoothed: np.ndarray,
+    params: DetectorParams,
+    gradient_floor: float,
+    shift: np.ndarray | None,
+    margin: int,
+) -> dict[str, np.ndarray]:
+    """Per-direction sums over the central frames of the brightness-constancy data.
+
+    ``raw``, ``smoothed``: ``(N, H, W)`` float32 frames before and after smoothing. ``shift``:
+    ``(2, H, W)`` integer px / frame by which frame k+m is sampled at ``x + m shift`` (exact, no
+    interpolation), or None. Returns ``(n_phi, H, W)`` float64 sums of ``w = g_e^2``,
+    ``gs = g_e S_t``, ``ss = S_t^2``, ``n`` (count), ``x = g_e g_p``, ``p = g_p^2``, ``ps = g_p S_t``
+    (g_e, g_p the gradient along and across e_phi).
+    """
+    n_frames, height, width = smoothed.shape
+    phis = params.phis
+    n_phi = len(phis)
+    delta = np.deg2rad(params.bin_tolerance_deg)
+    half = temporal_stencil(n_frames) // 2
+    region = np.zeros((height, width), dtype=bool)
+    region[margin : height - margin, margin : width - margin] = True
+    flat_index = None
+    if shift is not None and np.any(shift):
+        yy, xx = np.mgrid[0:height, 0:width]
+        flat_index = {}
+        for m in range(-half, half + 1):
+            if m == 0:
+                continue
+            sx = xx + m * shift[0].astype(np.intp)
+            sy = yy + m * shift[1].astype(np.intp)
+            # The shifted sample must be as far from the border as the unshifted ones.
+            region &= (sx >= margin) & (sx < width - margin)
+            region &= (sy >= margin) & (sy < height - margin)
+            flat_index[m] = np.clip(sy, 0, height - 1) * width + np.clip(sx, 0, width - 1)
+
+    def sample(k: int, m: int) -> np.ndarray:
+        frame = smoothed[k + m]
+        if flat_index is None:
+            return frame
+        return frame.ravel()[flat_index[m]]
+
+    cos_phi = np.cos(phis).astype(np.float32)
+    sin_phi = np.sin(phis).astype(np.float32)
+    names = ("w", "gs", "ss", "n", "x", "p", "ps")
+    acc = {name: np.zeros((n_phi, height, width), dtype=np.float32) for name in names}
+    floor2 = np.float32(gradient_floor**2)
+    bin_width = np.pi / n_phi
+    zero = np.float32(0.0)
+    for k in central_frames(n_frames):
+        gx, gy = _moments.gradients(raw[k], params.smoothing_sigma_px)
+        if half == 2:
+            st = _temporal_derivative(sample(k, -2), sample(k, -1), sample(k, 1), sample(k, 2))
+        else:
+            st = _temporal_derivative(None, sample(k, -1), sample(k, 1), None)
+        ok = ((gx * gx + gy * gy) >= floor2) & region
+        # Orientation modulo pi, its nearest principal direction and the angle to it.
+        theta = np.mod(np.arctan2(gy, gx), np.float32(np.pi))
+        nearest = np.rint(theta / bin_width).astype(np.intp) % n_phi
+        off = np.abs(np.mod(theta - nearest * bin_width + np.pi / 2, np.pi) - np.pi / 2)
+        ok &= off <= delta
+        st2 = st * st
+        for j in range(n_phi):
+            inbin = ok & (nearest == j)
+            ge = np.where(inbin, gx * cos_phi[j] + gy * sin_phi[j], zero)
+            gp = np.where(inbin, gy * cos_phi[j] - gx * sin_phi[j], zero)
+            acc["w"][j] += ge * ge
+            acc["gs"][j] += ge * st
+            acc["ss"][j] += np.where(inbin, st2, zero)
+            acc["n"][j] += inbin
+            acc["x"][j] += ge * gp
+            acc["p"][j] += gp * gp
+            acc["ps"][j] += gp * st
+    return {name: value.astype(np.float64) for name, value in acc.items()}
+
+
+def _fit_directions(
+    sums: dict[str, np.ndarray],
+    params: DetectorParams,
+    model: _ErrorModel,
+    window_px: int,
+    shift: np.ndarray | None,
+    flow: np.ndarray | None,
+) -> dict[str, np.ndarray]:
+    """Windowed fits for every direction: D, its stderr, the offset a and its stderr, counts.
+
+    ``shift`` is the integer sampling shift of :func:`_accumulate` and ``flow`` the smooth flow it
+    was rounded from (both ``(2, H, W)`` px / frame, or None).
+    """
+    n_phi, height, width = sums["w"].shape
+    x, y = _centred_grid(height, width)
+    out = {name: np.empty((n_phi, height, width)) for name in ("d", "d_se", "a", "a_se", "n")}
+    for j, phi in enumerate(params.phis):
+        c, s = np.cos(phi), np.sin(phi)
+        w_j, gs_j, ss_j, x_j, p_j, ps_j = (
+            sums[key][j] for key in ("w", "gs", "ss", "x", "p", "ps")
+        )
+        # Linearised, the shifted S_t is g . (shift - u). The brightness to explain is
+        # y = alpha g_e + beta g_p - S_t with alpha = e . shift, beta = e_perp . (shift - flow):
+        # then y = g_e (e . u) + g_p (e_perp . (u - flow)), an across-flow that is small and smooth.
+        if shift is None:
+            value, perp_value, square = -gs_j, -ps_j, ss_j
+        else:
+            alpha = c * shift[0] + s * shift[1]
+            beta = -s * (shift[0] - flow[0]) + c * (shift[1] - flow[1])
+            value = alpha * w_j + beta * x_j - gs_j
+            perp_value = alpha * x_j + beta * p_j - ps_j
+            square = (
+                alpha * alpha * w_j
+                + 2.0 * alpha * beta * x_j
+                + beta * beta * p_j
+                - 2.0 * alpha * gs_j
+                - 2.0 * beta * ps_j
+                + ss_j
+            )
+        fit = _moments.windowed_affine_fit(
+            w_j, value, square, sums["n"][j], x_j, p_j, perp_value, x, y, window_px
+        )
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s2 = np.maximum(fit["rss"] / np.maximum(fit["n"] - 4.0, 1.0), model.sigma_t**2)
+            slope = (
+                c * c * fit["m_inv_xx"] + 2.0 * c * s * fit["m_inv_xy"] + s * s * fit["m_inv_yy"]
+            )
+            var_d = model.correlation * s2 * slope
+            var_a = model.correlation * s2 * fit["m_inv_aa"]
+        out["d"][j] = c * fit["bx"] + s * fit["by"]
+        out["d_se"][j] = np.sqrt(np.maximum(var_d, 0.0))
+        out["a"][j] = fit["a"]
+        out["a_se"][j] = np.sqrt(np.maximum(var_a, 0.0))
+        out["n"][j] = fit["n"]
+    enough = (out["n"] >= model.min_samples) & np.isfinite(out["d"]) & np.isfinite(out["d_se"])
+    out["enough"] = enough
+    return out
+
+
+def _flow_from_offsets(fit: dict[str, np.ndarray], phis: np.ndarray, window_px: int) -> np.ndarray:
+    """Local mean flow ``(2, H, W)`` from the per-direction offsets ``a_phi = e_phi . w``.
+
+    Weighted least squares over the directions with enough data (weights 1 / stderr^2). Where that
+    is singular (too little data, e.g. at the border) the normal equations are summed over a
+    ``3 window_px`` square first (normalised convolution), then, failing that, over the image.
+    """
+    c = np.cos(phis)[:, None, None]
+    s = np.sin(phis)[:, None, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        weight = np.where(fit["enough"] & (fit["a_se"] > 0), 1.0 / fit["a_se"] ** 2, 0.0)
+    a = np.where(weight > 0, fit["a"], 0.0)
+    terms = [
+        (weight * c * c).sum(0),
+        (weight * c * s).sum(0),
+        (weight * s * s).sum(0),
+        (weight * a * c).sum(0),
+        (weight * a * s).sum(0),
+    ]
+    u = np.zeros(terms[0].shape)
+    v = np.zeros(terms[0].shape)
+    todo = np.ones(terms[0].shape, dtype=bool)
+    for spread in (None, 3 * window_px, "image"):
+        if spread is None:
+            axx, axy, ayy, bx, by = terms
+        elif spread == "image":
+            axx, axy, ayy, bx, by = (np.full(t.shape, t.sum()) for t in terms)
+        else:
+            axx, axy, ayy, bx, by = (_moments.box_sum(t, spread) for t in terms)
+        det = axx * ayy - axy * axy
+        ok = todo & (det > 1e-9 * np.maximum(axx * ayy, 1e-300)) & (axx * ayy > 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.where(ok, (ayy * bx - axy * by) / det, u)
+            v = np.where(ok, (axx * by - axy * bx) / det, v)
+        todo &= ~ok
+    return np.stack([u, v])
+
+
+def _global_motion_px(frames: np.ndarray, params: DetectorParams) -> float:
+    """RMS image motion (px / frame) from a quarter-resolution copy (module docstring, Limits)."""
+    levels = 2
+    small = frames
+    for _ in range(levels):
+        small = np.stack([cv2.pyrDown(f) for f in small])
+    smoothed = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in small])
+    model = error_model(params, 3)
+    margin = _border_margin(params)
+    sl = (slice(margin, smoothed.shape[1] - margin), slice(margin, smoothed.shape[2] - margin))
+    sum_t2 = 0.0
+    sum_g2 = 0.0
+    samples = 0
+    for k in range(1, smoothed.shape[0] - 1):
+        gx, gy = _moments.gradients(small[k], params.smoothing_sigma_px)
+        g2 = (gx * gx + gy * gy)[sl]
+        st = ((smoothed[k + 1] - smoothed[k - 1]) * 0.5)[sl]
+        ok = g2 >= model.gradient_floor**2
+        sum_t2 += float((st[ok] ** 2).sum())
+        sum_g2 += float(g2[ok].sum())
+        samples += int(ok.sum())
+    if sum_g2 <= 0.0:
+        return 0.0
+    signal = max(sum_t2 - samples * model.sigma_t**2, 0.0)
+    return float(2**levels * np.sqrt(2.0 * signal / sum_g2))
+
+
+def _upsample_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
+    scale_x = width / flow.shape[2]
+    scale_y = height / flow.shape[1]
+    u = cv2.resize(flow[0].astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
+    v = cv2.resize(flow[1].astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
+    return np.stack([u * scale_x, v * scale_y]).astype(np.float64)
+
+
+# ----------------------------------------------------------------------------- public
+
+
+def detect(
+    frames: np.ndarray,
+    intrinsics: object,
+    *,
+    speed_m_per_frame: float,
+    params: DetectorParams = DetectorParams(),
+    levels: HazardLevels = _DEFAULT_LEVELS,
+) -> Detection:
+    """Directional divergence and hazard map of a grey sequence (paper Sec. II-III).
+
+    frames: ``(N, H, W)`` grey levels, uint8 or float (0..255 scale assumed by the noise model),
+    N >= 3, or a sequence of equal ``(H, W)`` arrays. intrinsics: 3 x 3 K or an object with ``.K``
+    (checked against the frame size; the detector itself needs no calibration).
+    speed_m_per_frame: known forward speed (m / frame), which sets the hazard levels.
+    Returns a :class:`Detection`: D_phi ``(n_phi, H, W)`` in 1 / frame, stderr, informative,
+    labels ``(H, W)``; the data of frames 0..N-1 enter through central differences at 1..N-2.
+    Raises ValueError on bad input or on image motion beyond ``params.max_image_motion_px``.
+    """
+    if not isinstance(params, DetectorParams):
+        raise ValueError(f"params must be a DetectorParams, got {type(params).__name__}")
+    if not isinstance(levels, HazardLevels):
+        raise ValueError(f"levels must be a HazardLevels, got {type(levels).__name__}")
+    stack = check_frames(frames)
+    n_frames, height, width = stack.shape
+    check_intrinsics(intrinsics, height, width)
+    _, d_caution = levels.thresholds_per_frame(speed_m_per_frame)
+    margin = _border_margin(params)
+    if min(height, width) < 4 * (params.window_px + 2 * margin):
+        raise ValueError(
+            f"frames must be at least {4 * (params.window_px + 2 * margin)} px on each side for "
+            f"a {params.window_px} px window and a coarse pass, got {width} x {height}"
+        )
+    model = error_model(params, n_frames)
+    thresholds = derived_thresholds(
+        params, speed_m_per_frame=speed_m_per_frame, levels=levels, n_frames=n_frames
+    )
+
+    motion = _global_motion_px(stack, params)
+    thresholds["measured_rms_motion"] = (motion, "px / frame")
+    if motion > params.max_image_motion_px:
+        raise ValueError(
+            f"image motion too fast: about {motion:.2f} px / frame RMS, the detector handles up "
+            f"to max_image_motion_px = {params.max_image_motion_px} px / frame (take frames closer "
+            "in time or move slower)"
+        )
+
+    shift = flow = None
+    too_fast = np.zeros((height, width), dtype=bool)
+    if params.coarse_to_fine:
+        coarse = np.stack([cv2.pyrDown(f) for f in stack])
+        coarse_s = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in coarse])
+        coarse_window = max(5, (params.window_px // 2) | 1)
+        sums = _accumulate(coarse, coarse_s, params, model.gradient_floor, None, margin)
+        coarse_fit = _fit_directions(sums, params, model, coarse_window, None, None)
+        flow = _flow_from_offsets(coarse_fit, params.phis, coarse_window)
+        flow = _upsample_flow(flow, height, width)
+        too_fast = np.hypot(flow[0], flow[1]) > params.max_image_motion_px
+        shift = np.rint(flow)
+
+    smoothed = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in stack])
+    sums = _accumulate(stack, smoothed, params, model.gradient_floor, shift, margin)
+    fit = _fit_directions(sums, params, model, params.window_px, shift, flow)
+
+    divergence = fit["d"]
+    stderr = fit["d_se"]
+    z = params.significance
+    with np.errstate(invalid="ignore"):
+        decided = (np.abs(divergence) >= z * stderr) | (np.abs(divergence) + z * stderr < d_caution)
+    informative = fit["enough"] & decided & ~too_fast[None]
+    labels = label_hazard(
+        np.where(np.isfinite(divergence), divergence, 0.0),
+        speed_m_per_frame=speed_m_per_frame,
+        levels=levels,
+        informative=informative,
+    )
+    return Detection(
+        divergence=divergence,
+        stderr=stderr,
+        informative=informative,
+        labels=labels,
+        phis=params.phis.copy(),
+        thresholds=thresholds,
+        frames_used=len(central_frames(n_frames)),
+    )

@@ -1,0 +1,296 @@
+"""The directional-divergence detector on exact synthetic sequences (no simulator).
+
+Planar scenes under known homographies (tests/_synthetic.py) give the exact answer: approach to a
+fronto-parallel plane has D_phi = v / Z in every direction, image translation and roll have
+D_phi = 0, perspective pan and tilt have a residual below 2 |omega| r / f (design.md Sec. 3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from divergence import _moments
+from divergence import _synthetic as syn
+from divergence.detector import (
+    Detection,
+    DetectorParams,
+    central_frames,
+    derived_thresholds,
+    detect,
+    error_model,
+)
+from divergence.hazard import Hazard, HazardLevels
+
+WIDTH, HEIGHT = 320, 210
+K = syn.camera_matrix(WIDTH, HEIGHT)
+SPEED = 0.003  # [m / frame] D_danger = 0.006, D_caution = 0.003 / frame with the default levels
+N_FRAMES = 24
+OFFSET = (100.0, 100.0)
+
+
+@pytest.fixture(scope="module")
+def tex():
+    return syn.texture(0, (HEIGHT + 200, WIDTH + 200))
+
+
+@pytest.fixture(scope="module")
+def octaves():
+    return syn.octave_texture(7, (HEIGHT + 200, WIDTH + 200))
+
+
+def _fractions(labels: np.ndarray) -> dict[Hazard, float]:
+    return {h: float((labels == h).mean()) for h in Hazard}
+
+
+def test_zero_motion_gives_exactly_zero_and_no_danger(tex):
+    frames = syn.render([np.eye(3)] * 8, tex, WIDTH, HEIGHT, OFFSET)
+    det = detect(frames, K, speed_m_per_frame=SPEED)
+    finite = np.isfinite(det.divergence)
+    assert finite.mean() > 0.9
+    assert np.all(det.divergence[finite] == 0.0)
+    assert not np.any(det.labels == Hazard.DANGER)
+    assert not np.any(det.labels == Hazard.CAUTION)
+    assert (det.labels == Hazard.SAFE).mean() > 0.9
+
+
+@pytest.mark.parametrize("family", ["gaussian", "octaves"])
+@pytest.mark.parametrize("depth_m", [0.35, 0.45])
+def test_approach_gives_v_over_z(tex, octaves, family, depth_m):
+    texture = tex if family == "gaussian" else octaves
+    frames = syn.render(
+        syn.approach_homographies(K, N_FRAMES, SPEED, depth_m), texture, WIDTH, HEIGHT, OFFSET
+    )
+    det = detect(frames, K, speed_m_per_frame=SPEED)
+    # The ground truth accumulated over the frames the detector measures at.
+    d_true = np.mean([SPEED / (depth_m - k * SPEED) for k in central_frames(N_FRAMES)])
+    for j in range(len(det.phis)):
+        ok = det.informative[j]
+        assert ok.mean() > 0.9
+        rel = np.abs(det.divergence[j][ok] - d_true) / d_true
+        assert np.median(rel) < 0.15, (j, np.median(rel))
+    # v / Z is above D_danger = v / 0.5 m: the plane is danger almost everywhere.
+    assert _fractions(det.labels)[Hazard.DANGER] > 0.95
+
+
+@pytest.mark.parametrize(
+    ("name", "axis", "rate"),
+    [
+        ("pan", (0.0, 1.0, 0.0), 1.5 / K[0, 0]),  # 1.5 px / frame at the centre
+        ("tilt", (1.0, 0.0, 0.0), 1.5 / K[0, 0]),
+        ("roll", (0.0, 0.0, 1.0), np.deg2rad(0.4)),  # 1.3 px / frame at the corners
+    ],
+)
+@pytest.mark.parametrize("family", ["gaussian", "octaves"])
+def test_rotation_gives_no_hazard(tex, octaves, name, axis, rate, family):
+    texture = tex if family == "gaussian" else octaves
+    # Perspective pan and tilt leave a true D below 2 omega r / f (1.6e-3 at the corners here),
+    # under D_caution = 3e-3; roll leaves exactly 0.
+    if name != "roll":
+        assert 2 * rate * np.hypot(WIDTH, HEIGHT) / 2 / K[0, 0] < SPEED / 1.0
+    frames = syn.render(
+        syn.rotation_homographies(K, N_FRAMES, axis, rate), texture, WIDTH, HEIGHT, OFFSET
+    )
+    det = detect(frames, K, speed_m_per_frame=SPEED)
+    fractions = _fractions(det.labels)
+    assert fractions[Hazard.DANGER] < 0.01, (name, fractions)
+    assert fractions[Hazard.CAUTION] < 0.03, (name, fractions)
+
+
+@pytest.mark.parametrize("motion", [(0.3, 0.0), (1.0, 0.5), (0.0, 1.8)])
+def test_parallel_translation_gives_zero_divergence(tex, motion):
+    frames = syn.render(syn.translation_homographies(N_FRAMES, motion), tex, WIDTH, HEIGHT, OFFSET)
+    det = detect(frames, K, speed_m_per_frame=SPEED)
+    finite = np.isfinite(det.divergence)
+    rms = float(np.sqrt(np.mean(det.divergence[finite] ** 2)))
+    assert rms < 0.1 * SPEED / HazardLevels().caution_distance_m, rms
+    fractions = _fractions(det.labels)
+    assert fractions[Hazard.DANGER] < 0.001
+    assert fractions[Hazard.CAUTION] < 0.01
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.5])
+def test_texture_free_frames_give_no_information(noise):
+    rng = np.random.default_rng(3)
+    frames = np.full((10, HEIGHT, WIDTH), 128.0, dtype=np.float32)
+    frames += rng.normal(0.0, noise, frames.shape).astype(np.float32)
+    det = detect(frames, K, speed_m_per_frame=SPEED, params=DetectorParams(noise_sigma_grey=1.0))
+    assert np.all(det.labels == Hazard.NO_INFORMATION)
+    assert not det.informative.any()
+
+
+def test_detection_layout_and_determinism(tex):
+    frames = syn.render(syn.approach_homographies(K, 9, SPEED, 0.4), tex, WIDTH, HEIGHT, OFFSET)
+    a = detect(frames.astype(np.uint8), K, speed_m_per_frame=SPEED)
+    b = detect(frames.astype(np.uint8), K, speed_m_per_frame=SPEED)
+    assert isinstance(a, Detection)
+    assert a.divergence.shape == a.stderr.shape == a.informative.shape == (4, HEIGHT, WIDTH)
+    assert a.informative.dtype == bool and a.labels.dtype == np.uint8
+    assert a.labels.shape == (HEIGHT, WIDTH)
+    np.testing.assert_allclose(a.phis, np.arange(4) * np.pi / 4)
+    assert a.frames_used == len(central_frames(9)) == 5
+    for name in ("divergence", "stderr", "informative", "labels"):
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=name != "labels")
+    for value, unit in a.thresholds.values():
+        assert np.isfinite(value) and isinstance(unit, str)
+
+
+# ----------------------------------------------------------------------------- error model
+
+
+def test_noise_gains_match_simulated_noise():
+    # The a-priori gradient and temporal-derivative noise (kernel norms) against pure noise frames.
+    params = DetectorParams(noise_sigma_grey=2.0)
+    rng = np.random.default_rng(11)
+    frames = rng.normal(0.0, 2.0, (5, 400, 400)).astype(np.float32)
+    model = error_model(params, n_frames=5)
+    gx, gy = _moments.gradients(frames[2], params.smoothing_sigma_px)
+    inner = (slice(10, -10), slice(10, -10))
+    assert np.std(gx[inner]) == pytest.approx(model.sigma_grad, rel=0.03)
+    assert np.std(gy[inner]) == pytest.approx(model.sigma_grad, rel=0.03)
+    s = [_moments.smooth(f, params.smoothing_sigma_px) for f in frames]
+    st = (8 * (s[3] - s[1]) - (s[4] - s[0])) / 12
+    assert np.std(st[inner]) == pytest.approx(model.sigma_t, rel=0.03)
+    # Gradient floor = k * sigma_g, and pure-noise magnitudes exceed it with Rayleigh probability.
+    assert model.gradient_floor == pytest.approx(params.gradient_floor_k * model.sigma_grad)
+    exceed = np.mean(np.hypot(gx, gy)[inner] > model.gradient_floor)
+    assert exceed == pytest.approx(np.exp(-(params.gradient_floor_k**2) / 2), rel=0.15)
+
+
+def test_correlation_factor_matches_simulation():
+    # C = var(sum_window g_e eps) / (E[g_e^2] E[eps^2] L^2) for the gradient g of a white texture
+    # and smoothed noise eps, both through the detector's filters.
+    params = DetectorParams()
+    model = error_model(params, n_frames=24)
+    rng = np.random.default_rng(5)
+    side, window = 600, 15
+    sums = []
+    for _ in range(6):
+        tex = rng.standard_normal((side, side)).astype(np.float32)
+        noise = rng.standard_normal((side, side)).astype(np.float32)
+        g, _ = _moments.gradients(tex, params.smoothing_sigma_px)
+        eps = _moments.smooth(noise, params.smoothing_sigma_px)
+        inner = (slice(20, -20), slice(20, -20))
+        prod = (g * eps)[inner]
+        blocks = prod[: (prod.shape[0] // window) * window, : (prod.shape[1] // window) * window]
+        blocks = blocks.reshape(prod.shape[0] // window, window, -1, window).sum(axis=(1, 3))
+        sums.append(blocks.ravel() / np.sqrt(np.mean(g[inner] ** 2) * np.mean(eps[inner] ** 2)))
+    measured = np.var(np.concatenate(sums)) / window**2
+    assert measured == pytest.approx(model.correlation, rel=0.1)
+
+
+def test_thresholds_follow_the_derivation():
+    params = DetectorParams()
+    levels = HazardLevels(danger_distance_m=0.4, caution_distance_m=0.9)
+    th = derived_thresholds(params, speed_m_per_frame=0.004, levels=levels, n_frames=20)
+    model = error_model(params, 20)
+    assert th["divergence_danger"][0] == pytest.approx(0.004 / 0.4)
+    assert th["divergence_caution"][0] == pytest.approx(0.004 / 0.9)
+    assert th["tau_danger"][0] == pytest.approx(100.0)
+    assert th["min_samples_per_window"][0] == pytest.approx(30.0 * model.correlation)
+    # D_min = z sqrt(C sigma_t^2 / (g_min^2 p n_c L^2 (L^2 - 1) / 12)), p = 1/4, n_c = 16.
+    info = model.gradient_floor**2 * 0.25 * 16 * 21**2 * (21**2 - 1) / 12
+    assert th["min_detectable_divergence"][0] == pytest.approx(
+        3.0 * np.sqrt(model.correlation * model.sigma_t**2 / info)
+    )
+    assert th["bin_bias_flow"][0] == pytest.approx(
+        th["residual_motion"][0] * np.tan(np.deg2rad(22.5))
+    )
+
+
+@pytest.mark.parametrize("shift_px", [1, 2])
+def test_stderr_bounds_the_noise_spread(shift_px):
+    # Seeded noise realisations on an exactly translating texture (integer shifts, no
+    # interpolation): the model treats the overlapping stencils as independent, so its standard
+    # error is an upper bound on the observed spread, tight within a factor 2.5 (docstring).
+    size, n_frames, sigma_n = 128, 12, 3.0
+    k_small = syn.camera_matrix(size, size)
+    rng = np.random.default_rng(21)
+    base = np.asarray(
+        __import__("cv2").GaussianBlur(
+            rng.standard_normal((size + 60, size + 60)).astype(np.float32), (0, 0), 1.5
+        )
+    )
+    base = base / base.std() * 40.0 + 128.0
+    clean = np.stack(
+        [
+            base[20 : 20 + size, 20 + shift_px * k : 20 + shift_px * k + size]
+            for k in range(n_frames)
+        ]
+    )
+    params = DetectorParams(noise_sigma_grey=sigma_n)
+    estimates, stderrs = [], []
+    for r in range(30):
+        noise = np.random.default_rng(100 + r).normal(0.0, sigma_n, clean.shape)
+        det = detect(
+            (clean + noise).astype(np.float32), k_small, speed_m_per_frame=SPEED, params=params
+        )
+        estimates.append(det.divergence)
+        stderrs.append(det.stderr)
+    inner = (slice(None), slice(20, -20), slice(20, -20))
+    spread = np.std(estimates, axis=0)[inner]
+    predicted = np.sqrt(np.mean(np.square(stderrs), axis=0))[inner]
+    ratio = np.median(spread / predicted)
+    assert 0.4 < ratio < 1.0, ratio
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def _frames(n=6):
+    return np.full((n, HEIGHT, WIDTH), 100.0, dtype=np.float32)
+
+
+@pytest.mark.parametrize(
+    ("frames", "match"),
+    [
+        (_frames(2), "at least 3 frames"),
+        ([_frames(1)[0], _frames(1)[0][:, :-1], _frames(1)[0]], "same shape"),
+        ([_frames(1)[0], _frames(1)[0].astype(np.float64), _frames(1)[0]], "same dtype"),
+        (np.zeros((5, HEIGHT, WIDTH, 3), np.uint8), "shape"),
+        (np.zeros((5, HEIGHT, WIDTH), np.int32), "dtype"),
+    ],
+)
+def test_bad_frames_are_rejected(frames, match):
+    with pytest.raises(ValueError, match=match):
+        detect(frames, K, speed_m_per_frame=SPEED)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_pixels_are_rejected(bad):
+    frames = _frames()
+    frames[2, 10, 10] = bad
+    with pytest.raises(ValueError, match="finite"):
+        detect(frames, K, speed_m_per_frame=SPEED)
+
+
+def test_intrinsics_must_match_the_frames():
+    with pytest.raises(ValueError, match="principal point"):
+        detect(_frames(), syn.camera_matrix(640, 480), speed_m_per_frame=SPEED)
+
+    class Intrinsics:
+        width, height, K = WIDTH + 2, HEIGHT, syn.camera_matrix(WIDTH + 2, HEIGHT)
+
+    with pytest.raises(ValueError, match="width"):
+        detect(_frames(), Intrinsics(), speed_m_per_frame=SPEED)
+    with pytest.raises(ValueError, match="3 x 3"):
+        detect(_frames(), np.eye(4), speed_m_per_frame=SPEED)
+
+
+def test_bad_speed_and_params_are_rejected():
+    with pytest.raises(ValueError, match="speed_m_per_frame"):
+        detect(_frames(), K, speed_m_per_frame=0.0)
+    with pytest.raises(ValueError, match="window_px"):
+        DetectorParams(window_px=20)
+    with pytest.raises(ValueError, match="n_directions"):
+        DetectorParams(n_directions=1)
+    with pytest.raises(ValueError, match="bin_tolerance_deg"):
+        DetectorParams(bin_tolerance_deg=50.0)
+    with pytest.raises(ValueError, match="noise_sigma_grey"):
+        DetectorParams(noise_sigma_grey=float("nan"))
+
+
+def test_too_fast_motion_is_refused(tex):
+    frames = syn.render(syn.translation_homographies(8, (5.0, 0.0)), tex, WIDTH, HEIGHT, OFFSET)
+    with pytest.raises(ValueError, match="too fast"):
+        detect(frames, K, speed_m_per_frame=SPEED)
