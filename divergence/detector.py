@@ -239,7 +239,11 @@ def check_frames(frames: object) -> np.ndarray:
 
 
 def check_intrinsics(intrinsics: object, height: int, width: int) -> np.ndarray:
-    """Return the 3 x 3 K (float64) after checking it is a camera matrix for an H x W frame."""
+    """Return the 3 x 3 K (float64) after checking it is a camera matrix for an H x W frame.
+
+    Checked: shape, finiteness, fx, fy > 0, ``width`` / ``height`` attributes if the object has
+    them, and a principal point in the central half of the frame.
+    """
     k_matrix = getattr(intrinsics, "K", intrinsics)
     k_matrix = np.asarray(k_matrix, dtype=np.float64)
     if k_matrix.shape != (3, 3) or not np.isfinite(k_matrix).all():
@@ -253,10 +257,12 @@ def check_intrinsics(intrinsics: object, height: int, width: int) -> np.ndarray:
             raise ValueError(
                 f"intrinsics are for {attr} {declared} px but the frames have {attr} {size} px"
             )
-    if not (0.0 <= cx <= width - 1 and 0.0 <= cy <= height - 1):
+    # A real principal point lies near the image centre; one for another image size does not.
+    if abs(cx - (width - 1) / 2.0) > width / 4.0 or abs(cy - (height - 1) / 2.0) > height / 4.0:
         raise ValueError(
-            f"intrinsics do not match the frame size: principal point ({cx}, {cy}) lies outside "
-            f"a {width} x {height} frame"
+            f"intrinsics do not match the frame size: principal point ({cx}, {cy}) is not in the "
+            f"central half of a {width} x {height} frame (centre ({(width - 1) / 2}, "
+            f"{(height - 1) / 2}))"
         )
     return k_matrix
 

@@ -1,0 +1,140 @@
+"""Dense-flow baseline: OpenCV DIS optical flow, then the directional divergence of the flow.
+
+What a user would reach for today (design.md Sec. 4, last paragraph), kept so every claim about
+the detector is a comparison on the same frames:
+
+1. DIS optical flow (``cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST``) between consecutive frames
+   k -> k+1, k = 0 .. N-2, on uint8 frames (DIS needs 8 bits; float frames are rounded and
+   clipped to 0..255). Flow ``(2, H, W)`` in px / frame at the pixels of frame k.
+2. Accumulation: the mean flow over the pairs; D_phi of the mean flow from its Jacobian
+   ``J = d(u, v) / d(x, y)`` (derivative-of-Gaussian, ``derivative_sigma_px``):
+   ``D_phi = e^T J e = cos^2 phi u_x + sin^2 phi v_y + sin phi cos phi (u_y + v_x)`` (the paper's
+   formula, Sec. II), for the detector's phis. The mean over pairs of the divergence at each pair's
+   first frame is what the ground truth accumulates (divergence is linear in the flow).
+3. Standard error: the spread over pairs of the per-pair D_phi, divided by sqrt(number of pairs).
+4. Information and labels: the detector's rule (``|D| >= z stderr`` or ``|D| + z stderr < D_caution``)
+   and :func:`divergence.hazard.label_hazard`, so the two are labelled alike.
+
+The returned :class:`divergence.detector.Detection` has the detector's layout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from divergence import _moments
+from divergence.detector import Detection, check_frames, check_intrinsics
+from divergence.hazard import HazardLevels, label_hazard
+
+__all__ = ["BaselineParams", "detect_dis", "dis_flows"]
+
+_DEFAULT_LEVELS = HazardLevels()
+
+
+@dataclass(frozen=True)
+class BaselineParams:
+    """Baseline tunables."""
+
+    n_directions: int = 4  # [-] principal directions j pi / n over [0, pi), as the detector
+    derivative_sigma_px: float = (
+        3.0  # [px] Gaussian scale of the flow's Jacobian (DIS patches 8 px)
+    )
+    significance: float = 3.0  # [standard errors] z of the information test, as the detector
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n_directions, int | np.integer) or self.n_directions < 2:
+            raise ValueError(f"n_directions must be an integer >= 2, got {self.n_directions!r}")
+        for name in ("derivative_sigma_px", "significance"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+
+    @property
+    def phis(self) -> np.ndarray:
+        """Principal directions ``(n_directions,)`` in radians."""
+        return np.arange(self.n_directions) * (np.pi / self.n_directions)
+
+
+def _to_uint8(stack: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(stack), 0, 255).astype(np.uint8)
+
+
+def dis_flows(frames: np.ndarray) -> np.ndarray:
+    """DIS ultrafast flows between consecutive frames: ``(N-1, 2, H, W)`` px / frame, [.., 0] = u.
+
+    frames: ``(N, H, W)`` grey levels 0..255 (uint8 or float, rounded to uint8).
+    """
+    stack = _to_uint8(check_frames(frames))
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+    out = np.empty((stack.shape[0] - 1, 2, *stack.shape[1:]), dtype=np.float32)
+    for k in range(stack.shape[0] - 1):
+        flow = dis.calc(stack[k], stack[k + 1], None)
+        out[k, 0] = flow[..., 0]
+        out[k, 1] = flow[..., 1]
+    return out
+
+
+def _directional_divergence(flow: np.ndarray, phis: np.ndarray, sigma_px: float) -> np.ndarray:
+    """D_phi ``(n_phi, H, W)`` of one flow ``(2, H, W)`` (paper Sec. II formula)."""
+    ux, uy = _moments.gradients(np.ascontiguousarray(flow[0]), sigma_px)
+    vx, vy = _moments.gradients(np.ascontiguousarray(flow[1]), sigma_px)
+    c = np.cos(phis)[:, None, None]
+    s = np.sin(phis)[:, None, None]
+    return (c * c * ux + s * s * vy + s * c * (uy + vx)).astype(np.float64)
+
+
+def detect_dis(
+    frames: np.ndarray,
+    intrinsics: object,
+    *,
+    speed_m_per_frame: float,
+    levels: HazardLevels = _DEFAULT_LEVELS,
+    params: BaselineParams = BaselineParams(),
+) -> Detection:
+    """The DIS baseline on the same input as :func:`divergence.detector.detect`.
+
+    frames ``(N, H, W)`` grey 0..255, N >= 3; intrinsics a 3 x 3 K or an object with ``.K``
+    (checked against the frame size). Returns a Detection: D_phi ``(n_phi, H, W)`` in 1 / frame of
+    the mean DIS flow over the N-1 pairs, its standard error over pairs, informative, labels.
+    """
+    if not isinstance(params, BaselineParams):
+        raise ValueError(f"params must be a BaselineParams, got {type(params).__name__}")
+    stack = check_frames(frames)
+    n_frames, height, width = stack.shape
+    check_intrinsics(intrinsics, height, width)
+    d_danger, d_caution = levels.thresholds_per_frame(speed_m_per_frame)
+    phis = params.phis
+
+    flows = dis_flows(stack)
+    per_pair = np.stack(
+        [_directional_divergence(f, phis, params.derivative_sigma_px) for f in flows]
+    )
+    n_pairs = per_pair.shape[0]
+    divergence = per_pair.mean(axis=0)  # = D of the mean flow: D is linear in the flow
+    stderr = per_pair.std(axis=0, ddof=1) / np.sqrt(n_pairs)
+    z = params.significance
+    informative = (np.abs(divergence) >= z * stderr) | (np.abs(divergence) + z * stderr < d_caution)
+    labels = label_hazard(
+        divergence, speed_m_per_frame=speed_m_per_frame, levels=levels, informative=informative
+    )
+    tau_danger, tau_caution = levels.tau_frames(speed_m_per_frame)
+    thresholds = {
+        "divergence_danger": (d_danger, "1 / frame"),
+        "divergence_caution": (d_caution, "1 / frame"),
+        "tau_danger": (tau_danger, "frames"),
+        "tau_caution": (tau_caution, "frames"),
+        "significance": (z, "standard errors"),
+        "derivative_sigma": (params.derivative_sigma_px, "px"),
+    }
+    return Detection(
+        divergence=divergence,
+        stderr=stderr,
+        informative=informative,
+        labels=labels,
+        phis=phis.copy(),
+        thresholds=thresholds,
+        frames_used=n_frames,
+    )
