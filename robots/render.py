@@ -1,0 +1,325 @@
+"""Render what the camera sees: RGB, grey, metric depth and per-obstacle segmentation.
+
+:class:`Renderer` draws a ``world_T_camera`` pose with PyBullet, using projection and view matrices
+built from the intrinsics (``robots.camera``), so a known point lands on its predicted pixel.
+
+Anti-aliasing: with ``supersample = s`` the scene is rendered at ``s`` times the resolution with
+``Intrinsics.scaled(s)`` and every ``s x s`` block is averaged down (a box filter), which is the
+area average of the image over the low-resolution pixel. Per output pixel:
+
+- ``rgb``: block mean, rounded to uint8; ``grey``: block mean of ``0.299 R + 0.587 G + 0.114 B``
+  as float32 (no second quantisation);
+- ``depth_m``: ``1 / mean(1 / Z)`` over the block. On a plane 1/Z is affine in pixel coordinates,
+  so the block mean of 1/Z is exactly 1/Z at the low-resolution pixel centre;
+- ``segmentation``: the label covering most of the block; a tie goes to the label of the nearest
+  surface (smallest depth in the block). Labels: 0 the background wall, ``i + 1`` obstacle ``i``,
+  -1 anything else (the robot, empty space).
+
+Backends: ``"tiny"`` (PyBullet's CPU TinyRenderer, nearest-neighbour texture sampling) and
+``"egl"`` (the EGL plugin on Mesa llvmpipe, filtered texture sampling). An EGL start-up failure
+kills the process, so ``"auto"`` first probes EGL in a subprocess (once per process) and falls back
+to Tiny. See docs/rendering.md for the measured costs and the choice.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import subprocess
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from robots.camera import (
+    Intrinsics,
+    check_pose,
+    depth_from_zbuffer,
+    opengl_projection_matrix,
+    opengl_view_matrix,
+)
+from robots.scene import SceneBodies
+
+BACKENDS: tuple[str, ...] = ("auto", "tiny", "egl")
+_GREY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One rendered view. Shapes are the intrinsics' ``(H, W)``."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    grey: np.ndarray  # (H, W) float32, grey levels 0..255 (kept float: no extra quantisation)
+    depth_m: np.ndarray  # (H, W) float32, metres along the optical axis (far plane where empty)
+    segmentation: np.ndarray  # (H, W) int32: 0 wall, i + 1 obstacle i, -1 anything else
+
+
+# Clients with the EGL plugin loaded (client id -> plugin id). The plugin renders only bodies
+# created after it was loaded, and once loaded it renders every image of that client, so the
+# choice of renderer belongs to the connection.
+_EGL_CLIENTS: dict[int, int] = {}
+
+
+@contextlib.contextmanager
+def connect(*, renderer: str = "auto") -> Iterator[int]:
+    """A fresh ``p.DIRECT`` PyBullet client id, always disconnected on exit.
+
+    renderer: ``"tiny"`` (no plugin), ``"egl"`` (load the EGL plugin now, before any body is
+    created; RuntimeError if EGL does not start here) or ``"auto"`` (EGL if it starts, else Tiny).
+    """
+    if renderer not in BACKENDS:
+        raise ValueError(f"renderer must be one of {', '.join(BACKENDS)}, got {renderer!r}")
+    use_egl = renderer == "egl" or (renderer == "auto" and egl_available())
+    if renderer == "egl" and not egl_available():
+        raise RuntimeError("the EGL renderer does not start on this machine; use renderer='tiny'")
+    import pybullet as p
+
+    client_id = p.connect(p.DIRECT)
+    if client_id < 0:
+        raise RuntimeError("could not open a PyBullet DIRECT client")
+    try:
+        if use_egl:
+            _EGL_CLIENTS[client_id] = _load_egl(client_id)
+        yield client_id
+    finally:
+        _EGL_CLIENTS.pop(client_id, None)
+        p.disconnect(physicsClientId=client_id)
+
+
+def client_backend(client_id: int) -> str:
+    """``"egl"`` if the client was opened by :func:`connect` with the EGL plugin, else ``"tiny"``."""
+    return "egl" if client_id in _EGL_CLIENTS else "tiny"
+
+
+_EGL_PROBE = """
+import importlib.util, pybullet as p
+cid = p.connect(p.DIRECT)
+plugin = p.loadPlugin(importlib.util.find_spec("eglRenderer").origin, "_eglRendererPlugin",
+                      physicsClientId=cid)
+assert plugin >= 0
+out = p.getCameraImage(8, 8, renderer=p.ER_BULLET_HARDWARE_OPENGL, physicsClientId=cid)
+assert out[0] == 8 and out[1] == 8
+p.disconnect(cid)
+print("EGL-OK")
+"""
+
+
+@functools.cache
+def egl_available() -> bool:
+    """Whether the EGL renderer plugin starts here (probed once, in a subprocess)."""
+    try:
+        result = subprocess.run(
+            [sys.executable, "-c", _EGL_PROBE],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return result.returncode == 0 and "EGL-OK" in result.stdout
+
+
+def _load_egl(client_id: int) -> int:
+    import importlib.util
+
+    import pybullet as p
+
+    spec = importlib.util.find_spec("eglRenderer")
+    if spec is None or spec.origin is None:
+        raise RuntimeError("the eglRenderer module of PyBullet is missing")
+    plugin = p.loadPlugin(
+        spec.origin,
+        "_eglRendererPlugin",
+        physicsClientId=client_id,
+    )
+    if plugin < 0:
+        raise RuntimeError("PyBullet could not load the EGL renderer plugin")
+    return int(plugin)
+
+
+def resolve_backend(backend: str, client_id: int) -> str:
+    """``"tiny"`` or ``"egl"``: the client's renderer; a request that contradicts it raises."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    actual = client_backend(client_id)
+    if backend not in ("auto", actual):
+        raise ValueError(
+            f"backend {backend!r} requested, but client {client_id} renders with {actual!r}: "
+            f"open it with robots.render.connect(renderer={backend!r}) before building the scene"
+        )
+    return actual
+
+
+def _block_view(array: np.ndarray, s: int) -> np.ndarray:
+    """(H*s, W*s, ...) -> (H, W, s*s, ...) blocks."""
+    hs, ws = array.shape[:2]
+    h, w = hs // s, ws // s
+    rest = array.shape[2:]
+    blocks = array.reshape(h, s, w, s, *rest).swapaxes(1, 2)
+    return blocks.reshape(h, w, s * s, *rest)
+
+
+@dataclass(frozen=True)
+class _Box:
+    box_T_world: np.ndarray  # (4, 4)
+    half_extents_m: np.ndarray  # (3,)
+    label: int
+
+
+def _scene_boxes(client_id: int, scene_bodies: SceneBodies) -> list[_Box]:
+    """The scene's boxes (static), read back from PyBullet's collision shapes."""
+    import pybullet as p
+
+    labelled = [(scene_bodies.background_body_id, 0)] + [
+        (body, i + 1) for i, body in enumerate(scene_bodies.obstacle_body_ids)
+    ]
+    boxes = []
+    for body, label in labelled:
+        shapes = p.getCollisionShapeData(body, -1, physicsClientId=client_id)
+        if len(shapes) != 1 or shapes[0][2] != p.GEOM_BOX:
+            raise ValueError(f"scene body {body} must have exactly one box collision shape")
+        _, _, _, extents, _, local_pos, local_xyzw = shapes[0]
+        base_pos, base_xyzw = p.getBasePositionAndOrientation(body, physicsClientId=client_id)
+        pos, xyzw = p.multiplyTransforms(base_pos, base_xyzw, local_pos, local_xyzw)
+        world_T_box = np.eye(4)
+        world_T_box[:3, :3] = np.reshape(p.getMatrixFromQuaternion(xyzw), (3, 3))
+        world_T_box[:3, 3] = pos
+        boxes.append(_Box(np.linalg.inv(world_T_box), np.asarray(extents) / 2.0, label))
+    return boxes
+
+
+def _cast_rays(
+    boxes: list[_Box], world_T_camera: np.ndarray, intrinsics: Intrinsics
+) -> tuple[np.ndarray, np.ndarray]:
+    """Depth Z (float64, far plane where nothing is hit) and label at every pixel centre.
+
+    Rays through the pixel centres, scaled so their camera z component is 1 (so the ray
+    parameter is the depth Z), intersected with each box by the slab method; the nearest entry
+    at or beyond the near plane wins.
+    """
+    h, w = intrinsics.height, intrinsics.width
+    vv, uu = np.mgrid[0:h, 0:w]
+    rays_camera = np.stack(
+        [
+            (uu.ravel() - intrinsics.cx) / intrinsics.fx,
+            (vv.ravel() - intrinsics.cy) / intrinsics.fy,
+            np.ones(uu.size),
+        ]
+    )
+    depth = np.full(uu.size, intrinsics.far_m)
+    labels = np.full(uu.size, -1, dtype=np.int32)
+    for box in boxes:
+        box_T_camera = box.box_T_world @ world_T_camera
+        origin = box_T_camera[:3, 3][:, None]
+        direction = box_T_camera[:3, :3] @ rays_camera
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inverse = 1.0 / direction
+            t1 = (-box.half_extents_m[:, None] - origin) * inverse
+            t2 = (box.half_extents_m[:, None] - origin) * inverse
+        # A ray parallel to a slab: inside it for every t, or never.
+        parallel = direction == 0
+        inside = np.abs(origin) <= box.half_extents_m[:, None]
+        t_low = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
+        t_high = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+        t_enter = t_low.max(axis=0)
+        t_exit = t_high.min(axis=0)
+        hit = (t_enter <= t_exit) & (t_enter >= intrinsics.near_m) & (t_enter < depth)
+        depth = np.where(hit, t_enter, depth)
+        labels = np.where(hit, box.label, labels)
+    return depth.reshape(h, w), labels.reshape(h, w)
+
+
+class Renderer:
+    """Renders camera poses of one PyBullet client's scene.
+
+    client_id: the PyBullet client holding the scene. intrinsics: the output image's camera.
+    scene_bodies: from ``robots.scene.build_scene`` (segmentation ids follow it).
+    supersample: integer factor of the anti-aliasing box filter (1 = none).
+    backend: ``"auto"``, ``"tiny"`` or ``"egl"``.
+    """
+
+    def __init__(
+        self,
+        client_id: int,
+        intrinsics: Intrinsics,
+        scene_bodies: SceneBodies,
+        *,
+        supersample: int = 2,
+        backend: str = "auto",
+    ) -> None:
+        if not isinstance(intrinsics, Intrinsics):
+            raise ValueError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
+        if not isinstance(scene_bodies, SceneBodies):
+            raise ValueError(
+                f"scene_bodies must be a SceneBodies, got {type(scene_bodies).__name__}"
+            )
+        if isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer)):
+            raise ValueError(f"supersample must be a positive integer, got {supersample!r}")
+        if not 1 <= supersample <= 8:
+            raise ValueError(f"supersample must be between 1 and 8, got {supersample!r}")
+        import pybullet as p
+
+        if not p.isConnected(physicsClientId=client_id):
+            raise ValueError(f"PyBullet client {client_id} is not connected")
+        self.client_id = int(client_id)
+        self.intrinsics = intrinsics
+        self.scene_bodies = scene_bodies
+        self.supersample = int(supersample)
+        self.backend = resolve_backend(backend, self.client_id)
+        self._render_intrinsics = intrinsics.scaled(self.supersample)
+        self._projection = opengl_projection_matrix(self._render_intrinsics)
+        self._renderer_flag = (
+            p.ER_BULLET_HARDWARE_OPENGL if self.backend == "egl" else p.ER_TINY_RENDERER
+        )
+        self._scene_ids = np.array(
+            [scene_bodies.background_body_id, *scene_bodies.obstacle_body_ids], dtype=np.int64
+        )
+        self._boxes = _scene_boxes(self.client_id, scene_bodies)
+
+    def render(self, world_T_camera: np.ndarray) -> Frame:
+        """Render the pose ``world_T_camera`` (4 x 4, metres) into a :class:`Frame`."""
+        import pybullet as p
+
+        pose = check_pose(world_T_camera)
+        fine = self._render_intrinsics
+        kwargs = {}
+        if self.backend == "tiny":
+            # Flat, view-independent shading: the image is the texture (brightness constancy).
+            kwargs = dict(
+                shadow=0, lightAmbientCoeff=1.0, lightDiffuseCoeff=0.0, lightSpecularCoeff=0.0
+            )
+        _, _, rgba, zbuffer, raw_seg = p.getCameraImage(
+            fine.width,
+            fine.height,
+            viewMatrix=opengl_view_matrix(pose),
+            projectionMatrix=self._projection,
+            renderer=self._renderer_flag,
+            physicsClientId=self.client_id,
+            **kwargs,
+        )
+        rgb_fine = np.asarray(rgba, dtype=np.uint8).reshape(fine.height, fine.width, 4)[..., :3]
+        z_fine = depth_from_zbuffer(
+            np.asarray(zbuffer, dtype=np.float64).reshape(fine.height, fine.width), fine
+        )
+        raw_fine = np.asarray(raw_seg, dtype=np.int64).reshape(fine.height, fine.width)
+        s = self.supersample
+        rgb_mean = _block_view(rgb_fine.astype(np.float64), s).mean(axis=2)
+        grey = rgb_mean @ _GREY_WEIGHTS
+        depth, labels = _cast_rays(self._boxes, pose, self.intrinsics)
+        # Bodies outside the scene (the robot, markers) are known only to the renderer's buffers:
+        # where a block sees one, depth is the block's mean inverse z-buffer depth, and the label
+        # is -1 if such samples are the majority of the block.
+        other = (raw_fine >= 0) & ~np.isin(raw_fine, self._scene_ids)
+        other_fraction = _block_view(other.astype(np.float64), s).mean(axis=2)
+        if other_fraction.any():
+            zbuffer_depth = 1.0 / _block_view(1.0 / z_fine, s).mean(axis=2)
+            depth = np.where(other_fraction > 0, zbuffer_depth, depth)
+            labels = np.where(other_fraction > 0.5, -1, labels).astype(np.int32)
+        return Frame(
+            rgb=np.round(rgb_mean).astype(np.uint8),
+            grey=grey.astype(np.float32),
+            depth_m=depth.astype(np.float32),
+            segmentation=labels.astype(np.int32),
+        )

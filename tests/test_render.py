@@ -1,0 +1,236 @@
+"""Rendering: points land on their pixels, depth is metric, labels are right, frames repeat."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+import pytest
+from scipy.spatial.transform import Rotation
+
+from robots.camera import Intrinsics, look_along_x_pose, project
+from robots.render import Frame, Renderer, connect
+from robots.scene import Background, Obstacle, Scene, _box_obj, build_scene, fig2_scene, gap_scene
+
+START = look_along_x_pose((0.0, 0.0, 0.5))
+
+
+def _wall(distance_m: float = 1.5, **kw) -> Background:
+    return Background(
+        distance_x_m=distance_m, width_m=3.0, height_m=2.0, center_yz_m=(0.0, 0.5), **kw
+    )
+
+
+def _marker(
+    client_id: int,
+    world_T_camera: np.ndarray,
+    point_world: np.ndarray,
+    half_m: float,
+    asset_dir: Path,
+) -> int:
+    """A thin square mesh centred on ``point_world``, parallel to the image plane; not a scene body.
+
+    A mesh, not ``GEOM_BOX``: the EGL renderer draws rotated primitive boxes in the wrong place.
+    """
+    # Box axes: x along the optical axis (thin), y along camera x, z along camera y.
+    camera_R_box = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    world_R_box = world_T_camera[:3, :3] @ camera_R_box
+    obj = asset_dir / f"marker_{half_m:.6f}.obj"
+    obj.write_text(_box_obj(np.array([2e-5, 2 * half_m, 2 * half_m]), (2 * half_m, 2 * half_m)))
+    visual = p.createVisualShape(
+        p.GEOM_MESH, fileName=str(obj), rgbaColor=[1, 0, 0, 1], physicsClientId=client_id
+    )
+    return p.createMultiBody(
+        baseMass=0.0,
+        baseVisualShapeIndex=visual,
+        basePosition=point_world.tolist(),
+        baseOrientation=Rotation.from_matrix(world_R_box).as_quat().tolist(),  # (x, y, z, w)
+        physicsClientId=client_id,
+    )
+
+
+@pytest.mark.parametrize(
+    "intrinsics",
+    [
+        Intrinsics.default(),
+        Intrinsics(width=200, height=150, fx=230.0, fy=210.0, cx=80.3, cy=90.6),
+    ],
+    ids=["default", "off-centre"],
+)
+def test_known_points_land_on_their_predicted_pixels(any_client, tmp_path, intrinsics):
+    client = any_client
+    wall_m = 1.5
+    bodies = build_scene(client, Scene(obstacles=(), background=_wall(wall_m)), asset_dir=tmp_path)
+    z_m = 0.5
+    half_m = 5.0 * z_m / intrinsics.fx  # a square about 10 px across
+    # Pixels to aim at: centre, near the corners, and off-grid positions.
+    w, h = intrinsics.width, intrinsics.height
+    targets = np.array(
+        [
+            [0.5 * w, 0.5 * h],
+            [0.2 * w + 0.3, 0.25 * h],
+            [0.8 * w, 0.7 * h + 0.4],
+            [0.15 * w, 0.85 * h],
+        ]
+    )
+    k_inv = np.linalg.inv(intrinsics.K)
+    points_camera = (k_inv @ np.column_stack([targets, np.ones(len(targets))]).T).T * z_m
+    points_world = (START[:3, :3] @ points_camera.T).T + START[:3, 3]
+    for pw in points_world:
+        _marker(client, START, pw, half_m, tmp_path)
+    frame = Renderer(client, intrinsics, bodies).render(START)
+    # Coverage of each pixel by a marker, from the block-mean inverse depth (exact for two planes).
+    rho = 1.0 / frame.depth_m.astype(np.float64)
+    coverage = np.clip((rho - 1 / wall_m) / (1 / z_m - 1 / wall_m), 0.0, 1.0)
+    predicted = project(intrinsics, points_camera)
+    vv, uu = np.mgrid[0:h, 0:w]
+    for u_p, v_p in predicted:
+        near = (np.abs(uu - u_p) < 12) & (np.abs(vv - v_p) < 12)
+        c = np.where(near, coverage, 0.0)
+        centroid = np.array([(c * uu).sum(), (c * vv).sum()]) / c.sum()
+        assert np.hypot(*(centroid - [u_p, v_p])) < 0.5, (centroid, (u_p, v_p))
+
+
+@pytest.mark.parametrize("distance_m", [0.03, 0.35, 1.5])
+def test_depth_of_a_fronto_parallel_plane_is_metric(any_client, tmp_path, distance_m):
+    client = any_client
+    # A plane (the wall) at a known distance along the optical axis: a few cm up to the far wall.
+    scene = Scene(obstacles=(), background=_wall(0.5 + distance_m - 0.5))
+    start = look_along_x_pose((0.0, 0.0, 0.5))
+    bodies = build_scene(client, scene, asset_dir=tmp_path)
+    frame = Renderer(client, Intrinsics.default(), bodies).render(start)
+    np.testing.assert_allclose(frame.depth_m, distance_m, atol=1e-3)
+    assert (frame.segmentation == 0).all()
+
+
+def test_depth_of_a_slanted_plane_matches_the_ray_geometry(any_client, tmp_path):
+    client = any_client
+    # Camera turned 20 degrees (yaw) and 5 (pitch) towards a wall at x = 1.0: Z(u, v) from rays.
+    intrinsics = Intrinsics.default()
+    bodies = build_scene(client, Scene(obstacles=(), background=_wall(1.0)), asset_dir=tmp_path)
+    pose = START.copy()
+    pose[:3, :3] = Rotation.from_euler("zy", [20, -5], degrees=True).as_matrix() @ START[:3, :3]
+    frame = Renderer(client, intrinsics, bodies).render(pose)
+    vv, uu = np.mgrid[0 : intrinsics.height, 0 : intrinsics.width]
+    rays_camera = np.linalg.inv(intrinsics.K) @ np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])
+    rays_world = pose[:3, :3] @ rays_camera  # Z = 1 along each ray
+    z_expected = ((1.0 - pose[0, 3]) / rays_world[0]).reshape(uu.shape)
+    np.testing.assert_allclose(frame.depth_m, z_expected, atol=1e-3)
+
+
+def test_segmentation_labels_obstacle_pixels_with_their_ids(any_client, tmp_path):
+    client = any_client
+    intrinsics = Intrinsics.default()
+    scene = gap_scene(camera_start_world_T_camera=START, obstacle_distance_m=1.0, gap_width_m=0.2)
+    bodies = build_scene(client, scene, asset_dir=tmp_path)
+    frame = Renderer(client, intrinsics, bodies).render(START)
+    world_T_start_inv = np.linalg.inv(START)
+    vv, uu = np.mgrid[0 : intrinsics.height, 0 : intrinsics.width]
+    for i, obstacle in enumerate(scene.obstacles):
+        width, height, thickness = obstacle.size_m
+        c = np.asarray(obstacle.center_m)
+        corners_world = np.array(
+            [
+                c + np.array([-thickness / 2, sy * width / 2, sz * height / 2])
+                for sy in (-1, 1)
+                for sz in (-1, 1)
+            ]
+        )
+        corners_cam = (world_T_start_inv[:3, :3] @ corners_world.T).T + world_T_start_inv[:3, 3]
+        uv = project(intrinsics, corners_cam)
+        inside = (
+            (uu > uv[:, 0].min() + 1)
+            & (uu < uv[:, 0].max() - 1)
+            & (vv > uv[:, 1].min() + 1)
+            & (vv < uv[:, 1].max() - 1)
+        )
+        assert inside.sum() > 500
+        assert (frame.segmentation[inside] == i + 1).all()
+    # The gap shows the wall, id 0; the left slab is on the image's left.
+    gap_u = round(intrinsics.cx)
+    assert frame.segmentation[round(intrinsics.cy), gap_u] == 0
+    assert frame.segmentation[round(intrinsics.cy), 5] == 1
+    assert frame.segmentation[round(intrinsics.cy), intrinsics.width - 5] == 2
+    assert set(np.unique(frame.segmentation)) == {0, 1, 2}
+
+
+def test_empty_space_and_other_bodies_are_minus_one(any_client, tmp_path):
+    client = any_client
+    scene = Scene(
+        obstacles=(),
+        background=Background(distance_x_m=1.0, width_m=0.2, height_m=0.2, center_yz_m=(0.0, 0.5)),
+    )
+    bodies = build_scene(client, scene, asset_dir=tmp_path)
+    _marker(client, START, np.array([0.5, 0.0, 0.5]), 0.01, tmp_path)
+    frame = Renderer(client, Intrinsics.default(), bodies).render(START)
+    assert frame.segmentation[0, 0] == -1  # empty: beyond the small wall
+    assert frame.depth_m[0, 0] == pytest.approx(Intrinsics.default().far_m, rel=1e-4)
+    assert frame.segmentation[104, 159] == -1  # the marker, not a scene body
+    assert frame.segmentation[104, 135] == 0
+
+
+def _render_fig2(tmp_path, seed: int, renderer: str = "auto") -> Frame:
+    scene = fig2_scene(camera_start_world_T_camera=START, seed=seed)
+    with connect(renderer=renderer) as client_id:
+        bodies = build_scene(client_id, scene, asset_dir=tmp_path)
+        return Renderer(client_id, Intrinsics.default(), bodies).render(START)
+
+
+def test_same_seed_gives_bit_identical_frames_and_another_seed_does_not(tmp_path):
+    a = _render_fig2(tmp_path / "a", seed=3) if (tmp_path / "a").mkdir() is None else None
+    b = _render_fig2(tmp_path / "b", seed=3) if (tmp_path / "b").mkdir() is None else None
+    c = _render_fig2(tmp_path / "c", seed=4) if (tmp_path / "c").mkdir() is None else None
+    for name in ("rgb", "grey", "depth_m", "segmentation"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert (
+        a.grey.dtype == np.float32 and a.rgb.dtype == np.uint8 and a.segmentation.dtype == np.int32
+    )
+    assert a.depth_m.dtype == np.float32 and a.rgb.shape == (210, 320, 3)
+    np.testing.assert_array_equal(a.segmentation, c.segmentation)  # same geometry
+    differs = np.abs(a.grey - c.grey)[a.segmentation >= 0]
+    assert np.mean(differs > 10) > 0.5
+
+
+def test_grey_is_the_luma_of_the_block_mean(client, tmp_path):
+    bodies = build_scene(client, fig2_scene(camera_start_world_T_camera=START), asset_dir=tmp_path)
+    frame = Renderer(client, Intrinsics.default(), bodies, supersample=2).render(START)
+    luma = frame.rgb.astype(np.float64) @ [0.299, 0.587, 0.114]
+    # rgb is rounded to uint8, grey is not: they agree to within the rounding.
+    assert np.abs(frame.grey - luma).max() <= 0.5 + 1e-4
+    assert not np.array_equal(frame.grey, np.round(frame.grey))
+
+
+def test_renderer_rejects_bad_arguments(client, tmp_path):
+    bodies = build_scene(client, Scene(obstacles=(), background=_wall()), asset_dir=tmp_path)
+    with pytest.raises(ValueError, match="supersample"):
+        Renderer(client, Intrinsics.default(), bodies, supersample=0)
+    with pytest.raises(ValueError, match="backend"):
+        Renderer(client, Intrinsics.default(), bodies, backend="vulkan")
+    with connect(renderer="tiny") as tiny_client:
+        tiny_bodies = build_scene(
+            tiny_client, Scene(obstacles=(), background=_wall()), asset_dir=tmp_path
+        )
+        with pytest.raises(ValueError, match="egl"):
+            Renderer(tiny_client, Intrinsics.default(), tiny_bodies, backend="egl")
+    with pytest.raises(ValueError, match="world_T_camera"):
+        Renderer(client, Intrinsics.default(), bodies).render(np.eye(3))
+    with pytest.raises(ValueError, match="renderer"):
+        with connect(renderer="opengl"):
+            pass
+
+
+def test_obstacle_within_a_few_centimetres_is_rendered(any_client, tmp_path):
+    client = any_client
+    # Front face 2 cm ahead: inside the near plane (1 cm), so visible, at the right depth.
+    scene = Scene(
+        obstacles=(
+            Obstacle(name="bark", center_m=(0.02 + 0.015, 0.0, 0.5), size_m=(0.12, 0.10, 0.03)),
+        ),
+        background=_wall(),
+    )
+    bodies = build_scene(client, scene, asset_dir=tmp_path)
+    frame = Renderer(client, Intrinsics.default(), bodies).render(START)
+    assert (frame.segmentation == 1).all()
+    np.testing.assert_allclose(frame.depth_m, 0.02, atol=1e-3)
+    assert frame.grey.std() > 10.0
