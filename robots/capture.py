@@ -1,0 +1,512 @@
+"""Capture a camera trajectory with the arm: `python -m robots.capture --motion forward`.
+
+The arm (UR10, camera on the flange) follows the trajectory by inverse kinematics; PyBullet renders
+what the camera sees in the paper's Fig. 2 scene (a piece of bark before a distant wall). Writes,
+into --out: one PNG per frame (frame_000.png, RGB), capture.npz with every array of
+robots.capture.Capture, and capture.json with the metrics and the effective settings. Output is
+written to a temporary folder that replaces --out only when complete.
+
+Order of work, so no rendering is wasted on a trajectory the arm cannot follow: (1) IK for every
+frame, checked (an unreachable frame raises control.ik.IKError naming it); (2) per frame, PyBullet's
+arm set to the IK angles, its camera pose checked against Pinocchio's forward kinematics, contacts
+and clearance to the obstacles; (3) rendering. Frames are rendered at the requested (target)
+camera poses, which are the poses stored and the ones the twists come from; the arm's camera is
+within the reported IK error (< 0.1 mm, < 0.01 deg) and FK disagreement (< 1e-6 m) of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+import pybullet as p
+
+from control.ik import IKSettings, solve_trajectory
+from control.trajectories import (
+    CameraTrajectory,
+    camera_twists,
+    default_start_pose,
+)
+from control.trajectories import forward as forward_trajectory
+from control.trajectories import pan as pan_trajectory
+from control.trajectories import parallel as parallel_trajectory
+from control.trajectories import roll as roll_trajectory
+from control.trajectories import tilt as tilt_trajectory
+from robots.arm import (
+    DEFAULT_ARM,
+    CameraMount,
+    camera_pose_pinocchio,
+    camera_pose_pybullet,
+    initial_configuration,
+    load_pinocchio,
+    load_pybullet,
+    set_configuration,
+)
+from robots.camera import Intrinsics
+from robots.contacts import ContactSettings, check_contacts
+from robots.render import Renderer
+from robots.scene import Scene, build_scene, fig2_scene
+from robots.textures import TEXTURE_FAMILIES
+
+MOTIONS = ("forward", "parallel", "pan", "tilt", "roll")
+DEFAULT_FRAMES = 24
+DEFAULT_SPEED_M_PER_FRAME = 0.005  # [m/frame] forward and parallel
+DEFAULT_SPEED_DEG_PER_FRAME = 0.2  # [deg/frame] pan, tilt and roll
+
+
+class RigError(RuntimeError):
+    """The two simulators disagree about where the camera is (a broken invariant, not bad input)."""
+
+
+@dataclass(frozen=True)
+class RigSettings:
+    """The rig's tunables; the defaults are the project's setting (docs/rig.md)."""
+
+    arm_name: str = DEFAULT_ARM  # example-robot-data UR arm, "ur5" or "ur10"
+    mount: CameraMount = field(default_factory=CameraMount)  # camera on the flange
+    supersample: int = 2  # [-] render this many times finer and area-average (docs/rendering.md)
+    backend: str = "auto"  # renderer: "auto" (EGL if it starts, else Tiny), "tiny", "egl"
+    ik: IKSettings = field(default_factory=IKSettings)  # inverse kinematics tolerances
+    contacts: ContactSettings = field(default_factory=ContactSettings)  # contact margin
+    fk_tolerance_m: float = 1e-6  # [m] PyBullet vs Pinocchio camera position must agree this well
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.fk_tolerance_m) or self.fk_tolerance_m <= 0:
+            raise ValueError(f"fk_tolerance_m must be positive, got {self.fk_tolerance_m!r}")
+
+
+@dataclass(frozen=True)
+class Capture:
+    """A captured sequence of N frames (H x W) and everything known about it.
+
+    Camera frame OpenCV (x right, y down, z forward); twists per frame in camera frame k
+    (design.md §2), the layout ``divergence`` expects.
+    """
+
+    grey: np.ndarray  # (N, H, W) float32, grey levels 0..255
+    rgb: np.ndarray  # (N, H, W, 3) uint8
+    depth_m: np.ndarray  # (N, H, W) float32 [m] along the optical axis
+    segmentation: np.ndarray  # (N, H, W) int32: 0 wall, i + 1 obstacle i, -1 anything else
+    world_T_camera: np.ndarray  # (N, 4, 4) [m] rendered camera poses (the trajectory's)
+    twists: np.ndarray  # (N - 1, 6) [m/frame, rad/frame] log6(T_k^-1 T_k+1) in camera frame k
+    q: np.ndarray  # (N, nq) [rad] the arm's joint angles
+    ik_position_error_m: np.ndarray  # (N,) [m] camera position reached by IK vs target
+    ik_orientation_error_deg: np.ndarray  # (N,) [deg] camera orientation reached vs target
+    fk_disagreement_m: np.ndarray  # (N,) [m] PyBullet vs Pinocchio camera position
+    contacts: np.ndarray  # (N,) int: (robot link, obstacle) pairs in contact
+    min_clearance_m: np.ndarray  # (N,) [m] smallest robot-obstacle distance (inf: none near)
+    robot_pixels: np.ndarray  # (N,) int: pixels that are neither wall nor obstacle (must be 0)
+    intrinsics: Intrinsics
+    render_ms_per_frame: float  # [ms] rendering only
+    ik_ms_per_frame: float  # [ms] inverse kinematics only
+    capture_ms_per_frame: float  # [ms] everything (IK, checks, rendering)
+    settings: dict  # the effective settings (JSON-serialisable)
+
+    @property
+    def n_frames(self) -> int:
+        """Number of frames N."""
+        return int(self.world_T_camera.shape[0])
+
+
+def count_robot_pixels(segmentation: np.ndarray) -> np.ndarray:
+    """(N,) int: pixels of (N, H, W) segmentations that are neither the wall nor an obstacle.
+
+    The renderer labels the robot and empty space alike (-1); the background wall fills the view
+    of every trajectory (robots.scene), so in a captured frame a -1 pixel is the robot in its own
+    camera's view, or a hole in the scene: either must not happen. A sliver of robot thinner than
+    half an output pixel can lose the renderer's per-pixel majority vote and go uncounted.
+    """
+    labels = np.asarray(segmentation)
+    if labels.ndim == 2:
+        labels = labels[None]
+    return (labels == -1).sum(axis=(1, 2)).astype(np.int64)
+
+
+def _check_trajectory(trajectory: object) -> CameraTrajectory:
+    if not isinstance(trajectory, CameraTrajectory):
+        raise ValueError(
+            f"trajectory must be a control.trajectories.CameraTrajectory, got "
+            f"{type(trajectory).__name__}"
+        )
+    return trajectory
+
+
+class Rig:
+    """One PyBullet client with the scene built once and the arm, for capture after capture.
+
+    Use as a context manager. The arm's configuration is carried from one :meth:`capture` to the
+    next, so a closed loop (the gap run) warm-starts IK from where the last capture ended. Before
+    the first capture the arm is put at the trajectory's start by IK from ``q_start`` (default: the
+    arm's seed, elbow up, wrist behind the camera).
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        *,
+        intrinsics: Intrinsics | None = None,
+        settings: RigSettings | None = None,
+        q_start: np.ndarray | None = None,
+    ) -> None:
+        if not isinstance(scene, Scene):
+            raise ValueError(f"scene must be a robots.scene.Scene, got {type(scene).__name__}")
+        intrinsics = Intrinsics.default() if intrinsics is None else intrinsics
+        if not isinstance(intrinsics, Intrinsics):
+            raise ValueError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
+        self.scene = scene
+        self.intrinsics = intrinsics
+        self.settings = RigSettings() if settings is None else settings
+        self.pin_arm = load_pinocchio(self.settings.arm_name, mount=self.settings.mount)
+        self._pin_data = self.pin_arm.model.createData()
+        self._q_seed = None if q_start is None else np.array(q_start, dtype=float)
+        self.q: np.ndarray | None = None  # (nq,) [rad] where the arm is; None before a capture
+        self.client_id: int | None = None
+        self._asset_dir: tempfile.TemporaryDirectory[str] | None = None
+
+    def __enter__(self) -> Rig:
+        self._asset_dir = tempfile.TemporaryDirectory(prefix="rig-assets-")
+        self.client_id = p.connect(p.DIRECT)
+        if self.client_id < 0:
+            raise RuntimeError("could not open a PyBullet DIRECT client")
+        try:
+            asset_dir = Path(self._asset_dir.name)
+            self.scene_bodies = build_scene(self.client_id, self.scene, asset_dir=asset_dir)
+            self.bullet_arm = load_pybullet(
+                self.client_id, asset_dir, self.settings.arm_name, mount=self.settings.mount
+            )
+            self.renderer = Renderer(
+                self.client_id,
+                self.intrinsics,
+                self.scene_bodies,
+                supersample=self.settings.supersample,
+                backend=self.settings.backend,
+            )
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Disconnect the PyBullet client and remove the assets (idempotent)."""
+        if self.client_id is not None and self.client_id >= 0:
+            p.disconnect(physicsClientId=self.client_id)
+        self.client_id = None
+        if self._asset_dir is not None:
+            self._asset_dir.cleanup()
+            self._asset_dir = None
+
+    def capture(self, trajectory: CameraTrajectory, *, progress: bool = False) -> Capture:
+        """Follow ``trajectory`` with the arm and render every pose; see the module docstring."""
+        trajectory = _check_trajectory(trajectory)
+        if self.client_id is None:
+            raise RuntimeError("use the Rig as a context manager: `with Rig(scene) as rig:`")
+        started = time.perf_counter()
+        poses = trajectory.world_T_camera
+        n_frames = trajectory.n_frames
+
+        # 1. Inverse kinematics for every frame, before anything else.
+        ik_started = time.perf_counter()
+        q_warm = self.q
+        if q_warm is None:
+            q_warm = initial_configuration(self.pin_arm, poses[0], q_seed=self._q_seed)
+        solution = solve_trajectory(
+            self.pin_arm.model,
+            self.pin_arm.camera_frame_id,
+            poses,
+            q_warm,
+            settings=self.settings.ik,
+        )
+        ik_seconds = time.perf_counter() - ik_started
+
+        # 2. PyBullet's arm at the IK angles: camera pose agreement, contacts, clearance.
+        fk_disagreement = np.empty(n_frames)
+        contacts = np.empty(n_frames, dtype=np.int64)
+        clearance = np.empty(n_frames)
+        for k in range(n_frames):
+            set_configuration(self.bullet_arm, solution.q[k])
+            bullet = camera_pose_pybullet(self.bullet_arm)
+            pinocchio = camera_pose_pinocchio(self.pin_arm, self._pin_data, solution.q[k])
+            fk_disagreement[k] = float(np.linalg.norm(bullet[:3, 3] - pinocchio[:3, 3]))
+            if fk_disagreement[k] > self.settings.fk_tolerance_m:
+                raise RigError(
+                    f"frame {k} of {n_frames}: PyBullet and Pinocchio disagree on the camera "
+                    f"position by {fk_disagreement[k]:.3e} m > {self.settings.fk_tolerance_m} m"
+                )
+            report = check_contacts(
+                self.bullet_arm,
+                self.scene_bodies.obstacle_body_ids,
+                settings=self.settings.contacts,
+            )
+            contacts[k] = report.count
+            clearance[k] = report.min_clearance_m
+
+        # 3. Rendering.
+        height, width = self.intrinsics.height, self.intrinsics.width
+        grey = np.empty((n_frames, height, width), dtype=np.float32)
+        rgb = np.empty((n_frames, height, width, 3), dtype=np.uint8)
+        depth = np.empty((n_frames, height, width), dtype=np.float32)
+        segmentation = np.empty((n_frames, height, width), dtype=np.int32)
+        render_seconds = 0.0
+        frames = range(n_frames)
+        if progress:
+            from tqdm import tqdm
+
+            frames = tqdm(frames, desc=f"rendering {trajectory.kind}", unit="frame")
+        for k in frames:
+            set_configuration(self.bullet_arm, solution.q[k])
+            render_started = time.perf_counter()
+            frame = self.renderer.render(poses[k])
+            render_seconds += time.perf_counter() - render_started
+            grey[k], rgb[k], depth[k], segmentation[k] = (
+                frame.grey,
+                frame.rgb,
+                frame.depth_m,
+                frame.segmentation,
+            )
+        robot_pixels = count_robot_pixels(segmentation)
+
+        self.q = solution.q[-1].copy()
+        total_seconds = time.perf_counter() - started
+        return Capture(
+            grey=grey,
+            rgb=rgb,
+            depth_m=depth,
+            segmentation=segmentation,
+            world_T_camera=np.array(poses),
+            twists=camera_twists(poses),
+            q=solution.q,
+            ik_position_error_m=solution.position_error_m,
+            ik_orientation_error_deg=solution.orientation_error_deg,
+            fk_disagreement_m=fk_disagreement,
+            contacts=contacts,
+            min_clearance_m=clearance,
+            robot_pixels=robot_pixels,
+            intrinsics=self.intrinsics,
+            render_ms_per_frame=1e3 * render_seconds / n_frames,
+            ik_ms_per_frame=1e3 * ik_seconds / n_frames,
+            capture_ms_per_frame=1e3 * total_seconds / n_frames,
+            settings=self._settings_dict(trajectory),
+        )
+
+    def _settings_dict(self, trajectory: CameraTrajectory) -> dict:
+        return {
+            "trajectory_kind": trajectory.kind,
+            "arm": self.settings.arm_name,
+            "camera_mount": asdict(self.settings.mount),
+            "supersample": self.settings.supersample,
+            "backend": self.renderer.backend,
+            "intrinsics": asdict(self.intrinsics),
+            "ik": asdict(self.settings.ik),
+            "contacts": asdict(self.settings.contacts),
+            "fk_tolerance_m": self.settings.fk_tolerance_m,
+            "start_world_T_camera": np.asarray(trajectory.world_T_camera[0]).tolist(),
+        }
+
+
+def capture(
+    scene: Scene,
+    trajectory: CameraTrajectory,
+    *,
+    intrinsics: Intrinsics | None = None,
+    q_start: np.ndarray | None = None,
+    settings: RigSettings | None = None,
+    progress: bool = False,
+) -> Capture:
+    """Capture one trajectory in a fresh :class:`Rig` (its own PyBullet client, always closed).
+
+    ``intrinsics`` default: ``Intrinsics.default()`` (the paper's 320 x 210, 30 deg camera).
+    ``q_start`` (nq,) rad: IK seed for the first pose (default: the arm's elbow-up seed).
+    """
+    trajectory = _check_trajectory(trajectory)
+    with Rig(scene, intrinsics=intrinsics, settings=settings, q_start=q_start) as rig:
+        return rig.capture(trajectory, progress=progress)
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+
+
+def make_trajectory(
+    motion: str, *, n_frames: int, speed: float, start_world_T_camera: np.ndarray
+) -> CameraTrajectory:
+    """The CLI's trajectory: ``speed`` in m/frame (forward, parallel) or deg/frame (rotations)."""
+    if motion == "forward":
+        return forward_trajectory(start_world_T_camera, n_frames=n_frames, speed_m_per_frame=speed)
+    if motion == "parallel":
+        return parallel_trajectory(start_world_T_camera, n_frames=n_frames, speed_m_per_frame=speed)
+    rotations = {"pan": pan_trajectory, "tilt": tilt_trajectory, "roll": roll_trajectory}
+    if motion not in rotations:
+        raise ValueError(f"motion must be one of {MOTIONS}, got {motion!r}")
+    if not math.isfinite(speed) or speed <= 0:
+        raise ValueError(f"speed must be finite and > 0 deg/frame, got {speed!r}")
+    return rotations[motion](
+        start_world_T_camera, n_frames=n_frames, speed_rad_per_frame=math.radians(speed)
+    )
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m robots.capture",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--motion", required=True, choices=MOTIONS, help="camera motion")
+    parser.add_argument(
+        "--frames", type=int, default=DEFAULT_FRAMES, help="number of frames (>= 2) [frames]"
+    )
+    parser.add_argument(
+        "--speed",
+        type=float,
+        default=None,
+        help=(
+            f"speed per frame: m/frame for forward and parallel (default "
+            f"{DEFAULT_SPEED_M_PER_FRAME}), deg/frame for pan, tilt and roll (default "
+            f"{DEFAULT_SPEED_DEG_PER_FRAME})"
+        ),
+    )
+    parser.add_argument("--seed", type=int, default=0, help="texture seed (integer >= 0)")
+    parser.add_argument(
+        "--texture", choices=TEXTURE_FAMILIES, default="bark", help="obstacle texture family"
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output folder (default results/captures/<motion>); replaced when complete",
+    )
+    parser.add_argument(
+        "--backend",
+        choices=("auto", "tiny", "egl"),
+        default="auto",
+        help="renderer (auto: EGL if it starts, else TinyRenderer)",
+    )
+    return parser
+
+
+def _json_value(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def write_capture(result: Capture, out: Path, *, extra_settings: dict | None = None) -> dict:
+    """Write PNG frames, capture.npz and capture.json into ``out`` (replaced atomically).
+
+    Returns the metrics written to capture.json.
+    """
+    import cv2
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    settings = dict(result.settings)
+    settings.update(extra_settings or {})
+    metrics = {
+        "frames": result.n_frames,
+        "ik_max_position_error_m": float(result.ik_position_error_m.max()),
+        "ik_max_orientation_error_deg": float(result.ik_orientation_error_deg.max()),
+        "fk_max_disagreement_m": float(result.fk_disagreement_m.max()),
+        "render_ms_per_frame": result.render_ms_per_frame,
+        "ik_ms_per_frame": result.ik_ms_per_frame,
+        "capture_ms_per_frame": result.capture_ms_per_frame,
+        "contacts": int(result.contacts.sum()),
+        "min_clearance_m": _json_value(float(result.min_clearance_m.min())),
+        "robot_pixels": int(result.robot_pixels.sum()),
+        "settings": settings,
+    }
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        for k in range(result.n_frames):
+            path = staging / f"frame_{k:03d}.png"
+            if not cv2.imwrite(str(path), cv2.cvtColor(result.rgb[k], cv2.COLOR_RGB2BGR)):
+                raise OSError(f"could not write {path}")
+        np.savez_compressed(
+            staging / "capture.npz",
+            grey=result.grey,
+            rgb=result.rgb,
+            depth_m=result.depth_m,
+            segmentation=result.segmentation,
+            world_T_camera=result.world_T_camera,
+            twists=result.twists,
+            q=result.q,
+            ik_position_error_m=result.ik_position_error_m,
+            ik_orientation_error_deg=result.ik_orientation_error_deg,
+            fk_disagreement_m=result.fk_disagreement_m,
+            contacts=result.contacts,
+            min_clearance_m=result.min_clearance_m,
+            robot_pixels=result.robot_pixels,
+            K=result.intrinsics.K,
+        )
+        (staging / "capture.json").write_text(json.dumps(metrics, indent=1) + "\n")
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.replace(out, old / out.name)
+            os.replace(staging, out)
+            shutil.rmtree(old)
+        else:
+            os.replace(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line; returns the exit code (0 on success)."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    rotation = args.motion in ("pan", "tilt", "roll")
+    speed = args.speed
+    if speed is None:
+        speed = DEFAULT_SPEED_DEG_PER_FRAME if rotation else DEFAULT_SPEED_M_PER_FRAME
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    out = args.out if args.out is not None else Path("results") / "captures" / args.motion
+    start = default_start_pose()
+    try:
+        trajectory = make_trajectory(
+            args.motion, n_frames=args.frames, speed=speed, start_world_T_camera=start
+        )
+        scene = fig2_scene(camera_start_world_T_camera=start, texture=args.texture, seed=args.seed)
+    except ValueError as error:
+        parser.error(str(error))
+    result = capture(
+        scene,
+        trajectory,
+        settings=RigSettings(backend=args.backend),
+        progress=sys.stderr.isatty(),
+    )
+    metrics = write_capture(
+        result,
+        out,
+        extra_settings={
+            "motion": args.motion,
+            "speed": speed,
+            "speed_unit": "deg/frame" if rotation else "m/frame",
+            "seed": args.seed,
+            "texture": args.texture,
+            "scene": asdict(scene),
+        },
+    )
+    summary = {key: value for key, value in metrics.items() if key != "settings"}
+    print(json.dumps({"out": str(out), **summary}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
