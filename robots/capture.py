@@ -31,7 +31,7 @@ from types import TracebackType
 import numpy as np
 import pybullet as p
 
-from control.ik import IKSettings, solve_trajectory
+from control.ik import IKError, IKSettings, solve_trajectory
 from control.trajectories import (
     CameraTrajectory,
     camera_twists,
@@ -170,6 +170,8 @@ class Rig:
         self._pin_data = self.pin_arm.model.createData()
         self._q_seed = None if q_start is None else np.array(q_start, dtype=float)
         self.q: np.ndarray | None = None  # (nq,) [rad] where the arm is; None before a capture
+        # (4, 4) [m] the camera pose of the last captured frame; None before a capture
+        self.world_T_camera: np.ndarray | None = None
         self.client_id: int | None = None
         self._asset_dir: tempfile.TemporaryDirectory[str] | None = None
 
@@ -284,6 +286,7 @@ class Rig:
         robot_pixels = count_robot_pixels(segmentation)
 
         self.q = solution.q[-1].copy()
+        self.world_T_camera = np.array(poses[-1])
         total_seconds = time.perf_counter() - started
         return Capture(
             grey=grey,
@@ -485,12 +488,15 @@ def main(argv: list[str] | None = None) -> int:
         scene = fig2_scene(camera_start_world_T_camera=start, texture=args.texture, seed=args.seed)
     except ValueError as error:
         parser.error(str(error))
-    result = capture(
-        scene,
-        trajectory,
-        settings=RigSettings(backend=args.backend),
-        progress=sys.stderr.isatty(),
-    )
+    try:
+        result = capture(
+            scene,
+            trajectory,
+            settings=RigSettings(backend=args.backend),
+            progress=sys.stderr.isatty(),
+        )
+    except IKError as error:  # e.g. --frames so many that the camera leaves the arm's reach
+        parser.error(str(error))
     metrics = write_capture(
         result,
         out,

@@ -67,6 +67,14 @@ def test_forward_capture_end_to_end(scene):
     assert result.grey.std() > 10  # textured, not blank
 
 
+def test_same_inputs_give_bit_identical_captures(scene):
+    trajectory = tr.parallel(START, n_frames=2, speed_m_per_frame=0.005)
+    a = capture(scene, trajectory, intrinsics=SMALL, settings=TINY)
+    b = capture(scene, trajectory, intrinsics=SMALL, settings=TINY)
+    for name in ("grey", "rgb", "depth_m", "segmentation", "q", "twists", "min_clearance_m"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
 def test_ik_failure_raises_before_anything_is_rendered(scene, monkeypatch):
     rendered = []
     original = capture_module.Renderer.render
@@ -97,6 +105,7 @@ def test_rig_carries_the_arm_from_one_capture_to_the_next(scene):
         assert p.isConnected(physicsClientId=client)
     assert not p.isConnected(physicsClientId=client)
     # The second capture starts where the first ended: same pose, same joint angles.
+    np.testing.assert_array_equal(rig.world_T_camera, turn.world_T_camera[-1])
     np.testing.assert_allclose(b.world_T_camera[0], a.world_T_camera[-1], atol=1e-15)
     np.testing.assert_allclose(b.q[0], a.q[-1], atol=1e-9)
     np.testing.assert_allclose(b.twists[:, 4], -0.02, atol=1e-12)  # pan left: Omega_y < 0
@@ -198,6 +207,7 @@ def test_cli_replaces_an_old_output_folder(tmp_path):
         ["--speed", "nan"],
         ["--texture", "marble"],
         ["--seed", "-2"],
+        ["--frames", "400"],  # 2 m ahead: out of the arm's reach, refused before rendering
     ],
 )
 def test_cli_rejects_bad_arguments_before_writing(tmp_path, bad):
