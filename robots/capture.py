@@ -17,6 +17,7 @@ within the reported IK error (< 0.1 mm, < 0.01 deg) and FK disagreement (< 1e-6 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -29,7 +30,6 @@ from pathlib import Path
 from types import TracebackType
 
 import numpy as np
-import pybullet as p
 
 from control.ik import IKError, IKSettings, solve_trajectory
 from control.trajectories import (
@@ -54,7 +54,7 @@ from robots.arm import (
 )
 from robots.camera import Intrinsics
 from robots.contacts import ContactSettings, check_contacts
-from robots.render import Renderer
+from robots.render import Renderer, connect
 from robots.scene import Scene, build_scene, fig2_scene
 from robots.textures import TEXTURE_FAMILIES
 
@@ -173,15 +173,14 @@ class Rig:
         # (4, 4) [m] the camera pose of the last captured frame; None before a capture
         self.world_T_camera: np.ndarray | None = None
         self.client_id: int | None = None
-        self._asset_dir: tempfile.TemporaryDirectory[str] | None = None
+        self._stack: contextlib.ExitStack | None = None
 
     def __enter__(self) -> Rig:
-        self._asset_dir = tempfile.TemporaryDirectory(prefix="rig-assets-")
-        self.client_id = p.connect(p.DIRECT)
-        if self.client_id < 0:
-            raise RuntimeError("could not open a PyBullet DIRECT client")
+        stack = contextlib.ExitStack()
         try:
-            asset_dir = Path(self._asset_dir.name)
+            asset_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rig-")))
+            # The renderer is chosen when the client opens: EGL must be loaded before any body.
+            self.client_id = stack.enter_context(connect(renderer=self.settings.backend))
             self.scene_bodies = build_scene(self.client_id, self.scene, asset_dir=asset_dir)
             self.bullet_arm = load_pybullet(
                 self.client_id, asset_dir, self.settings.arm_name, mount=self.settings.mount
@@ -191,11 +190,12 @@ class Rig:
                 self.intrinsics,
                 self.scene_bodies,
                 supersample=self.settings.supersample,
-                backend=self.settings.backend,
             )
         except BaseException:
-            self.close()
+            stack.close()
+            self.client_id = None
             raise
+        self._stack = stack
         return self
 
     def __exit__(
@@ -208,12 +208,29 @@ class Rig:
 
     def close(self) -> None:
         """Disconnect the PyBullet client and remove the assets (idempotent)."""
-        if self.client_id is not None and self.client_id >= 0:
-            p.disconnect(physicsClientId=self.client_id)
+        if self._stack is not None:
+            self._stack.close()
+            self._stack = None
         self.client_id = None
-        if self._asset_dir is not None:
-            self._asset_dir.cleanup()
-            self._asset_dir = None
+
+    def check_reachable(self, trajectory: CameraTrajectory) -> None:
+        """Solve IK for ``trajectory`` from the rig's current state; raise ``IKError`` if it fails.
+
+        Needs no PyBullet client (Pinocchio only), so it can run before the scene is built.
+        """
+        trajectory = _check_trajectory(trajectory)
+        q_warm = self.q
+        if q_warm is None:
+            q_warm = initial_configuration(
+                self.pin_arm, trajectory.world_T_camera[0], q_seed=self._q_seed
+            )
+        solve_trajectory(
+            self.pin_arm.model,
+            self.pin_arm.camera_frame_id,
+            trajectory.world_T_camera,
+            q_warm,
+            settings=self.settings.ik,
+        )
 
     def capture(self, trajectory: CameraTrajectory, *, progress: bool = False) -> Capture:
         """Follow ``trajectory`` with the arm and render every pose; see the module docstring."""
@@ -339,7 +356,9 @@ def capture(
     ``q_start`` (nq,) rad: IK seed for the first pose (default: the arm's elbow-up seed).
     """
     trajectory = _check_trajectory(trajectory)
-    with Rig(scene, intrinsics=intrinsics, settings=settings, q_start=q_start) as rig:
+    rig = Rig(scene, intrinsics=intrinsics, settings=settings, q_start=q_start)
+    rig.check_reachable(trajectory)  # IK is cheap: refuse before textures and scene are built
+    with rig:
         return rig.capture(trajectory, progress=progress)
 
 

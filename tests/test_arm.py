@@ -11,16 +11,6 @@ from robots import arm as robot_arm
 from robots.contacts import ContactSettings, check_contacts
 
 
-@pytest.fixture
-def client():
-    client_id = p.connect(p.DIRECT)
-    try:
-        yield client_id
-    finally:
-        p.disconnect(client_id)
-    assert not p.isConnected(client_id)
-
-
 @pytest.fixture(params=robot_arm.ARM_NAMES)
 def arm_name(request):
     return request.param

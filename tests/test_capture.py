@@ -84,11 +84,26 @@ def test_ik_failure_raises_before_anything_is_rendered(scene, monkeypatch):
         return original(self, world_T_camera)
 
     monkeypatch.setattr(capture_module.Renderer, "render", counting_render)
+    built = []
+    original_build = capture_module.build_scene
+
+    def counting_build(*args, **kwargs):
+        built.append(1)
+        return original_build(*args, **kwargs)
+
+    monkeypatch.setattr(capture_module, "build_scene", counting_build)
     poses = np.array(tr.forward(START, n_frames=5, speed_m_per_frame=0.01).world_T_camera)
     poses[4, :3, 3] = [4.0, 0.0, 0.45]
     trajectory = tr.CameraTrajectory(world_T_camera=poses, kind="forward")
     with pytest.raises(IKError, match="frame 4 of 5"):
         capture(scene, trajectory, intrinsics=SMALL, settings=TINY)
+    assert rendered == [] and built == []
+    # In a Rig (scene already built), the failure still comes before any rendering.
+    with (
+        Rig(scene, intrinsics=SMALL, settings=TINY) as rig,
+        pytest.raises(IKError, match="frame 4"),
+    ):
+        rig.capture(trajectory)
     assert rendered == []
     _assert_no_client_left()
 
