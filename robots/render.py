@@ -24,6 +24,7 @@ to Tiny. See docs/rendering.md for the measured costs and the choice.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import subprocess
 import sys
@@ -31,6 +32,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from robots.camera import (
     Intrinsics,
@@ -269,7 +271,17 @@ class Renderer:
         self.supersample = int(supersample)
         self.backend = resolve_backend(backend, self.client_id)
         self._render_intrinsics = intrinsics.scaled(self.supersample)
-        self._projection = opengl_projection_matrix(self._render_intrinsics)
+        projection_intrinsics = self._render_intrinsics
+        if self.backend == "tiny":
+            # TinyRenderer samples each pixel at its corner, not its centre: its images come out
+            # half a pixel right and up (measured with markers, tests/test_render.py). Shift the
+            # principal point to compensate.
+            projection_intrinsics = dataclasses.replace(
+                projection_intrinsics,
+                cx=projection_intrinsics.cx - 0.5,
+                cy=projection_intrinsics.cy + 0.5,
+            )
+        self._projection = opengl_projection_matrix(projection_intrinsics)
         self._renderer_flag = (
             p.ER_BULLET_HARDWARE_OPENGL if self.backend == "egl" else p.ER_TINY_RENDERER
         )
@@ -323,3 +335,149 @@ class Renderer:
             depth_m=depth.astype(np.float32),
             segmentation=labels.astype(np.int32),
         )
+
+
+def translate_subpixel(image: np.ndarray, shift_px: float, *, pad_px: int = 32) -> np.ndarray:
+    """``image`` translated by ``shift_px`` along u: ``out(u, v) = image(u + shift_px, v)``.
+
+    Exact for band-limited content (a Fourier phase ramp); the rows are mirror-padded by
+    ``pad_px`` first so the image's left and right edges do not wrap into each other.
+    """
+    image = np.asarray(image, dtype=np.float64)
+    if image.ndim != 2:
+        raise ValueError(f"image must be (H, W), got shape {image.shape}")
+    padded = np.pad(image, ((0, 0), (pad_px, pad_px)), mode="symmetric")
+    frequency = np.fft.rfftfreq(padded.shape[1])[None, :]
+    spectrum = np.fft.rfft(padded, axis=1) * np.exp(2j * np.pi * frequency * shift_px)
+    return np.fft.irfft(spectrum, n=padded.shape[1], axis=1)[:, pad_px : pad_px + image.shape[1]]
+
+
+def subpixel_flicker(
+    grey_before: np.ndarray,
+    grey_after: np.ndarray,
+    shift_px: float,
+    *,
+    sigma_px: float = 1.0,
+    region: tuple[slice, slice] | None = None,
+) -> float:
+    """How far a rendered sub-pixel shift departs from a true translation (0 = perfect).
+
+    ``grey_after`` is rendered after a camera move that translates a fronto-parallel plane's
+    image by ``shift_px`` along u (content moves left for a positive shift:
+    ``after(u) = before(u + shift_px)``). Both images are smoothed with a Gaussian of
+    ``sigma_px`` (as the detector does, design.md §4 step 1), and the measure is
+
+        rms(after - T before) / rms(T before - before),   T = exact translation by shift_px,
+
+    over ``region`` (default: all but 16 px at each border). A smooth renderer gives a small
+    value; aliasing and texel blocks change pixels in jumps that no translation explains, and
+    the measure approaches or exceeds 1.
+    """
+    before = np.asarray(grey_before, dtype=np.float64)
+    after = np.asarray(grey_after, dtype=np.float64)
+    if before.shape != after.shape or before.ndim != 2:
+        raise ValueError(
+            f"images must be (H, W) of one shape, got {before.shape} and {after.shape}"
+        )
+    if not np.isfinite(shift_px) or shift_px == 0:
+        raise ValueError(f"shift_px must be a nonzero finite shift in pixels, got {shift_px!r}")
+    if sigma_px > 0:
+        before = ndimage.gaussian_filter(before, sigma_px)
+        after = ndimage.gaussian_filter(after, sigma_px)
+    predicted = translate_subpixel(before, shift_px)
+    if region is None:
+        region = (slice(16, before.shape[0] - 16), slice(16, before.shape[1] - 16))
+    signal = np.sqrt(np.mean((predicted - before)[region] ** 2))
+    if signal == 0:
+        raise ValueError("the region has no texture: a shift changes nothing there")
+    return float(np.sqrt(np.mean((after - predicted)[region] ** 2)) / signal)
+
+
+def _benchmark(
+    backends: tuple[str, ...], supersamples: tuple[int, ...], frames: int
+) -> list[dict[str, object]]:
+    """Render ms per frame and sub-pixel flicker of the Fig. 2 scene per backend / supersample."""
+    import tempfile
+    import time
+    from pathlib import Path
+
+    from robots.camera import look_along_x_pose
+    from robots.scene import build_scene, fig2_scene
+
+    intrinsics = Intrinsics.default()
+    start = look_along_x_pose((0.0, 0.0, 0.5))
+    views = {  # name: (camera position, depth of the plane seen in the centre)
+        "bark_0.35m": ((0.0, 0.0, 0.5), 0.35),
+        "bark_0.10m": ((0.25, 0.0, 0.5), 0.10),
+        "wall_1.5m": ((0.0, 0.4, 0.5), 1.5),
+    }
+    centre = (slice(40, 170), slice(80, 240))
+    results = []
+    for backend in backends:
+        if backend == "egl" and not egl_available():
+            continue
+        with tempfile.TemporaryDirectory() as asset_dir, connect(renderer=backend) as client_id:
+            t0 = time.perf_counter()
+            bodies = build_scene(
+                client_id, fig2_scene(camera_start_world_T_camera=start), asset_dir=Path(asset_dir)
+            )
+            build_s = time.perf_counter() - t0
+            for s in supersamples:
+                renderer = Renderer(client_id, intrinsics, bodies, supersample=s, backend=backend)
+                renderer.render(start)  # warm-up: first renders set up buffers
+                t0 = time.perf_counter()
+                for i in range(frames):
+                    pose = start.copy()
+                    pose[:3, 3] += pose[:3, 2] * 0.002 * i
+                    renderer.render(pose)
+                ms = 1000.0 * (time.perf_counter() - t0) / frames
+                flicker = {}
+                for name, (position, depth) in views.items():
+                    pose = look_along_x_pose(position)
+                    moved = pose.copy()
+                    moved[:3, 3] += moved[:3, 0] * 0.25 * depth / intrinsics.fx
+                    before, after = renderer.render(pose), renderer.render(moved)
+                    flicker[name] = round(
+                        subpixel_flicker(before.grey, after.grey, 0.25, region=centre), 4
+                    )
+                    flicker[name + "_unsmoothed"] = round(
+                        subpixel_flicker(
+                            before.grey, after.grey, 0.25, sigma_px=0.0, region=centre
+                        ),
+                        4,
+                    )
+                results.append(
+                    {
+                        "backend": backend,
+                        "supersample": s,
+                        "image": [intrinsics.width, intrinsics.height],
+                        "render_ms_per_frame": round(ms, 1),
+                        "scene_build_s": round(build_s, 2),
+                        "flicker_quarter_px": flicker,
+                    }
+                )
+                print(results[-1], file=sys.stderr, flush=True)
+    return results
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Benchmark the renderers on the Fig. 2 scene; print JSON (docs/rendering.md)."""
+    import argparse
+    import json
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--backends", nargs="+", default=["tiny", "egl"], choices=["tiny", "egl"])
+    parser.add_argument("--supersample", nargs="+", type=int, default=[1, 2, 3])
+    parser.add_argument("--frames", type=int, default=10, help="frames timed per setting")
+    parser.add_argument("--out", type=str, default=None, help="also write the JSON here")
+    args = parser.parse_args(argv)
+    results = _benchmark(tuple(args.backends), tuple(args.supersample), args.frames)
+    text = json.dumps(results, indent=2)
+    print(text)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

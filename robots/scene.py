@@ -17,6 +17,7 @@ wall. Textures and meshes are written to the caller's ``asset_dir``; nothing is 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -337,6 +338,16 @@ def _texture_shape(
     return shape
 
 
+@functools.lru_cache(maxsize=8)
+def _cached_texture(
+    family: str, seed: int, shape: tuple[int, int], band_limit_texels: float
+) -> np.ndarray:
+    """make_texture, remembered: scenes are rebuilt often (tests, every Rig), textures are pure."""
+    rgb = make_texture(family, seed, size_px=shape, band_limit_texels=band_limit_texels)
+    rgb.setflags(write=False)
+    return rgb
+
+
 def _textured_box(
     client_id: int,
     *,
@@ -354,12 +365,11 @@ def _textured_box(
     import pybullet as p  # local: scene descriptions are usable without PyBullet
 
     shape = _texture_shape(face_wh_m[0], face_wh_m[1], texel_m, settings.max_texels)
-    rgb = make_texture(family, seed, size_px=shape, band_limit_texels=settings.band_limit_texels)
     tex_path = asset_dir / texture_file_name(
         family, seed, shape, band_limit_texels=settings.band_limit_texels
     )
     if not tex_path.exists():
-        write_texture(tex_path, rgb)
+        write_texture(tex_path, _cached_texture(family, seed, shape, settings.band_limit_texels))
     obj_path = asset_dir / f"box_{name}_{abs(hash((tuple(size_xyz_m), face_wh_m))) % 10**12}.obj"
     obj_path.write_text(_box_obj(size_xyz_m, face_wh_m))
     visual = p.createVisualShape(

@@ -10,8 +10,18 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from robots.camera import Intrinsics, look_along_x_pose, project
-from robots.render import Frame, Renderer, connect
-from robots.scene import Background, Obstacle, Scene, _box_obj, build_scene, fig2_scene, gap_scene
+from robots.render import Frame, Renderer, connect, subpixel_flicker, translate_subpixel
+from robots.scene import (
+    Background,
+    Obstacle,
+    Scene,
+    TextureSettings,
+    _box_obj,
+    _cached_texture,
+    build_scene,
+    fig2_scene,
+    gap_scene,
+)
 
 START = look_along_x_pose((0.0, 0.0, 0.5))
 
@@ -85,11 +95,18 @@ def test_known_points_land_on_their_predicted_pixels(any_client, tmp_path, intri
     coverage = np.clip((rho - 1 / wall_m) / (1 / z_m - 1 / wall_m), 0.0, 1.0)
     predicted = project(intrinsics, points_camera)
     vv, uu = np.mgrid[0:h, 0:w]
+    errors = []
     for u_p, v_p in predicted:
         near = (np.abs(uu - u_p) < 12) & (np.abs(vv - v_p) < 12)
         c = np.where(near, coverage, 0.0)
         centroid = np.array([(c * uu).sum(), (c * vv).sum()]) / c.sum()
         assert np.hypot(*(centroid - [u_p, v_p])) < 0.5, (centroid, (u_p, v_p))
+        errors.append(centroid - [u_p, v_p])
+        # And the marker's area is (2 half f / Z)^2 px^2 (measured within 1.5 %).
+        area = (2 * half_m * intrinsics.fx / z_m) * (2 * half_m * intrinsics.fy / z_m)
+        assert c.sum() == pytest.approx(area, rel=0.03)
+    # No systematic offset either (sampling a 10 px square at supersample 2 leaves up to 0.25 px).
+    assert np.hypot(*np.mean(errors, axis=0)) < 0.15
 
 
 @pytest.mark.parametrize("distance_m", [0.03, 0.35, 1.5])
@@ -179,6 +196,7 @@ def _render_fig2(tmp_path, seed: int, renderer: str = "auto") -> Frame:
 
 def test_same_seed_gives_bit_identical_frames_and_another_seed_does_not(tmp_path):
     a = _render_fig2(tmp_path / "a", seed=3) if (tmp_path / "a").mkdir() is None else None
+    _cached_texture.cache_clear()  # regenerate the textures too
     b = _render_fig2(tmp_path / "b", seed=3) if (tmp_path / "b").mkdir() is None else None
     c = _render_fig2(tmp_path / "c", seed=4) if (tmp_path / "c").mkdir() is None else None
     for name in ("rgb", "grey", "depth_m", "segmentation"):
@@ -234,3 +252,106 @@ def test_obstacle_within_a_few_centimetres_is_rendered(any_client, tmp_path):
     assert (frame.segmentation == 1).all()
     np.testing.assert_allclose(frame.depth_m, 0.02, atol=1e-3)
     assert frame.grey.std() > 10.0
+
+
+# --- sub-pixel motion: no aliasing flicker -------------------------------------------------------
+
+
+def test_translate_subpixel_matches_an_analytic_shift():
+    vv, uu = np.mgrid[0:60, 0:200].astype(np.float64)
+    wave = lambda u: np.cos(2 * np.pi * 0.07 * u + 0.3 * vv)  # noqa: E731
+    shifted = translate_subpixel(wave(uu), 0.25)
+    np.testing.assert_allclose(shifted[:, 16:-16], wave(uu + 0.25)[:, 16:-16], atol=5e-3)
+
+
+def test_flicker_measure_is_zero_for_a_translation_and_large_for_jumps():
+    vv, uu = np.mgrid[0:120, 0:200].astype(np.float64)
+    rng = np.random.default_rng(1)
+    waves = [
+        (rng.uniform(0, 1 / 6), rng.uniform(0, np.pi), rng.uniform(0, 2 * np.pi)) for _ in range(40)
+    ]
+
+    def scene(shift: float) -> np.ndarray:
+        return 128 + sum(
+            10 * np.cos(2 * np.pi * f * (np.cos(a) * (uu + shift) + np.sin(a) * vv) + p0)
+            for f, a, p0 in waves
+        )
+
+    before, after = scene(0.0), scene(0.25)
+    # The reference translation itself is good to a few per cent near the mirrored borders.
+    assert subpixel_flicker(before, after, 0.25) < 0.03
+    # The same mean motion made of jumps: a quarter of the pixels move a whole pixel, the rest
+    # stay (what nearest-neighbour texels do). The measure sees it.
+    jumped = np.where(rng.random(before.shape) < 0.25, scene(1.0), before)
+    assert subpixel_flicker(before, jumped, 0.25) > 0.5
+    with pytest.raises(ValueError, match="shift_px"):
+        subpixel_flicker(before, after, 0.0)
+
+
+def _lateral(pose: np.ndarray, shift_px: float, depth_m: float, fx: float) -> np.ndarray:
+    """The pose moved along camera x so a plane at depth_m shifts by shift_px in the image."""
+    moved = pose.copy()
+    moved[:3, 3] += moved[:3, 0] * shift_px * depth_m / fx
+    return moved
+
+
+CENTRE = (slice(40, 170), slice(80, 240))
+
+
+@pytest.mark.parametrize(
+    ("name", "position_m", "depth_m"),
+    [
+        ("bark at 0.35 m", (0.0, 0.0, 0.5), 0.35),
+        ("bark at 0.10 m", (0.25, 0.0, 0.5), 0.10),
+        ("wall at 1.5 m", (0.0, 0.4, 0.5), 1.5),
+    ],
+)
+def test_default_rendering_moves_smoothly_under_a_quarter_pixel_shift(
+    client, tmp_path, name, position_m, depth_m
+):
+    k = Intrinsics.default()
+    bodies = build_scene(client, fig2_scene(camera_start_world_T_camera=START), asset_dir=tmp_path)
+    renderer = Renderer(client, k, bodies)
+    pose = look_along_x_pose(position_m)
+    before = renderer.render(pose)
+    after = renderer.render(_lateral(pose, 0.25, depth_m, k.fx))
+    expected_label = 0 if name.startswith("wall") else 1
+    assert (before.segmentation[CENTRE] == expected_label).all()
+    # Measured: 0.05-0.09 with EGL at supersample 2 (docs/rendering.md).
+    assert subpixel_flicker(before.grey, after.grey, 0.25, region=CENTRE) < 0.15
+
+
+def test_textures_are_present_in_rendered_frames(client, tmp_path):
+    k = Intrinsics.default()
+    bodies = build_scene(client, fig2_scene(camera_start_world_T_camera=START), asset_dir=tmp_path)
+    renderer = Renderer(client, k, bodies)
+    for position_m in ((0.0, 0.0, 0.5), (0.25, 0.0, 0.5), (0.0, 0.4, 0.5)):
+        grey = renderer.render(look_along_x_pose(position_m)).grey[CENTRE].astype(np.float64)
+        gy, gx = np.gradient(grey)
+        # RMS contrast over 0.2, and an RMS gradient of over 5 grey levels per pixel: more than
+        # fifteen times the 8-bit rounding noise (0.29 levels RMS) the detector's floor must clear.
+        # Measured (EGL, supersample 2): about 300 at 0.35 m, 50 at 0.10 m (texture magnified).
+        assert grey.std() / grey.mean() > 0.2, position_m
+        assert np.mean(gx**2 + gy**2) > 25.0, position_m
+
+
+def test_an_aliased_setup_fails_the_flicker_measure(tmp_path):
+    # Texels 0.07 px across, no low-pass, one sample per pixel, nearest-neighbour TinyRenderer.
+    k = Intrinsics.default()
+    scene = Scene(
+        obstacles=(Obstacle(name="fine", center_m=(0.365, 0.0, 0.5), size_m=(0.06, 0.06, 0.03)),),
+        background=_wall(),
+    )
+    region = (slice(80, 130), slice(135, 185))
+    with connect(renderer="tiny") as client_id:
+        bodies = build_scene(
+            client_id,
+            scene,
+            asset_dir=tmp_path,
+            textures=TextureSettings(obstacle_texel_m=0.04e-3, band_limit_texels=0.0),
+        )
+        renderer = Renderer(client_id, k, bodies, supersample=1)
+        before = renderer.render(START)
+        after = renderer.render(_lateral(START, 0.25, 0.35, k.fx))
+    assert (before.segmentation[region] == 1).all()
+    assert subpixel_flicker(before.grey, after.grey, 0.25, region=region) > 0.5
