@@ -141,3 +141,55 @@ def test_mount_and_arm_name_are_validated():
         robot_arm.CameraMount(offset_m=0.0)
     with pytest.raises(ValueError, match="ur5"):
         robot_arm.urdf_path("ur7")
+
+
+def test_straight_through_the_gap_only_the_housing_comes_near(client, tmp_path):
+    # Default gap_scene: a 0.10 m gap on the start axis, slabs' front faces 0.45 m ahead and 3 cm
+    # thick. Going straight until the camera is past the far face (0.555 m), the nearest robot
+    # part must be the 4 cm housing inside the gap, at 0.05 - 0.02 = 0.030 m from the slabs: the
+    # wrist (15 cm behind the camera) never reaches the front faces.
+    from control import ik
+    from control import trajectories as tr
+    from robots.scene import gap_scene
+
+    start = tr.default_start_pose()
+    scene = gap_scene(camera_start_world_T_camera=start)
+    # Collision boxes straight from the scene description (robots.scene's box convention: x is
+    # the thickness, y the width, z the height, turned by yaw); textures are not needed here.
+    slabs = []
+    for obstacle in scene.obstacles:
+        width, height, thickness = obstacle.size_m
+        shape = p.createCollisionShape(
+            p.GEOM_BOX,
+            halfExtents=[thickness / 2, width / 2, height / 2],
+            physicsClientId=client,
+        )
+        slabs.append(
+            p.createMultiBody(
+                baseMass=0.0,
+                baseCollisionShapeIndex=shape,
+                basePosition=obstacle.center_m,
+                baseOrientation=p.getQuaternionFromEuler([0.0, 0.0, obstacle.yaw_rad]),
+                physicsClientId=client,
+            )
+        )
+    arm = robot_arm.load_pybullet(client, tmp_path)
+    pin_arm = robot_arm.load_pinocchio()
+    trajectory = tr.forward(start, n_frames=112, speed_m_per_frame=0.005)
+    solution = ik.solve_trajectory(
+        pin_arm.model,
+        pin_arm.camera_frame_id,
+        trajectory.world_T_camera,
+        robot_arm.initial_configuration(pin_arm, start),
+    )
+    clearances = []
+    for q in solution.q:
+        robot_arm.set_configuration(arm, q)
+        report = check_contacts(arm, tuple(slabs))
+        assert report.count == 0
+        clearances.append(report.min_clearance_m)
+    housing_half_width = 0.5 * arm.mount.housing_width_m
+    assert min(clearances) == pytest.approx(0.05 - housing_half_width, abs=1e-3)
+    # At the start the nearest points are the housing's front edge (2 cm off axis) and the slabs'
+    # inner edges (5 cm off axis), 0.45 m ahead.
+    assert clearances[0] == pytest.approx(np.hypot(0.45, 0.05 - housing_half_width), abs=1e-3)
