@@ -9,16 +9,24 @@ area average of the image over the low-resolution pixel. Per output pixel:
 
 - ``rgb``: block mean, rounded to uint8; ``grey``: block mean of ``0.299 R + 0.587 G + 0.114 B``
   as float32 (no second quantisation);
-- ``depth_m``: ``1 / mean(1 / Z)`` over the block. On a plane 1/Z is affine in pixel coordinates,
-  so the block mean of 1/Z is exactly 1/Z at the low-resolution pixel centre;
-- ``segmentation``: the label covering most of the block; a tie goes to the label of the nearest
-  surface (smallest depth in the block). Labels: 0 the background wall, ``i + 1`` obstacle ``i``,
-  -1 anything else (the robot, empty space).
+- ``depth_m`` and ``segmentation`` of the scene's bodies: exact ray casting of the ray through
+  the output pixel centre against the scene's boxes (float64; the boxes are read back from
+  PyBullet's collision shapes, which match the meshes). This is what the block mean of 1/Z would
+  give on a plane (1/Z is affine in pixel coordinates, so its block mean is its value at the
+  centre), without the depth buffer's quantisation: EGL's is 16-bit here (1.1 mm at 1.5 m).
+  Labels: 0 the background wall, ``i + 1`` obstacle ``i``, -1 nothing (empty space).
+- bodies outside the scene (the robot): where a block contains any of their samples, depth is
+  ``1 / mean(1 / Z_zbuffer)`` over the block, with ``Z = far near / (far - (far - near) d)``;
+  the label is -1 where they are the majority of the block.
 
-Backends: ``"tiny"`` (PyBullet's CPU TinyRenderer, nearest-neighbour texture sampling) and
-``"egl"`` (the EGL plugin on Mesa llvmpipe, filtered texture sampling). An EGL start-up failure
-kills the process, so ``"auto"`` first probes EGL in a subprocess (once per process) and falls back
-to Tiny. See docs/rendering.md for the measured costs and the choice.
+Scene bodies are static: their boxes are read once, when the Renderer is made.
+
+Backends: ``"egl"`` (the EGL plugin on Mesa llvmpipe, filtered texture sampling; the default) and
+``"tiny"`` (PyBullet's CPU TinyRenderer, nearest-neighbour texture sampling, which flickers under
+sub-pixel motion). The renderer is fixed when the client opens (:func:`connect`): the EGL plugin
+draws only bodies created after it is loaded. An EGL start-up failure kills the process, so
+``"auto"`` first probes EGL in a subprocess (once per process) and falls back to Tiny.
+See docs/rendering.md for the measured costs, the flicker measure and the choice.
 """
 
 from __future__ import annotations
@@ -54,7 +62,9 @@ class Frame:
     rgb: np.ndarray  # (H, W, 3) uint8
     grey: np.ndarray  # (H, W) float32, grey levels 0..255 (kept float: no extra quantisation)
     depth_m: np.ndarray  # (H, W) float32, metres along the optical axis (far plane where empty)
-    segmentation: np.ndarray  # (H, W) int32: 0 wall, i + 1 obstacle i, -1 anything else
+    segmentation: (
+        np.ndarray
+    )  # (H, W) int32: 0 wall, i + 1 obstacle i, -1 anything else (robot, empty)
 
 
 # Clients with the EGL plugin loaded (client id -> plugin id). The plugin renders only bodies
@@ -238,8 +248,10 @@ class Renderer:
 
     client_id: the PyBullet client holding the scene. intrinsics: the output image's camera.
     scene_bodies: from ``robots.scene.build_scene`` (segmentation ids follow it).
-    supersample: integer factor of the anti-aliasing box filter (1 = none).
-    backend: ``"auto"``, ``"tiny"`` or ``"egl"``.
+    supersample: integer factor of the anti-aliasing box filter (1 = none); 2 is the measured
+    choice (docs/rendering.md).
+    backend: ``"auto"`` takes the renderer the client was opened with (:func:`connect`);
+    ``"tiny"`` or ``"egl"`` must match it (ValueError otherwise).
     """
 
     def __init__(

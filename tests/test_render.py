@@ -24,6 +24,8 @@ from robots.scene import (
 )
 
 START = look_along_x_pose((0.0, 0.0, 0.5))
+# Coarse texels for tests of geometry, where the texture does not matter: quick to generate.
+COARSE = TextureSettings(obstacle_texel_m=1e-3, background_texel_m=6e-3)
 
 
 def _wall(distance_m: float = 1.5, **kw) -> Background:
@@ -71,7 +73,9 @@ def _marker(
 def test_known_points_land_on_their_predicted_pixels(any_client, tmp_path, intrinsics):
     client = any_client
     wall_m = 1.5
-    bodies = build_scene(client, Scene(obstacles=(), background=_wall(wall_m)), asset_dir=tmp_path)
+    bodies = build_scene(
+        client, Scene(obstacles=(), background=_wall(wall_m)), asset_dir=tmp_path, textures=COARSE
+    )
     z_m = 0.5
     half_m = 5.0 * z_m / intrinsics.fx  # a square about 10 px across
     # Pixels to aim at: centre, near the corners, and off-grid positions.
@@ -115,7 +119,7 @@ def test_depth_of_a_fronto_parallel_plane_is_metric(any_client, tmp_path, distan
     # A plane (the wall) at a known distance along the optical axis: a few cm up to the far wall.
     scene = Scene(obstacles=(), background=_wall(0.5 + distance_m - 0.5))
     start = look_along_x_pose((0.0, 0.0, 0.5))
-    bodies = build_scene(client, scene, asset_dir=tmp_path)
+    bodies = build_scene(client, scene, asset_dir=tmp_path, textures=COARSE)
     frame = Renderer(client, Intrinsics.default(), bodies).render(start)
     np.testing.assert_allclose(frame.depth_m, distance_m, atol=1e-3)
     assert (frame.segmentation == 0).all()
@@ -125,7 +129,9 @@ def test_depth_of_a_slanted_plane_matches_the_ray_geometry(any_client, tmp_path)
     client = any_client
     # Camera turned 20 degrees (yaw) and 5 (pitch) towards a wall at x = 1.0: Z(u, v) from rays.
     intrinsics = Intrinsics.default()
-    bodies = build_scene(client, Scene(obstacles=(), background=_wall(1.0)), asset_dir=tmp_path)
+    bodies = build_scene(
+        client, Scene(obstacles=(), background=_wall(1.0)), asset_dir=tmp_path, textures=COARSE
+    )
     pose = START.copy()
     pose[:3, :3] = Rotation.from_euler("zy", [20, -5], degrees=True).as_matrix() @ START[:3, :3]
     frame = Renderer(client, intrinsics, bodies).render(pose)
@@ -140,7 +146,7 @@ def test_segmentation_labels_obstacle_pixels_with_their_ids(any_client, tmp_path
     client = any_client
     intrinsics = Intrinsics.default()
     scene = gap_scene(camera_start_world_T_camera=START, obstacle_distance_m=1.0, gap_width_m=0.2)
-    bodies = build_scene(client, scene, asset_dir=tmp_path)
+    bodies = build_scene(client, scene, asset_dir=tmp_path, textures=COARSE)
     frame = Renderer(client, intrinsics, bodies).render(START)
     world_T_start_inv = np.linalg.inv(START)
     vv, uu = np.mgrid[0 : intrinsics.height, 0 : intrinsics.width]
@@ -178,7 +184,7 @@ def test_empty_space_and_other_bodies_are_minus_one(any_client, tmp_path):
         obstacles=(),
         background=Background(distance_x_m=1.0, width_m=0.2, height_m=0.2, center_yz_m=(0.0, 0.5)),
     )
-    bodies = build_scene(client, scene, asset_dir=tmp_path)
+    bodies = build_scene(client, scene, asset_dir=tmp_path, textures=COARSE)
     _marker(client, START, np.array([0.5, 0.0, 0.5]), 0.01, tmp_path)
     frame = Renderer(client, Intrinsics.default(), bodies).render(START)
     assert frame.segmentation[0, 0] == -1  # empty: beyond the small wall
@@ -187,18 +193,25 @@ def test_empty_space_and_other_bodies_are_minus_one(any_client, tmp_path):
     assert frame.segmentation[104, 135] == 0
 
 
-def _render_fig2(tmp_path, seed: int, renderer: str = "auto") -> Frame:
-    scene = fig2_scene(camera_start_world_T_camera=START, seed=seed)
+def _render_bark(tmp_path, seed: int, renderer: str = "auto") -> Frame:
+    """Fig. 2's bark (seed-derived textures) before a wall small enough to generate quickly."""
+    fig2 = fig2_scene(camera_start_world_T_camera=START, seed=seed)
+    scene = Scene(
+        obstacles=fig2.obstacles,
+        background=Background(
+            1.0, 0.7, 0.5, (0.0, 0.5), texture="stone", seed=fig2.background.seed
+        ),
+    )
     with connect(renderer=renderer) as client_id:
         bodies = build_scene(client_id, scene, asset_dir=tmp_path)
         return Renderer(client_id, Intrinsics.default(), bodies).render(START)
 
 
 def test_same_seed_gives_bit_identical_frames_and_another_seed_does_not(tmp_path):
-    a = _render_fig2(tmp_path / "a", seed=3) if (tmp_path / "a").mkdir() is None else None
+    a = _render_bark(tmp_path / "a", seed=3) if (tmp_path / "a").mkdir() is None else None
     _cached_texture.cache_clear()  # regenerate the textures too
-    b = _render_fig2(tmp_path / "b", seed=3) if (tmp_path / "b").mkdir() is None else None
-    c = _render_fig2(tmp_path / "c", seed=4) if (tmp_path / "c").mkdir() is None else None
+    b = _render_bark(tmp_path / "b", seed=3) if (tmp_path / "b").mkdir() is None else None
+    c = _render_bark(tmp_path / "c", seed=4) if (tmp_path / "c").mkdir() is None else None
     for name in ("rgb", "grey", "depth_m", "segmentation"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     assert (
@@ -220,7 +233,9 @@ def test_grey_is_the_luma_of_the_block_mean(client, tmp_path):
 
 
 def test_renderer_rejects_bad_arguments(client, tmp_path):
-    bodies = build_scene(client, Scene(obstacles=(), background=_wall()), asset_dir=tmp_path)
+    bodies = build_scene(
+        client, Scene(obstacles=(), background=_wall()), asset_dir=tmp_path, textures=COARSE
+    )
     with pytest.raises(ValueError, match="supersample"):
         Renderer(client, Intrinsics.default(), bodies, supersample=0)
     with pytest.raises(ValueError, match="backend"):
@@ -247,7 +262,9 @@ def test_obstacle_within_a_few_centimetres_is_rendered(any_client, tmp_path):
         ),
         background=_wall(),
     )
-    bodies = build_scene(client, scene, asset_dir=tmp_path)
+    bodies = build_scene(
+        client, scene, asset_dir=tmp_path, textures=TextureSettings(background_texel_m=6e-3)
+    )
     frame = Renderer(client, Intrinsics.default(), bodies).render(START)
     assert (frame.segmentation == 1).all()
     np.testing.assert_allclose(frame.depth_m, 0.02, atol=1e-3)
@@ -348,10 +365,20 @@ def test_an_aliased_setup_fails_the_flicker_measure(tmp_path):
             client_id,
             scene,
             asset_dir=tmp_path,
-            textures=TextureSettings(obstacle_texel_m=0.04e-3, band_limit_texels=0.0),
+            textures=TextureSettings(
+                obstacle_texel_m=0.04e-3, band_limit_texels=0.0, background_texel_m=6e-3
+            ),
         )
         renderer = Renderer(client_id, k, bodies, supersample=1)
         before = renderer.render(START)
         after = renderer.render(_lateral(START, 0.25, 0.35, k.fx))
     assert (before.segmentation[region] == 1).all()
     assert subpixel_flicker(before.grey, after.grey, 0.25, region=region) > 0.5
+
+
+def test_connect_disconnects_even_when_the_body_raises():
+    with pytest.raises(RuntimeError, match="boom"):
+        with connect(renderer="tiny") as client_id:
+            assert p.isConnected(physicsClientId=client_id)
+            raise RuntimeError("boom")
+    assert not p.isConnected(physicsClientId=client_id)
