@@ -23,6 +23,8 @@ The motions (positive speed; signs are the camera's own axes):
   axis (clockwise on screen); the image content turns counter-clockwise on screen.
 - ``compose``: any sum of the above, e.g. pan while moving forward (a circular arc, like a car
   turning at constant speed and steering).
+- ``sequence``: trajectories joined end to start by :func:`concatenate` (e.g. turn in place, then
+  go straight: one step of the gap run). Its twist is constant only piecewise.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ import pinocchio as pin
 
 from control.ik import check_pose_sequence
 
-KINDS = ("forward", "parallel", "pan", "tilt", "roll", "compose")
+KINDS = ("forward", "parallel", "pan", "tilt", "roll", "compose", "sequence")
 
 # The default start pose (docs/rig.md): optical centre in world metres, looking along world +x,
 # level (camera x = world -y, camera y = world -z). Chosen from the UR10 reach study.
@@ -206,3 +208,31 @@ def compose(
         roll_rad_per_frame,
     ]
     return from_twist(start_world_T_camera, twist, n_frames=n_frames, kind="compose")
+
+
+def concatenate(*trajectories: CameraTrajectory) -> CameraTrajectory:
+    """Join trajectories end to start into one of kind ``"sequence"``.
+
+    Each must start where the previous one ended (poses equal to 1e-9); the shared pose is kept
+    once, so the result has ``sum(n_frames) - (len(trajectories) - 1)`` poses and its twists are
+    those of the parts, in order.
+    """
+    if len(trajectories) < 1:
+        raise ValueError("concatenate needs at least one trajectory, got none")
+    for index, trajectory in enumerate(trajectories):
+        if not isinstance(trajectory, CameraTrajectory):
+            raise ValueError(
+                f"argument {index} must be a CameraTrajectory, got {type(trajectory).__name__}"
+            )
+    parts = [trajectories[0].world_T_camera]
+    for index in range(1, len(trajectories)):
+        end = trajectories[index - 1].world_T_camera[-1]
+        start = trajectories[index].world_T_camera[0]
+        gap = float(np.abs(end - start).max())
+        if gap > 1e-9:
+            raise ValueError(
+                f"trajectory {index} must start where trajectory {index - 1} ends; their poses "
+                f"differ by {gap:.3e} (largest matrix entry)"
+            )
+        parts.append(trajectories[index].world_T_camera[1:])
+    return CameraTrajectory(world_T_camera=np.concatenate(parts), kind="sequence")

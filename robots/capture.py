@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -30,6 +31,7 @@ from pathlib import Path
 from types import TracebackType
 
 import numpy as np
+import pybullet as p
 
 from control.ik import IKError, IKSettings, solve_trajectory
 from control.trajectories import (
@@ -45,6 +47,7 @@ from control.trajectories import tilt as tilt_trajectory
 from robots.arm import (
     DEFAULT_ARM,
     CameraMount,
+    PyBulletArm,
     camera_pose_pinocchio,
     camera_pose_pybullet,
     initial_configuration,
@@ -106,6 +109,7 @@ class Capture:
     contacts: np.ndarray  # (N,) int: (robot link, obstacle) pairs in contact
     min_clearance_m: np.ndarray  # (N,) [m] smallest robot-obstacle distance (inf: none near)
     robot_pixels: np.ndarray  # (N,) int: pixels that are neither wall nor obstacle (must be 0)
+    robot_links_in_view: np.ndarray  # (N,) int: arm links whose bounding box meets the frustum
     intrinsics: Intrinsics
     render_ms_per_frame: float  # [ms] rendering only
     ik_ms_per_frame: float  # [ms] inverse kinematics only
@@ -130,6 +134,44 @@ def count_robot_pixels(segmentation: np.ndarray) -> np.ndarray:
     if labels.ndim == 2:
         labels = labels[None]
     return (labels == -1).sum(axis=(1, 2)).astype(np.int64)
+
+
+def links_in_view(
+    arm: PyBulletArm, world_T_camera: np.ndarray, intrinsics: Intrinsics
+) -> tuple[int, ...]:
+    """PyBullet link indices of the arm whose bounding box may be inside the camera's view.
+
+    Conservative (a frustum-culling test): a link is cleared only if all 8 corners of its
+    world-aligned collision bounding box (``getAABB``) lie beyond one plane of the view frustum
+    (the near plane, or one of the four image-border planes through the optical centre, at the
+    outer edges of the border pixels). So an empty result proves the arm is out of view, whatever
+    the renderer's segmentation rule; a non-empty one means "look at the pixels". The camera
+    housing has no visual shape and is not checked.
+    """
+    camera_T_world = np.linalg.inv(np.asarray(world_T_camera, dtype=float))
+    x_min = (-0.5 - intrinsics.cx) / intrinsics.fx
+    x_max = (intrinsics.width - 0.5 - intrinsics.cx) / intrinsics.fx
+    y_min = (-0.5 - intrinsics.cy) / intrinsics.fy
+    y_max = (intrinsics.height - 0.5 - intrinsics.cy) / intrinsics.fy
+    signs = np.array(list(itertools.product((0, 1), repeat=3)))
+    seen = []
+    for link in arm.link_indices:
+        low, high = (
+            np.array(corner)
+            for corner in p.getAABB(arm.body_id, link, physicsClientId=arm.client_id)
+        )
+        corners = np.where(signs == 0, low, high)
+        x, y, z = (corners @ camera_T_world[:3, :3].T + camera_T_world[:3, 3]).T
+        outside = (
+            np.all(z < intrinsics.near_m)
+            or np.all(x < x_min * z)
+            or np.all(x > x_max * z)
+            or np.all(y < y_min * z)
+            or np.all(y > y_max * z)
+        )
+        if not outside:
+            seen.append(int(link))
+    return tuple(seen)
 
 
 def _check_trajectory(trajectory: object) -> CameraTrajectory:
@@ -257,6 +299,7 @@ class Rig:
 
         # 2. PyBullet's arm at the IK angles: camera pose agreement, contacts, clearance.
         fk_disagreement = np.empty(n_frames)
+        links_seen = np.empty(n_frames, dtype=np.int64)
         contacts = np.empty(n_frames, dtype=np.int64)
         clearance = np.empty(n_frames)
         for k in range(n_frames):
@@ -275,6 +318,7 @@ class Rig:
                 settings=self.settings.contacts,
             )
             contacts[k] = report.count
+            links_seen[k] = len(links_in_view(self.bullet_arm, poses[k], self.intrinsics))
             clearance[k] = report.min_clearance_m
 
         # 3. Rendering.
@@ -319,6 +363,7 @@ class Rig:
             contacts=contacts,
             min_clearance_m=clearance,
             robot_pixels=robot_pixels,
+            robot_links_in_view=links_seen,
             intrinsics=self.intrinsics,
             render_ms_per_frame=1e3 * render_seconds / n_frames,
             ik_ms_per_frame=1e3 * ik_seconds / n_frames,
@@ -449,6 +494,7 @@ def write_capture(result: Capture, out: Path, *, extra_settings: dict | None = N
         "contacts": int(result.contacts.sum()),
         "min_clearance_m": _json_value(float(result.min_clearance_m.min())),
         "robot_pixels": int(result.robot_pixels.sum()),
+        "robot_links_in_view": int(result.robot_links_in_view.sum()),
         "settings": settings,
     }
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
@@ -472,6 +518,7 @@ def write_capture(result: Capture, out: Path, *, extra_settings: dict | None = N
             contacts=result.contacts,
             min_clearance_m=result.min_clearance_m,
             robot_pixels=result.robot_pixels,
+            robot_links_in_view=result.robot_links_in_view,
             K=result.intrinsics.K,
         )
         (staging / "capture.json").write_text(json.dumps(metrics, indent=1) + "\n")

@@ -13,7 +13,7 @@ from control.ik import POSITION_LIMIT_M, IKError
 from robots import capture as capture_module
 from robots.arm import seed_configuration, set_configuration
 from robots.camera import Intrinsics
-from robots.capture import Rig, RigSettings, capture, count_robot_pixels
+from robots.capture import Rig, RigSettings, capture, count_robot_pixels, links_in_view
 from robots.scene import fig2_scene
 
 START = tr.default_start_pose()
@@ -49,6 +49,7 @@ def test_forward_capture_end_to_end(scene):
         "contacts",
         "min_clearance_m",
         "robot_pixels",
+        "robot_links_in_view",
     ):
         assert getattr(result, name).shape == (n,), name
     # The camera is where it was asked to be, and both simulators agree on where that is.
@@ -57,6 +58,7 @@ def test_forward_capture_end_to_end(scene):
     np.testing.assert_allclose(result.twists, np.tile([0, 0, v, 0, 0, 0], (n - 1, 1)), atol=1e-12)
     # The arm never in its own view, never touching the bark; the clearance shrinks as it nears.
     assert np.all(result.robot_pixels == 0)
+    assert np.all(result.robot_links_in_view == 0)
     assert np.all(result.contacts == 0)
     assert np.all(np.diff(result.min_clearance_m) < 0)
     # The bark's front face is 0.35 m ahead at the start (fig2_scene), on the optical axis: the
@@ -134,6 +136,7 @@ def test_robot_pixel_count_sees_the_arm_when_it_is_in_view(scene):
     with Rig(scene, intrinsics=SMALL, settings=TINY) as rig:
         set_configuration(rig.bullet_arm, seed_configuration())
         seen = count_robot_pixels(rig.renderer.render(behind).segmentation)[0]
+        links_seen = links_in_view(rig.bullet_arm, behind, SMALL)
         p.resetBasePositionAndOrientation(
             rig.bullet_arm.body_id, (0, 0, -50), (0, 0, 0, 1), physicsClientId=rig.client_id
         )
@@ -141,6 +144,8 @@ def test_robot_pixel_count_sees_the_arm_when_it_is_in_view(scene):
         gone = count_robot_pixels(rig.renderer.render(behind).segmentation)[0]
     assert seen > 50
     assert gone == 0
+    # The frustum test sees the big links too (upper arm, forearm: PyBullet links 2 and 3).
+    assert {2, 3} <= set(links_seen)
 
 
 def test_gap_run_envelope_keeps_the_arm_out_of_view(scene):
@@ -148,8 +153,7 @@ def test_gap_run_envelope_keeps_the_arm_out_of_view(scene):
     for sign in (1.0, -1.0):
         turn = tr.compose(START, n_frames=7, pan_rad_per_frame=sign * np.radians(5.0))
         ahead = tr.forward(turn.world_T_camera[-1], n_frames=11, speed_m_per_frame=0.05)
-        poses = np.concatenate([turn.world_T_camera, ahead.world_T_camera[1:]])
-        trajectory = tr.CameraTrajectory(world_T_camera=poses, kind="compose")
+        trajectory = tr.concatenate(turn, ahead)
         result = capture(
             fig2_scene(camera_start_world_T_camera=START, obstacle_distance_m=1.2),
             trajectory,
@@ -157,6 +161,7 @@ def test_gap_run_envelope_keeps_the_arm_out_of_view(scene):
             settings=TINY,
         )
         assert np.all(result.robot_pixels == 0)
+        assert np.all(result.robot_links_in_view == 0)  # proven out of view, not just unseen
         assert result.ik_position_error_m.max() < POSITION_LIMIT_M
 
 
@@ -191,6 +196,7 @@ def test_cli_writes_frames_arrays_and_json(tmp_path, capsys):
         assert key in metrics, key
     assert metrics["frames"] == 3
     assert metrics["contacts"] == 0 and metrics["robot_pixels"] == 0
+    assert metrics["robot_links_in_view"] == 0
     assert metrics["settings"]["speed"] == capture_module.DEFAULT_SPEED_DEG_PER_FRAME
     assert metrics["settings"]["speed_unit"] == "deg/frame"
     arrays = np.load(out / "capture.npz")

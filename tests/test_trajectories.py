@@ -158,3 +158,30 @@ def test_trajectory_poses_are_read_only():
     trajectory = tr.forward(START, n_frames=3, speed_m_per_frame=0.01)
     with pytest.raises(ValueError):
         trajectory.world_T_camera[0, 0, 3] = 1.0
+
+
+def test_concatenate_turns_then_goes_straight():
+    w, v = np.radians(2.0), 0.01
+    turn = tr.pan(START, n_frames=6, speed_rad_per_frame=w)
+    ahead = tr.forward(turn.world_T_camera[-1], n_frames=4, speed_m_per_frame=v)
+    joined = tr.concatenate(turn, ahead)
+    assert joined.kind == "sequence"
+    assert joined.n_frames == 6 + 4 - 1
+    expected = np.array([[0, 0, 0, 0, -w, 0]] * 5 + [[0, 0, v, 0, 0, 0]] * 3)
+    np.testing.assert_allclose(joined.twists(), expected, atol=1e-12)
+    # After a 10 deg left turn, 3 steps of 1 cm go along the new heading.
+    heading = 5 * w
+    np.testing.assert_allclose(
+        joined.world_T_camera[-1, :3, 3],
+        START[:3, 3] + 3 * v * np.array([np.cos(heading), np.sin(heading), 0.0]),
+        atol=1e-14,
+    )
+
+
+def test_concatenate_refuses_a_jump():
+    first = tr.forward(START, n_frames=3, speed_m_per_frame=0.01)
+    elsewhere = tr.forward(START, n_frames=3, speed_m_per_frame=0.01)
+    with pytest.raises(ValueError, match="must start where trajectory 0 ends"):
+        tr.concatenate(first, elsewhere)
+    with pytest.raises(ValueError, match="CameraTrajectory"):
+        tr.concatenate(first, START)
