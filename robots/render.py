@@ -164,13 +164,26 @@ def resolve_backend(backend: str, client_id: int) -> str:
     return actual
 
 
-def _block_view(array: np.ndarray, s: int) -> np.ndarray:
-    """(H*s, W*s, ...) -> (H, W, s*s, ...) blocks."""
-    hs, ws = array.shape[:2]
-    h, w = hs // s, ws // s
-    rest = array.shape[2:]
-    blocks = array.reshape(h, s, w, s, *rest).swapaxes(1, 2)
-    return blocks.reshape(h, w, s * s, *rest)
+def _block_mean(array: np.ndarray, s: int) -> np.ndarray:
+    """(H*s, W*s, ...) -> (H, W, ...): the mean of each s x s block."""
+    # s * s strided slices added in a fixed order: much faster than a reduction over axes (1, 3).
+    total = np.zeros((array.shape[0] // s, array.shape[1] // s, *array.shape[2:]), array.dtype)
+    for i in range(s):
+        for j in range(s):
+            total += array[i::s, j::s]
+    return total / (s * s)
+
+
+def _pixel_rays(intrinsics: Intrinsics) -> np.ndarray:
+    """(3, H*W) camera-frame rays through the pixel centres, row-major, with z = 1."""
+    vv, uu = np.mgrid[0 : intrinsics.height, 0 : intrinsics.width]
+    return np.stack(
+        [
+            (uu.ravel() - intrinsics.cx) / intrinsics.fx,
+            (vv.ravel() - intrinsics.cy) / intrinsics.fy,
+            np.ones(uu.size),
+        ]
+    )
 
 
 @dataclass(frozen=True)
@@ -203,25 +216,18 @@ def _scene_boxes(client_id: int, scene_bodies: SceneBodies) -> list[_Box]:
 
 
 def _cast_rays(
-    boxes: list[_Box], world_T_camera: np.ndarray, intrinsics: Intrinsics
+    boxes: list[_Box], world_T_camera: np.ndarray, intrinsics: Intrinsics, rays_camera: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Depth Z (float64, far plane where nothing is hit) and label at every pixel centre.
 
-    Rays through the pixel centres, scaled so their camera z component is 1 (so the ray
-    parameter is the depth Z), intersected with each box by the slab method; the nearest entry
-    at or beyond the near plane wins.
+    ``rays_camera`` (3, H*W) from :func:`_pixel_rays`: their camera z component is 1, so the ray
+    parameter is the depth Z. Each box is intersected by the slab method; the nearest entry at or
+    beyond the near plane wins.
     """
     h, w = intrinsics.height, intrinsics.width
-    vv, uu = np.mgrid[0:h, 0:w]
-    rays_camera = np.stack(
-        [
-            (uu.ravel() - intrinsics.cx) / intrinsics.fx,
-            (vv.ravel() - intrinsics.cy) / intrinsics.fy,
-            np.ones(uu.size),
-        ]
-    )
-    depth = np.full(uu.size, intrinsics.far_m)
-    labels = np.full(uu.size, -1, dtype=np.int32)
+    n = rays_camera.shape[1]
+    depth = np.full(n, intrinsics.far_m)
+    labels = np.full(n, -1, dtype=np.int32)
     for box in boxes:
         box_T_camera = box.box_T_world @ world_T_camera
         origin = box_T_camera[:3, 3][:, None]
@@ -230,11 +236,10 @@ def _cast_rays(
             inverse = 1.0 / direction
             t1 = (-box.half_extents_m[:, None] - origin) * inverse
             t2 = (box.half_extents_m[:, None] - origin) * inverse
-        # A ray parallel to a slab: inside it for every t, or never.
-        parallel = direction == 0
-        inside = np.abs(origin) <= box.half_extents_m[:, None]
-        t_low = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
-        t_high = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+        # A ray parallel to a slab (direction 0, inverse inf) gets t = -inf and +inf if it lies
+        # inside the slab, or two infinities of one sign (a miss) if not.
+        t_low = np.minimum(t1, t2)
+        t_high = np.maximum(t1, t2)
         t_enter = t_low.max(axis=0)
         t_exit = t_high.min(axis=0)
         hit = (t_enter <= t_exit) & (t_enter >= intrinsics.near_m) & (t_enter < depth)
@@ -301,6 +306,10 @@ class Renderer:
             [scene_bodies.background_body_id, *scene_bodies.obstacle_body_ids], dtype=np.int64
         )
         self._boxes = _scene_boxes(self.client_id, scene_bodies)
+        self._rays_camera = _pixel_rays(intrinsics)
+        # Lookup: raw segmentation id -> is it a scene body? (ids of bodies made later: no)
+        self._is_scene_id = np.zeros(int(self._scene_ids.max()) + 1, dtype=bool)
+        self._is_scene_id[self._scene_ids] = True
 
     def render(self, world_T_camera: np.ndarray) -> Frame:
         """Render the pose ``world_T_camera`` (4 x 4, metres) into a :class:`Frame`."""
@@ -324,21 +333,23 @@ class Renderer:
             **kwargs,
         )
         rgb_fine = np.asarray(rgba, dtype=np.uint8).reshape(fine.height, fine.width, 4)[..., :3]
-        z_fine = depth_from_zbuffer(
-            np.asarray(zbuffer, dtype=np.float64).reshape(fine.height, fine.width), fine
-        )
         raw_fine = np.asarray(raw_seg, dtype=np.int64).reshape(fine.height, fine.width)
         s = self.supersample
-        rgb_mean = _block_view(rgb_fine.astype(np.float64), s).mean(axis=2)
+        # float32 sums of s * s uint8 values are exact; grey is formed in float64.
+        rgb_mean = _block_mean(rgb_fine.astype(np.float32), s).astype(np.float64)
         grey = rgb_mean @ _GREY_WEIGHTS
-        depth, labels = _cast_rays(self._boxes, pose, self.intrinsics)
+        depth, labels = _cast_rays(self._boxes, pose, self.intrinsics, self._rays_camera)
         # Bodies outside the scene (the robot, markers) are known only to the renderer's buffers:
         # where a block sees one, depth is the block's mean inverse z-buffer depth, and the label
         # is -1 if such samples are the majority of the block.
-        other = (raw_fine >= 0) & ~np.isin(raw_fine, self._scene_ids)
-        other_fraction = _block_view(other.astype(np.float64), s).mean(axis=2)
-        if other_fraction.any():
-            zbuffer_depth = 1.0 / _block_view(1.0 / z_fine, s).mean(axis=2)
+        known = raw_fine < self._is_scene_id.size
+        other = (raw_fine >= 0) & ~(known & self._is_scene_id[np.where(known, raw_fine, 0)])
+        if other.any():
+            other_fraction = _block_mean(other.astype(np.float32), s)
+            z_fine = depth_from_zbuffer(
+                np.asarray(zbuffer, dtype=np.float64).reshape(fine.height, fine.width), fine
+            )
+            zbuffer_depth = 1.0 / _block_mean(1.0 / z_fine, s)
             depth = np.where(other_fraction > 0, zbuffer_depth, depth)
             labels = np.where(other_fraction > 0.5, -1, labels).astype(np.int32)
         return Frame(
