@@ -125,19 +125,22 @@ def _stone(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
     shade = rng.normal(0.0, 0.9, size=(grid_r, grid_c))
     v, u = np.mgrid[0:rows, 0:cols].astype(np.float64)
     gr, gc = np.floor(v / cell).astype(int) + 1, np.floor(u / cell).astype(int) + 1
+    # Nearest and second-nearest cell points among the 3 x 3 neighbouring grid cells (squared
+    # distances while searching, one square root at the end).
     best = np.full(shape, np.inf)
     second = np.full(shape, np.inf)
     best_shade = np.zeros(shape)
     for dr in (-1, 0, 1):
         for dc in (-1, 0, 1):
             r, c = gr + dr, gc + dc
-            pv = (r - 1 + jitter[r, c, 0]) * cell
-            pu = (c - 1 + jitter[r, c, 1]) * cell
-            dist = np.hypot(v - pv, u - pu)
-            closer = dist < best
-            second = np.where(closer, best, np.minimum(second, dist))
-            best_shade = np.where(closer, shade[r, c], best_shade)
-            best = np.minimum(best, dist)
+            dist2 = (v - (r - 1 + jitter[r, c, 0]) * cell) ** 2
+            dist2 += (u - (c - 1 + jitter[r, c, 1]) * cell) ** 2
+            closer = dist2 < best
+            np.copyto(second, np.minimum(second, dist2), where=~closer)
+            np.copyto(second, best, where=closer)
+            np.copyto(best_shade, shade[r, c], where=closer)
+            np.minimum(best, dist2, out=best)
+    best, second = np.sqrt(best), np.sqrt(second)
     joint = np.clip(1.0 - (second - best) / 5.0, 0.0, 1.0)  # 1 on a joint, 0 inside a stone
     grain = _pink_field(rng, shape, largest_texels=2.0 * cell)
     return best_shade + 0.7 * grain - 2.5 * joint

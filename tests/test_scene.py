@@ -175,3 +175,38 @@ def test_front_face_projects_as_predicted(client, tmp_path):
     assert rows.min() == pytest.approx(uv[:, 1].min(), abs=1.0)
     assert rows.max() == pytest.approx(uv[:, 1].max(), abs=1.0)
     np.testing.assert_allclose(frame.depth_m[104, 159], 0.6, atol=1e-3)
+
+
+def _turned(position_m: tuple[float, float, float], yaw_deg: float, pitch_deg: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    pose = look_along_x_pose(position_m)
+    pose[:3, :3] = (
+        Rotation.from_euler("zy", [yaw_deg, -pitch_deg], degrees=True).as_matrix() @ pose[:3, :3]
+    )
+    return pose
+
+
+@pytest.mark.parametrize("kind", ["fig2", "gap"])
+def test_every_pixel_of_the_experiments_views_sees_the_scene(client, tmp_path, kind):
+    # Rendered, not reasoned: no pixel is empty (-1) for the poses the experiments reach.
+    from robots.render import Renderer
+
+    start = look_along_x_pose((0.0, 0.0, 0.5))
+    coarse = TextureSettings(obstacle_texel_m=2e-3, background_texel_m=8e-3)
+    if kind == "fig2":
+        scene = fig2_scene(camera_start_world_T_camera=start)
+        poses = [
+            _turned((x, 0.0, 0.5), yaw, pitch)
+            for x in (0.0, 0.25)
+            for yaw, pitch in ((25, 0), (-25, 0), (0, 20), (0, -20))
+        ]
+        poses += [look_along_x_pose((0.0, dy, 0.5)) for dy in (-0.3, 0.3)]  # parallel motion
+    else:
+        scene = gap_scene(camera_start_world_T_camera=start)
+        poses = [_turned((0.0, dy, 0.5), yaw, 0) for dy in (-0.15, 0.15) for yaw in (-30, 30)]
+        poses += [_turned((0.6, 0.0, 0.5), yaw, 0) for yaw in (-30, 30)]  # through the gap
+    bodies = build_scene(client, scene, asset_dir=tmp_path, textures=coarse)
+    renderer = Renderer(client, Intrinsics.default(), bodies)
+    for pose in poses:
+        assert (renderer.render(pose).segmentation >= 0).all(), pose[:3, 3]
