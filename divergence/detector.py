@@ -405,69 +405,94 @@ def _accumulate(
 
     ``raw``, ``smoothed``: ``(N, H, W)`` float32 frames before and after smoothing. ``shift``:
     ``(2, H, W)`` integer px / frame by which frame k+m is sampled at ``x + m shift`` (exact, no
-    interpolation), or None. Returns ``(n_phi, H, W)`` float64 sums of ``w = g_e^2``,
+    interpolation), or None. Returns ``(n_phi, H, W)`` float32 sums of ``w = g_e^2``,
     ``gs = g_e S_t``, ``ss = S_t^2``, ``n`` (count), ``x = g_e g_p``, ``p = g_p^2``, ``ps = g_p S_t``
     (g_e, g_p the gradient along and across e_phi).
     """
     n_frames, height, width = smoothed.shape
     phis = params.phis
     n_phi = len(phis)
-    delta = np.deg2rad(params.bin_tolerance_deg)
     half = temporal_stencil(n_frames) // 2
-    region = np.zeros((height, width), dtype=bool)
-    region[margin : height - margin, margin : width - margin] = True
-    flat_index = None
+    region = np.zeros((height, width), dtype=np.uint8)
+    region[margin : height - margin, margin : width - margin] = 255
+    maps = None
     if shift is not None and np.any(shift):
-        yy, xx = np.mgrid[0:height, 0:width]
-        flat_index = {}
+        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+        maps = {}
         for m in range(-half, half + 1):
             if m == 0:
                 continue
-            sx = xx + m * shift[0].astype(np.intp)
-            sy = yy + m * shift[1].astype(np.intp)
+            sx = xx + m * shift[0].astype(np.float32)
+            sy = yy + m * shift[1].astype(np.float32)
             # The shifted sample must be as far from the border as the unshifted ones.
-            region &= (sx >= margin) & (sx < width - margin)
-            region &= (sy >= margin) & (sy < height - margin)
-            flat_index[m] = np.clip(sy, 0, height - 1) * width + np.clip(sx, 0, width - 1)
+            inside = (
+                (sx >= margin) & (sx < width - margin) & (sy >= margin) & (sy < height - margin)
+            )
+            region[~inside] = 0
+            maps[m] = (sx, sy)
 
     def sample(k: int, m: int) -> np.ndarray:
-        frame = smoothed[k + m]
-        if flat_index is None:
-            return frame
-        return frame.ravel()[flat_index[m]]
+        # Integer positions: nearest-neighbour remapping is an exact shift.
+        if maps is None:
+            return smoothed[k + m]
+        return cv2.remap(
+            smoothed[k + m], *maps[m], cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
+        )
 
-    cos_phi = np.cos(phis).astype(np.float32)
-    sin_phi = np.sin(phis).astype(np.float32)
+    # Bin of each pixel: the nearest principal direction to its gradient orientation (mod pi),
+    # 255 where the gradient is below the floor or further than delta from every direction.
+    bins_per_radian = n_phi / np.pi
+    lut = np.array([v % n_phi if v <= 2 * n_phi else 255 for v in range(256)], dtype=np.uint8)
+    tiling = params.bin_tolerance_deg >= 90.0 / n_phi - 1e-9
+    delta_bins = np.deg2rad(params.bin_tolerance_deg) * bins_per_radian
+    floor2 = float(gradient_floor**2)
+    ones = np.ones((height, width), dtype=np.float32)
     names = ("w", "gs", "ss", "n", "x", "p", "ps")
     acc = {name: np.zeros((n_phi, height, width), dtype=np.float32) for name in names}
-    floor2 = np.float32(gradient_floor**2)
-    bin_width = np.pi / n_phi
-    zero = np.float32(0.0)
+    axis_aligned = {}
+    for j, phi in enumerate(phis):
+        c, s_ = np.cos(phi), np.sin(phi)
+        if abs(s_) < 1e-12:
+            axis_aligned[j] = (0, 1.0)  # g_e = g_x, g_p = g_y
+        elif abs(c) < 1e-12:
+            axis_aligned[j] = (1, np.sign(s_))  # g_e = g_y, g_p = -g_x (sign restored below)
     for k in central_frames(n_frames):
         gx, gy = _moments.gradients(raw[k], params.smoothing_sigma_px)
         if half == 2:
             st = _temporal_derivative(sample(k, -2), sample(k, -1), sample(k, 1), sample(k, 2))
         else:
             st = _temporal_derivative(None, sample(k, -1), sample(k, 1), None)
-        ok = ((gx * gx + gy * gy) >= floor2) & region
-        # Orientation modulo pi, its nearest principal direction and the angle to it.
-        theta = np.mod(np.arctan2(gy, gx), np.float32(np.pi))
-        nearest = np.rint(theta / bin_width).astype(np.intp) % n_phi
-        off = np.abs(np.mod(theta - nearest * bin_width + np.pi / 2, np.pi) - np.pi / 2)
-        ok &= off <= delta
-        st2 = st * st
+        mag2 = cv2.add(cv2.multiply(gx, gx), cv2.multiply(gy, gy))
+        valid = cv2.bitwise_and(cv2.compare(mag2, floor2, cv2.CMP_GE), region)
+        position = cv2.phase(gx, gy) * np.float32(bins_per_radian)  # [0, 2 n)
+        nearest = cv2.LUT(np.rint(position).astype(np.uint8), lut)
+        if not tiling:
+            far = np.abs(position - np.rint(position)) > delta_bins
+            nearest[far] = 255
+        nearest[valid == 0] = 255
         for j in range(n_phi):
-            inbin = ok & (nearest == j)
-            ge = np.where(inbin, gx * cos_phi[j] + gy * sin_phi[j], zero)
-            gp = np.where(inbin, gy * cos_phi[j] - gx * sin_phi[j], zero)
-            acc["w"][j] += ge * ge
-            acc["gs"][j] += ge * st
-            acc["ss"][j] += np.where(inbin, st2, zero)
-            acc["n"][j] += inbin
-            acc["x"][j] += ge * gp
-            acc["p"][j] += gp * gp
-            acc["ps"][j] += gp * st
-    return {name: value.astype(np.float64) for name, value in acc.items()}
+            mask = cv2.compare(nearest, j, cv2.CMP_EQ)
+            if j in axis_aligned:
+                axis, sign = axis_aligned[j]
+                ge, gp = (gx, gy) if axis == 0 else (gy, gx)
+                ge = ge if sign > 0 else -ge
+            else:
+                c, s_ = float(np.cos(phis[j])), float(np.sin(phis[j]))
+                ge = cv2.addWeighted(gx, c, gy, s_, 0.0)
+                gp = cv2.addWeighted(gy, c, gx, -s_, 0.0)
+            cv2.accumulateSquare(ge, acc["w"][j], mask)
+            cv2.accumulateProduct(ge, st, acc["gs"][j], mask)
+            cv2.accumulateSquare(st, acc["ss"][j], mask)
+            cv2.accumulate(ones, acc["n"][j], mask)
+            cv2.accumulateProduct(ge, gp, acc["x"][j], mask)
+            cv2.accumulateSquare(gp, acc["p"][j], mask)
+            cv2.accumulateProduct(gp, st, acc["ps"][j], mask)
+    # For phi = pi / 2 the loop used g_p = +g_x; the convention is g_p = e_perp . g = -g_x.
+    for j, (axis, _) in axis_aligned.items():
+        if axis == 1:
+            acc["x"][j] *= -1.0
+            acc["ps"][j] *= -1.0
+    return acc
 
 
 def _fit_directions(
@@ -477,15 +502,38 @@ def _fit_directions(
     window_px: int,
     shift: np.ndarray | None,
     flow: np.ndarray | None,
+    pool: int = 2,
 ) -> dict[str, np.ndarray]:
     """Windowed fits for every direction: D, its stderr, the offset a and its stderr, counts.
 
     ``shift`` is the integer sampling shift of :func:`_accumulate` and ``flow`` the smooth flow it
-    was rounded from (both ``(2, H, W)`` px / frame, or None).
+    was rounded from (both ``(2, H, W)`` px / frame, or None). The per-pixel sums are first summed
+    over ``pool x pool`` blocks (each sample then sits at its block's centre, at most
+    ``(pool - 1) / sqrt(2)`` px from where it was, against a window spread of ``window_px / sqrt(12)``),
+    the fit runs on the block grid with a window of ``window_px / pool`` blocks, and the results
+    are interpolated back to the pixels: the fit costs ``pool^2`` times less.
     """
     n_phi, height, width = sums["w"].shape
-    x, y = _centred_grid(height, width)
-    out = {name: np.empty((n_phi, height, width)) for name in ("d", "d_se", "a", "a_se", "n")}
+    grid_h, grid_w = -(-height // pool), -(-width // pool)
+    yy, xx = np.mgrid[0:grid_h, 0:grid_w].astype(np.float64)
+    x = xx * pool + (pool - 1) / 2.0 - (width - 1) / 2.0
+    y = yy * pool + (pool - 1) / 2.0 - (height - 1) / 2.0
+    pooled_window = max(5, round(window_px / pool) | 1)
+
+    def pooled(image: np.ndarray) -> np.ndarray:
+        # Block sums (float32 in, float64 out: the fit's moments cancel, the sums do not).
+        if pool > 1:
+            if (grid_h * pool, grid_w * pool) != image.shape:
+                padded = np.zeros((grid_h * pool, grid_w * pool), dtype=image.dtype)
+                padded[:height, :width] = image
+                image = padded
+            image = cv2.resize(image, (grid_w, grid_h), interpolation=cv2.INTER_AREA) * (
+                pool * pool
+            )
+        return image.astype(np.float64)
+
+    names = ("d", "d_se", "a", "a_se", "n")
+    out = {name: np.empty((n_phi, grid_h, grid_w)) for name in names}
     for j, phi in enumerate(params.phis):
         c, s = np.cos(phi), np.sin(phi)
         w_j, gs_j, ss_j, x_j, p_j, ps_j = (
@@ -497,8 +545,8 @@ def _fit_directions(
         if shift is None:
             value, perp_value, square = -gs_j, -ps_j, ss_j
         else:
-            alpha = c * shift[0] + s * shift[1]
-            beta = -s * (shift[0] - flow[0]) + c * (shift[1] - flow[1])
+            alpha = (c * shift[0] + s * shift[1]).astype(np.float32)
+            beta = (-s * (shift[0] - flow[0]) + c * (shift[1] - flow[1])).astype(np.float32)
             value = alpha * w_j + beta * x_j - gs_j
             perp_value = alpha * x_j + beta * p_j - ps_j
             square = (
@@ -510,7 +558,10 @@ def _fit_directions(
                 + ss_j
             )
         fit = _moments.windowed_affine_fit(
-            w_j, value, square, sums["n"][j], x_j, p_j, perp_value, x, y, window_px
+            *(pooled(m) for m in (w_j, value, square, sums["n"][j], x_j, p_j, perp_value)),
+            x,
+            y,
+            pooled_window,
         )
         with np.errstate(divide="ignore", invalid="ignore"):
             s2 = np.maximum(fit["rss"] / np.maximum(fit["n"] - 4.0, 1.0), model.sigma_t**2)
@@ -525,8 +576,25 @@ def _fit_directions(
         out["a_se"][j] = np.sqrt(np.maximum(var_a, 0.0))
         out["n"][j] = fit["n"]
     enough = (out["n"] >= model.min_samples) & np.isfinite(out["d"]) & np.isfinite(out["d_se"])
-    out["enough"] = enough
-    return out
+    if pool == 1:
+        out["enough"] = enough
+        return out
+    full = {}
+    for name in names:
+        values = np.where(enough, out[name], 0.0)
+        full[name] = np.stack([_resize(v, pool, height, width, cv2.INTER_LINEAR) for v in values])
+    full["enough"] = np.stack(
+        [_resize(e.astype(np.uint8), pool, height, width, cv2.INTER_NEAREST) > 0 for e in enough]
+    )
+    return full
+
+
+def _resize(image: np.ndarray, factor: int, height: int, width: int, interpolation: int):
+    """Block grid back to pixels (block centres at ``factor j + (factor - 1) / 2``), cropped."""
+    big = cv2.resize(
+        image, (image.shape[1] * factor, image.shape[0] * factor), interpolation=interpolation
+    )
+    return big[:height, :width]
 
 
 def _flow_from_offsets(fit: dict[str, np.ndarray], phis: np.ndarray, window_px: int) -> np.ndarray:
@@ -568,30 +636,31 @@ def _flow_from_offsets(fit: dict[str, np.ndarray], phis: np.ndarray, window_px: 
 
 
 def _global_motion_px(frames: np.ndarray, params: DetectorParams) -> float:
-    """RMS image motion (px / frame) from a quarter-resolution copy (module docstring, Limits)."""
+    """RMS image motion (px / frame) from a quarter-resolution copy (module docstring, Limits).
+
+    Measured on three frame triplets (start, middle, end of the sequence); the largest is returned.
+    """
     levels = 2
-    small = frames
-    for _ in range(levels):
-        small = np.stack([cv2.pyrDown(f) for f in small])
-    smoothed = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in small])
     model = error_model(params, 3)
     margin = _border_margin(params)
-    sl = (slice(margin, smoothed.shape[1] - margin), slice(margin, smoothed.shape[2] - margin))
-    sum_t2 = 0.0
-    sum_g2 = 0.0
-    samples = 0
-    for k in range(1, smoothed.shape[0] - 1):
-        gx, gy = _moments.gradients(small[k], params.smoothing_sigma_px)
-        g2 = (gx * gx + gy * gy)[sl]
-        st = ((smoothed[k + 1] - smoothed[k - 1]) * 0.5)[sl]
+    n = frames.shape[0]
+    worst = 0.0
+    for centre in sorted({1, n // 2, n - 2}):
+        small = frames[centre - 1 : centre + 2]
+        for _ in range(levels):
+            small = [cv2.pyrDown(f) for f in small]
+        prev, mid, nxt = (_moments.smooth(f, params.smoothing_sigma_px) for f in small)
+        gx, gy = _moments.gradients(small[1], params.smoothing_sigma_px)
+        inner = (slice(margin, mid.shape[0] - margin), slice(margin, mid.shape[1] - margin))
+        g2 = (gx * gx + gy * gy)[inner]
+        st = ((nxt - prev) * 0.5)[inner]
         ok = g2 >= model.gradient_floor**2
-        sum_t2 += float((st[ok] ** 2).sum())
-        sum_g2 += float(g2[ok].sum())
-        samples += int(ok.sum())
-    if sum_g2 <= 0.0:
-        return 0.0
-    signal = max(sum_t2 - samples * model.sigma_t**2, 0.0)
-    return float(2**levels * np.sqrt(2.0 * signal / sum_g2))
+        sum_g2 = float(g2[ok].sum())
+        if sum_g2 <= 0.0:
+            continue
+        signal = max(float((st[ok] ** 2).sum()) - int(ok.sum()) * model.sigma_t**2, 0.0)
+        worst = max(worst, 2**levels * float(np.sqrt(2.0 * signal / sum_g2)))
+    return worst
 
 
 def _upsample_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
