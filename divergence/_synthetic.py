@@ -79,3 +79,69 @@ def translation_homographies(n_frames, px_per_frame):
     return [
         np.array([[1.0, 0.0, dx * k], [0.0, 1.0, dy * k], [0.0, 0.0, 1.0]]) for k in range(n_frames)
     ]
+
+
+def two_plane_approach(
+    *,
+    width: int = 320,
+    height: int = 210,
+    n_frames: int = 24,
+    speed_m_per_frame: float = 0.003,
+    obstacle_depth_m: float = 0.35,
+    background_depth_m: float = 1.5,
+    obstacle_half_size_m: tuple[float, float] = (0.06, 0.05),
+    seed: int = 0,
+) -> dict[str, np.ndarray]:
+    """Fig. 2 without a renderer: a fronto-parallel textured obstacle (a rectangle) in front of a
+    fronto-parallel textured background, approached along the optical axis.
+
+    Each layer is an exact homography of its texture (a scaling about the principal point); the
+    obstacle's outline is drawn supersampled (anti-aliased). Returns ``frames (N, H, W)`` float32,
+    ``depth_m (N, H, W)`` (Z of the visible layer at each pixel centre), ``obstacle (N, H, W)``
+    bool (pixel centre on the obstacle) and ``K``.
+    """
+    k_matrix = camera_matrix(width, height)
+    f, cx, cy = k_matrix[0, 0], k_matrix[0, 2], k_matrix[1, 2]
+    margin = 100
+    obstacle_tex = texture(seed, (height + 2 * margin, width + 2 * margin))
+    background_tex = octave_texture(seed + 1, (height + 2 * margin, width + 2 * margin))
+    offset = (float(margin), float(margin))
+    obstacle = render(
+        approach_homographies(k_matrix, n_frames, speed_m_per_frame, obstacle_depth_m),
+        obstacle_tex,
+        width,
+        height,
+        offset,
+    )
+    background = render(
+        approach_homographies(k_matrix, n_frames, speed_m_per_frame, background_depth_m),
+        background_tex,
+        width,
+        height,
+        offset,
+    )
+    s = SUPERSAMPLE
+    fine_y, fine_x = np.mgrid[0 : height * s, 0 : width * s].astype(np.float64)
+    fine_x = (fine_x - (s - 1) / 2.0) / s - cx
+    fine_y = (fine_y - (s - 1) / 2.0) / s - cy
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    x, y = x - cx, y - cy
+    frames, depth, on_obstacle = [], [], []
+    hx, hy = obstacle_half_size_m
+    for k in range(n_frames):
+        z_o = obstacle_depth_m - k * speed_m_per_frame
+        z_b = background_depth_m - k * speed_m_per_frame
+        inside_fine = (np.abs(fine_x) * z_o / f <= hx) & (np.abs(fine_y) * z_o / f <= hy)
+        alpha = cv2.resize(
+            inside_fine.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA
+        )
+        frames.append(alpha * obstacle[k] + (1.0 - alpha) * background[k])
+        inside = (np.abs(x) * z_o / f <= hx) & (np.abs(y) * z_o / f <= hy)
+        on_obstacle.append(inside)
+        depth.append(np.where(inside, z_o, z_b))
+    return {
+        "frames": np.stack(frames).astype(np.float32),
+        "depth_m": np.stack(depth),
+        "obstacle": np.stack(on_obstacle),
+        "K": k_matrix,
+    }

@@ -11,7 +11,9 @@ the detector is a comparison on the same frames:
    ``D_phi = e^T J e = cos^2 phi u_x + sin^2 phi v_y + sin phi cos phi (u_y + v_x)`` (the paper's
    formula, Sec. II), for the detector's phis. The mean over pairs of the divergence at each pair's
    first frame is what the ground truth accumulates (divergence is linear in the flow).
-3. Standard error: the spread over pairs of the per-pair D_phi, divided by sqrt(number of pairs).
+3. Standard error: from the two halves of the pairs, ``|D_A - D_B| / 2`` (D_A, D_B: D of the mean
+   flow of the first and second half), a one-degree-of-freedom estimate of the error of the mean
+   that costs two Jacobians, so the baseline's time is DIS's.
 4. Information and labels: the detector's rule (``|D| >= z stderr`` or ``|D| + z stderr < D_caution``)
    and :func:`divergence.hazard.label_hazard`, so the two are labelled alike.
 
@@ -98,7 +100,7 @@ def detect_dis(
 
     frames ``(N, H, W)`` grey 0..255, N >= 3; intrinsics a 3 x 3 K or an object with ``.K``
     (checked against the frame size). Returns a Detection: D_phi ``(n_phi, H, W)`` in 1 / frame of
-    the mean DIS flow over the N-1 pairs, its standard error over pairs, informative, labels.
+    the mean DIS flow over the N-1 pairs, its split-half standard error, informative, labels.
     """
     if not isinstance(params, BaselineParams):
         raise ValueError(f"params must be a BaselineParams, got {type(params).__name__}")
@@ -109,12 +111,15 @@ def detect_dis(
     phis = params.phis
 
     flows = dis_flows(stack)
-    per_pair = np.stack(
-        [_directional_divergence(f, phis, params.derivative_sigma_px) for f in flows]
-    )
-    n_pairs = per_pair.shape[0]
-    divergence = per_pair.mean(axis=0)  # = D of the mean flow: D is linear in the flow
-    stderr = per_pair.std(axis=0, ddof=1) / np.sqrt(n_pairs)
+    n_pairs = flows.shape[0]
+    # D is linear in the flow, so D of the mean flow is the mean of the per-pair D. The standard
+    # error comes from the two halves of the pairs: var(mean) ~ (D_A - D_B)^2 / 4 (one degree of
+    # freedom; two Jacobians instead of one per pair keep the baseline as cheap as DIS itself).
+    first = max(1, n_pairs // 2)
+    d_a = _directional_divergence(flows[:first].mean(axis=0), phis, params.derivative_sigma_px)
+    d_b = _directional_divergence(flows[first:].mean(axis=0), phis, params.derivative_sigma_px)
+    divergence = (first * d_a + (n_pairs - first) * d_b) / n_pairs
+    stderr = np.abs(d_a - d_b) / 2.0
     z = params.significance
     informative = (np.abs(divergence) >= z * stderr) | (np.abs(divergence) + z * stderr < d_caution)
     labels = label_hazard(

@@ -111,7 +111,7 @@ about ``2 |omega| r / f`` (design.md Sec. 3), which the detector measures, as it
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -122,6 +122,9 @@ from divergence.hazard import HazardLevels, label_hazard
 __all__ = ["Detection", "DetectorParams", "detect"]
 
 _DEFAULT_LEVELS = HazardLevels()
+# Per-pixel noise std after one cv2.pyrDown: the 5-tap binomial [1 4 6 4 1] / 16 in 2-D has
+# sum k^2 = (70 / 256)^2, so the std shrinks by 70 / 256 (neighbours stay slightly correlated).
+_PYRDOWN_NOISE_GAIN = 70.0 / 256.0
 
 
 @dataclass(frozen=True)
@@ -138,6 +141,7 @@ class DetectorParams:
     min_independent_samples: float = 30.0  # [-] independent samples per window and direction
     max_image_motion_px: float = 2.0  # [px / frame] image motion handled (coarse-to-fine)
     coarse_to_fine: bool = True  # [-] shift by a half-resolution flow before the fine pass
+    pyramid_level: int = 0  # [-] pyrDown steps before measuring (0: full resolution)
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_directions, int | np.integer) or self.n_directions < 2:
@@ -166,6 +170,8 @@ class DetectorParams:
             or self.window_px % 2 == 0
         ):
             raise ValueError(f"window_px must be an odd integer >= 5, got {self.window_px!r}")
+        if not isinstance(self.pyramid_level, int | np.integer) or not 0 <= self.pyramid_level <= 2:
+            raise ValueError(f"pyramid_level must be 0, 1 or 2, got {self.pyramid_level!r}")
         if self.smoothing_sigma_px > 5.0:
             raise ValueError(
                 f"smoothing_sigma_px must be at most 5 px, got {self.smoothing_sigma_px!r}"
@@ -674,6 +680,32 @@ def _upsample_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- public
 
 
+def _measure(
+    stack: np.ndarray, params: DetectorParams, n_frames: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Coarse pass, shift, fine pass at the working level: (D, stderr, enough, too_fast)."""
+    _, height, width = stack.shape
+    model = error_model(params, n_frames)
+    margin = _border_margin(params)
+    fine_pool = 2 if params.pyramid_level == 0 else 1
+    shift = flow = None
+    too_fast = np.zeros((height, width), dtype=bool)
+    if params.coarse_to_fine:
+        coarse = np.stack([cv2.pyrDown(f) for f in stack])
+        coarse_s = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in coarse])
+        coarse_window = max(5, (params.window_px // 2) | 1)
+        sums = _accumulate(coarse, coarse_s, params, model.gradient_floor, None, margin)
+        coarse_fit = _fit_directions(sums, params, model, coarse_window, None, None)
+        flow = _flow_from_offsets(coarse_fit, params.phis, coarse_window)
+        flow = _upsample_flow(flow, height, width)
+        too_fast = np.hypot(flow[0], flow[1]) > params.max_image_motion_px
+        shift = np.rint(flow)
+    smoothed = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in stack])
+    sums = _accumulate(stack, smoothed, params, model.gradient_floor, shift, margin)
+    fit = _fit_directions(sums, params, model, params.window_px, shift, flow, pool=fine_pool)
+    return fit["d"], fit["d_se"], fit["enough"], too_fast
+
+
 def detect(
     frames: np.ndarray,
     intrinsics: object,
@@ -701,17 +733,32 @@ def detect(
     check_intrinsics(intrinsics, height, width)
     _, d_caution = levels.thresholds_per_frame(speed_m_per_frame)
     margin = _border_margin(params)
-    if min(height, width) < 4 * (params.window_px + 2 * margin):
-        raise ValueError(
-            f"frames must be at least {4 * (params.window_px + 2 * margin)} px on each side for "
-            f"a {params.window_px} px window and a coarse pass, got {width} x {height}"
-        )
-    model = error_model(params, n_frames)
-    thresholds = derived_thresholds(
-        params, speed_m_per_frame=speed_m_per_frame, levels=levels, n_frames=n_frames
+    smallest = (
+        2**params.pyramid_level * 2 * (params.window_px // 2**params.pyramid_level + 2 * margin)
     )
+    if min(height, width) < smallest:
+        raise ValueError(
+            f"frames must be at least {smallest} px on each side for a {params.window_px} px "
+            f"window, pyramid level {params.pyramid_level} and a coarse pass, got {width} x {height}"
+        )
+    # The working level: pyramid_level pyrDown steps; lengths and noise rescale with it.
+    work, level_params = stack, params
+    scale = 2**params.pyramid_level
+    if params.pyramid_level:
+        for _ in range(params.pyramid_level):
+            work = np.stack([cv2.pyrDown(f) for f in work])
+        level_params = replace(
+            params,
+            window_px=max(5, round(params.window_px / scale) | 1),
+            noise_sigma_grey=params.noise_sigma_grey * _PYRDOWN_NOISE_GAIN**params.pyramid_level,
+            max_image_motion_px=params.max_image_motion_px / scale,
+        )
+    thresholds = derived_thresholds(
+        level_params, speed_m_per_frame=speed_m_per_frame, levels=levels, n_frames=n_frames
+    )
+    thresholds["working_scale"] = (float(scale), "full-resolution px per working px")
 
-    motion = _global_motion_px(stack, params)
+    motion = scale * _global_motion_px(work, level_params)
     thresholds["measured_rms_motion"] = (motion, "px / frame")
     if motion > params.max_image_motion_px:
         raise ValueError(
@@ -719,30 +766,29 @@ def detect(
             f"to max_image_motion_px = {params.max_image_motion_px} px / frame (take frames closer "
             "in time or move slower)"
         )
-
-    shift = flow = None
-    too_fast = np.zeros((height, width), dtype=bool)
-    if params.coarse_to_fine:
-        coarse = np.stack([cv2.pyrDown(f) for f in stack])
-        coarse_s = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in coarse])
-        coarse_window = max(5, (params.window_px // 2) | 1)
-        sums = _accumulate(coarse, coarse_s, params, model.gradient_floor, None, margin)
-        coarse_fit = _fit_directions(sums, params, model, coarse_window, None, None)
-        flow = _flow_from_offsets(coarse_fit, params.phis, coarse_window)
-        flow = _upsample_flow(flow, height, width)
-        too_fast = np.hypot(flow[0], flow[1]) > params.max_image_motion_px
-        shift = np.rint(flow)
-
-    smoothed = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in stack])
-    sums = _accumulate(stack, smoothed, params, model.gradient_floor, shift, margin)
-    fit = _fit_directions(sums, params, model, params.window_px, shift, flow)
-
-    divergence = fit["d"]
-    stderr = fit["d_se"]
+    divergence, stderr, enough, too_fast = _measure(work, level_params, n_frames)
+    if params.pyramid_level:
+        divergence, stderr = (
+            np.stack(
+                [_resize(v.astype(np.float32), scale, height, width, cv2.INTER_LINEAR) for v in a]
+            )
+            for a in (np.where(enough, divergence, 0.0), np.where(enough, stderr, 0.0))
+        )
+        enough, too_fast = (
+            np.stack(
+                [
+                    _resize(m.astype(np.uint8), scale, height, width, cv2.INTER_NEAREST) > 0
+                    for m in a
+                ]
+            )
+            for a in (enough, too_fast[None])
+        )
+        divergence, stderr = divergence.astype(np.float64), stderr.astype(np.float64)
+        too_fast = too_fast[0]
     z = params.significance
     with np.errstate(invalid="ignore"):
         decided = (np.abs(divergence) >= z * stderr) | (np.abs(divergence) + z * stderr < d_caution)
-    informative = fit["enough"] & decided & ~too_fast[None]
+    informative = enough & decided & ~too_fast[None]
     labels = label_hazard(
         np.where(np.isfinite(divergence), divergence, 0.0),
         speed_m_per_frame=speed_m_per_frame,

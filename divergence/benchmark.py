@@ -1,0 +1,235 @@
+"""Time and score the directional-divergence detector against the DIS baseline, side by side.
+
+Single-threaded (cv2.setNumThreads(1), OMP / OPENBLAS / MKL threads 1), in the same run, on the
+same frames: a default forward sequence at 320 x 210 (design.md Sec. 8). By default the sequence
+is synthetic: the paper's Fig. 2 as two exact homography layers (a textured obstacle 0.35 m ahead,
+a textured background at 1.5 m, approached at 3 mm / frame for 24 frames). ``--frames FILE.npz``
+loads a rendered one instead (keys ``frames (N, H, W)``, ``K (3, 3)``, ``speed_m_per_frame``, and
+for accuracy ``depth_m (N, H, W)`` and ``obstacle (N, H, W)`` bool); this module never imports
+the simulator (divergence/ sees frames and numbers only).
+
+Accuracy, for both methods, against the truth accumulated over the frames each one uses (the
+detector: its central frames; DIS: the first frame of every pair): median |D - D_true| / D_true
+on the obstacle away from its boundary, the fraction of those pixels labelled danger, and the
+fraction of background pixels away from boundaries labelled danger; and, on pure pan, tilt and
+roll sequences, the fractions of the image labelled danger and caution.
+
+    python -m divergence.benchmark [--out results/benchmark/benchmark.json] [--repeats 7]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from divergence import _synthetic  # noqa: E402
+from divergence.baseline import detect_dis, dis_flows  # noqa: E402
+from divergence.detector import Detection, DetectorParams, central_frames, detect  # noqa: E402
+from divergence.hazard import Hazard  # noqa: E402
+
+DEFAULT_OUT = Path("results/benchmark/benchmark.json")
+
+
+def _erode(mask: np.ndarray, radius_px: int) -> np.ndarray:
+    kernel = np.ones((2 * radius_px + 1, 2 * radius_px + 1), np.uint8)
+    return cv2.erode(mask.astype(np.uint8), kernel, borderValue=0) > 0
+
+
+def forward_accuracy(
+    det: Detection,
+    depth_m: np.ndarray,
+    obstacle: np.ndarray,
+    frames: range | list[int],
+    speed_m_per_frame: float,
+    boundary_px: int,
+) -> dict[str, float]:
+    """Forward-motion scores of one Detection against D_true = mean over ``frames`` of v / Z.
+
+    Obstacle interior: on the obstacle in every one of ``frames``, eroded by ``boundary_px``;
+    background interior likewise. Valid for approach along the optical axis to fronto-parallel
+    layers, where D_phi = v / Z in every direction (paper Sec. II).
+    """
+    idx = list(frames)
+    d_true = np.mean(speed_m_per_frame / depth_m[idx], axis=0)
+    inner = _erode(np.ones(obstacle.shape[1:], bool), boundary_px)
+    on = _erode(obstacle[idx].all(axis=0), boundary_px) & inner
+    off = _erode((~obstacle[idx]).all(axis=0), boundary_px) & inner
+    errors = []
+    for j in range(det.divergence.shape[0]):
+        ok = on & det.informative[j]
+        errors.append(np.abs(det.divergence[j][ok] - d_true[ok]) / d_true[ok])
+    errors = np.concatenate(errors) if errors else np.array([])
+    return {
+        "obstacle_median_rel_error": float(np.median(errors)) if errors.size else float("nan"),
+        "obstacle_danger_fraction": float((det.labels[on] == Hazard.DANGER).mean()),
+        "background_danger_fraction": float((det.labels[off] == Hazard.DANGER).mean()),
+        "obstacle_pixels": int(on.sum()),
+        "background_pixels": int(off.sum()),
+    }
+
+
+def rotation_fractions(det: Detection) -> dict[str, float]:
+    return {
+        "danger_fraction": float((det.labels == Hazard.DANGER).mean()),
+        "caution_fraction": float((det.labels == Hazard.CAUTION).mean()),
+    }
+
+
+def _median_time(fn, repeats: int) -> float:
+    fn()  # warm up (allocations, OpenCV's first-call costs)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def _rotation_sequences(k_matrix, n_frames, width, height, seed):
+    tex = _synthetic.texture(seed + 5, (height + 200, width + 200))
+    rate = 1.5 / k_matrix[0, 0]  # 1.5 px / frame at the image centre
+    motions = {
+        "pan": ((0.0, 1.0, 0.0), rate),
+        "tilt": ((1.0, 0.0, 0.0), rate),
+        "roll": ((0.0, 0.0, 1.0), np.deg2rad(0.4)),
+    }
+    return {
+        name: _synthetic.render(
+            _synthetic.rotation_homographies(k_matrix, n_frames, axis, omega),
+            tex,
+            width,
+            height,
+            (100.0, 100.0),
+        )
+        for name, (axis, omega) in motions.items()
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output file")
+    parser.add_argument("--frames", type=Path, default=None, help="a rendered sequence (.npz)")
+    parser.add_argument("--repeats", type=int, default=7, help="timed repetitions (median)")
+    parser.add_argument("--n-frames", type=int, default=24, help="frames of the synthetic sequence")
+    parser.add_argument("--speed", type=float, default=0.003, help="[m / frame] synthetic speed")
+    parser.add_argument("--seed", type=int, default=0, help="texture seed of the synthetic scene")
+    args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error(f"--repeats must be at least 1, got {args.repeats}")
+    cv2.setNumThreads(1)
+
+    if args.frames is not None:
+        data = dict(np.load(args.frames))
+        source = f"loaded from {args.frames}"
+        speed = float(data["speed_m_per_frame"])
+    else:
+        data = _synthetic.two_plane_approach(
+            n_frames=args.n_frames, speed_m_per_frame=args.speed, seed=args.seed
+        )
+        source = (
+            "synthetic: two fronto-parallel homography layers (obstacle 0.35 m, background 1.5 m), "
+            "no renderer"
+        )
+        speed = args.speed
+    frames = np.asarray(data["frames"], dtype=np.float32)
+    k_matrix = np.asarray(data["K"], dtype=np.float64)
+    n_frames, height, width = frames.shape
+    params = DetectorParams()
+
+    det_s = _median_time(lambda: detect(frames, k_matrix, speed_m_per_frame=speed), args.repeats)
+    dis_s = _median_time(
+        lambda: detect_dis(frames, k_matrix, speed_m_per_frame=speed), args.repeats
+    )
+    flow_s = _median_time(lambda: dis_flows(frames), args.repeats)
+
+    det = detect(frames, k_matrix, speed_m_per_frame=speed)
+    base = detect_dis(frames, k_matrix, speed_m_per_frame=speed)
+    accuracy: dict[str, dict] = {"detector": {}, "dis_baseline": {}}
+    if "depth_m" in data and "obstacle" in data:
+        boundary = params.window_px // 2 + 2
+        depth, obstacle = np.asarray(data["depth_m"]), np.asarray(data["obstacle"], bool)
+        accuracy["detector"]["forward"] = forward_accuracy(
+            det, depth, obstacle, central_frames(n_frames), speed, boundary
+        )
+        accuracy["dis_baseline"]["forward"] = forward_accuracy(
+            base, depth, obstacle, range(n_frames - 1), speed, boundary
+        )
+    for name, seq in _rotation_sequences(k_matrix, n_frames, width, height, args.seed).items():
+        accuracy["detector"][name] = rotation_fractions(
+            detect(seq, k_matrix, speed_m_per_frame=speed)
+        )
+        accuracy["dis_baseline"][name] = rotation_fractions(
+            detect_dis(seq, k_matrix, speed_m_per_frame=speed)
+        )
+
+    result = {
+        "detector_ms_per_frame": 1e3 * det_s / n_frames,
+        "baseline_ms_per_frame": 1e3 * dis_s / n_frames,
+        "dis_flow_only_ms_per_frame": 1e3 * flow_s / n_frames,
+        "ratio_detector_to_baseline": det_s / dis_s,
+        "ratio_detector_to_dis_flow_only": det_s / flow_s,
+        "size": [width, height],
+        "frames": n_frames,
+        "threads": 1,
+        "repeats": args.repeats,
+        "speed_m_per_frame": speed,
+        "sequence": source,
+        "accuracy": accuracy,
+        "detector_params": {k: getattr(params, k) for k in params.__dataclass_fields__},
+        "machine": {
+            "python": platform.python_version(),
+            "opencv": cv2.__version__,
+            "cpu_count": os.cpu_count(),
+        },
+    }
+    _print_table(result)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_suffix(args.out.suffix + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2, default=float) + "\n")
+    tmp.replace(args.out)
+    print(f"wrote {args.out}")
+    return result
+
+
+def _print_table(result: dict) -> None:
+    w, h = result["size"]
+    print(f"{w} x {h}, {result['frames']} frames, 1 thread, median of {result['repeats']}")
+    print(f"  sequence: {result['sequence']}")
+    print(f"  {'':34s}{'detector':>12s}{'DIS baseline':>14s}")
+    print(
+        f"  {'ms / frame':34s}{result['detector_ms_per_frame']:12.3f}"
+        f"{result['baseline_ms_per_frame']:14.3f}"
+        f"   (DIS flow alone {result['dis_flow_only_ms_per_frame']:.3f})"
+    )
+    det, base = result["accuracy"]["detector"], result["accuracy"]["dis_baseline"]
+    rows = []
+    if "forward" in det:
+        for key in (
+            "obstacle_median_rel_error",
+            "obstacle_danger_fraction",
+            "background_danger_fraction",
+        ):
+            rows.append((f"forward {key}", det["forward"][key], base["forward"][key]))
+    for motion in ("pan", "tilt", "roll"):
+        for key in ("danger_fraction", "caution_fraction"):
+            rows.append((f"{motion} {key}", det[motion][key], base[motion][key]))
+    for name, a, b in rows:
+        print(f"  {name:34s}{a:12.4f}{b:14.4f}")
+    print(f"  ratio detector / baseline: {result['ratio_detector_to_baseline']:.3f}")
+
+
+if __name__ == "__main__":
+    main()
