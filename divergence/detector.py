@@ -78,7 +78,11 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   times the reported standard error. The information test below relies on it only at the
   caution level, where both are small.
 - Data sufficiency: a window and direction is information only with at least
-  ``n_min = min_independent_samples * C`` samples (``min_independent_samples`` independent ones).
+  ``n_min = min_independent_samples * C`` samples (``min_independent_samples`` independent ones),
+  and only if the window is not one-sided: the centroid of the part of the window where samples
+  can exist (away from the border, shifted samples inside the frame) lies within a quarter window
+  of the pixel. The estimate must interpolate its data, not extrapolate it: at the image border
+  the extrapolation gave significant false D on rendered tilts (1.4 % danger, now 0.1 %).
 - Detectable divergence: a full window of L^2 pixels with fraction p = 2 delta / pi of them in the
   bin, all at the gradient floor, over n_c central frames has
   ``sum w s^2 = g_min^2 p n_c L^2 (L^2 - 1) / 12`` along the slope, so
@@ -413,7 +417,8 @@ def _accumulate(
     ``(2, H, W)`` integer px / frame by which frame k+m is sampled at ``x + m shift`` (exact, no
     interpolation), or None. Returns ``(n_phi, H, W)`` float32 sums of ``w = g_e^2``,
     ``gs = g_e S_t``, ``ss = S_t^2``, ``n`` (count), ``x = g_e g_p``, ``p = g_p^2``, ``ps = g_p S_t``
-    (g_e, g_p the gradient along and across e_phi).
+    (g_e, g_p the gradient along and across e_phi), and ``region (H, W)``: 1 where samples can
+    exist (away from the border, shifted samples inside the frame).
     """
     n_frames, height, width = smoothed.shape
     phis = params.phis
@@ -493,6 +498,7 @@ def _accumulate(
             cv2.accumulateProduct(ge, gp, acc["x"][j], mask)
             cv2.accumulateSquare(gp, acc["p"][j], mask)
             cv2.accumulateProduct(gp, st, acc["ps"][j], mask)
+    acc["region"] = (region > 0).astype(np.float32)
     # For phi = pi / 2 the loop used g_p = +g_x; the convention is g_p = e_perp . g = -g_x.
     for j, (axis, _) in axis_aligned.items():
         if axis == 1:
@@ -581,7 +587,17 @@ def _fit_directions(
         out["a"][j] = fit["a"]
         out["a_se"][j] = np.sqrt(np.maximum(var_a, 0.0))
         out["n"][j] = fit["n"]
+    # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
+    # part of the window where samples can exist (away from the border, shifted samples inside)
+    # lies within a quarter window of p, so the estimate interpolates and does not extrapolate.
+    support = pooled(sums["region"])
+    s0 = _moments.box_sum(support, pooled_window)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cx = _moments.box_sum(support * x, pooled_window) / s0 - x
+        cy = _moments.box_sum(support * y, pooled_window) / s0 - y
+    one_sided = ~(np.hypot(cx, cy) <= window_px / 4.0)
     enough = (out["n"] >= model.min_samples) & np.isfinite(out["d"]) & np.isfinite(out["d_se"])
+    enough &= ~one_sided[None]
     if pool == 1:
         out["enough"] = enough
         return out
@@ -789,6 +805,9 @@ def detect(
     with np.errstate(invalid="ignore"):
         decided = (np.abs(divergence) >= z * stderr) | (np.abs(divergence) + z * stderr < d_caution)
     informative = enough & decided & ~too_fast[None]
+    # Where the data do not suffice there is no estimate (NaN), whatever the fit returned.
+    divergence = np.where(enough, divergence, np.nan)
+    stderr = np.where(enough, stderr, np.nan)
     labels = label_hazard(
         np.where(np.isfinite(divergence), divergence, 0.0),
         speed_m_per_frame=speed_m_per_frame,

@@ -27,6 +27,8 @@ K = syn.camera_matrix(WIDTH, HEIGHT)
 SPEED = 0.003  # [m / frame] D_danger = 0.006, D_caution = 0.003 / frame with the default levels
 N_FRAMES = 24
 OFFSET = (100.0, 100.0)
+# Pixels a window (21 px) or more from the border: there every window has data on all sides.
+INTERIOR = (slice(21, HEIGHT - 21), slice(21, WIDTH - 21))
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +49,7 @@ def test_zero_motion_gives_exactly_zero_and_no_danger(tex):
     frames = syn.render([np.eye(3)] * 8, tex, WIDTH, HEIGHT, OFFSET)
     det = detect(frames, K, speed_m_per_frame=SPEED)
     finite = np.isfinite(det.divergence)
-    assert finite.mean() > 0.9
+    assert finite[:, INTERIOR[0], INTERIOR[1]].mean() > 0.95
     assert np.all(det.divergence[finite] == 0.0)
     assert not np.any(det.labels == Hazard.DANGER)
     assert not np.any(det.labels == Hazard.CAUTION)
@@ -66,11 +68,11 @@ def test_approach_gives_v_over_z(tex, octaves, family, depth_m):
     d_true = np.mean([SPEED / (depth_m - k * SPEED) for k in central_frames(N_FRAMES)])
     for j in range(len(det.phis)):
         ok = det.informative[j]
-        assert ok.mean() > 0.9
+        assert ok[INTERIOR].mean() > 0.95
         rel = np.abs(det.divergence[j][ok] - d_true) / d_true
         assert np.median(rel) < 0.15, (j, np.median(rel))
     # v / Z is above D_danger = v / 0.5 m: the plane is danger almost everywhere.
-    assert _fractions(det.labels)[Hazard.DANGER] > 0.95
+    assert _fractions(det.labels[INTERIOR])[Hazard.DANGER] > 0.95
 
 
 @pytest.mark.parametrize(
@@ -228,8 +230,14 @@ def test_stderr_bounds_the_noise_spread(shift_px):
         estimates.append(det.divergence)
         stderrs.append(det.stderr)
     inner = (slice(None), slice(20, -20), slice(20, -20))
-    spread = np.std(estimates, axis=0)[inner]
-    predicted = np.sqrt(np.mean(np.square(stderrs), axis=0))[inner]
+    estimates, stderrs = (
+        np.asarray(estimates)[(slice(None), *inner)],
+        np.asarray(stderrs)[(slice(None), *inner)],
+    )
+    fitted = np.isfinite(estimates).all(axis=0)  # estimated in every realisation
+    assert fitted.mean() > 0.9
+    spread = np.std(estimates, axis=0)[fitted]
+    predicted = np.sqrt(np.mean(np.square(stderrs), axis=0))[fitted]
     ratio = np.median(spread / predicted)
     assert 0.4 < ratio < 1.0, ratio
 
