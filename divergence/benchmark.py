@@ -4,12 +4,15 @@ Single-threaded (cv2.setNumThreads(1), OMP / OPENBLAS / MKL threads 1), in the s
 same frames: a default forward sequence at 320 x 210 (design.md Sec. 8). By default the sequence
 is synthetic: the paper's Fig. 2 as two exact homography layers (a textured obstacle 0.35 m ahead,
 a textured background at 1.5 m, approached at 3 mm / frame for 24 frames). ``--frames FILE.npz``
-loads a rendered one instead (keys ``frames (N, H, W)``, ``K (3, 3)``, ``speed_m_per_frame``, and
-for accuracy ``depth_m (N, H, W)`` and ``obstacle (N, H, W)`` bool); this module never imports
-the simulator (divergence/ sees frames and numbers only).
+loads a rendered one instead: the ``capture.npz`` that ``python -m robots.capture --motion forward
+--speed 0.003 --out DIR`` writes (keys ``grey``, ``K``, ``twists``, ``depth_m``, ``segmentation``),
+or any file with ``frames``, ``K``, ``speed_m_per_frame`` or ``twists``, and for accuracy
+``depth_m`` and ``obstacle`` (N, H, W) bool. This module never imports the simulator
+(divergence/ sees frames and numbers only).
 
-Accuracy, for both methods, against the truth accumulated over the frames each one uses (the
-detector: its central frames; DIS: the first frame of every pair): median |D - D_true| / D_true
+Accuracy, for both methods, against the analytic truth (divergence.ground_truth) accumulated over
+the frames each one uses (the detector: its central frames; DIS: the first frame of every pair),
+away from depth discontinuities: median |D - D_true| / D_true
 on the obstacle away from its boundary, the fraction of those pixels labelled danger, and the
 fraction of background pixels away from boundaries labelled danger; and, on pure pan, tilt and
 roll sequences, the fractions of the image labelled danger and caution.
@@ -34,6 +37,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from divergence import _synthetic  # noqa: E402
+from divergence import ground_truth as gt  # noqa: E402
 from divergence.baseline import detect_dis, dis_flows  # noqa: E402
 from divergence.detector import Detection, DetectorParams, central_frames, detect  # noqa: E402
 from divergence.hazard import Hazard  # noqa: E402
@@ -50,30 +54,30 @@ def forward_accuracy(
     det: Detection,
     depth_m: np.ndarray,
     obstacle: np.ndarray,
+    twists: np.ndarray,
+    k_matrix: np.ndarray,
     frames: range | list[int],
-    speed_m_per_frame: float,
     boundary_px: int,
 ) -> dict[str, float]:
-    """Forward-motion scores of one Detection against D_true = mean over ``frames`` of v / Z.
+    """Forward-motion scores of one Detection against the accumulated analytic ground truth.
 
-    Obstacle interior: on the obstacle in every one of ``frames``, eroded by ``boundary_px``;
-    background interior likewise. Valid for approach along the optical axis to fronto-parallel
-    layers, where D_phi = v / Z in every direction (paper Sec. II).
+    ``depth_m`` (N, H, W), ``obstacle`` (N, H, W) bool, ``twists`` (N - 1, 6); the truth is
+    :func:`divergence.ground_truth.accumulated_divergence` over ``frames`` (NaN at depth
+    discontinuities). Obstacle interior: on the obstacle in every one of ``frames``, eroded by
+    ``boundary_px``; background interior likewise.
     """
     idx = list(frames)
-    d_true = np.mean(speed_m_per_frame / depth_m[idx], axis=0)
+    truth = gt.accumulated_divergence(depth_m, k_matrix, twists, det.phis, frames=idx)
     inner = _erode(np.ones(obstacle.shape[1:], bool), boundary_px)
     on = _erode(obstacle[idx].all(axis=0), boundary_px) & inner
     off = _erode((~obstacle[idx]).all(axis=0), boundary_px) & inner
-    errors = []
-    for j in range(det.divergence.shape[0]):
-        ok = on & det.informative[j]
-        errors.append(np.abs(det.divergence[j][ok] - d_true[ok]) / d_true[ok])
-    errors = np.concatenate(errors) if errors else np.array([])
+    ok = det.informative & on[None] & np.isfinite(truth)
+    errors = np.abs(det.divergence[ok] - truth[ok]) / np.abs(truth[ok])
     return {
         "obstacle_median_rel_error": float(np.median(errors)) if errors.size else float("nan"),
         "obstacle_danger_fraction": float((det.labels[on] == Hazard.DANGER).mean()),
         "background_danger_fraction": float((det.labels[off] == Hazard.DANGER).mean()),
+        "obstacle_informative_fraction": float(ok.sum() / max(1, on.sum() * len(det.phis))),
         "obstacle_pixels": int(on.sum()),
         "background_pixels": int(off.sum()),
     }
@@ -134,7 +138,16 @@ def main(argv: list[str] | None = None) -> dict:
     if args.frames is not None:
         data = dict(np.load(args.frames))
         source = f"loaded from {args.frames}"
-        speed = float(data["speed_m_per_frame"])
+        if "frames" not in data and "grey" in data:  # a robots.capture capture.npz
+            data["frames"] = data["grey"]
+        if "obstacle" not in data and "segmentation" in data:
+            data["obstacle"] = data["segmentation"] == 1
+        if "speed_m_per_frame" in data:
+            speed = float(data["speed_m_per_frame"])
+        elif "twists" in data:
+            speed = float(np.mean(data["twists"][:, 2]))  # forward: translation along +z
+        else:
+            parser.error(f"{args.frames} holds neither speed_m_per_frame nor twists")
     else:
         data = _synthetic.two_plane_approach(
             n_frames=args.n_frames, speed_m_per_frame=args.speed, seed=args.seed
@@ -144,6 +157,7 @@ def main(argv: list[str] | None = None) -> dict:
             "no renderer"
         )
         speed = args.speed
+        data["twists"] = np.tile([0.0, 0.0, speed, 0.0, 0.0, 0.0], (args.n_frames - 1, 1))
     frames = np.asarray(data["frames"], dtype=np.float32)
     k_matrix = np.asarray(data["K"], dtype=np.float64)
     n_frames, height, width = frames.shape
@@ -158,14 +172,15 @@ def main(argv: list[str] | None = None) -> dict:
     det = detect(frames, k_matrix, speed_m_per_frame=speed)
     base = detect_dis(frames, k_matrix, speed_m_per_frame=speed)
     accuracy: dict[str, dict] = {"detector": {}, "dis_baseline": {}}
-    if "depth_m" in data and "obstacle" in data:
-        boundary = params.window_px // 2 + 2
+    if all(key in data for key in ("depth_m", "obstacle", "twists")):
+        boundary = params.window_px // 2 + 4
         depth, obstacle = np.asarray(data["depth_m"]), np.asarray(data["obstacle"], bool)
+        twists = np.asarray(data["twists"])
         accuracy["detector"]["forward"] = forward_accuracy(
-            det, depth, obstacle, central_frames(n_frames), speed, boundary
+            det, depth, obstacle, twists, k_matrix, central_frames(n_frames), boundary
         )
         accuracy["dis_baseline"]["forward"] = forward_accuracy(
-            base, depth, obstacle, range(n_frames - 1), speed, boundary
+            base, depth, obstacle, twists, k_matrix, range(n_frames - 1), boundary
         )
     for name, seq in _rotation_sequences(k_matrix, n_frames, width, height, args.seed).items():
         accuracy["detector"][name] = rotation_fractions(
@@ -187,6 +202,8 @@ def main(argv: list[str] | None = None) -> dict:
         "repeats": args.repeats,
         "speed_m_per_frame": speed,
         "sequence": source,
+        "rotation_sequences": "synthetic rotation homographies H = K R K^-1 (1.5 px / frame pan "
+        "and tilt at the centre, 0.4 deg / frame roll), same size and frame count",
         "accuracy": accuracy,
         "detector_params": {k: getattr(params, k) for k in params.__dataclass_fields__},
         "machine": {

@@ -302,3 +302,31 @@ def test_too_fast_motion_is_refused(tex):
     frames = syn.render(syn.translation_homographies(8, (5.0, 0.0)), tex, WIDTH, HEIGHT, OFFSET)
     with pytest.raises(ValueError, match="too fast"):
         detect(frames, K, speed_m_per_frame=SPEED)
+
+
+def test_benchmark_writes_the_promised_json(tmp_path):
+    from divergence import benchmark
+
+    out = tmp_path / "bench.json"
+    result = benchmark.main(["--out", str(out), "--repeats", "1", "--n-frames", "8"])
+    written = __import__("json").loads(out.read_text())
+    for key in (
+        "detector_ms_per_frame",
+        "baseline_ms_per_frame",
+        "ratio_detector_to_baseline",
+        "size",
+        "frames",
+        "threads",
+        "accuracy",
+    ):
+        assert key in written
+    assert written["size"] == [320, 210] and written["frames"] == 8 and written["threads"] == 1
+    assert written["ratio_detector_to_baseline"] == pytest.approx(
+        result["detector_ms_per_frame"] / result["baseline_ms_per_frame"]
+    )
+    for method in ("detector", "dis_baseline"):
+        assert set(written["accuracy"][method]) == {"forward", "pan", "tilt", "roll"}
+    # The synthetic Fig. 2: the detector flags the obstacle and not the wall.
+    forward = written["accuracy"]["detector"]["forward"]
+    assert forward["obstacle_danger_fraction"] > 0.8
+    assert forward["background_danger_fraction"] < 0.05
