@@ -79,12 +79,22 @@ def connect(*, renderer: str = "auto") -> Iterator[int]:
 
     renderer: ``"tiny"`` (no plugin), ``"egl"`` (load the EGL plugin now, before any body is
     created; RuntimeError if EGL does not start here) or ``"auto"`` (EGL if it starts, else Tiny).
+    Only one EGL client can be open in a process at a time (RuntimeError otherwise); Tiny clients
+    have no such limit. Parallel workers should be processes, one client each.
     """
     if renderer not in BACKENDS:
         raise ValueError(f"renderer must be one of {', '.join(BACKENDS)}, got {renderer!r}")
     use_egl = renderer == "egl" or (renderer == "auto" and egl_available())
     if renderer == "egl" and not egl_available():
         raise RuntimeError("the EGL renderer does not start on this machine; use renderer='tiny'")
+    if use_egl and _EGL_CLIENTS:
+        # Measured: a second EGL client in one process corrupts the first one's images (its
+        # textures come out wrong). Refuse rather than render wrong frames, or silently switch
+        # the renderer that "auto" promised.
+        raise RuntimeError(
+            f"an EGL client is already open in this process (client {next(iter(_EGL_CLIENTS))}); "
+            "only one at a time works: close it first, or open this one with renderer='tiny'"
+        )
     import pybullet as p
 
     client_id = p.connect(p.DIRECT)

@@ -10,7 +10,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from robots.camera import Intrinsics, look_along_x_pose, project
-from robots.render import Frame, Renderer, connect, subpixel_flicker, translate_subpixel
+from robots.render import (
+    Frame,
+    Renderer,
+    client_backend,
+    connect,
+    subpixel_flicker,
+    translate_subpixel,
+)
 from robots.scene import (
     Background,
     Obstacle,
@@ -382,3 +389,22 @@ def test_connect_disconnects_even_when_the_body_raises():
             assert p.isConnected(physicsClientId=client_id)
             raise RuntimeError("boom")
     assert not p.isConnected(physicsClientId=client_id)
+
+
+def test_a_second_egl_client_is_refused_and_the_first_keeps_rendering(client, tmp_path):
+    if client_backend(client) != "egl":
+        pytest.skip("the EGL renderer does not start on this machine")
+    bodies = build_scene(
+        client, Scene(obstacles=(), background=_wall()), asset_dir=tmp_path, textures=COARSE
+    )
+    renderer = Renderer(client, Intrinsics.default(), bodies)
+    first = renderer.render(START)
+    with pytest.raises(RuntimeError, match="only one at a time"):
+        with connect(renderer="egl"):
+            pass
+    with pytest.raises(RuntimeError, match="only one at a time"):
+        with connect():
+            pass
+    with connect(renderer="tiny"):  # Tiny clients alongside are fine
+        pass
+    np.testing.assert_array_equal(renderer.render(START).grey, first.grey)
