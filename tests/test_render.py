@@ -342,7 +342,8 @@ def test_default_rendering_moves_smoothly_under_a_quarter_pixel_shift(
     expected_label = 0 if name.startswith("wall") else 1
     assert (before.segmentation[CENTRE] == expected_label).all()
     # Measured: 0.05-0.09 with EGL at supersample 2 (docs/rendering.md).
-    assert subpixel_flicker(before.grey, after.grey, 0.25, region=CENTRE) < 0.15
+    flicker = subpixel_flicker(before.grey, after.grey, 0.25, region=CENTRE)
+    assert flicker < 0.15, f"{renderer.backend} renderer: flicker {flicker:.3f} (EGL needed)"
 
 
 def test_textures_are_present_in_rendered_frames(client, tmp_path):
