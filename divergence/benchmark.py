@@ -135,9 +135,13 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--repeats must be at least 1, got {args.repeats}")
     cv2.setNumThreads(1)
 
+    capture_settings = None
     if args.frames is not None:
         data = dict(np.load(args.frames))
         source = f"loaded from {args.frames}"
+        capture_json = args.frames.parent / "capture.json"
+        if capture_json.exists():  # written by robots.capture beside capture.npz
+            capture_settings = json.loads(capture_json.read_text()).get("settings")
         if "frames" not in data and "grey" in data:  # a robots.capture capture.npz
             data["frames"] = data["grey"]
         if "obstacle" not in data and "segmentation" in data:
@@ -206,10 +210,13 @@ def main(argv: list[str] | None = None) -> dict:
         "and tilt at the centre, 0.4 deg / frame roll), same size and frame count",
         "accuracy": accuracy,
         "detector_params": {k: getattr(params, k) for k in params.__dataclass_fields__},
+        "capture_settings": capture_settings,
         "machine": {
             "python": platform.python_version(),
             "opencv": cv2.__version__,
             "cpu_count": os.cpu_count(),
+            # Shared machines drift: the load during the run, for reading the absolute times.
+            "load_average_1_5_15_min": list(os.getloadavg()),
         },
     }
     _print_table(result)

@@ -410,6 +410,7 @@ def _accumulate(
     gradient_floor: float,
     shift: np.ndarray | None,
     margin: int,
+    frame_step: int = 1,
 ) -> dict[str, np.ndarray]:
     """Per-direction sums over the central frames of the brightness-constancy data.
 
@@ -467,7 +468,7 @@ def _accumulate(
             axis_aligned[j] = (0, 1.0)  # g_e = g_x, g_p = g_y
         elif abs(c) < 1e-12:
             axis_aligned[j] = (1, np.sign(s_))  # g_e = g_y, g_p = -g_x (sign restored below)
-    for k in central_frames(n_frames):
+    for k in central_frames(n_frames)[::frame_step]:
         gx, gy = _moments.gradients(raw[k], params.smoothing_sigma_px)
         if half == 2:
             st = _temporal_derivative(sample(k, -2), sample(k, -1), sample(k, 1), sample(k, 2))
@@ -710,7 +711,9 @@ def _measure(
         coarse = np.stack([cv2.pyrDown(f) for f in stack])
         coarse_s = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in coarse])
         coarse_window = max(5, (params.window_px // 2) | 1)
-        sums = _accumulate(coarse, coarse_s, params, model.gradient_floor, None, margin)
+        # The coarse pass only places the shift (the fine pass measures what it leaves), so
+        # every other central frame is enough for it.
+        sums = _accumulate(coarse, coarse_s, params, model.gradient_floor, None, margin, 2)
         coarse_fit = _fit_directions(sums, params, model, coarse_window, None, None)
         flow = _flow_from_offsets(coarse_fit, params.phis, coarse_window)
         flow = _upsample_flow(flow, height, width)
