@@ -22,7 +22,9 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    squares, upsampled). The fine pass samples frame k+m at ``x + m round(w)``: an integer shift, so
    exact (cv2.remap quantises sub-pixel positions to 1/32 px, which on a static texture with a
    0.1 px warp gave D errors of 1e-4 / frame, and a 29 % bias near the focus of expansion); only
-   the residual motion ``u - round(w)``, at most about 0.5 px, is linearised.
+   the residual motion ``u - round(w)``, at most about 0.5 px, is linearised. The coarse pass uses
+   every other central frame (it only places the shift); where its fit has too little data (the
+   border) the flow is filled by normalised convolution over a wider window.
 3. Projected flow. In bin phi (gradient within ``bin_tolerance_deg`` of e_phi) brightness
    constancy, linearised about the shift, reads ``y = g_e f + g_p c`` with
    ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t`` (s the integer shift), ``f = e_phi . u`` the
@@ -41,7 +43,11 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    Pixel coordinates do not change between frames, so only per-pixel sums over frames of
    ``g_e^2, g_e g_p, g_p^2, g_e y, g_p y, y^2`` and the count are kept (change 4 relative to a
    per-frame fit: the moment images are box-filtered once, after the accumulation; the paper's
-   "accumulating this sparse, approximate data over time").
+   "accumulating this sparse, approximate data over time"). For speed the sums are added over
+   2 x 2 pixel blocks first (each sample is then placed at its block's centre, at most 0.7 px
+   away, against a window spread of 6 px), the fit runs on the block grid and its results are
+   interpolated back to the pixels. ``pyramid_level`` > 0 runs everything on a pyrDown copy
+   (faster, coarser; not the default, see docs/detector.md).
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -104,13 +110,15 @@ Every threshold is returned, with its unit, in ``Detection.thresholds``.
 
 Limits
 ------
-Image motion is measured once, globally, on a quarter-resolution copy of the frames,
+Image motion is measured globally on a quarter-resolution copy of three frame triplets (start,
+middle, end; the median counts),
 ``|u|_rms ~ sqrt(2 sum S_t^2 / sum |g|^2)`` (isotropic texture: ``E[(g . u)^2] = |u|^2 E|g|^2 / 2``;
 3-frame differences there, where motion is a quarter); above ``max_image_motion_px`` the detector
 raises ``ValueError``. Locally, pixels whose coarse flow exceeds the limit are NO_INFORMATION.
-The limit is what the half-resolution pass linearises well (at most 1 px there). Windows touching the image border by less than the
-filters' support are NO_INFORMATION. Perspective pan and tilt leave a true residual ``D_phi`` of
-about ``2 |omega| r / f`` (design.md Sec. 3), which the detector measures, as it should.
+The limit is what the half-resolution pass linearises well (at most 1 px there). Samples within
+the filters' support of the border, and one-sided windows, are NO_INFORMATION. Perspective pan and
+tilt leave a true residual ``D_phi`` of about ``2 |omega| r / f`` (design.md Sec. 3), which the
+detector measures, as it should.
 """
 
 from __future__ import annotations
@@ -661,13 +669,15 @@ def _flow_from_offsets(fit: dict[str, np.ndarray], phis: np.ndarray, window_px: 
 def _global_motion_px(frames: np.ndarray, params: DetectorParams) -> float:
     """RMS image motion (px / frame) from a quarter-resolution copy (module docstring, Limits).
 
-    Measured on three frame triplets (start, middle, end of the sequence); the largest is returned.
+    Measured on three frame triplets (start, middle, end of the sequence); the median is
+    returned: the sequence's typical motion (an approach speeds up towards its end, where the
+    pixels beyond the limit are refused one by one by the coarse flow).
     """
     levels = 2
     model = error_model(params, 3)
     margin = _border_margin(params)
     n = frames.shape[0]
-    worst = 0.0
+    measured = []
     for centre in sorted({1, n // 2, n - 2}):
         small = frames[centre - 1 : centre + 2]
         for _ in range(levels):
@@ -682,8 +692,8 @@ def _global_motion_px(frames: np.ndarray, params: DetectorParams) -> float:
         if sum_g2 <= 0.0:
             continue
         signal = max(float((st[ok] ** 2).sum()) - int(ok.sum()) * model.sigma_t**2, 0.0)
-        worst = max(worst, 2**levels * float(np.sqrt(2.0 * signal / sum_g2)))
-    return worst
+        measured.append(2**levels * float(np.sqrt(2.0 * signal / sum_g2)))
+    return float(np.median(measured)) if measured else 0.0
 
 
 def _upsample_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:

@@ -330,3 +330,24 @@ def test_benchmark_writes_the_promised_json(tmp_path):
     forward = written["accuracy"]["detector"]["forward"]
     assert forward["obstacle_danger_fraction"] > 0.8
     assert forward["background_danger_fraction"] < 0.05
+
+
+def test_fast_approach_refuses_only_the_pixels_beyond_the_motion_limit(tex):
+    # 5 mm / frame to a plane 0.35 m away: the image moves 1 px / frame at r = 70 px at the start
+    # and more than 2 px / frame beyond r = 90 px by the end. The sequence's typical motion is
+    # within the limit, so the detector answers; where the coarse flow exceeds 2 px / frame it
+    # says NO_INFORMATION, and what it does report is right. The refusal is soft: the coarse flow
+    # underestimates near the limit (measured: 22 % of pixels with 2-2.5 px / frame still answer).
+    speed, depth = 0.005, 0.35
+    frames = syn.render(
+        syn.approach_homographies(K, N_FRAMES, speed, depth), tex, WIDTH, HEIGHT, OFFSET
+    )
+    det = detect(frames, K, speed_m_per_frame=speed)
+    d_true = np.mean([speed / (depth - k * speed) for k in central_frames(N_FRAMES)])
+    y, x = np.mgrid[0:HEIGHT, 0:WIDTH]
+    radius = np.hypot(x - K[0, 2], y - K[1, 2])
+    flow = radius * d_true  # mean image motion over the central frames, px / frame
+    ok = det.informative
+    assert ok[:, flow > 2.5].mean() < 0.15
+    assert ok[:, flow < 1.0].mean() > 0.95
+    assert np.median(np.abs(det.divergence[ok] - d_true)) / d_true < 0.15
