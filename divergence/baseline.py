@@ -141,5 +141,5 @@ def detect_dis(
         labels=labels,
         phis=phis.copy(),
         thresholds=thresholds,
-        frames_used=n_frames,
+        frames_used=n_pairs,  # measured at the first frame of each pair: 0 .. N-2
     )

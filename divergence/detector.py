@@ -204,7 +204,8 @@ class Detection:
     informative: ``(n_phi, H, W)`` bool, the value decides its hazard level (module docstring).
     labels: ``(H, W)`` uint8 :class:`divergence.hazard.Hazard` codes, NO_INFORMATION kept distinct.
     phis: ``(n_phi,)`` radians. thresholds: name -> (value, unit) of every derived threshold.
-    frames_used: frames whose data entered the estimate.
+    frames_used: number of frames at which D was measured, the frames over which a ground truth
+    must be accumulated: the detector's :func:`central_frames`, DIS's first frame of each pair.
     """
 
     divergence: np.ndarray

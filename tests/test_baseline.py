@@ -39,6 +39,7 @@ def test_same_layout_as_the_detector_and_labels_follow_the_shared_rule(tex):
     )
     base = detect_dis(frames, K, speed_m_per_frame=SPEED)
     det = detect(frames, K, speed_m_per_frame=SPEED)
+    assert base.frames_used == 11  # the first frames of the 11 pairs
     for name in ("divergence", "stderr", "informative", "labels", "phis"):
         assert getattr(base, name).shape == getattr(det, name).shape
         assert getattr(base, name).dtype == getattr(det, name).dtype
