@@ -105,7 +105,7 @@ def detect_dis(
     if not isinstance(params, BaselineParams):
         raise ValueError(f"params must be a BaselineParams, got {type(params).__name__}")
     stack = check_frames(frames)
-    n_frames, height, width = stack.shape
+    _, height, width = stack.shape
     check_intrinsics(intrinsics, height, width)
     d_danger, d_caution = levels.thresholds_per_frame(speed_m_per_frame)
     phis = params.phis
