@@ -24,7 +24,8 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    0.1 px warp gave D errors of 1e-4 / frame, and a 29 % bias near the focus of expansion); only
    the residual motion ``u - round(w)``, at most about 0.5 px, is linearised. The coarse pass uses
    every other central frame (it only places the shift); where its fit has too little data (the
-   border) the flow is filled by normalised convolution over a wider window.
+   border) the flow is filled by normalised convolution over a wider window. With
+   ``coarse_levels`` > 1 the coarse pass is itself shifted by a coarser one, recursively.
 3. Projected flow. In bin phi (gradient within ``bin_tolerance_deg`` of e_phi) brightness
    constancy, linearised about the shift, reads ``y = g_e f + g_p c`` with
    ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t`` (s the integer shift), ``f = e_phi . u`` the
@@ -115,7 +116,9 @@ middle, end; the median counts),
 ``|u|_rms ~ sqrt(2 sum S_t^2 / sum |g|^2)`` (isotropic texture: ``E[(g . u)^2] = |u|^2 E|g|^2 / 2``;
 3-frame differences there, where motion is a quarter); above ``max_image_motion_px`` the detector
 raises ``ValueError``. Locally, pixels whose coarse flow exceeds the limit are NO_INFORMATION.
-The limit is what the half-resolution pass linearises well (at most 1 px there). Samples within
+The limit is what the coarsest pass linearises well (at most 1 px there): 2 px / frame with the
+default single coarse level, ``2^coarse_levels`` px / frame with more (``coarse_levels=2`` and
+``max_image_motion_px=4``: a 3.5 px / frame translation gave rms D 2e-4 / frame). Samples within
 the filters' support of the border, and one-sided windows, are NO_INFORMATION. Perspective pan and
 tilt leave a true residual ``D_phi`` of about ``2 |omega| r / f`` (design.md Sec. 3), which the
 detector measures, as it should.
@@ -152,7 +155,8 @@ class DetectorParams:
     significance: float = 3.0  # [standard errors] z of the information test
     min_independent_samples: float = 30.0  # [-] independent samples per window and direction
     max_image_motion_px: float = 2.0  # [px / frame] image motion handled (coarse-to-fine)
-    coarse_to_fine: bool = True  # [-] shift by a half-resolution flow before the fine pass
+    coarse_to_fine: bool = True  # [-] shift by a coarse flow before the fine pass
+    coarse_levels: int = 1  # [-] pyrDown levels of coarse flow; handles about 2^levels px / frame
     pyramid_level: int = 0  # [-] pyrDown steps before measuring (0: full resolution)
 
     def __post_init__(self) -> None:
@@ -182,6 +186,14 @@ class DetectorParams:
             or self.window_px % 2 == 0
         ):
             raise ValueError(f"window_px must be an odd integer >= 5, got {self.window_px!r}")
+        if not isinstance(self.coarse_levels, int | np.integer) or not 1 <= self.coarse_levels <= 3:
+            raise ValueError(f"coarse_levels must be 1, 2 or 3, got {self.coarse_levels!r}")
+        if self.coarse_to_fine and self.max_image_motion_px > 2.0**self.coarse_levels:
+            raise ValueError(
+                f"max_image_motion_px must be at most 2^coarse_levels = {2**self.coarse_levels} "
+                f"px / frame (each coarse level halves the motion to linearise), got "
+                f"{self.max_image_motion_px!r}"
+            )
         if not isinstance(self.pyramid_level, int | np.integer) or not 0 <= self.pyramid_level <= 2:
             raise ValueError(f"pyramid_level must be 0, 1 or 2, got {self.pyramid_level!r}")
         if self.smoothing_sigma_px > 5.0:
@@ -708,10 +720,31 @@ def _upsample_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- public
 
 
+def _coarse_flow(
+    stack: np.ndarray, params: DetectorParams, model: _ErrorModel, levels: int
+) -> np.ndarray:
+    """Local mean flow ``(2, H, W)`` (px / frame at the resolution of ``stack``) from ``levels``
+    pyrDown levels, coarsest first: each level is shifted by the flow of the one below it."""
+    _, height, width = stack.shape
+    coarse = np.stack([cv2.pyrDown(f) for f in stack])
+    coarse_s = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in coarse])
+    coarse_window = max(5, (params.window_px // 2) | 1)
+    shift = flow = None
+    if levels > 1:
+        flow = _coarse_flow(coarse, params, model, levels - 1)
+        shift = np.rint(flow)
+    # A coarse pass only places the shift (the finer pass measures what it leaves), so every
+    # other central frame is enough for it.
+    margin = _border_margin(params)
+    sums = _accumulate(coarse, coarse_s, params, model.gradient_floor, shift, margin, 2)
+    fit = _fit_directions(sums, params, model, coarse_window, shift, flow)
+    return _upsample_flow(_flow_from_offsets(fit, params.phis, coarse_window), height, width)
+
+
 def _measure(
     stack: np.ndarray, params: DetectorParams, n_frames: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Coarse pass, shift, fine pass at the working level: (D, stderr, enough, too_fast)."""
+    """Coarse passes, shift, fine pass at the working level: (D, stderr, enough, too_fast)."""
     _, height, width = stack.shape
     model = error_model(params, n_frames)
     margin = _border_margin(params)
@@ -719,15 +752,7 @@ def _measure(
     shift = flow = None
     too_fast = np.zeros((height, width), dtype=bool)
     if params.coarse_to_fine:
-        coarse = np.stack([cv2.pyrDown(f) for f in stack])
-        coarse_s = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in coarse])
-        coarse_window = max(5, (params.window_px // 2) | 1)
-        # The coarse pass only places the shift (the fine pass measures what it leaves), so
-        # every other central frame is enough for it.
-        sums = _accumulate(coarse, coarse_s, params, model.gradient_floor, None, margin, 2)
-        coarse_fit = _fit_directions(sums, params, model, coarse_window, None, None)
-        flow = _flow_from_offsets(coarse_fit, params.phis, coarse_window)
-        flow = _upsample_flow(flow, height, width)
+        flow = _coarse_flow(stack, params, model, params.coarse_levels)
         too_fast = np.hypot(flow[0], flow[1]) > params.max_image_motion_px
         shift = np.rint(flow)
     smoothed = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in stack])

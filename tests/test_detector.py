@@ -351,3 +351,24 @@ def test_fast_approach_refuses_only_the_pixels_beyond_the_motion_limit(tex):
     assert ok[:, flow > 2.5].mean() < 0.15
     assert ok[:, flow < 1.0].mean() > 0.95
     assert np.median(np.abs(det.divergence[ok] - d_true)) / d_true < 0.15
+
+
+@pytest.mark.parametrize("motion", [(3.5, 0.0), (2.5, 1.5)])
+def test_two_coarse_levels_handle_up_to_4_px_per_frame(tex, motion):
+    frames = syn.render(syn.translation_homographies(N_FRAMES, motion), tex, WIDTH, HEIGHT, OFFSET)
+    with pytest.raises(ValueError, match="too fast"):
+        detect(frames, K, speed_m_per_frame=SPEED)  # the default handles 2 px / frame
+    params = DetectorParams(coarse_levels=2, max_image_motion_px=4.0)
+    det = detect(frames, K, speed_m_per_frame=SPEED, params=params)
+    finite = np.isfinite(det.divergence)
+    assert finite[:, INTERIOR[0], INTERIOR[1]].mean() > 0.95
+    rms = float(np.sqrt(np.mean(det.divergence[finite] ** 2)))
+    assert rms < 0.1 * SPEED / HazardLevels().caution_distance_m, rms
+    assert _fractions(det.labels)[Hazard.DANGER] < 0.001
+
+
+def test_motion_limit_must_fit_the_coarse_levels():
+    with pytest.raises(ValueError, match="2\\^coarse_levels"):
+        DetectorParams(max_image_motion_px=3.0)
+    with pytest.raises(ValueError, match="coarse_levels"):
+        DetectorParams(coarse_levels=0)
