@@ -372,3 +372,18 @@ def test_motion_limit_must_fit_the_coarse_levels():
         DetectorParams(max_image_motion_px=3.0)
     with pytest.raises(ValueError, match="coarse_levels"):
         DetectorParams(coarse_levels=0)
+
+
+def test_pyramid_level_one_keeps_the_layout_and_the_accuracy(tex):
+    # The half-resolution option: same output layout at the input's size, v / Z still measured.
+    frames = syn.render(
+        syn.approach_homographies(K, N_FRAMES, SPEED, 0.35), tex, WIDTH, HEIGHT, OFFSET
+    )
+    det = detect(frames, K, speed_m_per_frame=SPEED, params=DetectorParams(pyramid_level=1))
+    assert det.divergence.shape == (4, HEIGHT, WIDTH) and det.labels.shape == (HEIGHT, WIDTH)
+    assert det.thresholds["working_scale"][0] == 2.0
+    d_true = np.mean([SPEED / (0.35 - k * SPEED) for k in central_frames(N_FRAMES)])
+    ok = det.informative
+    assert ok[:, INTERIOR[0], INTERIOR[1]].mean() > 0.9
+    assert np.median(np.abs(det.divergence[ok] - d_true)) / d_true < 0.15
+    assert _fractions(det.labels[INTERIOR])[Hazard.DANGER] > 0.95
