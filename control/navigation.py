@@ -109,3 +109,14 @@ def heading_change_rad(
     k = np.asarray(camera_matrix, dtype=float)
     yaw = -float(np.arctan2(u_centre - k[0, 2], k[0, 0]))
     return float(np.clip(yaw, -params.max_turn_rad, params.max_turn_rad)), (row, col), indices
+
+
+def yawed(world_T_camera: np.ndarray, yaw_rad: float) -> np.ndarray:
+    """The camera pose turned by ``yaw_rad`` about world +z at its own position (positive left)."""
+    pose = np.array(world_T_camera, dtype=float)
+    if pose.shape != (4, 4) or not np.isfinite(pose).all():
+        raise ValueError(f"world_T_camera must be a finite (4, 4) pose, got shape {pose.shape}")
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    turned = pose.copy()
+    turned[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ pose[:3, :3]
+    return turned

@@ -69,3 +69,19 @@ def test_bad_parameters_are_rejected():
         NavigationParams(step_length_m=0.0)
     with pytest.raises(ValueError, match="hazard map"):
         hazard_indices(np.zeros(5, np.uint8))
+
+
+def test_yaw_turns_a_level_camera_left_about_world_up():
+    from control.navigation import yawed
+
+    pose = np.eye(4)
+    pose[:3, :3] = np.array(
+        [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]
+    )  # looking along +x
+    pose[:3, 3] = (0.5, 0.1, 0.4)
+    turned = yawed(pose, np.pi / 2)
+    np.testing.assert_allclose(
+        turned[:3, 2], [0.0, 1.0, 0.0], atol=1e-15
+    )  # now looking along +y (left)
+    np.testing.assert_array_equal(turned[:3, 3], pose[:3, 3])
+    np.testing.assert_allclose(yawed(turned, -np.pi / 2), pose, atol=1e-15)

@@ -1,0 +1,635 @@
+"""The pipeline every single-motion experiment (Figs. 3-6) shares, read top to bottom by `run`.
+
+1. Check every setting, and check before rendering that the trajectory is sensible: the obstacle
+   is in front of the camera and not reached, the predicted image motion (from the scene geometry,
+   not from rendered frames) is within what the detector handles, and the arm can follow every pose
+   (the rig solves all IK before it renders anything).
+2. Capture: the arm carries the camera through the paper's Fig. 2 scene (robots.capture).
+3. Add the sensor noise (seeded Gaussian, grey levels) to the rendered grey frames: the detector
+   and the DIS baseline see these frames and nothing else.
+4. Ground truth from the simulator's depth and the camera's exact twists, accumulated over the
+   same frames the detector uses (divergence.ground_truth).
+5. Score both hazard maps against the figure's expected pattern and against the ground truth.
+6. Write figures and metrics.json (each file written under a temporary name, then renamed).
+
+Thresholds: the hazard levels are distances at the "known speed" (divergence.hazard): for a
+translating camera the speed of its translation; for pure rotation, where there is no translation,
+the robot's cruise speed (the default forward speed), so that a rotating camera is judged by the
+same levels as the forward run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import os
+import sys
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from divergence.baseline import detect_dis
+from divergence.detector import Detection, DetectorParams, detect
+from divergence.ground_truth import (
+    accumulated_divergence,
+    depth_discontinuities,
+    flow_discontinuity_band,
+    ground_truth_labels,
+)
+from robots.camera import Intrinsics
+from robots.scene import Scene, fig2_scene
+from robots.textures import TEXTURE_FAMILIES
+
+from control import trajectories
+from divergence.hazard import HazardLevels, hazard_image, hazard_score
+from divergence.scoring import score_hazard_map
+
+CRUISE_SPEED_M_PER_FRAME = 0.005  # [m/frame] the robot's forward speed: the hazard levels' speed
+HFOV_DEG = 30.0  # [deg] the paper's camera: about 30 x 20 degrees
+BOUNDARY_MARGIN_PX = 8  # [px] "away from boundaries": about the detector's window half-width
+MIN_CLEARANCE_M = 0.05  # [m] the camera must stay this far from the obstacle's face
+
+# Expected patterns (design.md §6): name -> list of (metric, comparison, threshold).
+PATTERNS: dict[str, list[tuple[str, str, float]]] = {
+    "obstacle": [("obstacle_danger_recall", ">=", 0.8), ("background_danger_rate", "<=", 0.05)],
+    "boundaries": [
+        ("boundary_to_interior_flag_ratio", ">=", 3.0),
+        ("interior_danger_rate", "<=", 0.05),
+    ],
+    "empty": [("danger_fraction", "<=", 0.01), ("caution_fraction", "<=", 0.03)],
+}
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """What one experiment script declares at its top."""
+
+    name: str  # output folder and "experiment" in metrics.json
+    figure: str  # the paper's figure it reproduces
+    title: str  # one line for tables and plots
+    motion: str  # forward, parallel, pan, tilt, roll, pan_forward
+    speed_default: float  # [m/frame] for translations, [deg/frame] for rotations
+    pattern: str  # key of PATTERNS: what the paper's figure shows
+
+    @property
+    def rotational(self) -> bool:
+        return self.motion in ("pan", "tilt", "roll", "pan_forward")
+
+    @property
+    def speed_unit(self) -> str:
+        return "deg/frame" if self.rotational else "m/frame"
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Every effective setting of a run (logged in metrics.json)."""
+
+    seed: int = 0  # [-] scene textures and image noise
+    texture: str = "bark"  # obstacle texture family
+    obstacle_distance_m: float = 0.35  # [m] camera start to the obstacle's front face
+    frames: int = 24  # [-] frames captured
+    speed: float = 0.005  # [m/frame] or [deg/frame], as the motion's unit
+    noise_sigma_grey: float = 1.0  # [grey levels] additive Gaussian sensor noise
+    width: int = 320  # [px]
+    height: int = 210  # [px]
+    forward_speed_m_per_frame: float = (
+        CRUISE_SPEED_M_PER_FRAME  # [m/frame] pan_forward's forward part
+    )
+
+
+# ------------------------------------------------------------------------------------ settings
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'WxH' -> (W, H) pixels, or a ValueError saying what was expected."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise ValueError(f"--size must be WIDTHxHEIGHT in pixels, e.g. 320x210, got {text!r}")
+    width, height = (int(p) for p in parts)
+    if width < 32 or height < 32:
+        raise ValueError(f"--size must be at least 32x32 pixels, got {text!r}")
+    return width, height
+
+
+def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
+    """The flags every experiment takes, each with its unit."""
+    ap = argparse.ArgumentParser(
+        prog=f"python -m experiments.{experiment.name}",
+        description=description,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    d = Settings()
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results") / experiment.name,
+        help="output folder (default: results/%(prog)s's name)",
+    )
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=d.seed,
+        help="seed of textures and image noise (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--texture",
+        default=d.texture,
+        help=f"obstacle texture family, one of {', '.join(TEXTURE_FAMILIES)} (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--obstacle-distance",
+        type=float,
+        default=d.obstacle_distance_m,
+        metavar="M",
+        help="distance from the camera's start to the obstacle's front face, metres (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--frames",
+        type=int,
+        default=d.frames,
+        help="number of frames captured (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--speed",
+        type=float,
+        default=experiment.speed_default,
+        metavar="S",
+        help=f"camera speed, {experiment.speed_unit} (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--noise",
+        type=float,
+        default=d.noise_sigma_grey,
+        metavar="SIGMA",
+        help="additive Gaussian image noise, standard deviation in grey levels 0..255 (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--size",
+        default=f"{d.width}x{d.height}",
+        metavar="WxH",
+        help="image size in pixels (default: %(default)s)",
+    )
+    return ap
+
+
+def settings_from_args(args: argparse.Namespace) -> Settings:
+    width, height = parse_size(args.size)
+    return Settings(
+        seed=args.seed,
+        texture=args.texture,
+        obstacle_distance_m=args.obstacle_distance,
+        frames=args.frames,
+        speed=args.speed,
+        noise_sigma_grey=args.noise,
+        width=width,
+        height=height,
+    )
+
+
+def check_settings(settings: Settings) -> None:
+    """ValueError naming the first bad setting (before anything is rendered)."""
+    if settings.texture not in TEXTURE_FAMILIES:
+        raise ValueError(
+            f"unknown texture {settings.texture!r}: expected one of {', '.join(TEXTURE_FAMILIES)}"
+        )
+    if not (math.isfinite(settings.obstacle_distance_m) and settings.obstacle_distance_m > 0):
+        raise ValueError(
+            "obstacle distance must be positive (in front of the camera), got "
+            f"{settings.obstacle_distance_m!r} m"
+        )
+    if settings.frames < 5:
+        raise ValueError(
+            f"frames must be at least 5 (the detector needs 3, plus a margin), got {settings.frames}"
+        )
+    if not (math.isfinite(settings.speed) and settings.speed > 0):
+        raise ValueError(f"speed must be positive and finite, got {settings.speed!r}")
+    if not (math.isfinite(settings.noise_sigma_grey) and settings.noise_sigma_grey >= 0):
+        raise ValueError(
+            f"noise must be a non-negative standard deviation in grey levels, got {settings.noise_sigma_grey!r}"
+        )
+
+
+def make_trajectory(
+    experiment: Experiment, settings: Settings, start: np.ndarray
+) -> trajectories.CameraTrajectory:
+    n = settings.frames
+    s = settings.speed
+    if experiment.motion == "forward":
+        return trajectories.forward(start, n_frames=n, speed_m_per_frame=s)
+    if experiment.motion == "parallel":
+        return trajectories.parallel(start, n_frames=n, speed_m_per_frame=s)
+    rad = math.radians(s)
+    if experiment.motion == "pan":
+        return trajectories.pan(start, n_frames=n, speed_rad_per_frame=rad)
+    if experiment.motion == "tilt":
+        return trajectories.tilt(start, n_frames=n, speed_rad_per_frame=rad)
+    if experiment.motion == "roll":
+        return trajectories.roll(start, n_frames=n, speed_rad_per_frame=rad)
+    if experiment.motion == "pan_forward":
+        return trajectories.compose(
+            start,
+            n_frames=n,
+            forward_m_per_frame=settings.forward_speed_m_per_frame,
+            pan_rad_per_frame=rad,
+        )
+    raise ValueError(f"unknown motion {experiment.motion!r}")
+
+
+def known_speed_m_per_frame(twists: np.ndarray) -> float:
+    """The speed the hazard levels are measured at (module docstring)."""
+    translation = float(np.linalg.norm(twists[:, :3], axis=1).mean())
+    return translation if translation > 1e-9 else CRUISE_SPEED_M_PER_FRAME
+
+
+def _scene_points(scene: Scene, n: int = 9) -> np.ndarray:
+    """(M, 3) world points on the obstacles' front faces and the background wall."""
+    points = []
+    grid = np.linspace(-0.5, 0.5, n)
+    for ob in scene.obstacles:
+        c = np.asarray(ob.center_m, float)
+        w, h, t = ob.size_m
+        normal = np.array(
+            [-math.cos(ob.yaw_rad), -math.sin(ob.yaw_rad), 0.0]
+        )  # front face faces -x at yaw 0
+        across = np.array([-normal[1], normal[0], 0.0])
+        for a in grid:
+            for b in grid:
+                points.append(c + normal * t / 2 + across * a * w + np.array([0, 0, b * h]))
+    bg = scene.background
+    for a in grid:
+        for b in grid:
+            points.append(
+                [
+                    bg.distance_x_m,
+                    bg.center_yz_m[0] + a * bg.width_m,
+                    bg.center_yz_m[1] + b * bg.height_m,
+                ]
+            )
+    return np.asarray(points, float)
+
+
+def predicted_max_image_motion_px(scene: Scene, poses: np.ndarray, intrinsics: Intrinsics) -> float:
+    """Largest displacement (px/frame) of a visible scene point between consecutive poses.
+
+    From the scene's geometry and the trajectory alone (no rendering): points on every obstacle
+    face and on the wall are projected into each pose.
+    """
+    pts = _scene_points(scene)
+    k = intrinsics.K
+    homogeneous = np.c_[pts, np.ones(len(pts))]
+    pixels, visible = [], []
+    for pose in poses:
+        cam = (np.linalg.inv(pose) @ homogeneous.T).T[:, :3]
+        z = cam[:, 2]
+        uv = (k @ cam.T).T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = uv[:, :2] / uv[:, 2:3]
+        inside = (
+            (z > 0)
+            & (uv[:, 0] >= 0)
+            & (uv[:, 0] < intrinsics.width)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] < intrinsics.height)
+        )
+        pixels.append(uv)
+        visible.append(inside)
+    worst = 0.0
+    for a in range(len(poses) - 1):
+        both = visible[a] & visible[a + 1]
+        if both.any():
+            worst = max(
+                worst, float(np.linalg.norm(pixels[a + 1][both] - pixels[a][both], axis=1).max())
+            )
+    return worst
+
+
+def check_trajectory(
+    scene: Scene,
+    traj: trajectories.CameraTrajectory,
+    intrinsics: Intrinsics,
+    params: DetectorParams,
+    settings: Settings,
+) -> float:
+    """Geometric checks before rendering; returns the predicted max image motion (px/frame)."""
+    ob = scene.obstacles[0]
+    face_x = ob.center_m[0] - ob.size_m[2] / 2
+    closest = face_x - traj.world_T_camera[:, 0, 3].max()
+    if closest < MIN_CLEARANCE_M:
+        raise ValueError(
+            f"the camera would come within {closest:.3f} m of the obstacle's face (at least {MIN_CLEARANCE_M} m "
+            f"needed): obstacle distance {settings.obstacle_distance_m} m is too short for {settings.frames} frames "
+            f"at {settings.speed} per frame"
+        )
+    motion = predicted_max_image_motion_px(scene, traj.world_T_camera, intrinsics)
+    if motion > params.max_image_motion_px:
+        raise ValueError(
+            f"the image would move up to {motion:.2f} px per frame, more than the detector handles "
+            f"({params.max_image_motion_px} px/frame): lower --speed or increase --obstacle-distance"
+        )
+    return motion
+
+
+# ------------------------------------------------------------------------------------ masks and scores
+
+
+def _erode(mask: np.ndarray, radius: int) -> np.ndarray:
+    import cv2
+
+    size = 2 * radius + 1
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+    return cv2.erode(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_REPLICATE).astype(bool)
+
+
+def region_masks(segmentation: np.ndarray, frames: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Obstacle and background pixels over the whole accumulation, away from their boundaries.
+
+    A pixel counts as obstacle interior when it sees an obstacle in every frame used and stays at
+    least BOUNDARY_MARGIN_PX from any other label; likewise the background (the wall).
+    """
+    seg = segmentation[frames]
+    obstacle = _erode((seg > 0).all(axis=0), BOUNDARY_MARGIN_PX)
+    background = _erode((seg == 0).all(axis=0), BOUNDARY_MARGIN_PX)
+    return obstacle, background
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    if a is None or b is None:
+        return None
+    if b == 0:
+        return math.inf if a > 0 else None
+    return a / b
+
+
+def score(labels: np.ndarray, masks: dict, reference: np.ndarray) -> dict:
+    s = score_hazard_map(
+        labels,
+        obstacle_interior=masks["obstacle"],
+        background_interior=masks["background"],
+        boundary_band=masks["band"],
+        reference=reference,
+        valid=masks["valid"],
+    )
+    s["boundary_to_interior_flag_ratio"] = _ratio(s["boundary_flag_rate"], s["interior_flag_rate"])
+    return s
+
+
+def divergence_error(detection: Detection, truth: np.ndarray, region: np.ndarray) -> dict:
+    """Median relative error |D - D_true| / |D_true| of informative estimates inside ``region``."""
+    ok = detection.informative & np.isfinite(truth) & region[None] & (np.abs(truth) > 0)
+    if not ok.any():
+        return {"median_relative_error": None, "pixels": 0}
+    rel = np.abs(detection.divergence[ok] - truth[ok]) / np.abs(truth[ok])
+    return {"median_relative_error": float(np.median(rel)), "pixels": int(ok.sum())}
+
+
+def expected_checks(pattern: str, scores: dict) -> list[dict]:
+    checks = []
+    for metric, op, threshold in PATTERNS[pattern]:
+        value = scores.get(metric)
+        passed = value is not None and (value >= threshold if op == ">=" else value <= threshold)
+        checks.append(
+            {
+                "metric": metric,
+                "comparison": op,
+                "threshold": threshold,
+                "value": value,
+                "passed": bool(passed),
+            }
+        )
+    return checks
+
+
+# ------------------------------------------------------------------------------------ output
+
+
+def _replace_atomically(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temporary file beside ``path``, then rename it over ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _json_safe(value):
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    return value
+
+
+def write_json(path: Path, payload: dict) -> None:
+    _replace_atomically(path, (json.dumps(_json_safe(payload), indent=2) + "\n").encode())
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    import cv2
+
+    image = np.asarray(image)
+    if image.ndim == 3:
+        image = image[..., ::-1]  # RGB -> OpenCV's BGR
+    ok, buffer = cv2.imencode(".png", image)
+    if not ok:
+        raise RuntimeError(f"could not encode {path} as PNG")
+    _replace_atomically(path, buffer.tobytes())
+
+
+def write_figure(path: Path, figure) -> None:
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
+    _replace_atomically(path, buffer.getvalue())
+
+
+def _summary_figure(
+    experiment: Experiment,
+    rgb: np.ndarray,
+    maps: dict[str, np.ndarray],
+    scores: dict[str, np.ndarray],
+    d_max: float,
+):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(12, 5.6))
+    axes[0, 0].imshow(rgb)
+    axes[0, 0].set_title("camera view (first frame)")
+    for ax, (title, labels) in zip(axes[0, 1:], maps.items(), strict=False):
+        ax.imshow(hazard_image(labels), cmap="gray", vmin=0, vmax=255)
+        ax.set_title(title)
+    for ax, (title, values) in zip(axes[1], scores.items(), strict=False):
+        im = ax.imshow(values, cmap="magma", vmin=0, vmax=d_max)
+        ax.set_title(title)
+        fig.colorbar(im, ax=ax, fraction=0.035, label="1/frame")
+    for ax in axes.ravel():
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(
+        f"{experiment.figure}: {experiment.title} (white danger, grey caution, black safe)"
+    )
+    fig.tight_layout()
+    return fig
+
+
+# ------------------------------------------------------------------------------------ the run
+
+
+def run(experiment: Experiment, settings: Settings, out: Path, *, progress: bool = False) -> dict:
+    """Run one experiment end to end and write its outputs into ``out``; returns metrics."""
+    from robots.capture import capture
+
+    check_settings(settings)
+    intrinsics = Intrinsics.from_fov(settings.width, settings.height, HFOV_DEG)
+    params = DetectorParams(noise_sigma_grey=max(settings.noise_sigma_grey, 0.5))
+    start = trajectories.default_start_pose()
+    scene = fig2_scene(
+        camera_start_world_T_camera=start,
+        obstacle_distance_m=settings.obstacle_distance_m,
+        texture=settings.texture,
+        seed=settings.seed,
+    )
+    traj = make_trajectory(experiment, settings, start)
+    motion_px = check_trajectory(scene, traj, intrinsics, params, settings)
+
+    cap = capture(scene, traj, intrinsics=intrinsics, progress=progress)
+
+    rng = np.random.default_rng(settings.seed)
+    frames = cap.grey.astype(np.float64) + rng.normal(
+        0.0, settings.noise_sigma_grey, cap.grey.shape
+    )
+    frames = frames.astype(np.float32)
+    speed = known_speed_m_per_frame(cap.twists)
+    levels = HazardLevels()
+    detection = detect(frames, intrinsics.K, speed_m_per_frame=speed, params=params, levels=levels)
+    baseline = detect_dis(frames, intrinsics.K, speed_m_per_frame=speed, levels=levels)
+
+    used = list(range(1, settings.frames - 1))
+    truth = accumulated_divergence(
+        cap.depth_m, intrinsics.K, cap.twists, detection.phis, frames=used
+    )
+    discontinuities = np.zeros(truth.shape[1:], bool)
+    for k in used:
+        discontinuities |= depth_discontinuities(cap.depth_m[k])
+    truth_labels = ground_truth_labels(
+        truth, speed_m_per_frame=speed, levels=levels, discontinuities=discontinuities
+    )
+    obstacle, background = region_masks(cap.segmentation, used)
+    band = flow_discontinuity_band(
+        cap.depth_m, intrinsics.K, cap.twists, width_px=BOUNDARY_MARGIN_PX, frames=used
+    )
+    masks = {
+        "obstacle": obstacle,
+        "background": background,
+        "band": band,
+        "valid": ~discontinuities,
+    }
+
+    scores = score(detection.labels, masks, truth_labels)
+    scores_dis = score(baseline.labels, masks, truth_labels)
+    scores["divergence_error_obstacle"] = divergence_error(detection, truth, obstacle)
+    scores_dis["divergence_error_obstacle"] = divergence_error(baseline, truth, obstacle)
+    truth_scores = score(truth_labels, masks, truth_labels)
+    checks = expected_checks(experiment.pattern, scores)
+    metrics = {
+        "experiment": experiment.name,
+        "figure": experiment.figure,
+        "title": experiment.title,
+        "pattern": experiment.pattern,
+        "settings": {
+            **asdict(settings),
+            "motion": experiment.motion,
+            "speed_unit": experiment.speed_unit,
+            "hazard_speed_m_per_frame": speed,
+            "hazard_levels": asdict(levels),
+            "detector": asdict(params),
+            "hfov_deg": HFOV_DEG,
+            "boundary_margin_px": BOUNDARY_MARGIN_PX,
+            "frames_used": used,
+        },
+        **{k: v for k, v in scores.items()},
+        "baseline": scores_dis,
+        "ground_truth": {
+            k: truth_scores[k]
+            for k in (
+                "danger_fraction",
+                "caution_fraction",
+                "obstacle_danger_recall",
+                "background_danger_rate",
+                "boundary_flag_rate",
+                "interior_flag_rate",
+            )
+        },
+        "thresholds": detection.thresholds,
+        "rig": {
+            "ik_max_position_error_m": float(cap.ik_position_error_m.max()),
+            "ik_max_orientation_error_deg": float(cap.ik_orientation_error_deg.max()),
+            "fk_max_disagreement_m": float(cap.fk_disagreement_m.max()),
+            "contacts": int(cap.contacts.sum()),
+            "robot_pixels": int(cap.robot_pixels.sum()),
+            "render_ms_per_frame": cap.render_ms_per_frame,
+            "predicted_max_image_motion_px": motion_px,
+        },
+        "expected": checks,
+        "passed": all(c["passed"] for c in checks),
+    }
+
+    score_maps = {
+        "detector max|D_phi|": hazard_score(detection.divergence, detection.informative),
+        "ground truth max|D_phi|": hazard_score(truth),
+        "DIS baseline max|D_phi|": hazard_score(baseline.divergence, baseline.informative),
+    }
+    d_danger, _ = levels.thresholds_per_frame(speed)
+    fig = _summary_figure(
+        experiment,
+        cap.rgb[0],
+        {
+            "detector hazard map": detection.labels,
+            "ground-truth hazard map": truth_labels,
+            "DIS baseline hazard map": baseline.labels,
+        },
+        score_maps,
+        2.0 * d_danger,
+    )
+    import matplotlib.pyplot as plt
+
+    write_png(out / "scene.png", cap.rgb[0])
+    write_png(out / "hazard.png", hazard_image(detection.labels))
+    write_png(out / "ground_truth_hazard.png", hazard_image(truth_labels))
+    write_png(out / "baseline_hazard.png", hazard_image(baseline.labels))
+    write_figure(out / "figure.png", fig)
+    plt.close(fig)
+    write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def main(experiment: Experiment, description: str, argv: list[str] | None = None) -> int:
+    """Command line of an experiment script: parse, run, print the verdict."""
+    args = parser(experiment, description).parse_args(argv)
+    try:
+        settings = settings_from_args(args)
+        metrics = run(experiment, settings, args.out, progress=sys.stderr.isatty())
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    for check in metrics["expected"]:
+        mark = "ok  " if check["passed"] else "FAIL"
+        print(
+            f"{mark} {check['metric']} = {check['value']} ({check['comparison']} {check['threshold']})"
+        )
+    print(
+        f"{experiment.name}: {'reproduced' if metrics['passed'] else 'NOT reproduced'}; wrote {args.out}"
+    )
+    return 0

@@ -1,0 +1,438 @@
+"""Figs. 7-9: closed-loop navigation through the gap between two pieces of bark.
+
+The paper's rule (Sec. III, control.navigation): the camera moves straight ahead a short distance
+while capturing frames; the detector makes a hazard map from those frames alone; the map is cut by
+a 3 x 3 grid; each section's hazard index is danger + 0.1 caution; the heading turns (yaw only)
+toward the centre of the section with the lowest index. Repeat until the camera is past the
+obstacles' far face or the step limit is reached. The arm carries the camera by inverse kinematics
+all the way; every turn is captured too (as a pan), so contacts are checked at every frame.
+
+Success: no contact between any robot link and any obstacle at any frame, and the camera ends
+beyond the obstacles' far face, inside the gap. Writes into --out: path.png (seen from above, Fig.
+7), step4_scene.png and step4_hazard.png (Figs. 8 and 9), steps.png (every step's hazard map and
+chosen section) and metrics.json. A layout the arm cannot reach is a clear error before the run.
+
+Run: `python -m experiments.gap_run [--seed N] [--gap-width M] [--gap-offset M]
+[--obstacle-distance M] [--texture NAME] [--noise SIGMA] [--policy {detector,dis,straight}]
+[--out DIR]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from control.ik import IKError
+from divergence.baseline import detect_dis
+from divergence.detector import DetectorParams, detect
+from robots.camera import Intrinsics
+from robots.scene import Scene, gap_scene
+from robots.textures import TEXTURE_FAMILIES
+
+from control import trajectories
+from control.navigation import NavigationParams, heading_change_rad, yawed
+from divergence.hazard import HazardLevels, hazard_image
+from experiments._harness import HFOV_DEG, write_figure, write_json, write_png
+
+POLICIES = ("detector", "dis", "straight")
+TURN_STEP_RAD = math.radians(2.0)  # [rad/frame] how fast a turn is carried out (captured as a pan)
+PAST_MARGIN_M = 0.02  # [m] the camera counts as past the obstacles this far beyond their far face
+
+
+@dataclass(frozen=True)
+class GapSettings:
+    """Every effective setting of a gap run (logged in metrics.json)."""
+
+    seed: int = 0  # [-] textures and image noise
+    gap_width_m: float = 0.26  # [m] between the two slabs' inner edges
+    gap_offset_m: float = 0.0  # [m] the gap's centre, to the camera's left of its start heading
+    obstacle_distance_m: float = 0.40  # [m] camera start to the slabs' front faces
+    texture: str = "bark"  # slab texture family
+    noise_sigma_grey: float = 1.0  # [grey levels] additive Gaussian image noise
+    policy: str = "detector"  # what steers: the detector, the DIS baseline, or nothing (straight)
+    max_steps: int = 16  # [-] the run stops after this many steps
+    navigation: NavigationParams = field(default_factory=NavigationParams)
+
+    def __post_init__(self) -> None:
+        if self.texture not in TEXTURE_FAMILIES:
+            raise ValueError(
+                f"unknown texture {self.texture!r}: expected one of {', '.join(TEXTURE_FAMILIES)}"
+            )
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
+        if not (math.isfinite(self.gap_width_m) and self.gap_width_m > 0):
+            raise ValueError(f"gap width must be positive, got {self.gap_width_m!r} m")
+        if not math.isfinite(self.gap_offset_m):
+            raise ValueError(f"gap offset must be finite, got {self.gap_offset_m!r} m")
+        if not (math.isfinite(self.obstacle_distance_m) and self.obstacle_distance_m > 0):
+            raise ValueError(
+                f"obstacle distance must be positive (in front of the camera), got {self.obstacle_distance_m!r} m"
+            )
+        if not (math.isfinite(self.noise_sigma_grey) and self.noise_sigma_grey >= 0):
+            raise ValueError(f"noise must be >= 0 grey levels, got {self.noise_sigma_grey!r}")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be at least 1, got {self.max_steps!r}")
+
+
+def build_scene(settings: GapSettings, start: np.ndarray) -> Scene:
+    return gap_scene(
+        camera_start_world_T_camera=start,
+        obstacle_distance_m=settings.obstacle_distance_m,
+        gap_width_m=settings.gap_width_m,
+        gap_offset_m=settings.gap_offset_m,
+        texture=settings.texture,
+        seed=settings.seed,
+    )
+
+
+def layout(scene: Scene) -> dict:
+    """Front and far face x, and the gap's inner edges in world y (start heading along +x)."""
+    left, right = scene.obstacles
+    thickness = left.size_m[2]
+    return {
+        "front_x_m": left.center_m[0] - thickness / 2,
+        "far_x_m": left.center_m[0] + thickness / 2,
+        "gap_left_y_m": left.center_m[1] - left.size_m[0] / 2,
+        "gap_right_y_m": right.center_m[1] + right.size_m[0] / 2,
+    }
+
+
+def check_reachable(scene: Scene, start: np.ndarray) -> None:
+    """ValueError before the run if the arm cannot carry the camera through this gap.
+
+    The arm must follow the straight line from the start to the gap's centre beyond the far face,
+    and turn there 30 degrees either way (the widest heading the rule allows per step).
+    """
+    from control.ik import solve_trajectory
+    from robots.arm import initial_configuration, load_pinocchio
+
+    geo = layout(scene)
+    arm = load_pinocchio()
+    goal = np.array(
+        [
+            geo["far_x_m"] + PAST_MARGIN_M + 0.03,
+            (geo["gap_left_y_m"] + geo["gap_right_y_m"]) / 2,
+            start[2, 3],
+        ]
+    )
+    poses = []
+    for s in np.linspace(0.0, 1.0, 12):
+        pose = start.copy()
+        pose[:3, 3] = start[:3, 3] + s * (goal - start[:3, 3])
+        poses.append(pose)
+    at_goal = poses[-1]
+    sweep = np.r_[np.linspace(0.0, 30.0, 7)[1:], np.linspace(30.0, -30.0, 13)[1:]]
+    poses.extend(yawed(at_goal, math.radians(a)) for a in sweep)
+    try:
+        q0 = initial_configuration(arm, poses[0])
+        solve_trajectory(arm.model, arm.camera_frame_id, np.array(poses), q0)
+    except IKError as error:
+        raise ValueError(
+            f"the arm cannot carry the camera through this gap layout: {error}"
+        ) from error
+
+
+def run(settings: GapSettings, *, progress: bool = False) -> dict:
+    """The closed loop; returns the result (path, headings, maps, verdict)."""
+    from robots.capture import Rig
+
+    start = trajectories.default_start_pose()
+    scene = build_scene(settings, start)
+    check_reachable(scene, start)
+    geo = layout(scene)
+    nav = settings.navigation
+    intrinsics = Intrinsics.from_fov(320, 210, HFOV_DEG)
+    params = DetectorParams(noise_sigma_grey=max(settings.noise_sigma_grey, 0.5))
+    levels = HazardLevels()
+    speed = nav.speed_m_per_frame
+    rng = np.random.default_rng(settings.seed)
+
+    path = [start[:3, 3].tolist()]
+    headings_deg = [0.0]
+    steps = []
+    collided = False
+    left_workspace = None
+    min_clearance = math.inf
+    pose = start
+    heading = 0.0
+    steps_bar = range(settings.max_steps)
+    if progress:
+        from tqdm import tqdm
+
+        steps_bar = tqdm(steps_bar, desc=f"gap run ({settings.policy})", unit="step")
+    with Rig(scene, intrinsics=intrinsics) as rig:
+        for step in steps_bar:
+            try:
+                cap = rig.capture(
+                    trajectories.forward(
+                        pose, n_frames=nav.frames_per_step, speed_m_per_frame=speed
+                    )
+                )
+            except IKError as error:
+                left_workspace = str(error)
+                break
+            min_clearance = min(min_clearance, float(cap.min_clearance_m.min()))
+            pose = cap.world_T_camera[-1]
+            path.extend(cap.world_T_camera[1:, :3, 3].tolist())
+            record = {
+                "step": step,
+                "position_m": pose[:3, 3].tolist(),
+                "heading_deg": math.degrees(heading),
+            }
+            if cap.contacts.any():
+                collided = True
+                steps.append(record)
+                break
+            if pose[0, 3] >= geo["far_x_m"] + PAST_MARGIN_M:
+                steps.append(record)
+                break
+            if settings.policy == "straight":
+                yaw, section, labels, indices = 0.0, (1, 1), None, None
+            else:
+                frames = cap.grey + rng.normal(0.0, settings.noise_sigma_grey, cap.grey.shape)
+                frames = frames.astype(np.float32)
+                if settings.policy == "detector":
+                    det = detect(
+                        frames, intrinsics.K, speed_m_per_frame=speed, params=params, levels=levels
+                    )
+                else:
+                    det = detect_dis(frames, intrinsics.K, speed_m_per_frame=speed, levels=levels)
+                labels = det.labels
+                yaw, section, indices = heading_change_rad(labels, intrinsics.K, nav)
+            record.update(
+                {
+                    "turn_deg": math.degrees(yaw),
+                    "section": list(section),
+                    "hazard_indices": None if indices is None else indices.tolist(),
+                }
+            )
+            record["_labels"] = labels
+            record["_view"] = cap.rgb[-1]
+            steps.append(record)
+            if abs(yaw) > 1e-9:
+                n_turn = max(2, math.ceil(abs(yaw) / TURN_STEP_RAD) + 1)
+                turn = trajectories.compose(
+                    pose, n_frames=n_turn, pan_rad_per_frame=yaw / (n_turn - 1)
+                )
+                try:
+                    cap = rig.capture(turn)
+                except IKError as error:
+                    left_workspace = str(error)
+                    break
+                min_clearance = min(min_clearance, float(cap.min_clearance_m.min()))
+                if cap.contacts.any():
+                    collided = True
+                    break
+                pose = cap.world_T_camera[-1]
+                heading += yaw
+            headings_deg.append(math.degrees(heading))
+
+    end = np.asarray(path[-1])
+    past = bool(end[0] >= geo["far_x_m"] + PAST_MARGIN_M)
+    inside_gap = bool(geo["gap_right_y_m"] < end[1] < geo["gap_left_y_m"])
+    success = (not collided) and left_workspace is None and past and inside_gap
+    return {
+        "experiment": "gap_run",
+        "success": success,
+        "collided": collided,
+        "left_workspace": left_workspace,
+        "past_obstacles": past,
+        "inside_gap": inside_gap,
+        "min_clearance_m": min_clearance,
+        "steps": len(steps),
+        "path": path,
+        "headings_deg": headings_deg,
+        "layout": geo,
+        "settings": {
+            **asdict(settings),
+            "navigation": asdict(nav),
+            "speed_m_per_frame": speed,
+            "detector": asdict(params),
+            "hazard_levels": asdict(levels),
+        },
+        "_steps": steps,
+        "_scene": scene,
+    }
+
+
+def _path_figure(result: dict):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for ob in result["_scene"].obstacles:
+        cx, cy, _ = ob.center_m
+        w, _, t = ob.size_m
+        c, s = math.cos(ob.yaw_rad), math.sin(ob.yaw_rad)
+        corners = [
+            (cx + dx * c - dy * s, cy + dx * s + dy * c)
+            for dx, dy in ((-t / 2, -w / 2), (t / 2, -w / 2), (t / 2, w / 2), (-t / 2, w / 2))
+        ]
+        ax.add_patch(Polygon(corners, closed=True, color="saddlebrown", alpha=0.8))
+    path = np.asarray(result["path"])
+    ax.plot(path[:, 0], path[:, 1], "-", color="tab:blue", lw=1.5, label="camera path")
+    for step in result["_steps"]:
+        x, y, _ = step["position_m"]
+        ax.plot(x, y, "o", color="tab:blue", ms=3)
+        ax.annotate(
+            str(step["step"]), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7
+        )
+    ax.plot(*path[0, :2], "ks", label="start")
+    ax.set_aspect("equal")
+    ax.set_xlabel("world x [m] (start heading)")
+    ax.set_ylabel("world y [m] (left)")
+    verdict = "success" if result["success"] else ("collision" if result["collided"] else "failure")
+    ax.set_title(f"Fig. 7: path seen from above ({result['settings']['policy']}: {verdict})")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def _steps_figure(result: dict):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [s for s in result["_steps"] if s.get("_labels") is not None]
+    n = max(1, len(steps))
+    cols = min(4, n)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, step in zip(axes.ravel(), steps, strict=False):
+        labels = step["_labels"]
+        ax.imshow(hazard_image(labels), cmap="gray", vmin=0, vmax=255)
+        h, w = labels.shape
+        for k in (1, 2):
+            ax.axvline(k * w / 3, color="tab:red", lw=0.6)
+            ax.axhline(k * h / 3, color="tab:red", lw=0.6)
+        r, c = step["section"]
+        ax.plot((c + 0.5) * w / 3, (r + 0.5) * h / 3, "x", color="tab:green", ms=10, mew=2)
+        ax.set_title(f"step {step['step']}: turn {step['turn_deg']:+.1f} deg", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def write_outputs(result: dict, out: Path) -> None:
+    """Figures first, metrics.json last (each written under a temporary name, then renamed)."""
+    import matplotlib.pyplot as plt
+
+    fig = _path_figure(result)
+    write_figure(out / "path.png", fig)
+    plt.close(fig)
+    steps = [s for s in result["_steps"] if s.get("_labels") is not None]
+    if steps:
+        fig = _steps_figure(result)
+        write_figure(out / "steps.png", fig)
+        plt.close(fig)
+        step4 = steps[min(4, len(steps) - 1)]
+        write_png(out / "step4_scene.png", step4["_view"])
+        write_png(out / "step4_hazard.png", hazard_image(step4["_labels"]))
+    public = {k: v for k, v in result.items() if not k.startswith("_")}
+    public["steps_detail"] = [
+        {k: v for k, v in s.items() if not k.startswith("_")} for s in result["_steps"]
+    ]
+    public["passed"] = bool(result["success"])
+    write_json(out / "metrics.json", public)
+
+
+def parser() -> argparse.ArgumentParser:
+    d = GapSettings()
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.gap_run",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/gap_run"),
+        help="output folder (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=d.seed,
+        help="seed of textures and image noise (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--gap-width",
+        type=float,
+        default=d.gap_width_m,
+        metavar="M",
+        help="gap between the slabs' inner edges, metres (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--gap-offset",
+        type=float,
+        default=d.gap_offset_m,
+        metavar="M",
+        help="lateral offset of the gap's centre from the start heading, metres, positive to the camera's left (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--obstacle-distance",
+        type=float,
+        default=d.obstacle_distance_m,
+        metavar="M",
+        help="camera start to the slabs' front faces, metres (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--texture",
+        default=d.texture,
+        help=f"slab texture, one of {', '.join(TEXTURE_FAMILIES)} (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--noise",
+        type=float,
+        default=d.noise_sigma_grey,
+        metavar="SIGMA",
+        help="additive Gaussian image noise, grey levels (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--policy",
+        choices=POLICIES,
+        default=d.policy,
+        help="what steers: the divergence detector, the DIS baseline, or none (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--max-steps", type=int, default=d.max_steps, help="step limit (default: %(default)s)"
+    )
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        settings = GapSettings(
+            seed=args.seed,
+            gap_width_m=args.gap_width,
+            gap_offset_m=args.gap_offset,
+            obstacle_distance_m=args.obstacle_distance,
+            texture=args.texture,
+            noise_sigma_grey=args.noise,
+            policy=args.policy,
+            max_steps=args.max_steps,
+        )
+        result = run(settings, progress=sys.stderr.isatty())
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    write_outputs(result, args.out)
+    print(
+        f"gap run ({settings.policy}): {'success' if result['success'] else 'failure'} in {result['steps']} steps, "
+        f"collided={result['collided']}, min clearance {result['min_clearance_m']:.3f} m; wrote {args.out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
