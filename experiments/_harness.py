@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 from divergence.baseline import detect_dis
-from divergence.detector import Detection, DetectorParams, detect
+from divergence.detector import Detection, DetectorParams, central_frames, detect
 from divergence.ground_truth import (
     accumulated_divergence,
     depth_discontinuities,
@@ -47,9 +47,8 @@ from control import trajectories
 from divergence.hazard import HazardLevels, hazard_image, hazard_score
 from divergence.scoring import score_hazard_map
 
-CRUISE_SPEED_M_PER_FRAME = 0.005  # [m/frame] the robot's forward speed: the hazard levels' speed
+CRUISE_SPEED_M_PER_FRAME = 0.003  # [m/frame] the robot's forward speed: the hazard levels' speed
 HFOV_DEG = 30.0  # [deg] the paper's camera: about 30 x 20 degrees
-BOUNDARY_MARGIN_PX = 8  # [px] "away from boundaries": about the detector's window half-width
 MIN_CLEARANCE_M = 0.05  # [m] the camera must stay this far from the obstacle's face
 
 # Expected patterns (design.md §6): name -> list of (metric, comparison, threshold).
@@ -91,7 +90,7 @@ class Settings:
     texture: str = "bark"  # obstacle texture family
     obstacle_distance_m: float = 0.35  # [m] camera start to the obstacle's front face
     frames: int = 24  # [-] frames captured
-    speed: float = 0.005  # [m/frame] or [deg/frame], as the motion's unit
+    speed: float = 0.003  # [m/frame] or [deg/frame], as the motion's unit
     noise_sigma_grey: float = 1.0  # [grey levels] additive Gaussian sensor noise
     width: int = 320  # [px]
     height: int = 210  # [px]
@@ -343,15 +342,27 @@ def _erode(mask: np.ndarray, radius: int) -> np.ndarray:
     return cv2.erode(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_REPLICATE).astype(bool)
 
 
-def region_masks(segmentation: np.ndarray, frames: list[int]) -> tuple[np.ndarray, np.ndarray]:
+def boundary_margin_px(params: DetectorParams) -> int:
+    """What "away from boundaries" means: the detector's spatial support radius (px).
+
+    An estimate at a pixel uses data up to half the least-squares window away, each sample
+    itself a Gaussian derivative reaching 3 sigma further; a pixel within that distance of a
+    motion boundary sees both sides of it, whatever the method.
+    """
+    return params.window_px // 2 + math.ceil(3.0 * params.smoothing_sigma_px)
+
+
+def region_masks(
+    segmentation: np.ndarray, frames: list[int], margin_px: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Obstacle and background pixels over the whole accumulation, away from their boundaries.
 
     A pixel counts as obstacle interior when it sees an obstacle in every frame used and stays at
-    least BOUNDARY_MARGIN_PX from any other label; likewise the background (the wall).
+    least ``margin_px`` from any other label; likewise the background (the wall).
     """
     seg = segmentation[frames]
-    obstacle = _erode((seg > 0).all(axis=0), BOUNDARY_MARGIN_PX)
-    background = _erode((seg == 0).all(axis=0), BOUNDARY_MARGIN_PX)
+    obstacle = _erode((seg > 0).all(axis=0), margin_px)
+    background = _erode((seg == 0).all(axis=0), margin_px)
     return obstacle, background
 
 
@@ -516,7 +527,8 @@ def run(experiment: Experiment, settings: Settings, out: Path, *, progress: bool
     detection = detect(frames, intrinsics.K, speed_m_per_frame=speed, params=params, levels=levels)
     baseline = detect_dis(frames, intrinsics.K, speed_m_per_frame=speed, levels=levels)
 
-    used = list(range(1, settings.frames - 1))
+    used = list(central_frames(settings.frames))
+    margin = boundary_margin_px(params)
     truth = accumulated_divergence(
         cap.depth_m, intrinsics.K, cap.twists, detection.phis, frames=used
     )
@@ -556,7 +568,7 @@ def run(experiment: Experiment, settings: Settings, out: Path, *, progress: bool
             "hazard_levels": asdict(levels),
             "detector": asdict(params),
             "hfov_deg": HFOV_DEG,
-            "boundary_margin_px": BOUNDARY_MARGIN_PX,
+            "boundary_margin_px": margin,
             "frames_used": used,
         },
         **{k: v for k, v in scores.items()},

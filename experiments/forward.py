@@ -17,7 +17,7 @@ EXPERIMENT = Experiment(
     figure="Fig. 3",
     title="forward towards the obstacle",
     motion="forward",
-    speed_default=0.005,  # [m/frame]
+    speed_default=0.003,  # [m/frame]
     pattern="obstacle",
 )
 

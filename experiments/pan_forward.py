@@ -1,6 +1,6 @@
 """Pan while moving forward: rotation does not hide an approaching obstacle (paper Sec. II).
 
-Expected: as for the forward run, obstacle danger recall >= 0.8 and background danger rate <= 0.05, while the camera also pans at --speed deg/frame (forward part: 5 mm/frame).
+Expected: as for the forward run, obstacle danger recall >= 0.8 and background danger rate <= 0.05, while the camera also pans at --speed deg/frame (forward part: 3 mm/frame).
 
 Run: `python -m experiments.pan_forward [--out DIR] [--seed N] [--texture NAME] [--obstacle-distance M]
 [--frames N] [--speed S] [--noise SIGMA] [--size WxH]`. Writes scene.png (the camera's view, as
@@ -17,7 +17,7 @@ EXPERIMENT = Experiment(
     figure="Sec. II claim",
     title="pan while moving forward",
     motion="pan_forward",
-    speed_default=0.1,  # [deg/frame]
+    speed_default=0.05,  # [deg/frame]
     pattern="obstacle",
 )
 
