@@ -31,6 +31,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from control import trajectories
 from divergence.baseline import detect_dis
 from divergence.detector import Detection, DetectorParams, central_frames, detect
 from divergence.ground_truth import (
@@ -39,13 +41,11 @@ from divergence.ground_truth import (
     flow_discontinuity_band,
     ground_truth_labels,
 )
+from divergence.hazard import HazardLevels, hazard_image, hazard_score
+from divergence.scoring import score_hazard_map
 from robots.camera import Intrinsics
 from robots.scene import Scene, fig2_scene
 from robots.textures import TEXTURE_FAMILIES
-
-from control import trajectories
-from divergence.hazard import HazardLevels, hazard_image, hazard_score
-from divergence.scoring import score_hazard_map
 
 CRUISE_SPEED_M_PER_FRAME = 0.003  # [m/frame] the robot's forward speed: the hazard levels' speed
 HFOV_DEG = 30.0  # [deg] the paper's camera: about 30 x 20 degrees
@@ -538,9 +538,9 @@ def run(experiment: Experiment, settings: Settings, out: Path, *, progress: bool
     truth_labels = ground_truth_labels(
         truth, speed_m_per_frame=speed, levels=levels, discontinuities=discontinuities
     )
-    obstacle, background = region_masks(cap.segmentation, used)
+    obstacle, background = region_masks(cap.segmentation, used, margin)
     band = flow_discontinuity_band(
-        cap.depth_m, intrinsics.K, cap.twists, width_px=BOUNDARY_MARGIN_PX, frames=used
+        cap.depth_m, intrinsics.K, cap.twists, width_px=margin, frames=used
     )
     masks = {
         "obstacle": obstacle,

@@ -26,17 +26,17 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from control import trajectories
 from control.ik import IKError
+from control.navigation import NavigationParams, heading_change_rad, yawed
 from divergence.baseline import detect_dis
 from divergence.detector import DetectorParams, detect
+from divergence.hazard import HazardLevels, hazard_image
+from experiments._harness import HFOV_DEG, write_figure, write_json, write_png
 from robots.camera import Intrinsics
 from robots.scene import Scene, gap_scene
 from robots.textures import TEXTURE_FAMILIES
-
-from control import trajectories
-from control.navigation import NavigationParams, heading_change_rad, yawed
-from divergence.hazard import HazardLevels, hazard_image
-from experiments._harness import HFOV_DEG, write_figure, write_json, write_png
 
 POLICIES = ("detector", "dis", "straight")
 TURN_STEP_RAD = math.radians(2.0)  # [rad/frame] how fast a turn is carried out (captured as a pan)

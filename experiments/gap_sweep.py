@@ -23,10 +23,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from robots.textures import TEXTURE_FAMILIES
 
 from experiments._harness import write_figure, write_json
 from experiments.gap_run import POLICIES, GapSettings, run
+from robots.textures import TEXTURE_FAMILIES
 
 
 @dataclass(frozen=True)
