@@ -50,6 +50,8 @@ from robots.textures import TEXTURE_FAMILIES
 CRUISE_SPEED_M_PER_FRAME = 0.003  # [m/frame] the robot's forward speed: the hazard levels' speed
 HFOV_DEG = 30.0  # [deg] the paper's camera: about 30 x 20 degrees
 MIN_CLEARANCE_M = 0.05  # [m] the camera must stay this far from the obstacle's face
+# The piece of bark: about half the image width at the default distance, as in the paper's Fig. 2.
+OBSTACLE_SIZE_M = (0.09, 0.07, 0.03)  # [m] width, height, thickness
 
 # Expected patterns (design.md §6): name -> list of (metric, comparison, threshold).
 PATTERNS: dict[str, list[tuple[str, str, float]]] = {
@@ -511,6 +513,7 @@ def run(experiment: Experiment, settings: Settings, out: Path, *, progress: bool
         obstacle_distance_m=settings.obstacle_distance_m,
         texture=settings.texture,
         seed=settings.seed,
+        obstacle_size_m=OBSTACLE_SIZE_M,
     )
     traj = make_trajectory(experiment, settings, start)
     motion_px = check_trajectory(scene, traj, intrinsics, params, settings)

@@ -17,7 +17,7 @@ from experiments._harness import Settings, check_settings, parse_size, run
 
 SCENES = {
     "default": Settings(),
-    "other": Settings(seed=7, texture="brick", obstacle_distance_m=0.30),
+    "other": Settings(seed=7, texture="brick", obstacle_distance_m=0.40),
 }
 
 
