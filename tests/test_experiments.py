@@ -21,7 +21,7 @@ SCENES = {
 }
 
 
-def _run(module, scene: str, tmp_path, frames: int = 16):
+def _run(module, scene: str, tmp_path, frames: int = 24):
     experiment = module.EXPERIMENT
     settings = replace(SCENES[scene], speed=experiment.speed_default, frames=frames)
     return run(experiment, settings, tmp_path / experiment.name)
