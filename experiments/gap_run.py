@@ -48,8 +48,10 @@ class GapSettings:
     """Every effective setting of a gap run (logged in metrics.json)."""
 
     seed: int = 0  # [-] textures and image noise
-    gap_width_m: float = 0.26  # [m] between the two slabs' inner edges
-    gap_offset_m: float = 0.0  # [m] the gap's centre, to the camera's left of its start heading
+    gap_width_m: float = (
+        0.12  # [m] between the two slabs' inner edges (the camera housing is 0.04 m wide)
+    )
+    gap_offset_m: float = 0.05  # [m] the gap's centre, to the camera's left of its start heading
     obstacle_distance_m: float = 0.40  # [m] camera start to the slabs' front faces
     texture: str = "bark"  # slab texture family
     noise_sigma_grey: float = 1.0  # [grey levels] additive Gaussian image noise

@@ -33,8 +33,8 @@ from robots.textures import TEXTURE_FAMILIES
 class LayoutRanges:
     """Where random layouts are drawn from (uniform), inside the arm's workspace."""
 
-    gap_offset_m: tuple[float, float] = (-0.12, 0.12)  # [m] gap centre, positive left
-    gap_width_m: tuple[float, float] = (0.24, 0.32)  # [m]
+    gap_offset_m: tuple[float, float] = (-0.08, 0.08)  # [m] gap centre, positive left
+    gap_width_m: tuple[float, float] = (0.10, 0.16)  # [m]
     obstacle_distance_m: tuple[float, float] = (0.35, 0.45)  # [m]
 
 

@@ -1,0 +1,104 @@
+"""The gap run (Figs. 7-9) end to end: the rule finds the gap, and the collision checker works."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from experiments.gap_run import GapSettings, run, write_outputs
+from experiments.gap_sweep import draw_layouts, summarise, wilson_interval
+
+
+def _net_turn_deg(result: dict) -> float:
+    return result["headings_deg"][-1]
+
+
+@pytest.mark.slow
+def test_default_gap_run_succeeds_and_writes_its_figures(tmp_path):
+    result = run(GapSettings())
+    assert result["success"], result["left_workspace"]
+    assert not result["collided"]
+    assert result["min_clearance_m"] > 0
+    write_outputs(result, tmp_path)
+    for name in ("path.png", "steps.png", "step4_scene.png", "step4_hazard.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    for key in (
+        "success",
+        "collided",
+        "min_clearance_m",
+        "steps",
+        "path",
+        "headings_deg",
+        "settings",
+        "passed",
+    ):
+        assert key in metrics
+    assert metrics["passed"] is True
+    assert len(metrics["path"]) > metrics["steps"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("offset_m", "sign"), [(0.07, +1), (-0.07, -1)], ids=["left", "right"])
+def test_gap_to_one_side_is_found_by_turning_that_way(offset_m, sign):
+    result = run(GapSettings(gap_offset_m=offset_m, seed=3))
+    assert result["success"]
+    # The first decision already turns towards the gap (positive yaw is left), and so does the net turn.
+    assert sign * result["headings_deg"][1] > 0
+    assert sign * _net_turn_deg(result) > 0
+    # The camera ends inside the gap: on the gap's side of the start heading.
+    assert sign * result["path"][-1][1] > 0
+
+
+@pytest.mark.slow
+def test_driving_straight_into_an_obstacle_is_a_collision():
+    # The gap is far to the left: straight ahead is the right slab's face.
+    result = run(GapSettings(gap_offset_m=0.12, policy="straight"))
+    assert result["collided"]
+    assert not result["success"]
+    # The checker stopped the run at the slab's front face, not past it.
+    assert result["path"][-1][0] < result["layout"]["far_x_m"] + 0.01
+
+
+def test_bad_layouts_are_rejected_before_the_run():
+    with pytest.raises(ValueError, match="gap width"):
+        GapSettings(gap_width_m=0.0)
+    with pytest.raises(ValueError, match="in front of the camera"):
+        GapSettings(obstacle_distance_m=-0.1)
+    with pytest.raises(ValueError, match="texture"):
+        GapSettings(texture="tartan")
+    with pytest.raises(ValueError, match="cannot carry the camera"):
+        run(GapSettings(obstacle_distance_m=1.2))
+
+
+def test_sweep_layouts_are_seeded_and_in_range():
+    a, b = draw_layouts(10, seed=4), draw_layouts(10, seed=4)
+    assert a == b
+    assert a != draw_layouts(10, seed=5)
+    assert all(-0.08 <= x["gap_offset_m"] <= 0.08 for x in a)
+
+
+def test_wilson_interval_matches_the_closed_form():
+    # 8 of 10: the Wilson 95 % interval is (0.4902, 0.9433) (standard tables).
+    lo, hi = wilson_interval(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-4)
+    assert hi == pytest.approx(0.9433, abs=1e-4)
+    assert wilson_interval(0, 5)[0] == 0.0
+    assert wilson_interval(5, 5)[1] == 1.0
+
+
+def test_summary_leaves_out_unreachable_layouts():
+    records = [
+        {"run": 0, "policy": p, "success": p != "straight", "collided": p == "straight"}
+        for p in ("detector", "dis", "straight")
+    ] + [{"run": 1, "policy": p, "unreachable": "no"} for p in ("detector", "dis", "straight")]
+    s = summarise(records)
+    assert s["runs"] == 1 and s["success_rate"] == 1.0
+    assert s["baselines"]["straight"]["success_rate"] == 0.0
+    assert s["baselines"]["straight"]["collisions"] == 1
+    assert s["unreachable_layouts"] == [1]
+    assert math.isclose(s["success_rate_ci95"][1], 1.0)
+    assert np.isfinite(s["success_rate_ci95"][0])
