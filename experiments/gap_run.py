@@ -40,6 +40,9 @@ from robots.textures import TEXTURE_FAMILIES
 
 POLICIES = ("detector", "dis", "straight")
 TURN_STEP_RAD = math.radians(2.0)  # [rad/frame] how fast a turn is carried out (captured as a pan)
+# The wall seen through the gap is "distant" (the paper): beyond the caution distance for the whole
+# run, so what the rule steers by is the slabs, not the wall.
+BACKGROUND_DISTANCE_M = 2.5  # [m] from the camera's start
 PAST_MARGIN_M = 0.02  # [m] the camera counts as past the obstacles this far beyond their far face
 
 
@@ -88,6 +91,7 @@ def build_scene(settings: GapSettings, start: np.ndarray) -> Scene:
         gap_offset_m=settings.gap_offset_m,
         texture=settings.texture,
         seed=settings.seed,
+        background_distance_m=BACKGROUND_DISTANCE_M,
     )
 
 
@@ -148,7 +152,13 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
     geo = layout(scene)
     nav = settings.navigation
     intrinsics = Intrinsics.from_fov(320, 210, HFOV_DEG)
-    params = DetectorParams(noise_sigma_grey=max(settings.noise_sigma_grey, 0.5))
+    # Near the slabs the image moves faster than 2 px/frame at the sides: two coarse levels
+    # handle up to 4 px/frame (docs/detector.md), so those pixels answer instead of "no information".
+    params = DetectorParams(
+        noise_sigma_grey=max(settings.noise_sigma_grey, 0.5),
+        coarse_levels=2,
+        max_image_motion_px=4.0,
+    )
     levels = HazardLevels()
     speed = nav.speed_m_per_frame
     rng = np.random.default_rng(settings.seed)

@@ -273,7 +273,9 @@ def test_perspective_pan_tilt_residual_matches_closed_form_and_bound(beta, alpha
     bound = 2.0 * np.hypot(wx, wy) * np.hypot(x, y) / FOCAL
     # Slack: the rounding of the roll terms (du/dy + dv/dx = wz - wz + ...) is a few ulp of |wz|,
     # and the bound is exactly 0 at the principal point.
-    assert (np.abs(d) <= bound * (1 + 1e-12) + 8 * np.finfo(float).eps * np.abs(angular).max()).all()
+    assert (
+        np.abs(d) <= bound * (1 + 1e-12) + 8 * np.finfo(float).eps * np.abs(angular).max()
+    ).all()
 
 
 def test_pan_residual_reaches_the_bound_on_the_horizontal_axis():
