@@ -2,6 +2,17 @@
 
 This package sees frames and numbers only: it never imports PyBullet or Pinocchio.
 
+Public names (import them from their modules):
+
+- ``divergence.ground_truth``: ``motion_field``, ``directional_divergence``,
+  ``depth_discontinuities``, ``camera_twist``, ``camera_twists``, ``accumulated_divergence``,
+  ``ground_truth_labels``, ``flow_discontinuity_band``, ``spherical_divergence_of_flow``.
+- ``divergence.detector``: ``detect``, ``Detection``, ``DetectorParams``, ``central_frames``.
+- ``divergence.baseline``: ``detect_dis``, ``BaselineParams`` (OpenCV DIS, the dense-flow baseline).
+- ``divergence.hazard``: ``Hazard``, ``HazardLevels``, ``label_hazard``, ``hazard_image``.
+- ``divergence.scoring``: ``score_hazard_map``, ``agreement``.
+- ``python -m divergence.benchmark``: detector vs DIS, ms per frame, side by side.
+
 Conventions (used by every module here):
 
 - Camera frame: OpenCV. x right, y down, z forward along the optical axis.
