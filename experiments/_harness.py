@@ -497,6 +497,33 @@ def _summary_figure(
     return fig
 
 
+def _divergence_figure(
+    experiment: Experiment, rows: dict[str, np.ndarray], phis: np.ndarray, d_max: float
+):
+    """D_phi maps, one row per source (detector, ground truth, DIS), one column per direction.
+
+    Blank (NaN) where a value carries no information or the truth is undefined.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(
+        len(rows), len(phis), figsize=(3.1 * len(phis), 2.3 * len(rows)), squeeze=False
+    )
+    for i, (name, d) in enumerate(rows.items()):
+        for j, phi in enumerate(phis):
+            ax = axes[i, j]
+            im = ax.imshow(d[j], cmap="RdBu_r", vmin=-d_max, vmax=d_max)
+            ax.set_title(f"{name}, phi = {np.degrees(phi):.0f} deg", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.colorbar(im, ax=axes.ravel().tolist(), fraction=0.02, label="D_phi [1/frame]")
+    fig.suptitle(f"{experiment.figure}: {experiment.title}, directional divergence D_phi")
+    return fig
+
+
 # ------------------------------------------------------------------------------------ the run
 
 
@@ -625,6 +652,18 @@ def run(experiment: Experiment, settings: Settings, out: Path, *, progress: bool
     write_png(out / "ground_truth_hazard.png", hazard_image(truth_labels))
     write_png(out / "baseline_hazard.png", hazard_image(baseline.labels))
     write_figure(out / "figure.png", fig)
+    plt.close(fig)
+    fig = _divergence_figure(
+        experiment,
+        {
+            "detector": np.where(detection.informative, detection.divergence, np.nan),
+            "ground truth": truth,
+            "DIS": np.where(baseline.informative, baseline.divergence, np.nan),
+        },
+        detection.phis,
+        2.0 * d_danger,
+    )
+    write_figure(out / "divergence.png", fig)
     plt.close(fig)
     write_json(out / "metrics.json", metrics)
     return metrics

@@ -5,7 +5,8 @@ Expected (paper Sec. III): the obstacle shows a greater divergence than the dist
 Run: `python -m experiments.forward [--out DIR] [--seed N] [--texture NAME] [--obstacle-distance M]
 [--frames N] [--speed S] [--noise SIGMA] [--size WxH]`. Writes scene.png (the camera's view, as
 the paper's Fig. 2), hazard.png (white danger, grey caution, black safe), ground_truth_hazard.png,
-baseline_hazard.png (DIS), figure.png (all of them with the max |D_phi| maps) and metrics.json.
+baseline_hazard.png (DIS), figure.png (all of them with the max |D_phi| maps), divergence.png (D_phi
+per direction: detector, ground truth, DIS) and metrics.json.
 """
 
 import sys

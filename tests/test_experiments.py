@@ -65,6 +65,7 @@ def test_outputs_and_metrics_keys(tmp_path):
         "ground_truth_hazard.png",
         "baseline_hazard.png",
         "figure.png",
+        "divergence.png",
     ):
         assert (out / name).stat().st_size > 0
     on_disk = json.loads((out / "metrics.json").read_text())
