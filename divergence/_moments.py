@@ -7,6 +7,7 @@ images are filtered (the windowed sums of ``w x^2`` cancel badly in float32).
 from __future__ import annotations
 
 import cv2
+import numba
 import numpy as np
 
 
@@ -187,3 +188,356 @@ def windowed_affine_fit(
         "rss": np.maximum(rss, 0.0),
         "n": n,
     }
+
+
+# ----------------------------------------------------------------------------- fused kernels
+# Numba, single-threaded, compiled on first use and cached on disk (``cache=True``).
+
+# Order of the per-block sums in the last axis of :func:`accumulate_blocks`'s output, the order
+# of :func:`windowed_affine_fit`'s arguments.
+BLOCK_SUMS = ("w", "value", "square", "n", "cross", "perp_weight", "perp_value")
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _accumulate_blocks_kernel(
+    smoothed,
+    gx,
+    gy,
+    frames,
+    half,
+    shift,
+    flow,
+    region,
+    cos_phi,
+    sin_phi,
+    floor2,
+    cos2_delta,
+    pool,
+    out,
+):
+    # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
+    # the pixels of one row with a single output array (LLVM then vectorises it; loops writing
+    # several arrays stayed scalar and were 3 to 5 times slower). A sample enters direction j
+    # through a 0 / 1 mask instead of a branch. The products of one block row (pool image rows,
+    # every frame) add into a float32 row buffer ``acc`` (n_phi, 7, W) that stays in cache,
+    # folded into the float64 block sums once per block row.
+    n_frames = gx.shape[0]
+    n_phi = cos_phi.shape[0]
+    height, width = region.shape
+    grid_h = out.shape[0]
+    grid_w = out.shape[3]
+    acc = np.zeros((n_phi, 7, width), dtype=np.float32)
+    best_v = np.empty(width, dtype=np.float32)
+    best_j = np.empty(width, dtype=np.float32)
+    mask = np.empty(width, dtype=np.float32)
+    ge = np.empty(width, dtype=np.float32)
+    gp = np.empty(width, dtype=np.float32)
+    yv = np.empty(width, dtype=np.float32)
+    keep = np.empty(width, dtype=np.float32)
+    t = np.empty(width, dtype=np.float32)
+    alpha = np.empty((n_phi, width), dtype=np.float32)
+    beta = np.empty((n_phi, width), dtype=np.float32)
+    # Flat offsets of the samples x + m shift of frame k + m, m = -2, -1, 1, 2 (clamped: outside
+    # the region, where they may leave the frame, the samples are masked out anyway).
+    offsets = np.empty((4, width), dtype=np.int64)
+    flat = smoothed.reshape(smoothed.shape[0], height * width)
+    cf = cos_phi.astype(np.float32)
+    sf = sin_phi.astype(np.float32)
+    c8 = np.float32(8.0 / 12.0)
+    c1 = np.float32(1.0 / 12.0)
+    for by in range(grid_h):
+        acc[:] = 0.0
+        for y in range(by * pool, min(by * pool + pool, height)):
+            reg = region[y]
+            for i in range(4):
+                m = i - 2 if i < 2 else i - 1
+                for x in range(width):
+                    xs = min(max(x + m * shift[0, y, x], 0), width - 1)
+                    ys = min(max(y + m * shift[1, y, x], 0), height - 1)
+                    offsets[i, x] = ys * width + xs
+            for j in range(n_phi):
+                for x in range(width):
+                    sx = shift[0, y, x]
+                    sy = shift[1, y, x]
+                    alpha[j, x] = cos_phi[j] * sx + sin_phi[j] * sy
+                    beta[j, x] = -sin_phi[j] * (sx - flow[0, y, x]) + cos_phi[j] * (
+                        sy - flow[1, y, x]
+                    )
+            for f in range(n_frames):
+                a = gx[f, y]
+                b = gy[f, y]
+                k = frames[f]
+                # Temporal derivative, 5-frame (half = 2) or 3-frame stencil, of the shifted frames.
+                if half == 2:
+                    s_m2 = flat[k - 2]
+                    s_m1 = flat[k - 1]
+                    s_p1 = flat[k + 1]
+                    s_p2 = flat[k + 2]
+                    o_m2 = offsets[0]
+                    o_m1 = offsets[1]
+                    o_p1 = offsets[2]
+                    o_p2 = offsets[3]
+                    for x in range(width):
+                        t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * c8 - (
+                            s_p2[o_p2[x]] - s_m2[o_m2[x]]
+                        ) * c1
+                else:
+                    s_m1 = flat[k - 1]
+                    s_p1 = flat[k + 1]
+                    o_m1 = offsets[1]
+                    o_p1 = offsets[2]
+                    for x in range(width):
+                        t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * np.float32(0.5)
+                # Bin: the direction maximising (g . e_j)^2, the nearest orientation mod pi.
+                for x in range(width):
+                    best_v[x] = -1.0
+                for j in range(n_phi):
+                    c = cf[j]
+                    s = sf[j]
+                    fj = np.float32(j)
+                    for x in range(width):
+                        v = c * a[x] + s * b[x]
+                        v = v * v
+                        best_j[x] = fj if v > best_v[x] else best_j[x]
+                    for x in range(width):
+                        v = c * a[x] + s * b[x]
+                        best_v[x] = max(best_v[x], v * v)
+                for x in range(width):
+                    mag2 = a[x] * a[x] + b[x] * b[x]
+                    ok = (reg[x] != 0) & (mag2 >= floor2) & (best_v[x] >= cos2_delta * mag2)
+                    keep[x] = best_j[x] if ok else np.float32(-1.0)
+                for j in range(n_phi):
+                    c = cf[j]
+                    s = sf[j]
+                    fj = np.float32(j)
+                    al = alpha[j]
+                    be = beta[j]
+                    for x in range(width):
+                        mask[x] = np.float32(1.0) if keep[x] == fj else np.float32(0.0)
+                    for x in range(width):
+                        ge[x] = (c * a[x] + s * b[x]) * mask[x]
+                    for x in range(width):
+                        gp[x] = (c * b[x] - s * a[x]) * mask[x]
+                    for x in range(width):
+                        yv[x] = al[x] * ge[x] + be[x] * gp[x] - t[x] * mask[x]
+                    row = acc[j, 0]
+                    for x in range(width):
+                        row[x] += ge[x] * ge[x]
+                    row = acc[j, 1]
+                    for x in range(width):
+                        row[x] += ge[x] * yv[x]
+                    row = acc[j, 2]
+                    for x in range(width):
+                        row[x] += yv[x] * yv[x]
+                    row = acc[j, 3]
+                    for x in range(width):
+                        row[x] += mask[x]
+                    row = acc[j, 4]
+                    for x in range(width):
+                        row[x] += ge[x] * gp[x]
+                    row = acc[j, 5]
+                    for x in range(width):
+                        row[x] += gp[x] * gp[x]
+                    row = acc[j, 6]
+                    for x in range(width):
+                        row[x] += gp[x] * yv[x]
+        for j in range(n_phi):
+            for i in range(7):
+                row = acc[j, i]
+                dst = out[by, j, i]
+                for bx in range(grid_w):
+                    total = 0.0
+                    for x in range(bx * pool, min(bx * pool + pool, width)):
+                        total += row[x]
+                    dst[bx] = total
+
+
+def accumulate_blocks(
+    smoothed: np.ndarray,
+    gx: np.ndarray,
+    gy: np.ndarray,
+    frames: np.ndarray,
+    half: int,
+    shift: np.ndarray,
+    flow: np.ndarray,
+    region: np.ndarray,
+    phis: np.ndarray,
+    gradient_floor: float,
+    bin_tolerance_rad: float,
+    pool: int,
+) -> np.ndarray:
+    """Sums over frames and ``pool x pool`` pixel blocks of the brightness-constancy products.
+
+    One fused pass over the samples (no full-image temporaries). ``smoothed`` ``(N, H, W)``
+    float32 smoothed frames; ``gx``, ``gy`` ``(F, H, W)`` float32 gradients (grey / px) at the F
+    central frames ``frames``; ``half``: 2 for the 5-frame temporal stencil
+    ``S_t = (8 (S_{k+1} - S_{k-1}) - (S_{k+2} - S_{k-2})) / 12``, 1 for ``(S_{k+1} - S_{k-1}) / 2``,
+    frame k+m sampled at ``x + m shift``; ``shift`` ``(2, H, W)`` int32 and ``flow`` ``(2, H, W)``
+    float32 (px / frame); ``region`` ``(H, W)`` uint8, nonzero where samples may be taken (all
+    shifted samples inside the frame). The brightness to explain in direction j is
+    ``y = (e . shift) g_e + (e_perp . (shift - flow)) g_p - S_t``. A
+    sample is kept when ``|g| >= gradient_floor`` and its bin, the direction ``phis[j]``
+    maximising ``(g . e_j)^2`` (the nearest orientation mod pi), is within ``bin_tolerance_rad``
+    of it (``g_e = g . e_j``, ``g_p = g . e_perp``, ``e_perp = (-sin, cos)``). Returns
+    ``(ceil(H / pool), n_phi, 7, ceil(W / pool))`` float64: the sums of :data:`BLOCK_SUMS`,
+    ``g_e^2, g_e y, y^2, 1, g_e g_p, g_p^2, g_p y`` (float32 over one block row's samples, then
+    float64).
+    """
+    height, width = gx.shape[1:]
+    cos_phi, sin_phi = np.cos(phis), np.sin(phis)
+    # Axis-aligned directions exactly: g_e = g_x or g_y, no rounding from cos(pi / 2).
+    cos_phi[np.abs(cos_phi) < 1e-12] = 0.0
+    sin_phi[np.abs(sin_phi) < 1e-12] = 0.0
+    tiling = bin_tolerance_rad >= np.pi / (2 * len(phis)) - 1e-9
+    cos2_delta = 0.0 if tiling else float(np.cos(bin_tolerance_rad) ** 2)
+    out = np.zeros((-(-height // pool), len(phis), 7, -(-width // pool)))
+    f32 = np.float32
+    if not 1 <= half <= 2 or frames.min() < half or frames.max() >= smoothed.shape[0] - half:
+        raise ValueError(
+            f"frames must lie {half} frames inside the {smoothed.shape[0]} smoothed frames, got "
+            f"{frames.min()} .. {frames.max()}"
+        )
+    _accumulate_blocks_kernel(
+        np.ascontiguousarray(smoothed, dtype=f32),
+        np.ascontiguousarray(gx, dtype=f32),
+        np.ascontiguousarray(gy, dtype=f32),
+        np.ascontiguousarray(frames, dtype=np.int64),
+        int(half),
+        np.ascontiguousarray(shift, dtype=np.int32),
+        np.ascontiguousarray(flow, dtype=f32),
+        np.ascontiguousarray(region, dtype=np.uint8),
+        cos_phi,
+        sin_phi,
+        float(gradient_floor) ** 2,
+        cos2_delta,
+        int(pool),
+        out,
+    )
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _moment_images_kernel(sums, x, y, m):
+    # sums (7, H, W) float64 in BLOCK_SUMS order; x (W,), y (H,) coordinates; m (4, H, W, 4):
+    # the 16 images whose window sums the fit needs, four 4-channel images for cv2.boxFilter.
+    height, width = sums.shape[1:]
+    for r in range(height):
+        yr = y[r]
+        for q in range(width):
+            xq = x[q]
+            w = sums[0, r, q]
+            fw = sums[1, r, q]
+            xw = sums[4, r, q]
+            m[0, r, q, 0] = w
+            m[0, r, q, 1] = w * xq
+            m[0, r, q, 2] = w * yr
+            m[0, r, q, 3] = w * (xq * xq)
+            m[1, r, q, 0] = w * (xq * yr)
+            m[1, r, q, 1] = w * (yr * yr)
+            m[1, r, q, 2] = fw
+            m[1, r, q, 3] = fw * xq
+            m[2, r, q, 0] = fw * yr
+            m[2, r, q, 1] = xw
+            m[2, r, q, 2] = xw * xq
+            m[2, r, q, 3] = xw * yr
+            m[3, r, q, 0] = sums[5, r, q]
+            m[3, r, q, 1] = sums[6, r, q]
+            m[3, r, q, 2] = sums[2, r, q]
+            m[3, r, q, 3] = sums[3, r, q]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _affine_solve_kernel(b, x, y, out):
+    # b (4, H, W, 4): window sums of _moment_images_kernel's images; out (9, H, W): a, bx, by,
+    # m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy, rss, n (windowed_affine_fit's keys and formulas).
+    height, width = out.shape[1:]
+    nan = np.nan
+    for r in range(height):
+        yp = y[r]
+        for q in range(width):
+            xp = x[q]
+            s0 = b[0, r, q, 0]
+            sx = b[0, r, q, 1]
+            sy = b[0, r, q, 2]
+            sxx = b[0, r, q, 3]
+            sxy = b[1, r, q, 0]
+            syy = b[1, r, q, 1]
+            f0 = b[1, r, q, 2]
+            fx = b[1, r, q, 3]
+            fy = b[2, r, q, 0]
+            c0 = b[2, r, q, 1]
+            cx = b[2, r, q, 2]
+            cy = b[2, r, q, 3]
+            pp = b[3, r, q, 0]
+            hv = b[3, r, q, 1]
+            qq = b[3, r, q, 2]
+            n = b[3, r, q, 3]
+            mx = sx - xp * s0
+            my = sy - yp * s0
+            mxx = sxx - 2.0 * xp * sx + xp * xp * s0
+            mxy = sxy - xp * sy - yp * sx + xp * yp * s0
+            myy = syy - 2.0 * yp * sy + yp * yp * s0
+            rx = fx - xp * f0
+            ry = fy - yp * f0
+            kx = cx - xp * c0
+            ky = cy - yp * c0
+            ip = 1.0 / pp if pp > 1e-12 * max(s0, 1e-300) else 0.0
+            a00 = s0 - c0 * c0 * ip
+            a01 = mx - c0 * kx * ip
+            a02 = my - c0 * ky * ip
+            a11 = mxx - kx * kx * ip
+            a12 = mxy - kx * ky * ip
+            a22 = myy - ky * ky * ip
+            b0 = f0 - c0 * hv * ip
+            b1 = rx - kx * hv * ip
+            b2 = ry - ky * hv * ip
+            k00 = a11 * a22 - a12 * a12
+            k01 = -(a01 * a22 - a12 * a02)
+            k02 = a01 * a12 - a11 * a02
+            k11 = a00 * a22 - a02 * a02
+            k12 = -(a00 * a12 - a01 * a02)
+            k22 = a00 * a11 - a01 * a01
+            det = a00 * k00 + a01 * k01 + a02 * k02
+            scale = a00 * a11 * a22
+            ok = (n >= 4) and (scale > 0) and (det > 1e-9 * scale)
+            inv_det = 1.0 / det if ok else nan
+            a = (k00 * b0 + k01 * b1 + k02 * b2) * inv_det
+            bx = (k01 * b0 + k11 * b1 + k12 * b2) * inv_det
+            by = (k02 * b0 + k12 * b1 + k22 * b2) * inv_det
+            c = (hv - c0 * a - kx * bx - ky * by) * ip
+            rss = qq - (a * f0 + bx * rx + by * ry + c * hv)
+            out[0, r, q] = a
+            out[1, r, q] = bx
+            out[2, r, q] = by
+            out[3, r, q] = k00 * inv_det
+            out[4, r, q] = k11 * inv_det
+            out[5, r, q] = k12 * inv_det
+            out[6, r, q] = k22 * inv_det
+            out[7, r, q] = max(rss, 0.0) if rss == rss else rss
+            out[8, r, q] = n
+
+
+_FIT_KEYS = ("a", "bx", "by", "m_inv_aa", "m_inv_xx", "m_inv_xy", "m_inv_yy", "rss", "n")
+
+
+def windowed_affine_fit_sums(
+    sums: np.ndarray, x: np.ndarray, y: np.ndarray, window_px: int
+) -> dict[str, np.ndarray]:
+    """:func:`windowed_affine_fit` of the ``(7, H, W)`` sums in :data:`BLOCK_SUMS` order, fused.
+
+    ``x`` ``(W,)`` and ``y`` ``(H,)`` are the column and row coordinates (the fit's coordinate
+    images are their outer broadcast). Same outputs, float64 ``(H, W)``; compiled loops and
+    four 4-channel box filters instead of 16 box filters and some 60 full-image temporaries.
+    """
+    if window_px < 1 or window_px % 2 == 0:
+        raise ValueError(f"window_px must be a positive odd integer, got {window_px!r}")
+    sums = np.ascontiguousarray(sums, dtype=np.float64)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    height, width = sums.shape[1:]
+    moments = np.empty((4, height, width, 4))
+    _moment_images_kernel(sums, x, y, moments)
+    window = np.stack([box_sum(moments[g], window_px) for g in range(4)])
+    out = np.empty((9, height, width))
+    _affine_solve_kernel(window, x, y, out)
+    return dict(zip(_FIT_KEYS, out, strict=True))

@@ -412,190 +412,97 @@ def central_frames(n_frames: int) -> range:
     return range(half, n_frames - half)
 
 
-def _temporal_derivative(prev2, prev1, next1, next2) -> np.ndarray:
-    """dS/dt at frame k (grey / frame) from frames k-2..k+2 (any of prev2/next2 may be None).
-
-    5 frames: ``(8 (S_{k+1} - S_{k-1}) - (S_{k+2} - S_{k-2})) / 12``; for a translation by r px its
-    relative error is ``(k r)^4 / 30`` for a component of wavenumber k, against ``(k r)^2 / 6`` for
-    the 3-frame ``(S_{k+1} - S_{k-1}) / 2``.
-    """
-    if prev2 is None or next2 is None:
-        return (next1 - prev1) * np.float32(0.5)
-    return (next1 - prev1) * np.float32(8.0 / 12.0) - (next2 - prev2) * np.float32(1.0 / 12.0)
-
-
 def _accumulate(
     raw: np.ndarray,
     smoothed: np.ndarray,
     params: DetectorParams,
     gradient_floor: float,
     shift: np.ndarray | None,
+    flow: np.ndarray | None,
     margin: int,
     frame_step: int = 1,
-) -> dict[str, np.ndarray]:
-    """Per-direction sums over the central frames of the brightness-constancy data.
+    pool: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
     ``raw``, ``smoothed``: ``(N, H, W)`` float32 frames before and after smoothing. ``shift``:
     ``(2, H, W)`` integer px / frame by which frame k+m is sampled at ``x + m shift`` (exact, no
-    interpolation), or None. Returns ``(n_phi, H, W)`` float32 sums of ``w = g_e^2``,
-    ``gs = g_e S_t``, ``ss = S_t^2``, ``n`` (count), ``x = g_e g_p``, ``p = g_p^2``, ``ps = g_p S_t``
-    (g_e, g_p the gradient along and across e_phi), and ``region (H, W)``: 1 where samples can
-    exist (away from the border, shifted samples inside the frame).
+    interpolation), and ``flow`` the smooth flow it was rounded from, or both None. Returns the
+    block sums ``(ceil(H / pool), n_phi, 7, ceil(W / pool))`` float64 of
+    :data:`divergence._moments.BLOCK_SUMS` (``g_e^2, g_e y, y^2, n, g_e g_p, g_p^2, g_p y`` with
+    ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t``, module docstring step 3) and the sampling
+    region ``(H, W)`` uint8 (1 where samples can exist: away from the border, shifted samples
+    inside the frame).
     """
     n_frames, height, width = smoothed.shape
     phis = params.phis
-    n_phi = len(phis)
     half = temporal_stencil(n_frames) // 2
     region = np.zeros((height, width), dtype=np.uint8)
-    region[margin : height - margin, margin : width - margin] = 255
-    maps = None
+    region[margin : height - margin, margin : width - margin] = 1
     if shift is not None and np.any(shift):
-        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-        maps = {}
+        yy, xx = np.mgrid[0:height, 0:width]
         for m in range(-half, half + 1):
-            if m == 0:
-                continue
-            sx = xx + m * shift[0].astype(np.float32)
-            sy = yy + m * shift[1].astype(np.float32)
+            sx = xx + m * shift[0]
+            sy = yy + m * shift[1]
             # The shifted sample must be as far from the border as the unshifted ones.
             inside = (
                 (sx >= margin) & (sx < width - margin) & (sy >= margin) & (sy < height - margin)
             )
             region[~inside] = 0
-            maps[m] = (sx, sy)
-
-    def sample(k: int, m: int) -> np.ndarray:
-        # Integer positions: nearest-neighbour remapping is an exact shift.
-        if maps is None:
-            return smoothed[k + m]
-        return cv2.remap(
-            smoothed[k + m], *maps[m], cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
-        )
-
-    # Bin of each pixel: the nearest principal direction to its gradient orientation (mod pi),
-    # 255 where the gradient is below the floor or further than delta from every direction.
-    bins_per_radian = n_phi / np.pi
-    lut = np.array([v % n_phi if v <= 2 * n_phi else 255 for v in range(256)], dtype=np.uint8)
-    tiling = params.bin_tolerance_deg >= 90.0 / n_phi - 1e-9
-    delta_bins = np.deg2rad(params.bin_tolerance_deg) * bins_per_radian
-    floor2 = float(gradient_floor**2)
-    ones = np.ones((height, width), dtype=np.float32)
-    names = ("w", "gs", "ss", "n", "x", "p", "ps")
-    acc = {name: np.zeros((n_phi, height, width), dtype=np.float32) for name in names}
-    axis_aligned = {}
-    for j, phi in enumerate(phis):
-        c, s_ = np.cos(phi), np.sin(phi)
-        if abs(s_) < 1e-12:
-            axis_aligned[j] = (0, 1.0)  # g_e = g_x, g_p = g_y
-        elif abs(c) < 1e-12:
-            axis_aligned[j] = (1, np.sign(s_))  # g_e = g_y, g_p = -g_x (sign restored below)
-    for k in central_frames(n_frames)[::frame_step]:
-        gx, gy = _moments.gradients(raw[k], params.smoothing_sigma_px)
-        if half == 2:
-            st = _temporal_derivative(sample(k, -2), sample(k, -1), sample(k, 1), sample(k, 2))
-        else:
-            st = _temporal_derivative(None, sample(k, -1), sample(k, 1), None)
-        mag2 = cv2.add(cv2.multiply(gx, gx), cv2.multiply(gy, gy))
-        valid = cv2.bitwise_and(cv2.compare(mag2, floor2, cv2.CMP_GE), region)
-        position = cv2.phase(gx, gy) * np.float32(bins_per_radian)  # [0, 2 n)
-        nearest = cv2.LUT(np.rint(position).astype(np.uint8), lut)
-        if not tiling:
-            far = np.abs(position - np.rint(position)) > delta_bins
-            nearest[far] = 255
-        nearest[valid == 0] = 255
-        for j in range(n_phi):
-            mask = cv2.compare(nearest, j, cv2.CMP_EQ)
-            if j in axis_aligned:
-                axis, sign = axis_aligned[j]
-                ge, gp = (gx, gy) if axis == 0 else (gy, gx)
-                ge = ge if sign > 0 else -ge
-            else:
-                c, s_ = float(np.cos(phis[j])), float(np.sin(phis[j]))
-                ge = cv2.addWeighted(gx, c, gy, s_, 0.0)
-                gp = cv2.addWeighted(gy, c, gx, -s_, 0.0)
-            cv2.accumulateSquare(ge, acc["w"][j], mask)
-            cv2.accumulateProduct(ge, st, acc["gs"][j], mask)
-            cv2.accumulateSquare(st, acc["ss"][j], mask)
-            cv2.accumulate(ones, acc["n"][j], mask)
-            cv2.accumulateProduct(ge, gp, acc["x"][j], mask)
-            cv2.accumulateSquare(gp, acc["p"][j], mask)
-            cv2.accumulateProduct(gp, st, acc["ps"][j], mask)
-    acc["region"] = (region > 0).astype(np.float32)
-    # For phi = pi / 2 the loop used g_p = +g_x; the convention is g_p = e_perp . g = -g_x.
-    for j, (axis, _) in axis_aligned.items():
-        if axis == 1:
-            acc["x"][j] *= -1.0
-            acc["ps"][j] *= -1.0
-    return acc
+    frames = np.array(central_frames(n_frames)[::frame_step], dtype=np.int64)
+    gx = np.empty((len(frames), height, width), dtype=np.float32)
+    gy = np.empty_like(gx)
+    for i, k in enumerate(frames):
+        gx[i], gy[i] = _moments.gradients(raw[k], params.smoothing_sigma_px)
+    if shift is None:
+        shift = np.zeros((2, height, width), dtype=np.int32)
+        flow = np.zeros((2, height, width), dtype=np.float32)
+    blocks = _moments.accumulate_blocks(
+        smoothed,
+        gx,
+        gy,
+        frames,
+        half,
+        shift,
+        flow,
+        region,
+        phis,
+        gradient_floor,
+        float(np.deg2rad(params.bin_tolerance_deg)),
+        pool,
+    )
+    return blocks, region
 
 
 def _fit_directions(
-    sums: dict[str, np.ndarray],
+    blocks: np.ndarray,
+    region: np.ndarray,
     params: DetectorParams,
     model: _ErrorModel,
     window_px: int,
-    shift: np.ndarray | None,
-    flow: np.ndarray | None,
     pool: int = 2,
 ) -> dict[str, np.ndarray]:
     """Windowed fits for every direction: D, its stderr, the offset a and its stderr, counts.
 
-    ``shift`` is the integer sampling shift of :func:`_accumulate` and ``flow`` the smooth flow it
-    was rounded from (both ``(2, H, W)`` px / frame, or None). The per-pixel sums are first summed
-    over ``pool x pool`` blocks (each sample then sits at its block's centre, at most
-    ``(pool - 1) / sqrt(2)`` px from where it was, against a window spread of ``window_px / sqrt(12)``),
-    the fit runs on the block grid with a window of ``window_px / pool`` blocks, and the results
-    are interpolated back to the pixels: the fit costs ``pool^2`` times less.
+    ``blocks``: the block sums of :func:`_accumulate` over ``pool x pool`` pixel blocks (each
+    sample then sits at its block's centre, at most ``(pool - 1) / sqrt(2)`` px from where it was,
+    against a window spread of ``window_px / sqrt(12)``); ``region`` ``(H, W)`` its sampling
+    region. The fit runs on the block grid with a window of ``window_px / pool`` blocks and the
+    results are interpolated back to the pixels: the fit costs ``pool^2`` times less.
     """
-    n_phi, height, width = sums["w"].shape
-    grid_h, grid_w = -(-height // pool), -(-width // pool)
+    height, width = region.shape
+    grid_h, n_phi, _, grid_w = blocks.shape
     yy, xx = np.mgrid[0:grid_h, 0:grid_w].astype(np.float64)
     x = xx * pool + (pool - 1) / 2.0 - (width - 1) / 2.0
     y = yy * pool + (pool - 1) / 2.0 - (height - 1) / 2.0
     pooled_window = max(5, round(window_px / pool) | 1)
 
-    def pooled(image: np.ndarray) -> np.ndarray:
-        # Block sums (float32 in, float64 out: the fit's moments cancel, the sums do not).
-        if pool > 1:
-            if (grid_h * pool, grid_w * pool) != image.shape:
-                padded = np.zeros((grid_h * pool, grid_w * pool), dtype=image.dtype)
-                padded[:height, :width] = image
-                image = padded
-            image = cv2.resize(image, (grid_w, grid_h), interpolation=cv2.INTER_AREA) * (
-                pool * pool
-            )
-        return image.astype(np.float64)
-
     names = ("d", "d_se", "a", "a_se", "n")
     out = {name: np.empty((n_phi, grid_h, grid_w)) for name in names}
     for j, phi in enumerate(params.phis):
         c, s = np.cos(phi), np.sin(phi)
-        w_j, gs_j, ss_j, x_j, p_j, ps_j = (
-            sums[key][j] for key in ("w", "gs", "ss", "x", "p", "ps")
-        )
-        # Linearised, the shifted S_t is g . (shift - u). The brightness to explain is
-        # y = alpha g_e + beta g_p - S_t with alpha = e . shift, beta = e_perp . (shift - flow):
-        # then y = g_e (e . u) + g_p (e_perp . (u - flow)), an across-flow that is small and smooth.
-        if shift is None:
-            value, perp_value, square = -gs_j, -ps_j, ss_j
-        else:
-            alpha = (c * shift[0] + s * shift[1]).astype(np.float32)
-            beta = (-s * (shift[0] - flow[0]) + c * (shift[1] - flow[1])).astype(np.float32)
-            value = alpha * w_j + beta * x_j - gs_j
-            perp_value = alpha * x_j + beta * p_j - ps_j
-            square = (
-                alpha * alpha * w_j
-                + 2.0 * alpha * beta * x_j
-                + beta * beta * p_j
-                - 2.0 * alpha * gs_j
-                - 2.0 * beta * ps_j
-                + ss_j
-            )
-        fit = _moments.windowed_affine_fit(
-            *(pooled(m) for m in (w_j, value, square, sums["n"][j], x_j, p_j, perp_value)),
-            x,
-            y,
-            pooled_window,
+        fit = _moments.windowed_affine_fit_sums(
+            blocks[:, j].transpose(1, 0, 2), x[0], y[:, 0], pooled_window
         )
         with np.errstate(divide="ignore", invalid="ignore"):
             s2 = np.maximum(fit["rss"] / np.maximum(fit["n"] - 4.0, 1.0), model.sigma_t**2)
@@ -612,7 +519,9 @@ def _fit_directions(
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
     # part of the window where samples can exist (away from the border, shifted samples inside)
     # lies within a quarter window of p, so the estimate interpolates and does not extrapolate.
-    support = pooled(sums["region"])
+    padded = np.zeros((grid_h * pool, grid_w * pool))
+    padded[:height, :width] = region
+    support = padded.reshape(grid_h, pool, grid_w, pool).sum(axis=(1, 3))
     s0 = _moments.box_sum(support, pooled_window)
     with np.errstate(divide="ignore", invalid="ignore"):
         cx = _moments.box_sum(support * x, pooled_window) / s0 - x
@@ -736,8 +645,10 @@ def _coarse_flow(
     # A coarse pass only places the shift (the finer pass measures what it leaves), so every
     # other central frame is enough for it.
     margin = _border_margin(params)
-    sums = _accumulate(coarse, coarse_s, params, model.gradient_floor, shift, margin, 2)
-    fit = _fit_directions(sums, params, model, coarse_window, shift, flow)
+    blocks, region = _accumulate(
+        coarse, coarse_s, params, model.gradient_floor, shift, flow, margin, frame_step=2
+    )
+    fit = _fit_directions(blocks, region, params, model, coarse_window)
     return _upsample_flow(_flow_from_offsets(fit, params.phis, coarse_window), height, width)
 
 
@@ -756,8 +667,10 @@ def _measure(
         too_fast = np.hypot(flow[0], flow[1]) > params.max_image_motion_px
         shift = np.rint(flow)
     smoothed = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in stack])
-    sums = _accumulate(stack, smoothed, params, model.gradient_floor, shift, margin)
-    fit = _fit_directions(sums, params, model, params.window_px, shift, flow, pool=fine_pool)
+    blocks, region = _accumulate(
+        stack, smoothed, params, model.gradient_floor, shift, flow, margin, pool=fine_pool
+    )
+    fit = _fit_directions(blocks, region, params, model, params.window_px, pool=fine_pool)
     return fit["d"], fit["d_se"], fit["enough"], too_fast
 
 
