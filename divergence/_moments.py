@@ -6,6 +6,8 @@ images are filtered (the windowed sums of ``w x^2`` cancel badly in float32).
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numba
 import numpy as np
@@ -35,18 +37,34 @@ def gaussian_derivative_kernel(sigma_px: float) -> np.ndarray:
     return k / (k * i).sum()
 
 
-def smooth(frame: np.ndarray, sigma_px: float) -> np.ndarray:
-    """Separable Gaussian smoothing of one float32 frame (border: reflect)."""
-    g = gaussian_kernel(sigma_px).astype(np.float32)
-    return cv2.sepFilter2D(frame, cv2.CV_32F, g, g, borderType=cv2.BORDER_REFLECT_101)
-
-
-def gradients(frame: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """(dS/dx, dS/dy) in grey / px of the raw float32 frame smoothed at ``sigma_px``."""
+@functools.lru_cache(maxsize=16)
+def _float32_kernels(sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    # Built once per sigma (read-only): the detector filters every frame with them.
     g = gaussian_kernel(sigma_px).astype(np.float32)
     d = gaussian_derivative_kernel(sigma_px).astype(np.float32)
-    gx = cv2.sepFilter2D(frame, cv2.CV_32F, d, g, borderType=cv2.BORDER_REFLECT_101)
-    gy = cv2.sepFilter2D(frame, cv2.CV_32F, g, d, borderType=cv2.BORDER_REFLECT_101)
+    g.flags.writeable = False
+    d.flags.writeable = False
+    return g, d
+
+
+def smooth(frame: np.ndarray, sigma_px: float, out: np.ndarray | None = None) -> np.ndarray:
+    """Separable Gaussian smoothing of one float32 frame (border: reflect), into ``out`` if
+    given (float32, the frame's shape)."""
+    g, _ = _float32_kernels(float(sigma_px))
+    return cv2.sepFilter2D(frame, cv2.CV_32F, g, g, dst=out, borderType=cv2.BORDER_REFLECT_101)
+
+
+def gradients(
+    frame: np.ndarray,
+    sigma_px: float,
+    out_x: np.ndarray | None = None,
+    out_y: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(dS/dx, dS/dy) in grey / px of the raw float32 frame smoothed at ``sigma_px`` (into
+    ``out_x``, ``out_y`` if given)."""
+    g, d = _float32_kernels(float(sigma_px))
+    gx = cv2.sepFilter2D(frame, cv2.CV_32F, d, g, dst=out_x, borderType=cv2.BORDER_REFLECT_101)
+    gy = cv2.sepFilter2D(frame, cv2.CV_32F, g, d, dst=out_y, borderType=cv2.BORDER_REFLECT_101)
     return gx, gy
 
 
@@ -217,139 +235,151 @@ def _accumulate_blocks_kernel(
 ):
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
     # the pixels of one row with a single output array (LLVM then vectorises it; loops writing
-    # several arrays stayed scalar and were 3 to 5 times slower). A sample enters direction j
-    # through a 0 / 1 mask instead of a branch. The products of one block row (pool image rows,
-    # every frame) add into a float32 row buffer ``acc`` (n_phi, 7, W) that stays in cache,
-    # folded into the float64 block sums once per block row.
+    # several arrays stayed scalar and were 3 to 5 times slower). A sample enters bin j through
+    # a 0 / 1 mask instead of a branch. Per pixel and bin the frames add the direction-free
+    # products g_x^2, g_x g_y, g_y^2, g_x S_t, g_y S_t, S_t^2 (exact in float64: products of
+    # float32) and the count into a float64 row buffer ``raw`` (n_phi, 7, W) that stays in cache; once per image row they are rotated to
+    # (g_e, g_p), combined with the pixel's shift terms (alpha, beta do not change between
+    # frames) in float64 and added to the block sums.
     n_frames = gx.shape[0]
     n_phi = cos_phi.shape[0]
     height, width = region.shape
-    grid_h = out.shape[0]
-    grid_w = out.shape[3]
-    acc = np.zeros((n_phi, 7, width), dtype=np.float32)
+    raw = np.zeros((n_phi, 7, width))
+    products = np.empty((6, width))
     best_v = np.empty(width, dtype=np.float32)
     best_j = np.empty(width, dtype=np.float32)
-    mask = np.empty(width, dtype=np.float32)
-    ge = np.empty(width, dtype=np.float32)
-    gp = np.empty(width, dtype=np.float32)
-    yv = np.empty(width, dtype=np.float32)
+    mask = np.empty(width)
     keep = np.empty(width, dtype=np.float32)
     t = np.empty(width, dtype=np.float32)
-    alpha = np.empty((n_phi, width), dtype=np.float32)
-    beta = np.empty((n_phi, width), dtype=np.float32)
     # Flat offsets of the samples x + m shift of frame k + m, m = -2, -1, 1, 2 (clamped: outside
     # the region, where they may leave the frame, the samples are masked out anyway).
-    offsets = np.empty((4, width), dtype=np.int64)
+    offsets = np.empty((4, width), dtype=np.uint32)  # unsigned: no wraparound test, vectorises
     flat = smoothed.reshape(smoothed.shape[0], height * width)
     cf = cos_phi.astype(np.float32)
     sf = sin_phi.astype(np.float32)
     c8 = np.float32(8.0 / 12.0)
     c1 = np.float32(1.0 / 12.0)
-    for by in range(grid_h):
-        acc[:] = 0.0
-        for y in range(by * pool, min(by * pool + pool, height)):
-            reg = region[y]
-            for i in range(4):
-                m = i - 2 if i < 2 else i - 1
+    for y in range(height):
+        reg = region[y]
+        # Rows without samples are skipped. (Visiting only the region's span of a row was
+        # 7 times slower: an index that may be negative, to numba, blocks vectorisation.)
+        if not reg.any():
+            continue
+        raw[:] = 0.0
+        for i in range(4):
+            m = i - 2 if i < 2 else i - 1
+            for x in range(width):
+                xs = min(max(x + m * shift[0, y, x], 0), width - 1)
+                ys = min(max(y + m * shift[1, y, x], 0), height - 1)
+                offsets[i, x] = ys * width + xs
+        for f in range(n_frames):
+            a = gx[f, y]
+            b = gy[f, y]
+            k = frames[f]
+            # Temporal derivative, 5-frame (half = 2) or 3-frame stencil, of the shifted frames.
+            if half == 2:
+                s_m2 = flat[k - 2]
+                s_m1 = flat[k - 1]
+                s_p1 = flat[k + 1]
+                s_p2 = flat[k + 2]
+                o_m2 = offsets[0]
+                o_m1 = offsets[1]
+                o_p1 = offsets[2]
+                o_p2 = offsets[3]
                 for x in range(width):
-                    xs = min(max(x + m * shift[0, y, x], 0), width - 1)
-                    ys = min(max(y + m * shift[1, y, x], 0), height - 1)
-                    offsets[i, x] = ys * width + xs
+                    t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * c8 - (
+                        s_p2[o_p2[x]] - s_m2[o_m2[x]]
+                    ) * c1
+            else:
+                s_m1 = flat[k - 1]
+                s_p1 = flat[k + 1]
+                o_m1 = offsets[1]
+                o_p1 = offsets[2]
+                for x in range(width):
+                    t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * np.float32(0.5)
+            # Bin: the direction maximising (g . e_j)^2, the nearest orientation mod pi.
+            for x in range(width):
+                best_v[x] = -1.0
             for j in range(n_phi):
+                c = cf[j]
+                s = sf[j]
+                fj = np.float32(j)
                 for x in range(width):
-                    sx = shift[0, y, x]
-                    sy = shift[1, y, x]
-                    alpha[j, x] = cos_phi[j] * sx + sin_phi[j] * sy
-                    beta[j, x] = -sin_phi[j] * (sx - flow[0, y, x]) + cos_phi[j] * (
-                        sy - flow[1, y, x]
-                    )
-            for f in range(n_frames):
-                a = gx[f, y]
-                b = gy[f, y]
-                k = frames[f]
-                # Temporal derivative, 5-frame (half = 2) or 3-frame stencil, of the shifted frames.
-                if half == 2:
-                    s_m2 = flat[k - 2]
-                    s_m1 = flat[k - 1]
-                    s_p1 = flat[k + 1]
-                    s_p2 = flat[k + 2]
-                    o_m2 = offsets[0]
-                    o_m1 = offsets[1]
-                    o_p1 = offsets[2]
-                    o_p2 = offsets[3]
-                    for x in range(width):
-                        t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * c8 - (
-                            s_p2[o_p2[x]] - s_m2[o_m2[x]]
-                        ) * c1
-                else:
-                    s_m1 = flat[k - 1]
-                    s_p1 = flat[k + 1]
-                    o_m1 = offsets[1]
-                    o_p1 = offsets[2]
-                    for x in range(width):
-                        t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * np.float32(0.5)
-                # Bin: the direction maximising (g . e_j)^2, the nearest orientation mod pi.
+                    v = c * a[x] + s * b[x]
+                    v = v * v
+                    best_j[x] = fj if v > best_v[x] else best_j[x]
                 for x in range(width):
-                    best_v[x] = -1.0
-                for j in range(n_phi):
-                    c = cf[j]
-                    s = sf[j]
-                    fj = np.float32(j)
-                    for x in range(width):
-                        v = c * a[x] + s * b[x]
-                        v = v * v
-                        best_j[x] = fj if v > best_v[x] else best_j[x]
-                    for x in range(width):
-                        v = c * a[x] + s * b[x]
-                        best_v[x] = max(best_v[x], v * v)
+                    v = c * a[x] + s * b[x]
+                    best_v[x] = max(best_v[x], v * v)
+            for x in range(width):
+                mag2 = a[x] * a[x] + b[x] * b[x]
+                ok = (reg[x] != 0) & (mag2 >= floor2) & (best_v[x] >= cos2_delta * mag2)
+                keep[x] = best_j[x] if ok else np.float32(-1.0)
+            p = products[0]
+            for x in range(width):
+                p[x] = np.float64(a[x]) * a[x]
+            p = products[1]
+            for x in range(width):
+                p[x] = np.float64(a[x]) * b[x]
+            p = products[2]
+            for x in range(width):
+                p[x] = np.float64(b[x]) * b[x]
+            p = products[3]
+            for x in range(width):
+                p[x] = np.float64(a[x]) * t[x]
+            p = products[4]
+            for x in range(width):
+                p[x] = np.float64(b[x]) * t[x]
+            p = products[5]
+            for x in range(width):
+                p[x] = np.float64(t[x]) * t[x]
+            for j in range(n_phi):
+                fj = np.float32(j)
                 for x in range(width):
-                    mag2 = a[x] * a[x] + b[x] * b[x]
-                    ok = (reg[x] != 0) & (mag2 >= floor2) & (best_v[x] >= cos2_delta * mag2)
-                    keep[x] = best_j[x] if ok else np.float32(-1.0)
-                for j in range(n_phi):
-                    c = cf[j]
-                    s = sf[j]
-                    fj = np.float32(j)
-                    al = alpha[j]
-                    be = beta[j]
+                    mask[x] = 1.0 if keep[x] == fj else 0.0
+                for i in range(6):
+                    row = raw[j, i]
+                    p = products[i]
                     for x in range(width):
-                        mask[x] = np.float32(1.0) if keep[x] == fj else np.float32(0.0)
-                    for x in range(width):
-                        ge[x] = (c * a[x] + s * b[x]) * mask[x]
-                    for x in range(width):
-                        gp[x] = (c * b[x] - s * a[x]) * mask[x]
-                    for x in range(width):
-                        yv[x] = al[x] * ge[x] + be[x] * gp[x] - t[x] * mask[x]
-                    row = acc[j, 0]
-                    for x in range(width):
-                        row[x] += ge[x] * ge[x]
-                    row = acc[j, 1]
-                    for x in range(width):
-                        row[x] += ge[x] * yv[x]
-                    row = acc[j, 2]
-                    for x in range(width):
-                        row[x] += yv[x] * yv[x]
-                    row = acc[j, 3]
-                    for x in range(width):
-                        row[x] += mask[x]
-                    row = acc[j, 4]
-                    for x in range(width):
-                        row[x] += ge[x] * gp[x]
-                    row = acc[j, 5]
-                    for x in range(width):
-                        row[x] += gp[x] * gp[x]
-                    row = acc[j, 6]
-                    for x in range(width):
-                        row[x] += gp[x] * yv[x]
+                        row[x] += mask[x] * p[x]
+                row = raw[j, 6]
+                for x in range(width):
+                    row[x] += mask[x]
+        # Rotate to (g_e, g_p) and add the shift terms: y = alpha g_e + beta g_p - S_t.
+        by = y // pool
         for j in range(n_phi):
-            for i in range(7):
-                row = acc[j, i]
-                dst = out[by, j, i]
-                for bx in range(grid_w):
-                    total = 0.0
-                    for x in range(bx * pool, min(bx * pool + pool, width)):
-                        total += row[x]
-                    dst[bx] = total
+            c = cos_phi[j]
+            s = sin_phi[j]
+            for x in range(width):
+                sxx = raw[j, 0, x]
+                sxy = raw[j, 1, x]
+                syy = raw[j, 2, x]
+                sxt = raw[j, 3, x]
+                syt = raw[j, 4, x]
+                stt = raw[j, 5, x]
+                sx = shift[0, y, x]
+                sy = shift[1, y, x]
+                al = c * sx + s * sy
+                be = -s * (sx - flow[0, y, x]) + c * (sy - flow[1, y, x])
+                w = c * c * sxx + 2.0 * c * s * sxy + s * s * syy
+                cr = c * s * (syy - sxx) + (c * c - s * s) * sxy
+                pp = s * s * sxx - 2.0 * c * s * sxy + c * c * syy
+                et = c * sxt + s * syt
+                pt = c * syt - s * sxt
+                bx = x // pool
+                out[by, j, 0, bx] += w
+                out[by, j, 1, bx] += al * w + be * cr - et
+                out[by, j, 2, bx] += (
+                    al * al * w
+                    + 2.0 * al * be * cr
+                    + be * be * pp
+                    - 2.0 * (al * et + be * pt)
+                    + stt
+                )
+                out[by, j, 3, bx] += raw[j, 6, x]
+                out[by, j, 4, bx] += cr
+                out[by, j, 5, bx] += pp
+                out[by, j, 6, bx] += al * cr + be * pp - pt
 
 
 def accumulate_blocks(
@@ -513,7 +543,7 @@ def _affine_solve_kernel(b, x, y, out):
             out[4, r, q] = k11 * inv_det
             out[5, r, q] = k12 * inv_det
             out[6, r, q] = k22 * inv_det
-            out[7, r, q] = max(rss, 0.0) if rss == rss else rss
+            out[7, r, q] = rss if np.isnan(rss) else max(rss, 0.0)
             out[8, r, q] = n
 
 

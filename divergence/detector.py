@@ -126,6 +126,7 @@ detector measures, as it should.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -310,8 +311,10 @@ class _ErrorModel:
     min_samples: float  # [pixel-frames]
 
 
+@functools.lru_cache(maxsize=64)
 def error_model(params: DetectorParams, n_frames: int) -> _ErrorModel:
-    """The a-priori quantities of the module docstring, computed from the filter kernels."""
+    """The a-priori quantities of the module docstring, computed from the filter kernels
+    (cached: the result is immutable and depends on the parameters and frame count only)."""
     h = _moments.smoothing_kernel_2d(params.smoothing_sigma_px)
     d = _moments.gradient_kernel_2d(params.smoothing_sigma_px)
     stencil = STENCILS[temporal_stencil(n_frames)]
@@ -453,7 +456,7 @@ def _accumulate(
     gx = np.empty((len(frames), height, width), dtype=np.float32)
     gy = np.empty_like(gx)
     for i, k in enumerate(frames):
-        gx[i], gy[i] = _moments.gradients(raw[k], params.smoothing_sigma_px)
+        _moments.gradients(raw[k], params.smoothing_sigma_px, gx[i], gy[i])
     if shift is None:
         shift = np.zeros((2, height, width), dtype=np.int32)
         flow = np.zeros((2, height, width), dtype=np.float32)
@@ -481,8 +484,12 @@ def _fit_directions(
     model: _ErrorModel,
     window_px: int,
     pool: int = 2,
+    outputs: tuple[str, ...] = ("d", "d_se", "a", "a_se", "n"),
 ) -> dict[str, np.ndarray]:
     """Windowed fits for every direction: D, its stderr, the offset a and its stderr, counts.
+
+    ``outputs``: the names interpolated back to the pixels (with ``enough``), the others are
+    dropped when ``pool`` > 1.
 
     ``blocks``: the block sums of :func:`_accumulate` over ``pool x pool`` pixel blocks (each
     sample then sits at its block's centre, at most ``(pool - 1) / sqrt(2)`` px from where it was,
@@ -533,7 +540,7 @@ def _fit_directions(
         out["enough"] = enough
         return out
     full = {}
-    for name in names:
+    for name in outputs:
         values = np.where(enough, out[name], 0.0)
         full[name] = np.stack([_resize(v, pool, height, width, cv2.INTER_LINEAR) for v in values])
     full["enough"] = np.stack(
@@ -629,6 +636,14 @@ def _upsample_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- public
 
 
+def _smooth_all(stack: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Every frame of ``(N, H, W)`` float32 ``stack`` smoothed (written in place, no stacking)."""
+    out = np.empty_like(stack)
+    for i, frame in enumerate(stack):
+        _moments.smooth(frame, sigma_px, out[i])
+    return out
+
+
 def _coarse_flow(
     stack: np.ndarray, params: DetectorParams, model: _ErrorModel, levels: int
 ) -> np.ndarray:
@@ -636,7 +651,7 @@ def _coarse_flow(
     pyrDown levels, coarsest first: each level is shifted by the flow of the one below it."""
     _, height, width = stack.shape
     coarse = np.stack([cv2.pyrDown(f) for f in stack])
-    coarse_s = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in coarse])
+    coarse_s = _smooth_all(coarse, params.smoothing_sigma_px)
     coarse_window = max(5, (params.window_px // 2) | 1)
     shift = flow = None
     if levels > 1:
@@ -648,7 +663,7 @@ def _coarse_flow(
     blocks, region = _accumulate(
         coarse, coarse_s, params, model.gradient_floor, shift, flow, margin, frame_step=2
     )
-    fit = _fit_directions(blocks, region, params, model, coarse_window)
+    fit = _fit_directions(blocks, region, params, model, coarse_window, outputs=("a", "a_se"))
     return _upsample_flow(_flow_from_offsets(fit, params.phis, coarse_window), height, width)
 
 
@@ -666,11 +681,13 @@ def _measure(
         flow = _coarse_flow(stack, params, model, params.coarse_levels)
         too_fast = np.hypot(flow[0], flow[1]) > params.max_image_motion_px
         shift = np.rint(flow)
-    smoothed = np.stack([_moments.smooth(f, params.smoothing_sigma_px) for f in stack])
+    smoothed = _smooth_all(stack, params.smoothing_sigma_px)
     blocks, region = _accumulate(
         stack, smoothed, params, model.gradient_floor, shift, flow, margin, pool=fine_pool
     )
-    fit = _fit_directions(blocks, region, params, model, params.window_px, pool=fine_pool)
+    fit = _fit_directions(
+        blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")
+    )
     return fit["d"], fit["d_se"], fit["enough"], too_fast
 
 
@@ -722,7 +739,10 @@ def detect(
             max_image_motion_px=params.max_image_motion_px / scale,
         )
     thresholds = derived_thresholds(
-        level_params, speed_m_per_frame=speed_m_per_frame, levels=levels, n_frames=n_frames
+        level_params,
+        speed_m_per_frame=speed_m_per_frame,
+        levels=levels,
+        n_frames=n_frames,
     )
     thresholds["working_scale"] = (float(scale), "full-resolution px per working px")
 
