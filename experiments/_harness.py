@@ -127,7 +127,7 @@ def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
         "--out",
         type=Path,
         default=Path("results") / experiment.name,
-        help="output folder (default: results/%(prog)s's name)",
+        help=f"output folder (default: results/{experiment.name})",
     )
     ap.add_argument(
         "--seed",
