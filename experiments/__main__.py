@@ -1,8 +1,8 @@
 """Run every experiment and regenerate results/: ``python -m experiments all``.
 
 In order: the theory figure (experiments.theory), the single-motion experiments of Figs. 3-6
-(forward, parallel, pan, tilt, roll, pan while moving forward), the gap run of Figs. 7-9 and the
-Monte Carlo gap sweep; then results/README.md, a table of every experiment's metrics against its
+(forward, parallel, pan, tilt, roll, pan while moving forward), the gap run of Figs. 7-9, the
+detector-vs-DIS speed benchmark and the Monte Carlo gap sweep; then results/README.md, a table of every experiment's metrics against its
 expected pattern, with the figures.
 """
 

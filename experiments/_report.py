@@ -106,6 +106,17 @@ def write_results_readme(
                 f"| {label} | {r['runs']} | {_fmt(r['success_rate'])} | {lo:.2f}-{hi:.2f} | {r['collisions']} |"
             )
         lines += ["", "![sweep](gap_sweep/summary.png)", ""]
+    b = _load(results / "benchmark" / "benchmark.json")
+    if b is not None:
+        lines += [
+            "## Speed (python -m divergence.benchmark)",
+            "",
+            f"{b['size'][0]} x {b['size'][1]}, {b['frames']} frames, {b['threads']} thread, same run: "
+            f"detector {b['detector_ms_per_frame']:.2f} ms/frame, DIS baseline "
+            f"{b['baseline_ms_per_frame']:.2f} ms/frame, ratio {b['ratio_detector_to_baseline']:.2f} "
+            "(targets: ratio <= 1.0, under 2 ms/frame).",
+            "",
+        ]
     if timings:
         lines += ["## Run time", "", "| step | seconds |", "| --- | --- |"]
         lines += [f"| {k} | {v:.1f} |" for k, v in timings.items()]
