@@ -2,8 +2,8 @@
 
 In order: the theory figure (experiments.theory), the single-motion experiments of Figs. 3-6
 (forward, parallel, pan, tilt, roll, pan while moving forward), the gap run of Figs. 7-9, the
-detector-vs-DIS speed benchmark and the Monte Carlo gap sweep; then results/README.md, a table of every experiment's metrics against its
-expected pattern, with the figures.
+detector-vs-DIS speed benchmark and the Monte Carlo gap sweep; then results/README.md, a table
+of every experiment's metrics against its expected pattern, with the figures.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
 
+    from divergence import benchmark
     from experiments import _harness, _report, gap_run, gap_sweep, theory
 
     timings = {}
@@ -48,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
             ),
         )
     timed("gap_run", lambda: gap_run.main(["--out", str(args.results / "gap_run")]))
+    bench_out = args.results / "benchmark" / "benchmark.json"
+    timed("benchmark", lambda: benchmark.main(["--out", str(bench_out)]) and 0)
     timed(
         "gap_sweep",
         lambda: gap_sweep.main(
