@@ -23,8 +23,14 @@ def _load(path: Path) -> dict | None:
 
 
 def write_results_readme(
-    results: Path, singles: tuple[str, ...], timings: dict[str, float]
+    results: Path, singles: tuple[str, ...], timings: dict[str, float] | None = None
 ) -> None:
+    """Write results/README.md from the metrics on disk; run times kept in results/run_times.json."""
+    times_path = results / "run_times.json"
+    if timings:
+        _replace_atomically(times_path, (json.dumps(timings, indent=2) + "\n").encode())
+    else:
+        timings = _load(times_path) or {}
     lines = [
         "# Results",
         "",
@@ -55,12 +61,14 @@ def write_results_readme(
             )
     lines += [
         "",
-        "Median relative error of D_phi on the obstacle (detector / DIS), against the analytic ground truth:",
+        "Median relative error of D_phi on the obstacle (detector / DIS) against the analytic ground",
+        "truth, where the truth is the approach's v / Z (under pure rotation the true D is only the",
+        "small perspective residual, so a relative error says nothing there):",
         "",
     ]
     for name in singles:
         m = _load(results / name / "metrics.json")
-        if m is None:
+        if m is None or m["pattern"] != "obstacle":
             continue
         det = m["divergence_error_obstacle"]["median_relative_error"]
         dis = m["baseline"]["divergence_error_obstacle"]["median_relative_error"]
@@ -69,6 +77,7 @@ def write_results_readme(
     for name in singles:
         if (results / name / "figure.png").exists():
             lines += [f"### {name}", "", f"![{name}]({name}/figure.png)", ""]
+            lines += [f"![{name} D_phi]({name}/divergence.png)", ""]
 
     g = _load(results / "gap_run" / "metrics.json")
     lines += ["## Figs. 7-9: the gap run", ""]
