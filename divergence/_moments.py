@@ -236,11 +236,11 @@ def _accumulate_blocks_kernel(
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
     # the pixels of one row with a single output array (LLVM then vectorises it; loops writing
     # several arrays stayed scalar and were 3 to 5 times slower). A sample enters bin j through
-    # a 0 / 1 mask instead of a branch. Per pixel and bin the frames add the direction-free
+    # a select instead of a branch. Per pixel and bin the frames add the direction-free
     # products g_x^2, g_x g_y, g_y^2, g_x S_t, g_y S_t, S_t^2 (exact in float64: products of
-    # float32) and the count into a float64 row buffer ``raw`` (n_phi, 7, W) that stays in cache; once per image row they are rotated to
-    # (g_e, g_p), combined with the pixel's shift terms (alpha, beta do not change between
-    # frames) in float64 and added to the block sums.
+    # float32) and the count into a float64 row buffer ``raw`` (n_phi, 7, W) that stays in
+    # cache; once per image row they are rotated to (g_e, g_p), combined with the pixel's shift
+    # terms (alpha, beta do not change between frames) and added to the block sums.
     n_frames = gx.shape[0]
     n_phi = cos_phi.shape[0]
     height, width = region.shape
@@ -248,7 +248,6 @@ def _accumulate_blocks_kernel(
     products = np.empty((6, width))
     best_v = np.empty(width, dtype=np.float32)
     best_j = np.empty(width, dtype=np.float32)
-    mask = np.empty(width)
     keep = np.empty(width, dtype=np.float32)
     t = np.empty(width, dtype=np.float32)
     # Flat offsets of the samples x + m shift of frame k + m, m = -2, -1, 1, 2 (clamped: outside
@@ -307,10 +306,9 @@ def _accumulate_blocks_kernel(
                 for x in range(width):
                     v = c * a[x] + s * b[x]
                     v = v * v
-                    best_j[x] = fj if v > best_v[x] else best_j[x]
-                for x in range(width):
-                    v = c * a[x] + s * b[x]
-                    best_v[x] = max(best_v[x], v * v)
+                    better = v > best_v[x]
+                    best_j[x] = fj if better else best_j[x]
+                    best_v[x] = v if better else best_v[x]
             for x in range(width):
                 mag2 = a[x] * a[x] + b[x] * b[x]
                 ok = (reg[x] != 0) & (mag2 >= floor2) & (best_v[x] >= cos2_delta * mag2)
@@ -335,16 +333,14 @@ def _accumulate_blocks_kernel(
                 p[x] = np.float64(t[x]) * t[x]
             for j in range(n_phi):
                 fj = np.float32(j)
-                for x in range(width):
-                    mask[x] = 1.0 if keep[x] == fj else 0.0
                 for i in range(6):
                     row = raw[j, i]
                     p = products[i]
                     for x in range(width):
-                        row[x] += mask[x] * p[x]
+                        row[x] += p[x] if keep[x] == fj else 0.0
                 row = raw[j, 6]
                 for x in range(width):
-                    row[x] += mask[x]
+                    row[x] += 1.0 if keep[x] == fj else 0.0
         # Rotate to (g_e, g_p) and add the shift terms: y = alpha g_e + beta g_p - S_t.
         by = y // pool
         for j in range(n_phi):
