@@ -1,8 +1,10 @@
 """Private helpers of the detector: filter kernels, noise gains, windowed weighted least squares.
 
 Nothing here is public. Arrays are float32 while frames are processed and float64 once moment
-images are filtered (the windowed sums of ``w x^2`` cancel badly in float32).
-"""
+images are filtered (the windowed sums of ``w x^2`` cancel badly in float32). The per-frame work
+and the fit run in Numba kernels (single-threaded, compiled on first use and cached on disk):
+:func:`accumulate_blocks` and :func:`windowed_affine_fit_sums`; :func:`windowed_affine_fit` is
+the plain numpy fit they replace, kept as the test oracle (tests/test_detector_fast.py)."""
 
 from __future__ import annotations
 

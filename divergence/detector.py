@@ -48,7 +48,8 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    2 x 2 pixel blocks first (each sample is then placed at its block's centre, at most 0.7 px
    away, against a window spread of 6 px), the fit runs on the block grid and its results are
    interpolated back to the pixels. ``pyramid_level`` > 0 runs everything on a pyrDown copy
-   (faster, coarser; not the default, see docs/detector.md).
+   (faster, coarser; not the default, see docs/detector.md). The accumulation and the fit run
+   in compiled kernels (:mod:`divergence._moments`; speed and their tests: docs/detector.md).
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -265,7 +266,11 @@ def check_frames(frames: object) -> np.ndarray:
         )
     if arr.dtype != np.uint8 and not np.issubdtype(arr.dtype, np.floating):
         raise ValueError(f"frames must be uint8 or floating point, got dtype {arr.dtype}")
-    if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
+    # min and max propagate NaN and show +-inf: the same test as isfinite().all(), without a
+    # full-size boolean temporary.
+    if np.issubdtype(arr.dtype, np.floating) and not (
+        np.isfinite(arr.min()) and np.isfinite(arr.max())
+    ):
         raise ValueError("frames must be finite, got NaN or infinite pixels")
     return np.ascontiguousarray(arr, dtype=np.float32)
 
