@@ -115,6 +115,65 @@ def parse_size(text: str) -> tuple[int, int]:
     return width, height
 
 
+def add_scene_flags(
+    ap: argparse.ArgumentParser,
+    *,
+    out_default: Path,
+    seed: int,
+    texture: str,
+    obstacle_distance_m: float,
+    noise_sigma_grey: float,
+    obstacle: str = "obstacle",
+) -> None:
+    """--out, --seed, --texture, --obstacle-distance and --noise: the flags every experiment takes."""
+    ap.add_argument(
+        "--out", type=Path, default=out_default, help=f"output folder (default: {out_default})"
+    )
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=seed,
+        help="seed of textures and image noise (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--texture",
+        default=texture,
+        help=f"{obstacle} texture family, one of {', '.join(TEXTURE_FAMILIES)} (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--obstacle-distance",
+        type=float,
+        default=obstacle_distance_m,
+        metavar="M",
+        help=f"distance from the camera's start to the {obstacle}'s front face, metres (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--noise",
+        type=float,
+        default=noise_sigma_grey,
+        metavar="SIGMA",
+        help="additive Gaussian image noise, standard deviation in grey levels 0..255 (default: %(default)s)",
+    )
+
+
+def check_scene_values(
+    *, texture: str, obstacle_distance_m: float, noise_sigma_grey: float
+) -> None:
+    """ValueError for a bad texture, obstacle distance or noise level (shared by every experiment)."""
+    if texture not in TEXTURE_FAMILIES:
+        raise ValueError(
+            f"unknown texture {texture!r}: expected one of {', '.join(TEXTURE_FAMILIES)}"
+        )
+    if not (math.isfinite(obstacle_distance_m) and obstacle_distance_m > 0):
+        raise ValueError(
+            f"obstacle distance must be positive (in front of the camera), got {obstacle_distance_m!r} m"
+        )
+    if not (math.isfinite(noise_sigma_grey) and noise_sigma_grey >= 0):
+        raise ValueError(
+            f"noise must be a non-negative standard deviation in grey levels, got {noise_sigma_grey!r}"
+        )
+
+
 def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
     """The flags every experiment takes, each with its unit."""
     ap = argparse.ArgumentParser(
@@ -123,29 +182,13 @@ def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     d = Settings()
-    ap.add_argument(
-        "--out",
-        type=Path,
-        default=Path("results") / experiment.name,
-        help=f"output folder (default: results/{experiment.name})",
-    )
-    ap.add_argument(
-        "--seed",
-        type=int,
-        default=d.seed,
-        help="seed of textures and image noise (default: %(default)s)",
-    )
-    ap.add_argument(
-        "--texture",
-        default=d.texture,
-        help=f"obstacle texture family, one of {', '.join(TEXTURE_FAMILIES)} (default: %(default)s)",
-    )
-    ap.add_argument(
-        "--obstacle-distance",
-        type=float,
-        default=d.obstacle_distance_m,
-        metavar="M",
-        help="distance from the camera's start to the obstacle's front face, metres (default: %(default)s)",
+    add_scene_flags(
+        ap,
+        out_default=Path("results") / experiment.name,
+        seed=d.seed,
+        texture=d.texture,
+        obstacle_distance_m=d.obstacle_distance_m,
+        noise_sigma_grey=d.noise_sigma_grey,
     )
     ap.add_argument(
         "--frames",
@@ -159,13 +202,6 @@ def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
         default=experiment.speed_default,
         metavar="S",
         help=f"camera speed, {experiment.speed_unit} (default: %(default)s)",
-    )
-    ap.add_argument(
-        "--noise",
-        type=float,
-        default=d.noise_sigma_grey,
-        metavar="SIGMA",
-        help="additive Gaussian image noise, standard deviation in grey levels 0..255 (default: %(default)s)",
     )
     ap.add_argument(
         "--size",
@@ -192,25 +228,17 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
 def check_settings(settings: Settings) -> None:
     """ValueError naming the first bad setting (before anything is rendered)."""
-    if settings.texture not in TEXTURE_FAMILIES:
-        raise ValueError(
-            f"unknown texture {settings.texture!r}: expected one of {', '.join(TEXTURE_FAMILIES)}"
-        )
-    if not (math.isfinite(settings.obstacle_distance_m) and settings.obstacle_distance_m > 0):
-        raise ValueError(
-            "obstacle distance must be positive (in front of the camera), got "
-            f"{settings.obstacle_distance_m!r} m"
-        )
+    check_scene_values(
+        texture=settings.texture,
+        obstacle_distance_m=settings.obstacle_distance_m,
+        noise_sigma_grey=settings.noise_sigma_grey,
+    )
     if settings.frames < 5:
         raise ValueError(
             f"frames must be at least 5 (the detector needs 3, plus a margin), got {settings.frames}"
         )
     if not (math.isfinite(settings.speed) and settings.speed > 0):
         raise ValueError(f"speed must be positive and finite, got {settings.speed!r}")
-    if not (math.isfinite(settings.noise_sigma_grey) and settings.noise_sigma_grey >= 0):
-        raise ValueError(
-            f"noise must be a non-negative standard deviation in grey levels, got {settings.noise_sigma_grey!r}"
-        )
 
 
 def make_trajectory(

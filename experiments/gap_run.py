@@ -33,10 +33,16 @@ from control.navigation import NavigationParams, heading_change_rad, yawed
 from divergence.baseline import detect_dis
 from divergence.detector import DetectorParams, detect
 from divergence.hazard import HazardLevels, hazard_image
-from experiments._harness import HFOV_DEG, write_figure, write_json, write_png
+from experiments._harness import (
+    HFOV_DEG,
+    add_scene_flags,
+    check_scene_values,
+    write_figure,
+    write_json,
+    write_png,
+)
 from robots.camera import Intrinsics
 from robots.scene import Scene, gap_scene
-from robots.textures import TEXTURE_FAMILIES
 
 POLICIES = ("detector", "dis", "straight")
 TURN_STEP_RAD = math.radians(2.0)  # [rad/frame] how fast a turn is carried out (captured as a pan)
@@ -63,22 +69,17 @@ class GapSettings:
     navigation: NavigationParams = field(default_factory=NavigationParams)
 
     def __post_init__(self) -> None:
-        if self.texture not in TEXTURE_FAMILIES:
-            raise ValueError(
-                f"unknown texture {self.texture!r}: expected one of {', '.join(TEXTURE_FAMILIES)}"
-            )
+        check_scene_values(
+            texture=self.texture,
+            obstacle_distance_m=self.obstacle_distance_m,
+            noise_sigma_grey=self.noise_sigma_grey,
+        )
         if self.policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
         if not (math.isfinite(self.gap_width_m) and self.gap_width_m > 0):
             raise ValueError(f"gap width must be positive, got {self.gap_width_m!r} m")
         if not math.isfinite(self.gap_offset_m):
             raise ValueError(f"gap offset must be finite, got {self.gap_offset_m!r} m")
-        if not (math.isfinite(self.obstacle_distance_m) and self.obstacle_distance_m > 0):
-            raise ValueError(
-                f"obstacle distance must be positive (in front of the camera), got {self.obstacle_distance_m!r} m"
-            )
-        if not (math.isfinite(self.noise_sigma_grey) and self.noise_sigma_grey >= 0):
-            raise ValueError(f"noise must be >= 0 grey levels, got {self.noise_sigma_grey!r}")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, got {self.max_steps!r}")
 
@@ -364,17 +365,14 @@ def parser() -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument(
-        "--out",
-        type=Path,
-        default=Path("results/gap_run"),
-        help="output folder (default: %(default)s)",
-    )
-    ap.add_argument(
-        "--seed",
-        type=int,
-        default=d.seed,
-        help="seed of textures and image noise (default: %(default)s)",
+    add_scene_flags(
+        ap,
+        out_default=Path("results/gap_run"),
+        seed=d.seed,
+        texture=d.texture,
+        obstacle_distance_m=d.obstacle_distance_m,
+        noise_sigma_grey=d.noise_sigma_grey,
+        obstacle="slab",
     )
     ap.add_argument(
         "--gap-width",
@@ -389,25 +387,6 @@ def parser() -> argparse.ArgumentParser:
         default=d.gap_offset_m,
         metavar="M",
         help="lateral offset of the gap's centre from the start heading, metres, positive to the camera's left (default: %(default)s)",
-    )
-    ap.add_argument(
-        "--obstacle-distance",
-        type=float,
-        default=d.obstacle_distance_m,
-        metavar="M",
-        help="camera start to the slabs' front faces, metres (default: %(default)s)",
-    )
-    ap.add_argument(
-        "--texture",
-        default=d.texture,
-        help=f"slab texture, one of {', '.join(TEXTURE_FAMILIES)} (default: %(default)s)",
-    )
-    ap.add_argument(
-        "--noise",
-        type=float,
-        default=d.noise_sigma_grey,
-        metavar="SIGMA",
-        help="additive Gaussian image noise, grey levels (default: %(default)s)",
     )
     ap.add_argument(
         "--policy",
