@@ -236,43 +236,67 @@ def _accumulate_blocks_kernel(
     out,
 ):
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
-    # the pixels of one row with a single output array (LLVM then vectorises it; loops writing
-    # several arrays stayed scalar and were 3 to 5 times slower). A sample enters bin j through
-    # a select instead of a branch. Per pixel and bin the frames add the direction-free
-    # products g_x^2, g_x g_y, g_y^2, g_x S_t, g_y S_t, S_t^2 (exact in float64: products of
-    # float32) and the count into a float64 row buffer ``raw`` (n_phi, 7, W) that stays in
-    # cache; once per image row they are rotated to (g_e, g_p), combined with the pixel's shift
-    # terms (alpha, beta do not change between frames) and added to the block sums.
+    # the pixels of one row and writes a single array (LLVM vectorises such loops; loops writing
+    # several arrays, or with data-dependent branches, stay scalar). A sample enters bin j
+    # through a select instead of a branch. Per pixel and bin the seven products of BLOCK_SUMS
+    # are formed from the sample itself, ``y = alpha g_e + beta g_p - S_t`` with the pixel's
+    # shift terms alpha, beta (they do not change between frames), and summed over the frames
+    # in a float32 row buffer ``acc`` (n_phi, 7, W): products of the quantities the fit uses,
+    # so no sum cancels, and the buffer (36 KB at W = 320) stays in the first-level cache. Once
+    # per image row it is added, in float64, to the block sums. No integer division in the
+    # loops: a division by the runtime ``pool`` per element cost more than all the rest.
     n_frames = gx.shape[0]
     n_phi = cos_phi.shape[0]
     height, width = region.shape
-    raw = np.zeros((n_phi, 7, width))
-    products = np.empty((6, width))
-    best_v = np.empty(width, dtype=np.float32)
-    best_j = np.empty(width, dtype=np.float32)
-    keep = np.empty(width, dtype=np.float32)
-    t = np.empty(width, dtype=np.float32)
+    f32 = np.float32
+    acc = np.zeros((n_phi, 7, width), dtype=f32)
+    alpha = np.empty((n_phi, width), dtype=f32)
+    beta = np.empty((n_phi, width), dtype=f32)
+    v = np.empty((n_phi, width), dtype=f32)
+    best = np.empty(width, dtype=f32)
+    keep = np.empty(width, dtype=f32)
+    t = np.empty(width, dtype=f32)
+    ge = np.empty(width, dtype=f32)
+    gp = np.empty(width, dtype=f32)
+    yv = np.empty(width, dtype=f32)
+    block = np.empty(width, dtype=np.int64)
+    for x in range(width):
+        block[x] = x // pool
     # Flat offsets of the samples x + m shift of frame k + m, m = -2, -1, 1, 2 (clamped: outside
     # the region, where they may leave the frame, the samples are masked out anyway).
     offsets = np.empty((4, width), dtype=np.uint32)  # unsigned: no wraparound test, vectorises
     flat = smoothed.reshape(smoothed.shape[0], height * width)
-    cf = cos_phi.astype(np.float32)
-    sf = sin_phi.astype(np.float32)
-    c8 = np.float32(8.0 / 12.0)
-    c1 = np.float32(1.0 / 12.0)
+    cf = cos_phi.astype(f32)
+    sf = sin_phi.astype(f32)
+    c8 = f32(8.0 / 12.0)
+    c1 = f32(1.0 / 12.0)
+    floor2_32 = f32(floor2)
+    cos2_32 = f32(cos2_delta)
+    zero = f32(0.0)
     for y in range(height):
         reg = region[y]
         # Rows without samples are skipped. (Visiting only the region's span of a row was
         # 7 times slower: an index that may be negative, to numba, blocks vectorisation.)
         if not reg.any():
             continue
-        raw[:] = 0.0
+        acc[:] = 0.0
         for i in range(4):
             m = i - 2 if i < 2 else i - 1
             for x in range(width):
                 xs = min(max(x + m * shift[0, y, x], 0), width - 1)
                 ys = min(max(y + m * shift[1, y, x], 0), height - 1)
                 offsets[i, x] = ys * width + xs
+        for j in range(n_phi):
+            c = cf[j]
+            s = sf[j]
+            al = alpha[j]
+            for x in range(width):
+                al[x] = c * f32(shift[0, y, x]) + s * f32(shift[1, y, x])
+            be = beta[j]
+            for x in range(width):
+                be[x] = -s * (f32(shift[0, y, x]) - flow[0, y, x]) + c * (
+                    f32(shift[1, y, x]) - flow[1, y, x]
+                )
         for f in range(n_frames):
             a = gx[f, y]
             b = gy[f, y]
@@ -297,87 +321,83 @@ def _accumulate_blocks_kernel(
                 o_m1 = offsets[1]
                 o_p1 = offsets[2]
                 for x in range(width):
-                    t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * np.float32(0.5)
-            # Bin: the direction maximising (g . e_j)^2, the nearest orientation mod pi.
-            for x in range(width):
-                best_v[x] = -1.0
+                    t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * f32(0.5)
+            # Bin: the direction maximising (g . e_j)^2, the nearest orientation mod pi; ties
+            # go to the lowest j (the equality test sees the same float32 values).
             for j in range(n_phi):
                 c = cf[j]
                 s = sf[j]
-                fj = np.float32(j)
+                vj = v[j]
                 for x in range(width):
-                    v = c * a[x] + s * b[x]
-                    v = v * v
-                    better = v > best_v[x]
-                    best_j[x] = fj if better else best_j[x]
-                    best_v[x] = v if better else best_v[x]
+                    p = c * a[x] + s * b[x]
+                    vj[x] = p * p
+            for x in range(width):
+                best[x] = v[0, x]
+            for j in range(1, n_phi):
+                vj = v[j]
+                for x in range(width):
+                    best[x] = max(best[x], vj[x])
             for x in range(width):
                 mag2 = a[x] * a[x] + b[x] * b[x]
-                ok = (reg[x] != 0) & (mag2 >= floor2) & (best_v[x] >= cos2_delta * mag2)
-                keep[x] = best_j[x] if ok else np.float32(-1.0)
-            p = products[0]
-            for x in range(width):
-                p[x] = np.float64(a[x]) * a[x]
-            p = products[1]
-            for x in range(width):
-                p[x] = np.float64(a[x]) * b[x]
-            p = products[2]
-            for x in range(width):
-                p[x] = np.float64(b[x]) * b[x]
-            p = products[3]
-            for x in range(width):
-                p[x] = np.float64(a[x]) * t[x]
-            p = products[4]
-            for x in range(width):
-                p[x] = np.float64(b[x]) * t[x]
-            p = products[5]
-            for x in range(width):
-                p[x] = np.float64(t[x]) * t[x]
-            for j in range(n_phi):
-                fj = np.float32(j)
-                for i in range(6):
-                    row = raw[j, i]
-                    p = products[i]
-                    for x in range(width):
-                        row[x] += p[x] if keep[x] == fj else 0.0
-                row = raw[j, 6]
+                ok = (reg[x] != 0) & (mag2 >= floor2_32) & (best[x] >= cos2_32 * mag2)
+                keep[x] = f32(n_phi) if ok else f32(-1.0)
+            for jj in range(n_phi):
+                j = n_phi - 1 - jj
+                fj = f32(j)
+                vj = v[j]
                 for x in range(width):
-                    row[x] += 1.0 if keep[x] == fj else 0.0
-        # Rotate to (g_e, g_p) and add the shift terms: y = alpha g_e + beta g_p - S_t.
+                    keep[x] = fj if (keep[x] >= zero) & (vj[x] == best[x]) else keep[x]
+            for j in range(n_phi):
+                c = cf[j]
+                s = sf[j]
+                fj = f32(j)
+                # The sample's g_e, g_p and y in bin j, zero outside it: the sums below then
+                # need no mask.
+                for x in range(width):
+                    ge[x] = c * a[x] + s * b[x] if keep[x] == fj else zero
+                for x in range(width):
+                    gp[x] = c * b[x] - s * a[x] if keep[x] == fj else zero
+                al = alpha[j]
+                be = beta[j]
+                for x in range(width):
+                    yv[x] = al[x] * ge[x] + be[x] * gp[x] - t[x] if keep[x] == fj else zero
+                r = acc[j, 0]
+                for x in range(width):
+                    r[x] += ge[x] * ge[x]
+                r = acc[j, 1]
+                for x in range(width):
+                    r[x] += ge[x] * yv[x]
+                r = acc[j, 2]
+                for x in range(width):
+                    r[x] += yv[x] * yv[x]
+                r = acc[j, 3]
+                for x in range(width):
+                    r[x] += f32(1.0) if keep[x] == fj else zero
+                r = acc[j, 4]
+                for x in range(width):
+                    r[x] += ge[x] * gp[x]
+                r = acc[j, 5]
+                for x in range(width):
+                    r[x] += gp[x] * gp[x]
+                r = acc[j, 6]
+                for x in range(width):
+                    r[x] += gp[x] * yv[x]
         by = y // pool
         for j in range(n_phi):
-            c = cos_phi[j]
-            s = sin_phi[j]
-            for x in range(width):
-                sxx = raw[j, 0, x]
-                sxy = raw[j, 1, x]
-                syy = raw[j, 2, x]
-                sxt = raw[j, 3, x]
-                syt = raw[j, 4, x]
-                stt = raw[j, 5, x]
-                sx = shift[0, y, x]
-                sy = shift[1, y, x]
-                al = c * sx + s * sy
-                be = -s * (sx - flow[0, y, x]) + c * (sy - flow[1, y, x])
-                w = c * c * sxx + 2.0 * c * s * sxy + s * s * syy
-                cr = c * s * (syy - sxx) + (c * c - s * s) * sxy
-                pp = s * s * sxx - 2.0 * c * s * sxy + c * c * syy
-                et = c * sxt + s * syt
-                pt = c * syt - s * sxt
-                bx = x // pool
-                out[by, j, 0, bx] += w
-                out[by, j, 1, bx] += al * w + be * cr - et
-                out[by, j, 2, bx] += (
-                    al * al * w
-                    + 2.0 * al * be * cr
-                    + be * be * pp
-                    - 2.0 * (al * et + be * pt)
-                    + stt
-                )
-                out[by, j, 3, bx] += raw[j, 6, x]
-                out[by, j, 4, bx] += cr
-                out[by, j, 5, bx] += pp
-                out[by, j, 6, bx] += al * cr + be * pp - pt
+            for i in range(7):
+                r = acc[j, i]
+                o = out[by, j, i]
+                if pool == 2:
+                    for q in range(width // 2):
+                        o[q] += np.float64(r[2 * q]) + np.float64(r[2 * q + 1])
+                    if width % 2:
+                        o[width // 2] += np.float64(r[width - 1])
+                elif pool == 1:
+                    for x in range(width):
+                        o[x] += np.float64(r[x])
+                else:
+                    for x in range(width):
+                        o[block[x]] += np.float64(r[x])
 
 
 def accumulate_blocks(
@@ -408,8 +428,8 @@ def accumulate_blocks(
     maximising ``(g . e_j)^2`` (the nearest orientation mod pi), is within ``bin_tolerance_rad``
     of it (``g_e = g . e_j``, ``g_p = g . e_perp``, ``e_perp = (-sin, cos)``). Returns
     ``(ceil(H / pool), n_phi, 7, ceil(W / pool))`` float64: the sums of :data:`BLOCK_SUMS`,
-    ``g_e^2, g_e y, y^2, 1, g_e g_p, g_p^2, g_p y`` (float32 over one block row's samples, then
-    float64).
+    ``g_e^2, g_e y, y^2, 1, g_e g_p, g_p^2, g_p y`` (float32 over one pixel's frames, then
+    float64 over the block).
     """
     height, width = gx.shape[1:]
     cos_phi, sin_phi = np.cos(phis), np.sin(phis)
