@@ -465,17 +465,20 @@ def accumulate_blocks(
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _moment_images_kernel(sums, x, y, m):
-    # sums (7, H, W) float64 in BLOCK_SUMS order; x (W,), y (H,) coordinates; m (4, H, W, 4):
-    # the 16 images whose window sums the fit needs, four 4-channel images for cv2.boxFilter.
-    height, width = sums.shape[1:]
+def _moment_images_kernel(blocks, j, x, y, m):
+    # blocks (H, n_phi, 7, W) float64, sums in BLOCK_SUMS order (accumulate_blocks' layout), j the
+    # direction; x (W,), y (H,) coordinates; m (4, H, W, 4): the 16 images whose window sums the
+    # fit needs, four 4-channel images for cv2.boxFilter.
+    height = blocks.shape[0]
+    width = blocks.shape[3]
     for r in range(height):
         yr = y[r]
+        sums = blocks[r, j]
         for q in range(width):
             xq = x[q]
-            w = sums[0, r, q]
-            fw = sums[1, r, q]
-            xw = sums[4, r, q]
+            w = sums[0, q]
+            fw = sums[1, q]
+            xw = sums[4, q]
             m[0, r, q, 0] = w
             m[0, r, q, 1] = w * xq
             m[0, r, q, 2] = w * yr
@@ -488,84 +491,132 @@ def _moment_images_kernel(sums, x, y, m):
             m[2, r, q, 1] = xw
             m[2, r, q, 2] = xw * xq
             m[2, r, q, 3] = xw * yr
-            m[3, r, q, 0] = sums[5, r, q]
-            m[3, r, q, 1] = sums[6, r, q]
-            m[3, r, q, 2] = sums[2, r, q]
-            m[3, r, q, 3] = sums[3, r, q]
+            m[3, r, q, 0] = sums[5, q]
+            m[3, r, q, 1] = sums[6, q]
+            m[3, r, q, 2] = sums[2, q]
+            m[3, r, q, 3] = sums[3, q]
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _solve_window(b, r, q, xp, yp):
+    # One window: b (4, H, W, 4) window sums of _moment_images_kernel's images at (r, q), the
+    # window centre (xp, yp). Returns windowed_affine_fit's a, bx, by, m_inv_aa, m_inv_xx,
+    # m_inv_xy, m_inv_yy, rss, n (same formulas, same order of operations).
+    s0 = b[0, r, q, 0]
+    sx = b[0, r, q, 1]
+    sy = b[0, r, q, 2]
+    sxx = b[0, r, q, 3]
+    sxy = b[1, r, q, 0]
+    syy = b[1, r, q, 1]
+    f0 = b[1, r, q, 2]
+    fx = b[1, r, q, 3]
+    fy = b[2, r, q, 0]
+    c0 = b[2, r, q, 1]
+    cx = b[2, r, q, 2]
+    cy = b[2, r, q, 3]
+    pp = b[3, r, q, 0]
+    hv = b[3, r, q, 1]
+    qq = b[3, r, q, 2]
+    n = b[3, r, q, 3]
+    mx = sx - xp * s0
+    my = sy - yp * s0
+    mxx = sxx - 2.0 * xp * sx + xp * xp * s0
+    mxy = sxy - xp * sy - yp * sx + xp * yp * s0
+    myy = syy - 2.0 * yp * sy + yp * yp * s0
+    rx = fx - xp * f0
+    ry = fy - yp * f0
+    kx = cx - xp * c0
+    ky = cy - yp * c0
+    ip = 1.0 / pp if pp > 1e-12 * max(s0, 1e-300) else 0.0
+    a00 = s0 - c0 * c0 * ip
+    a01 = mx - c0 * kx * ip
+    a02 = my - c0 * ky * ip
+    a11 = mxx - kx * kx * ip
+    a12 = mxy - kx * ky * ip
+    a22 = myy - ky * ky * ip
+    b0 = f0 - c0 * hv * ip
+    b1 = rx - kx * hv * ip
+    b2 = ry - ky * hv * ip
+    k00 = a11 * a22 - a12 * a12
+    k01 = -(a01 * a22 - a12 * a02)
+    k02 = a01 * a12 - a11 * a02
+    k11 = a00 * a22 - a02 * a02
+    k12 = -(a00 * a12 - a01 * a02)
+    k22 = a00 * a11 - a01 * a01
+    det = a00 * k00 + a01 * k01 + a02 * k02
+    scale = a00 * a11 * a22
+    ok = (n >= 4) and (scale > 0) and (det > 1e-9 * scale)
+    inv_det = 1.0 / det if ok else np.nan
+    a = (k00 * b0 + k01 * b1 + k02 * b2) * inv_det
+    bx = (k01 * b0 + k11 * b1 + k12 * b2) * inv_det
+    by = (k02 * b0 + k12 * b1 + k22 * b2) * inv_det
+    c = (hv - c0 * a - kx * bx - ky * by) * ip
+    rss = qq - (a * f0 + bx * rx + by * ry + c * hv)
+    rss = rss if np.isnan(rss) else max(rss, 0.0)
+    return a, bx, by, k00 * inv_det, k11 * inv_det, k12 * inv_det, k22 * inv_det, rss, n
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _nan_max(value, floor):
+    # np.maximum: NaN propagates (Python's max would return the floor).
+    return value if (value > floor or np.isnan(value)) else floor
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _affine_solve_kernel(b, x, y, out):
-    # b (4, H, W, 4): window sums of _moment_images_kernel's images; out (9, H, W): a, bx, by,
-    # m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy, rss, n (windowed_affine_fit's keys and formulas).
+    # out (9, H, W): _solve_window's values at every window.
     height, width = out.shape[1:]
-    nan = np.nan
     for r in range(height):
-        yp = y[r]
         for q in range(width):
-            xp = x[q]
-            s0 = b[0, r, q, 0]
-            sx = b[0, r, q, 1]
-            sy = b[0, r, q, 2]
-            sxx = b[0, r, q, 3]
-            sxy = b[1, r, q, 0]
-            syy = b[1, r, q, 1]
-            f0 = b[1, r, q, 2]
-            fx = b[1, r, q, 3]
-            fy = b[2, r, q, 0]
-            c0 = b[2, r, q, 1]
-            cx = b[2, r, q, 2]
-            cy = b[2, r, q, 3]
-            pp = b[3, r, q, 0]
-            hv = b[3, r, q, 1]
-            qq = b[3, r, q, 2]
-            n = b[3, r, q, 3]
-            mx = sx - xp * s0
-            my = sy - yp * s0
-            mxx = sxx - 2.0 * xp * sx + xp * xp * s0
-            mxy = sxy - xp * sy - yp * sx + xp * yp * s0
-            myy = syy - 2.0 * yp * sy + yp * yp * s0
-            rx = fx - xp * f0
-            ry = fy - yp * f0
-            kx = cx - xp * c0
-            ky = cy - yp * c0
-            ip = 1.0 / pp if pp > 1e-12 * max(s0, 1e-300) else 0.0
-            a00 = s0 - c0 * c0 * ip
-            a01 = mx - c0 * kx * ip
-            a02 = my - c0 * ky * ip
-            a11 = mxx - kx * kx * ip
-            a12 = mxy - kx * ky * ip
-            a22 = myy - ky * ky * ip
-            b0 = f0 - c0 * hv * ip
-            b1 = rx - kx * hv * ip
-            b2 = ry - ky * hv * ip
-            k00 = a11 * a22 - a12 * a12
-            k01 = -(a01 * a22 - a12 * a02)
-            k02 = a01 * a12 - a11 * a02
-            k11 = a00 * a22 - a02 * a02
-            k12 = -(a00 * a12 - a01 * a02)
-            k22 = a00 * a11 - a01 * a01
-            det = a00 * k00 + a01 * k01 + a02 * k02
-            scale = a00 * a11 * a22
-            ok = (n >= 4) and (scale > 0) and (det > 1e-9 * scale)
-            inv_det = 1.0 / det if ok else nan
-            a = (k00 * b0 + k01 * b1 + k02 * b2) * inv_det
-            bx = (k01 * b0 + k11 * b1 + k12 * b2) * inv_det
-            by = (k02 * b0 + k12 * b1 + k22 * b2) * inv_det
-            c = (hv - c0 * a - kx * bx - ky * by) * ip
-            rss = qq - (a * f0 + bx * rx + by * ry + c * hv)
-            out[0, r, q] = a
-            out[1, r, q] = bx
-            out[2, r, q] = by
-            out[3, r, q] = k00 * inv_det
-            out[4, r, q] = k11 * inv_det
-            out[5, r, q] = k12 * inv_det
-            out[6, r, q] = k22 * inv_det
-            out[7, r, q] = rss if np.isnan(rss) else max(rss, 0.0)
-            out[8, r, q] = n
+            values = _solve_window(b, r, q, x[q], y[r])
+            for i in range(9):
+                out[i, r, q] = values[i]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _directional_solve_kernel(b, x, y, c, s, correlation, sigma_t2, out):
+    # out (5, H, W): D = c bx + s by, its stderr, a, its stderr, n for the direction (c, s):
+    # s^2 = max(rss / max(n - 4, 1), sigma_t^2), var = correlation s^2 (M^-1 entry), the
+    # detector's error model (divergence.detector module docstring).
+    height, width = out.shape[1:]
+    cc = c * c
+    cs2 = 2.0 * c * s
+    ss = s * s
+    for r in range(height):
+        for q in range(width):
+            a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n = _solve_window(b, r, q, x[q], y[r])
+            s2 = _nan_max(rss / max(n - 4.0, 1.0), sigma_t2)
+            slope = cc * m_xx + cs2 * m_xy + ss * m_yy
+            var_d = correlation * s2 * slope
+            var_a = correlation * s2 * m_aa
+            out[0, r, q] = c * bx + s * by
+            out[1, r, q] = np.sqrt(_nan_max(var_d, 0.0))
+            out[2, r, q] = a
+            out[3, r, q] = np.sqrt(_nan_max(var_a, 0.0))
+            out[4, r, q] = n
 
 
 _FIT_KEYS = ("a", "bx", "by", "m_inv_aa", "m_inv_xx", "m_inv_xy", "m_inv_yy", "rss", "n")
+
+
+def _window_sums(blocks: np.ndarray, j: int, x, y, window_px: int, moments, window) -> None:
+    """Window sums ``window`` (4, H, W, 4) of direction j's 16 moment images (``moments``: a
+    scratch array of the same shape)."""
+    _moment_images_kernel(blocks, j, x, y, moments)
+    for g in range(4):
+        cv2.boxFilter(
+            moments[g],
+            cv2.CV_64F,
+            (window_px, window_px),
+            dst=window[g],
+            normalize=False,
+            borderType=cv2.BORDER_CONSTANT,
+        )
+
+
+def _check_window(window_px: int) -> None:
+    if window_px < 1 or window_px % 2 == 0:
+        raise ValueError(f"window_px must be a positive odd integer, got {window_px!r}")
 
 
 def windowed_affine_fit_sums(
@@ -577,15 +628,293 @@ def windowed_affine_fit_sums(
     images are their outer broadcast). Same outputs, float64 ``(H, W)``; compiled loops and
     four 4-channel box filters instead of 16 box filters and some 60 full-image temporaries.
     """
-    if window_px < 1 or window_px % 2 == 0:
-        raise ValueError(f"window_px must be a positive odd integer, got {window_px!r}")
-    sums = np.ascontiguousarray(sums, dtype=np.float64)
+    _check_window(window_px)
+    blocks = np.ascontiguousarray(np.asarray(sums, dtype=np.float64).transpose(1, 0, 2)[:, None])
     x = np.ascontiguousarray(x, dtype=np.float64)
     y = np.ascontiguousarray(y, dtype=np.float64)
-    height, width = sums.shape[1:]
+    height, _, _, width = blocks.shape
     moments = np.empty((4, height, width, 4))
-    _moment_images_kernel(sums, x, y, moments)
-    window = np.stack([box_sum(moments[g], window_px) for g in range(4)])
+    window = np.empty_like(moments)
+    _window_sums(blocks, 0, x, y, window_px, moments, window)
     out = np.empty((9, height, width))
     _affine_solve_kernel(window, x, y, out)
     return dict(zip(_FIT_KEYS, out, strict=True))
+
+
+DIRECTIONAL_FIT = ("d", "d_se", "a", "a_se", "n")
+
+
+def directional_fits(
+    blocks: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    window_px: int,
+    phis: np.ndarray,
+    correlation: float,
+    sigma_t: float,
+) -> np.ndarray:
+    """Windowed fits of every direction from :func:`accumulate_blocks`' sums, with stderrs.
+
+    ``blocks`` ``(H, n_phi, 7, W)``; ``x`` ``(W,)``, ``y`` ``(H,)`` the coordinates; ``phis``
+    ``(n_phi,)``. Returns ``(5, n_phi, H, W)`` float64 in :data:`DIRECTIONAL_FIT` order:
+    ``D_phi = cos phi bx + sin phi by``, its standard error ``sqrt(C s^2 e^T (M^-1)_slope e)``,
+    the offset a, its standard error ``sqrt(C s^2 (M^-1)_aa)``, and the window's sample count,
+    with ``s^2 = max(rss / max(n - 4, 1), sigma_t^2)`` (:func:`windowed_affine_fit`'s a, bx, by,
+    M^-1 and rss; C = ``correlation``; divergence.detector's error model). NaN where singular.
+    """
+    _check_window(window_px)
+    blocks = np.ascontiguousarray(blocks, dtype=np.float64)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    height, n_phi, _, width = blocks.shape
+    moments = np.empty((4, height, width, 4))
+    window = np.empty_like(moments)
+    out = np.empty((5, n_phi, height, width))
+    for j, phi in enumerate(np.asarray(phis, dtype=np.float64)):
+        _window_sums(blocks, j, x, y, window_px, moments, window)
+        _directional_solve_kernel(
+            window,
+            x,
+            y,
+            float(np.cos(phi)),
+            float(np.sin(phi)),
+            float(correlation),
+            float(sigma_t) ** 2,
+            out[:, j],
+        )
+    return out
+
+
+# ----------------------------------------------------------------------------- back to pixels
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _upsample2_kernel(values, keep, out):
+    # values (n, h, w) float64, keep (n, h, w) bool: cv2.resize(where(keep, values, 0), 2x,
+    # INTER_LINEAR) cropped to out (n, H, W): block centres at 2 j + 1 / 2, weights 1/4 and 3/4
+    # (exact), the border row and column replicated; horizontal first, then vertical, as OpenCV.
+    n, h, w = values.shape
+    height, width = out.shape[1:]
+    row = np.empty((h, width))
+    for k in range(n):
+        for r in range(h):
+            src = values[k, r]
+            ok = keep[k, r]
+            dst = row[r]
+            for big in range(width):
+                i = big // 2
+                if big % 2 == 0:
+                    lo, hi, w_lo, w_hi = i - 1, i, 0.25, 0.75
+                else:
+                    lo, hi, w_lo, w_hi = i, i + 1, 0.75, 0.25
+                if lo < 0:
+                    lo, hi, w_lo, w_hi = 0, 0, 1.0, 0.0
+                if hi > w - 1:
+                    lo, hi, w_lo, w_hi = w - 1, w - 1, 1.0, 0.0
+                v_lo = src[lo] if ok[lo] else 0.0
+                v_hi = src[hi] if ok[hi] else 0.0
+                dst[big] = v_lo * w_lo + v_hi * w_hi
+        for big in range(height):
+            i = big // 2
+            if big % 2 == 0:
+                lo, hi, w_lo, w_hi = i - 1, i, 0.25, 0.75
+            else:
+                lo, hi, w_lo, w_hi = i, i + 1, 0.75, 0.25
+            if lo < 0:
+                lo, hi, w_lo, w_hi = 0, 0, 1.0, 0.0
+            if hi > h - 1:
+                lo, hi, w_lo, w_hi = h - 1, h - 1, 1.0, 0.0
+            a = row[lo]
+            b = row[hi]
+            dst = out[k, big]
+            for x in range(width):
+                dst[x] = a[x] * w_lo + b[x] * w_hi
+
+
+def upsample2(values: np.ndarray, keep: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Block grid ``(n, h, w)`` back to pixels ``(n, height, width)``, zero where not ``keep``.
+
+    ``cv2.resize(np.where(keep, values, 0), (2 w, 2 h), interpolation=cv2.INTER_LINEAR)``
+    cropped to ``height x width`` (block j's centre at pixel ``2 j + 1 / 2``), per image, in one
+    compiled pass. ``height <= 2 h``, ``width <= 2 w``.
+    """
+    values = np.ascontiguousarray(values, dtype=np.float64)
+    keep = np.ascontiguousarray(keep, dtype=bool)
+    n, h, w = values.shape
+    if keep.shape != values.shape or not (0 < height <= 2 * h and 0 < width <= 2 * w):
+        raise ValueError(
+            f"upsample2 needs keep of the values' shape {values.shape} and an output of at most "
+            f"{2 * h} x {2 * w}, got keep {keep.shape} and {height} x {width}"
+        )
+    out = np.empty((n, height, width))
+    _upsample2_kernel(values, keep, out)
+    return out
+
+
+# ----------------------------------------------------------------------------- small passes
+# Compiled versions of what were a dozen full-image numpy expressions each (same formulas, same
+# order of operations): the detector's region, flow-from-offsets and finishing steps.
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
+def _all_finite_kernel(flat):
+    # x * 0 is 0 for finite x and NaN for NaN or +-inf, and NaN survives the sum. The sum is
+    # allowed to reassociate (no other fast-math flag: NaN is not assumed away), so it vectorises:
+    # 4 times faster than a loop testing isfinite, 2 times faster than min() and max().
+    acc = 0.0
+    for i in range(flat.shape[0]):
+        acc += flat[i] * 0.0
+    return acc == 0.0
+
+
+def all_finite(array: np.ndarray) -> bool:
+    """True when every value of a float array is finite (one pass, no temporaries)."""
+    return bool(_all_finite_kernel(np.ascontiguousarray(array).reshape(-1)))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _region_kernel(shift, margin, half, region):
+    height, width = region.shape
+    for y in range(height):
+        for x in range(width):
+            inside = margin <= y < height - margin and margin <= x < width - margin
+            for m in range(-half, half + 1):
+                xs = x + m * shift[0, y, x]
+                ys = y + m * shift[1, y, x]
+                inside = inside and margin <= xs < width - margin and margin <= ys < height - margin
+            region[y, x] = 1 if inside else 0
+
+
+def sampling_region(shift: np.ndarray, margin: int, half: int) -> np.ndarray:
+    """``(H, W)`` uint8: 1 where a sample may be taken, the pixel and its shifted samples
+    ``x + m shift`` (m = -half .. half, ``shift`` ``(2, H, W)`` integer px) all at least
+    ``margin`` px inside the frame."""
+    shift = np.ascontiguousarray(shift, dtype=np.int64)
+    region = np.empty(shift.shape[1:], dtype=np.uint8)
+    _region_kernel(shift, int(margin), int(half), region)
+    return region
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _offset_terms_kernel(a, a_se, enough, cos_phi, sin_phi, terms):
+    # terms (5, H, W): sum_j w c^2, w c s, w s^2, w a c, w a s with w = 1 / a_se^2 where the
+    # direction has enough data (and a_se > 0), else 0; summed over j in order.
+    n_phi, height, width = a.shape
+    for r in range(height):
+        for q in range(width):
+            t0 = t1 = t2 = t3 = t4 = 0.0
+            for j in range(n_phi):
+                se = a_se[j, r, q]
+                use = enough[j, r, q] and se > 0
+                w = 1.0 / se**2 if use else 0.0
+                v = a[j, r, q] if w > 0 else 0.0
+                c = cos_phi[j]
+                s = sin_phi[j]
+                t0 += w * c * c
+                t1 += w * c * s
+                t2 += w * s * s
+                t3 += w * v * c
+                t4 += w * v * s
+            terms[0, r, q] = t0
+            terms[1, r, q] = t1
+            terms[2, r, q] = t2
+            terms[3, r, q] = t3
+            terms[4, r, q] = t4
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _offset_solve_kernel(terms, todo, flow):
+    # The 2 x 2 normal equations where still ``todo`` and well conditioned; clears todo there.
+    height, width = todo.shape
+    for r in range(height):
+        for q in range(width):
+            if not todo[r, q]:
+                continue
+            axx = terms[0, r, q]
+            axy = terms[1, r, q]
+            ayy = terms[2, r, q]
+            bx = terms[3, r, q]
+            by = terms[4, r, q]
+            det = axx * ayy - axy * axy
+            if det > 1e-9 * max(axx * ayy, 1e-300) and axx * ayy > 0:
+                flow[0, r, q] = (ayy * bx - axy * by) / det
+                flow[1, r, q] = (axx * by - axy * bx) / det
+                todo[r, q] = False
+
+
+def flow_from_offsets(
+    a: np.ndarray, a_se: np.ndarray, enough: np.ndarray, phis: np.ndarray, spread_px: int
+) -> np.ndarray:
+    """Local mean flow ``(2, H, W)`` from per-direction offsets ``a_phi = e_phi . w``.
+
+    ``a``, ``a_se``, ``enough`` ``(n_phi, H, W)``. Weighted least squares over the directions
+    with enough data (weights ``1 / a_se^2``); where that is singular the normal equations are
+    summed over a ``spread_px`` square first (normalised convolution), then over the image; zero
+    flow where even that fails.
+    """
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    a_se = np.ascontiguousarray(a_se, dtype=np.float64)
+    enough = np.ascontiguousarray(enough, dtype=bool)
+    height, width = a.shape[1:]
+    terms = np.empty((5, height, width))
+    _offset_terms_kernel(a, a_se, enough, np.cos(phis), np.sin(phis), terms)
+    flow = np.zeros((2, height, width))
+    todo = np.ones((height, width), dtype=bool)
+    _offset_solve_kernel(terms, todo, flow)
+    if todo.any():
+        spread = np.stack([box_sum(t, spread_px) for t in terms])
+        _offset_solve_kernel(spread, todo, flow)
+    if todo.any():
+        whole = np.stack([np.full((height, width), t.sum()) for t in terms])
+        _offset_solve_kernel(whole, todo, flow)
+    return flow
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _finish_kernel(d, se, enough, too_fast, z, d_caution, out_d, out_se, informative):
+    n_phi, height, width = d.shape
+    nan = np.nan
+    for j in range(n_phi):
+        for r in range(height):
+            for q in range(width):
+                e = enough[j, r, q]
+                v = d[j, r, q]
+                s = se[j, r, q]
+                size = abs(v)
+                decided = (size >= z * s) or (size + z * s < d_caution)
+                informative[j, r, q] = e and decided and not too_fast[r, q]
+                out_d[j, r, q] = v if e else nan
+                out_se[j, r, q] = s if e else nan
+
+
+def finish(
+    d: np.ndarray,
+    se: np.ndarray,
+    enough: np.ndarray,
+    too_fast: np.ndarray,
+    significance: float,
+    d_caution: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The detector's information test (module docstring of divergence.detector).
+
+    ``d``, ``se``, ``enough`` ``(n_phi, H, W)``, ``too_fast`` ``(H, W)``. Returns D and its
+    stderr, NaN where not ``enough``, and ``informative = enough & ~too_fast & (|D| >= z se |
+    |D| + z se < D_caution)``.
+    """
+    d = np.ascontiguousarray(d, dtype=np.float64)
+    se = np.ascontiguousarray(se, dtype=np.float64)
+    out_d = np.empty_like(d)
+    out_se = np.empty_like(se)
+    informative = np.empty(d.shape, dtype=bool)
+    _finish_kernel(
+        d,
+        se,
+        np.ascontiguousarray(enough, dtype=bool),
+        np.ascontiguousarray(too_fast, dtype=bool),
+        float(significance),
+        float(d_caution),
+        out_d,
+        out_se,
+        informative,
+    )
+    return out_d, out_se, informative

@@ -266,11 +266,7 @@ def check_frames(frames: object) -> np.ndarray:
         )
     if arr.dtype != np.uint8 and not np.issubdtype(arr.dtype, np.floating):
         raise ValueError(f"frames must be uint8 or floating point, got dtype {arr.dtype}")
-    # min and max propagate NaN and show +-inf: the same test as isfinite().all(), without a
-    # full-size boolean temporary.
-    if np.issubdtype(arr.dtype, np.floating) and not (
-        np.isfinite(arr.min()) and np.isfinite(arr.max())
-    ):
+    if np.issubdtype(arr.dtype, np.floating) and not _moments.all_finite(arr):
         raise ValueError("frames must be finite, got NaN or infinite pixels")
     return np.ascontiguousarray(arr, dtype=np.float32)
 
@@ -445,26 +441,16 @@ def _accumulate(
     n_frames, height, width = smoothed.shape
     phis = params.phis
     half = temporal_stencil(n_frames) // 2
-    region = np.zeros((height, width), dtype=np.uint8)
-    region[margin : height - margin, margin : width - margin] = 1
-    if shift is not None and np.any(shift):
-        yy, xx = np.mgrid[0:height, 0:width]
-        for m in range(-half, half + 1):
-            sx = xx + m * shift[0]
-            sy = yy + m * shift[1]
-            # The shifted sample must be as far from the border as the unshifted ones.
-            inside = (
-                (sx >= margin) & (sx < width - margin) & (sy >= margin) & (sy < height - margin)
-            )
-            region[~inside] = 0
+    if shift is None:
+        shift = np.zeros((2, height, width), dtype=np.int32)
+        flow = np.zeros((2, height, width), dtype=np.float32)
+    # The shifted samples must be as far from the border as the unshifted ones.
+    region = _moments.sampling_region(shift, margin, half)
     frames = np.array(central_frames(n_frames)[::frame_step], dtype=np.int64)
     gx = np.empty((len(frames), height, width), dtype=np.float32)
     gy = np.empty_like(gx)
     for i, k in enumerate(frames):
         _moments.gradients(raw[k], params.smoothing_sigma_px, gx[i], gy[i])
-    if shift is None:
-        shift = np.zeros((2, height, width), dtype=np.int32)
-        flow = np.zeros((2, height, width), dtype=np.float32)
     blocks = _moments.accumulate_blocks(
         smoothed,
         gx,
@@ -503,54 +489,36 @@ def _fit_directions(
     results are interpolated back to the pixels: the fit costs ``pool^2`` times less.
     """
     height, width = region.shape
-    grid_h, n_phi, _, grid_w = blocks.shape
-    yy, xx = np.mgrid[0:grid_h, 0:grid_w].astype(np.float64)
-    x = xx * pool + (pool - 1) / 2.0 - (width - 1) / 2.0
-    y = yy * pool + (pool - 1) / 2.0 - (height - 1) / 2.0
+    grid_h, _, _, grid_w = blocks.shape
+    x = np.arange(grid_w) * float(pool) + (pool - 1) / 2.0 - (width - 1) / 2.0
+    y = np.arange(grid_h) * float(pool) + (pool - 1) / 2.0 - (height - 1) / 2.0
     pooled_window = max(5, round(window_px / pool) | 1)
-
-    names = ("d", "d_se", "a", "a_se", "n")
-    out = {name: np.empty((n_phi, grid_h, grid_w)) for name in names}
-    for j, phi in enumerate(params.phis):
-        c, s = np.cos(phi), np.sin(phi)
-        fit = _moments.windowed_affine_fit_sums(
-            blocks[:, j].transpose(1, 0, 2), x[0], y[:, 0], pooled_window
-        )
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s2 = np.maximum(fit["rss"] / np.maximum(fit["n"] - 4.0, 1.0), model.sigma_t**2)
-            slope = (
-                c * c * fit["m_inv_xx"] + 2.0 * c * s * fit["m_inv_xy"] + s * s * fit["m_inv_yy"]
-            )
-            var_d = model.correlation * s2 * slope
-            var_a = model.correlation * s2 * fit["m_inv_aa"]
-        out["d"][j] = c * fit["bx"] + s * fit["by"]
-        out["d_se"][j] = np.sqrt(np.maximum(var_d, 0.0))
-        out["a"][j] = fit["a"]
-        out["a_se"][j] = np.sqrt(np.maximum(var_a, 0.0))
-        out["n"][j] = fit["n"]
+    fits = _moments.directional_fits(
+        blocks, x, y, pooled_window, params.phis, model.correlation, model.sigma_t
+    )
+    out = dict(zip(_moments.DIRECTIONAL_FIT, fits, strict=True))
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
     # part of the window where samples can exist (away from the border, shifted samples inside)
     # lies within a quarter window of p, so the estimate interpolates and does not extrapolate.
     padded = np.zeros((grid_h * pool, grid_w * pool))
     padded[:height, :width] = region
     support = padded.reshape(grid_h, pool, grid_w, pool).sum(axis=(1, 3))
-    s0 = _moments.box_sum(support, pooled_window)
+    moments = np.stack([support, support * x[None, :], support * y[:, None]], axis=-1)
+    s0, sx, sy = np.moveaxis(_moments.box_sum(moments, pooled_window), -1, 0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        cx = _moments.box_sum(support * x, pooled_window) / s0 - x
-        cy = _moments.box_sum(support * y, pooled_window) / s0 - y
+        cx = sx / s0 - x[None, :]
+        cy = sy / s0 - y[:, None]
     one_sided = ~(np.hypot(cx, cy) <= window_px / 4.0)
     enough = (out["n"] >= model.min_samples) & np.isfinite(out["d"]) & np.isfinite(out["d_se"])
     enough &= ~one_sided[None]
     if pool == 1:
         out["enough"] = enough
         return out
-    full = {}
-    for name in outputs:
-        values = np.where(enough, out[name], 0.0)
-        full[name] = np.stack([_resize(v, pool, height, width, cv2.INTER_LINEAR) for v in values])
-    full["enough"] = np.stack(
-        [_resize(e.astype(np.uint8), pool, height, width, cv2.INTER_NEAREST) > 0 for e in enough]
-    )
+    if pool != 2:
+        raise ValueError(f"pool must be 1 or 2, got {pool!r}")
+    full = {name: _moments.upsample2(out[name], enough, height, width) for name in outputs}
+    # Nearest block: pixel p lies in block p // 2.
+    full["enough"] = enough.repeat(2, axis=1).repeat(2, axis=2)[:, :height, :width]
     return full
 
 
@@ -560,44 +528,6 @@ def _resize(image: np.ndarray, factor: int, height: int, width: int, interpolati
         image, (image.shape[1] * factor, image.shape[0] * factor), interpolation=interpolation
     )
     return big[:height, :width]
-
-
-def _flow_from_offsets(fit: dict[str, np.ndarray], phis: np.ndarray, window_px: int) -> np.ndarray:
-    """Local mean flow ``(2, H, W)`` from the per-direction offsets ``a_phi = e_phi . w``.
-
-    Weighted least squares over the directions with enough data (weights 1 / stderr^2). Where that
-    is singular (too little data, e.g. at the border) the normal equations are summed over a
-    ``3 window_px`` square first (normalised convolution), then, failing that, over the image.
-    """
-    c = np.cos(phis)[:, None, None]
-    s = np.sin(phis)[:, None, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        weight = np.where(fit["enough"] & (fit["a_se"] > 0), 1.0 / fit["a_se"] ** 2, 0.0)
-    a = np.where(weight > 0, fit["a"], 0.0)
-    terms = [
-        (weight * c * c).sum(0),
-        (weight * c * s).sum(0),
-        (weight * s * s).sum(0),
-        (weight * a * c).sum(0),
-        (weight * a * s).sum(0),
-    ]
-    u = np.zeros(terms[0].shape)
-    v = np.zeros(terms[0].shape)
-    todo = np.ones(terms[0].shape, dtype=bool)
-    for spread in (None, 3 * window_px, "image"):
-        if spread is None:
-            axx, axy, ayy, bx, by = terms
-        elif spread == "image":
-            axx, axy, ayy, bx, by = (np.full(t.shape, t.sum()) for t in terms)
-        else:
-            axx, axy, ayy, bx, by = (_moments.box_sum(t, spread) for t in terms)
-        det = axx * ayy - axy * axy
-        ok = todo & (det > 1e-9 * np.maximum(axx * ayy, 1e-300)) & (axx * ayy > 0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.where(ok, (ayy * bx - axy * by) / det, u)
-            v = np.where(ok, (axx * by - axy * bx) / det, v)
-        todo &= ~ok
-    return np.stack([u, v])
 
 
 def _global_motion_px(frames: np.ndarray, params: DetectorParams) -> float:
@@ -669,7 +599,10 @@ def _coarse_flow(
         coarse, coarse_s, params, model.gradient_floor, shift, flow, margin, frame_step=2
     )
     fit = _fit_directions(blocks, region, params, model, coarse_window, outputs=("a", "a_se"))
-    return _upsample_flow(_flow_from_offsets(fit, params.phis, coarse_window), height, width)
+    flow = _moments.flow_from_offsets(
+        fit["a"], fit["a_se"], fit["enough"], params.phis, 3 * coarse_window
+    )
+    return _upsample_flow(flow, height, width)
 
 
 def _measure(
@@ -778,15 +711,12 @@ def detect(
         )
         divergence, stderr = divergence.astype(np.float64), stderr.astype(np.float64)
         too_fast = too_fast[0]
-    z = params.significance
-    with np.errstate(invalid="ignore"):
-        decided = (np.abs(divergence) >= z * stderr) | (np.abs(divergence) + z * stderr < d_caution)
-    informative = enough & decided & ~too_fast[None]
     # Where the data do not suffice there is no estimate (NaN), whatever the fit returned.
-    divergence = np.where(enough, divergence, np.nan)
-    stderr = np.where(enough, stderr, np.nan)
+    divergence, stderr, informative = _moments.finish(
+        divergence, stderr, enough, too_fast, params.significance, d_caution
+    )
     labels = label_hazard(
-        np.where(np.isfinite(divergence), divergence, 0.0),
+        divergence,
         speed_m_per_frame=speed_m_per_frame,
         levels=levels,
         informative=informative,

@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
+import numba
 import numpy as np
 
 
@@ -88,20 +89,34 @@ def hazard_score(divergence: np.ndarray, informative: np.ndarray | None = None) 
     divergence: ``(n_phi, H, W)`` in 1 / frame. informative: boolean mask of the same shape
     (default: every finite value).
     """
-    d = np.asarray(divergence, dtype=np.float64)
+    d = np.ascontiguousarray(divergence, dtype=np.float64)
     if d.ndim != 3:
         raise ValueError(f"divergence must have shape (n_phi, H, W), got shape {d.shape}")
-    ok = np.isfinite(d)
-    if informative is not None:
-        informative = np.asarray(informative, dtype=bool)
-        if informative.shape != d.shape:
+    if informative is None:
+        ok = np.ones(d.shape, dtype=bool)
+    else:
+        ok = np.ascontiguousarray(informative, dtype=bool)
+        if ok.shape != d.shape:
             raise ValueError(
-                f"informative mask must have the divergence's shape {d.shape}, got {informative.shape}"
+                f"informative mask must have the divergence's shape {d.shape}, got {ok.shape}"
             )
-        ok &= informative
-    magnitude = np.where(ok, np.abs(np.where(ok, d, 0.0)), -np.inf)
-    score = magnitude.max(axis=0)
-    return np.where(np.isfinite(score), score, np.nan)
+    score = np.empty(d.shape[1:])
+    _score_kernel(d, ok, score)
+    return score
+
+
+@numba.njit(cache=True, nogil=True)
+def _score_kernel(d, ok, score):
+    # max |D| over the directions that are informative and finite; NaN where there is none.
+    n_phi, height, width = d.shape
+    for r in range(height):
+        for c in range(width):
+            best = -1.0
+            for j in range(n_phi):
+                v = d[j, r, c]
+                if ok[j, r, c] and np.isfinite(v):
+                    best = max(best, abs(v))
+            score[r, c] = best if best >= 0.0 else np.nan
 
 
 def label_hazard(

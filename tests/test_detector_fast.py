@@ -8,6 +8,7 @@ windowed least squares it replaces.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -172,3 +173,138 @@ def test_fused_fit_equals_the_numpy_windowed_least_squares(window_px):
 def test_fused_fit_rejects_an_even_window():
     with pytest.raises(ValueError, match="window_px must be a positive odd integer"):
         _moments.windowed_affine_fit_sums(np.ones((7, 9, 9)), np.arange(9.0), np.arange(9.0), 4)
+
+
+def _random_sums(rng, height, width):
+    sums = rng.random((7, height, width)) * 100.0
+    sums[3] = rng.integers(0, 40, (height, width))  # counts
+    sums[[1, 4, 6]] -= 50.0  # signed sums
+    sums[:, :12] = 0.0  # empty rows: singular windows
+    return sums
+
+
+def test_directional_fits_follow_the_error_model_from_the_numpy_fit():
+    # D = c bx + s by and the standard errors of the detector's error model, recomputed in numpy
+    # from the oracle fit: sqrt(C s^2 e^T M^-1 e), s^2 = max(rss / max(n - 4, 1), sigma_t^2).
+    rng = np.random.default_rng(12)
+    height, width, window = 31, 44, 7
+    blocks = np.stack([_random_sums(rng, height, width) for _ in PHIS], axis=1)  # (7, n_phi, ..)
+    blocks = np.ascontiguousarray(blocks.transpose(2, 1, 0, 3))  # (H, n_phi, 7, W)
+    x = np.arange(width) * 2.0 + 0.5 - (2 * width - 1) / 2.0
+    y = np.arange(height) * 2.0 + 0.5 - (2 * height - 1) / 2.0
+    xx, yy = np.meshgrid(x, y)
+    correlation, sigma_t = 4.2, 0.3
+    got = _moments.directional_fits(blocks, x, y, window, PHIS, correlation, sigma_t)
+    assert got.shape == (5, len(PHIS), height, width)
+    for j, phi in enumerate(PHIS):
+        fit = _moments.windowed_affine_fit(*blocks[:, j].transpose(1, 0, 2), xx, yy, window)
+        c, s = np.cos(phi), np.sin(phi)
+        s2 = np.maximum(fit["rss"] / np.maximum(fit["n"] - 4.0, 1.0), sigma_t**2)
+        slope = c * c * fit["m_inv_xx"] + 2 * c * s * fit["m_inv_xy"] + s * s * fit["m_inv_yy"]
+        want = {
+            "d": c * fit["bx"] + s * fit["by"],
+            "d_se": np.sqrt(np.maximum(correlation * s2 * slope, 0.0)),
+            "a": fit["a"],
+            "a_se": np.sqrt(np.maximum(correlation * s2 * fit["m_inv_aa"], 0.0)),
+            "n": fit["n"],
+        }
+        assert np.isnan(want["d"]).any() and np.isfinite(want["d"]).any()
+        for i, key in enumerate(_moments.DIRECTIONAL_FIT):
+            np.testing.assert_array_equal(np.isnan(got[i, j]), np.isnan(want[key]), err_msg=key)
+            np.testing.assert_allclose(got[i, j], want[key], rtol=1e-12, atol=0, err_msg=key)
+
+
+@pytest.mark.parametrize(("h", "w", "height", "width"), [(6, 7, 12, 14), (12, 16, 23, 31)])
+def test_upsample2_is_bilinear_at_the_block_centres(h, w, height, width):
+    # Block j's centre sits at pixel 2 j + 1/2; pixel p takes the two nearest centres with weights
+    # 3/4 and 1/4 in each axis, the border blocks replicated; masked blocks count as zero. The
+    # same as cv2.resize INTER_LINEAR (to its rounding: it combines in another order).
+    rng = np.random.default_rng(13)
+    values = rng.normal(size=(3, h, w))
+    keep = rng.random((3, h, w)) > 0.3
+    got = _moments.upsample2(values, keep, height, width)
+
+    def axis_weights(n_blocks, n_pixels):
+        centres = 2.0 * np.arange(n_blocks) + 0.5
+        p = np.arange(n_pixels, dtype=float)
+        weights = np.clip(1.0 - np.abs(p[:, None] - centres[None, :]) / 2.0, 0.0, None)
+        weights[p < centres[0], 0] = 1.0
+        weights[p > centres[-1], -1] = 1.0
+        return weights  # (n_pixels, n_blocks), each row sums to 1
+
+    wy, wx = axis_weights(h, height), axis_weights(w, width)
+    zeroed = np.where(keep, values, 0.0)
+    want = np.einsum("pi,kij,qj->kpq", wy, zeroed, wx)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
+    opencv = np.stack(
+        [
+            cv2.resize(z, (2 * w, 2 * h), interpolation=cv2.INTER_LINEAR)[:height, :width]
+            for z in zeroed
+        ]
+    )
+    np.testing.assert_allclose(got, opencv, rtol=0, atol=1e-14)
+    with pytest.raises(ValueError, match="at most"):
+        _moments.upsample2(values, keep, 2 * h + 1, width)
+
+
+def test_sampling_region_is_the_definition():
+    rng = np.random.default_rng(14)
+    height, width, margin, half = 19, 26, 3, 2
+    shift = rng.integers(-2, 3, (2, height, width))
+    got = _moments.sampling_region(shift, margin, half)
+    yy, xx = np.mgrid[0:height, 0:width]
+    want = np.ones((height, width), bool)
+    for m in range(-half, half + 1):
+        xs, ys = xx + m * shift[0], yy + m * shift[1]
+        want &= (xs >= margin) & (xs < width - margin) & (ys >= margin) & (ys < height - margin)
+    assert got.dtype == np.uint8
+    np.testing.assert_array_equal(got.astype(bool), want)
+    assert 0 < want.sum() < want.size
+    still = _moments.sampling_region(np.zeros_like(shift), margin, half)
+    assert still.sum() == (height - 2 * margin) * (width - 2 * margin)
+
+
+def test_flow_from_offsets_recovers_a_flow_and_fills_the_gaps():
+    # Offsets a_phi = e_phi . w of a known flow w: the weighted least squares returns w exactly
+    # where two or more directions have data; where none has, the flow comes from the
+    # neighbourhood (a uniform flow: the same w); with no data at all, zero.
+    rng = np.random.default_rng(15)
+    n_phi, height, width = len(PHIS), 20, 30
+    w = np.array([0.7, -1.3])
+    a = np.cos(PHIS)[:, None, None] * w[0] + np.sin(PHIS)[:, None, None] * w[1]
+    a = np.broadcast_to(a, (n_phi, height, width)).copy()
+    a_se = rng.uniform(0.5, 2.0, a.shape)
+    enough = rng.random(a.shape) > 0.2
+    enough[:, :5, :5] = False  # a hole: filled from the neighbourhood
+    got = _moments.flow_from_offsets(a, a_se, enough, PHIS, 15)
+    np.testing.assert_allclose(got, np.broadcast_to(w[:, None, None], got.shape), atol=1e-12)
+    none = _moments.flow_from_offsets(a, a_se, np.zeros_like(enough), PHIS, 15)
+    assert np.all(none == 0.0)
+
+
+def test_finish_is_the_information_test():
+    rng = np.random.default_rng(16)
+    d = rng.normal(0.0, 0.01, (4, 9, 11))
+    se = rng.uniform(0.0, 0.01, d.shape)
+    d[0, 0, 0] = np.nan
+    enough = rng.random(d.shape) > 0.2
+    too_fast = rng.random(d.shape[1:]) > 0.8
+    z, d_caution = 3.0, 0.004
+    got_d, got_se, informative = _moments.finish(d, se, enough, too_fast, z, d_caution)
+    with np.errstate(invalid="ignore"):
+        decided = (np.abs(d) >= z * se) | (np.abs(d) + z * se < d_caution)
+    np.testing.assert_array_equal(informative, enough & decided & ~too_fast[None])
+    np.testing.assert_array_equal(got_d, np.where(enough, d, np.nan))
+    np.testing.assert_array_equal(got_se, np.where(enough, se, np.nan))
+    assert informative.any() and not informative.all()
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_all_finite(dtype):
+    a = np.random.default_rng(17).normal(0.0, 1e30, (3, 4, 5)).astype(dtype)
+    a[0, 0, 0] = np.finfo(dtype).max  # the largest finite value is finite
+    assert _moments.all_finite(a)
+    for bad in (np.nan, np.inf, -np.inf):
+        b = a.copy()
+        b[2, 3, 4] = bad
+        assert not _moments.all_finite(b)

@@ -1,9 +1,11 @@
 """The shared labelling rule: thresholds are speed / distance, labels follow max |D_phi|."""
 
+import warnings
+
 import numpy as np
 import pytest
 
-from divergence.hazard import Hazard, HazardLevels, hazard_image, label_hazard
+from divergence.hazard import Hazard, HazardLevels, hazard_image, hazard_score, label_hazard
 
 
 def test_thresholds_are_speed_over_distance():
@@ -60,3 +62,31 @@ def test_levels_are_validated():
         HazardLevels(danger_distance_m=1.0, caution_distance_m=0.5)
     with pytest.raises(ValueError, match="danger_distance_m"):
         HazardLevels(danger_distance_m=0.0)
+
+
+def test_hazard_score_is_the_largest_informative_finite_magnitude():
+    rng = np.random.default_rng(5)
+    d = rng.normal(0.0, 0.01, (4, 13, 17))
+    d[0, 0, :5] = [np.nan, np.inf, -np.inf, np.nan, np.nan]
+    d[:, 1, 1] = np.nan  # no finite direction: NaN
+    informative = rng.random(d.shape) > 0.3
+    informative[:, 2, 2] = False  # no informative direction: NaN
+    got = hazard_score(d, informative)
+    want = np.full(d.shape[1:], np.nan)
+    for r in range(d.shape[1]):
+        for c in range(d.shape[2]):
+            values = [
+                abs(v)
+                for v, ok in zip(d[:, r, c], informative[:, r, c], strict=True)
+                if ok and np.isfinite(v)
+            ]
+            if values:
+                want[r, c] = max(values)
+    np.testing.assert_array_equal(got, want)
+    assert np.isnan(got[1, 1]) and np.isnan(got[2, 2])
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the all-NaN pixel
+        every_finite = np.nanmax(np.where(np.isfinite(d), np.abs(d), np.nan), axis=0)
+    np.testing.assert_array_equal(hazard_score(d), every_finite)
+    with pytest.raises(ValueError, match="informative mask must have"):
+        hazard_score(d, informative[:2])
