@@ -1,0 +1,230 @@
+"""Private: the detector's per-frame filtering (Gaussian smoothing and its gradient) in one pass.
+
+What: :func:`smooth_and_gradients` gives, for a stack of float32 frames, every frame smoothed
+(what :func:`divergence._moments.smooth` gives) and, for a chosen subset of frames, the smoothed
+gradient (what :func:`divergence._moments.gradients` gives): the same float32 kernels
+(:func:`~divergence._moments.gaussian_kernel`, :func:`~divergence._moments.gaussian_derivative_kernel`,
+radius ``ceil(3 sigma)``), the same ``BORDER_REFLECT_101`` borders, equal to float32 rounding.
+
+Why: OpenCV applies three separable filters per gradient frame (``g x g``, ``d x g``,
+``g x d``: six 1-D passes) and shares nothing between them. Here the separable passes share
+work, five 1-D passes instead of six and only two for a frame without gradient:
+
+- ``V = g_y * I`` (vertical Gaussian), then ``g_x * V`` is the smoothed row and ``d_x * V`` is
+  ``dS/dx``;
+- ``Hz = g_x * I`` (horizontal Gaussian, kept for the last ``2 r + 1`` rows in a ring buffer),
+  then ``d_y * Hz`` is ``dS/dy`` (computed only for the frames whose gradient is wanted).
+
+The frame is streamed row by row: one padded row buffer for ``V``, one for the input row, and
+the ring of ``Hz`` rows (about 10 KB at W = 320) stay in the first-level cache; no full-image
+temporary is made. The symmetric Gaussian and the antisymmetric derivative kernels are applied
+folded, ``g_0 a_0 + sum_j g_j (a_j + a_-j)`` and ``sum_j d_j (a_j - a_-j)``: half the products,
+and a constant frame gives gradients of exactly zero (``a_j - a_-j`` is exactly 0). Every
+innermost loop runs over the pixels of one row and writes a single array (LLVM vectorises
+those); the reflected border columns are written into the padded buffers outside those loops,
+and reflected rows are resolved once per row.
+
+Accuracy: every output is a float32 sum of at most ``K = 2 r + 1`` rounded terms in each of two
+passes, so it differs from the exact real-number filter of the float32 kernels by at most
+``2 gamma_K |k_x|_1 |k_y|_1 max|I|`` (``gamma_K = K u / (1 - K u)``, ``u = 2^-24``) to first
+order; OpenCV's result obeys the same bound, so the two differ by at most twice that
+(tests/test_filters.py asserts it).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from divergence import _moments
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _reflect(i, n):
+    # BORDER_REFLECT_101 for -n < i < 2 n - 1 (n >= 2 r + 1 and |offset| <= r guarantee it).
+    if i < 0:
+        return -i
+    if i >= n:
+        return 2 * n - 2 - i
+    return i
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _pad_ends(buf, r, w):
+    # buf[r : r + w] holds a row; write its reflected (101) ends around it.
+    for j in range(1, r + 1):
+        buf[r - j] = buf[r + j]
+        buf[r + w - 1 + j] = buf[r + w - 1 - j]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _pass(src, c, off0, offp, offm, w, anti, out):
+    # One folded 1-D filter pass writing the w values of ``out``:
+    #   symmetric:     out[x] = c[0] s(off0) + sum_j c[j] (s(offp[j-1]) + s(offm[j-1])),
+    #   antisymmetric: out[x] =                sum_j c[j] (s(offp[j-1]) - s(offm[j-1])),
+    # with s(o) = src[o + x]. Taps three at a time (the tap count is padded to a multiple of 3
+    # with zero coefficients on the centre sample, which add exact zeros to a finite sum): one
+    # loop per three taps instead of one per tap halves the loads and stores of ``out``. Every
+    # loop writes ``out`` only and reads views (an index that may be negative, to numba, blocks
+    # the vectoriser).
+    s0 = src[off0 : off0 + w]
+    c0 = c[0]
+    for q in range(offp.shape[0] // 3):
+        j = 3 * q
+        a1 = src[offp[j] : offp[j] + w]
+        b1 = src[offm[j] : offm[j] + w]
+        a2 = src[offp[j + 1] : offp[j + 1] + w]
+        b2 = src[offm[j + 1] : offm[j + 1] + w]
+        a3 = src[offp[j + 2] : offp[j + 2] + w]
+        b3 = src[offm[j + 2] : offm[j + 2] + w]
+        c1 = c[j + 1]
+        c2 = c[j + 2]
+        c3 = c[j + 3]
+        if q == 0 and anti:
+            for x in range(w):
+                out[x] = c1 * (a1[x] - b1[x]) + c2 * (a2[x] - b2[x]) + c3 * (a3[x] - b3[x])
+        elif q == 0:
+            for x in range(w):
+                out[x] = (
+                    c0 * s0[x] + c1 * (a1[x] + b1[x]) + c2 * (a2[x] + b2[x]) + c3 * (a3[x] + b3[x])
+                )
+        elif anti:
+            for x in range(w):
+                out[x] += c1 * (a1[x] - b1[x]) + c2 * (a2[x] - b2[x]) + c3 * (a3[x] - b3[x])
+        else:
+            for x in range(w):
+                out[x] += c1 * (a1[x] + b1[x]) + c2 * (a2[x] + b2[x]) + c3 * (a3[x] + b3[x])
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _filter_kernel(frames, g, d, r, grad_index, smoothed, gx, gy):
+    # g, d: the kernels folded about their centre, c[0] the centre tap, c[j] tap j (d[0] = 0),
+    # zero-padded to 1 + a multiple of 3 taps; r: the true radius.
+    n_frames, height, width = frames.shape
+    n_taps = g.shape[0] - 1
+    vbuf = np.empty(width + 2 * r, dtype=np.float32)  # V = g_y * I, one row, padded
+    ubuf = np.empty(width + 2 * r, dtype=np.float32)  # U = d_y * I, one row, padded
+    v = vbuf[r : r + width]
+    u = ubuf[r : r + width]
+    # Column offsets (in the padded buffers) and row offsets (in the flat frame) of the taps.
+    hp = np.full(n_taps, r, dtype=np.int64)
+    hm = np.full(n_taps, r, dtype=np.int64)
+    for j in range(1, r + 1):
+        hp[j - 1] = r + j
+        hm[j - 1] = r - j
+    vp = np.empty(n_taps, dtype=np.int64)
+    vm = np.empty(n_taps, dtype=np.int64)
+    for k in range(n_frames):
+        flat = frames[k].reshape(height * width)
+        fi = grad_index[k]
+        for y in range(height):
+            y0 = y * width
+            for j in range(n_taps):
+                if j < r:
+                    vp[j] = _reflect(y + j + 1, height) * width
+                    vm[j] = _reflect(y - j - 1, height) * width
+                else:
+                    vp[j] = y0
+                    vm[j] = y0
+            _pass(flat, g, y0, vp, vm, width, False, v)
+            _pad_ends(vbuf, r, width)
+            _pass(vbuf, g, r, hp, hm, width, False, smoothed[k, y])
+            if fi < 0:
+                continue
+            _pass(vbuf, d, r, hp, hm, width, True, gx[fi, y])
+            _pass(flat, d, y0, vp, vm, width, True, u)
+            _pad_ends(ubuf, r, width)
+            _pass(ubuf, g, r, hp, hm, width, False, gy[fi, y])
+
+
+def _folded(kernel: np.ndarray) -> np.ndarray:
+    # Centre tap then taps 1 .. r of the right half, zero-padded to 1 + a multiple of 3 taps.
+    r = kernel.shape[0] // 2
+    n_taps = 3 * (-(-r // 3))
+    out = np.zeros(1 + n_taps, dtype=np.float32)
+    out[: r + 1] = kernel[r:]
+    return out
+
+
+def _check_out(name: str, arr: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+    if arr is None:
+        return np.empty(shape, dtype=np.float32)
+    if not isinstance(arr, np.ndarray):
+        raise ValueError(f"{name} must be a numpy array or None, got {type(arr).__name__}")
+    if arr.dtype != np.float32 or arr.shape != shape:
+        raise ValueError(
+            f"{name} must be float32 of shape {shape}, got {arr.dtype} of shape {arr.shape}"
+        )
+    if not arr.flags.c_contiguous or not arr.flags.writeable:
+        raise ValueError(f"{name} must be a writeable C-contiguous array, got one that is not")
+    return arr
+
+
+def smooth_and_gradients(
+    frames: np.ndarray,
+    sigma_px: float,
+    gradient_frames: np.ndarray,
+    out_smoothed: np.ndarray | None = None,
+    out_gx: np.ndarray | None = None,
+    out_gy: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every frame smoothed, and the smoothed gradient of the frames ``gradient_frames``.
+
+    ``frames``: ``(N, H, W)`` float32 C-contiguous raw frames (grey), ``H, W >= 2 r + 1`` with the
+    kernel radius ``r = max(1, ceil(3 sigma_px))``. ``sigma_px``: Gaussian standard deviation
+    [px] (design §4, step 1: ``S_k = h * I_k``). ``gradient_frames``: 1-D integer array of F
+    strictly increasing frame indices in ``[0, N)``. ``out_*``: optional float32 C-contiguous
+    outputs of the returned shapes (not overlapping ``frames``).
+
+    Returns ``(smoothed, gx, gy)``: ``smoothed`` ``(N, H, W)`` float32, ``smoothed[k] ==
+    _moments.smooth(frames[k], sigma_px)``; ``gx``, ``gy`` ``(F, H, W)`` float32 [grey / px],
+    ``(gx[i], gy[i]) == _moments.gradients(frames[gradient_frames[i]], sigma_px)``, all to float32
+    rounding (module docstring: the bound).
+    """
+    if not isinstance(frames, np.ndarray) or frames.ndim != 3:
+        got = frames.ndim if isinstance(frames, np.ndarray) else type(frames).__name__
+        raise ValueError(f"frames must be a 3-D (N, H, W) numpy array, got ndim {got}")
+    if frames.dtype != np.float32:
+        raise ValueError(f"frames must be float32, got {frames.dtype}")
+    if not frames.flags.c_contiguous:
+        raise ValueError("frames must be C-contiguous, got a non-contiguous array")
+    sigma = float(sigma_px)
+    if not np.isfinite(sigma) or sigma <= 0.0:
+        raise ValueError(f"sigma_px must be a positive finite number of pixels, got {sigma_px!r}")
+    g, d = _moments._float32_kernels(sigma)
+    radius = g.shape[0] // 2
+    n_frames, height, width = frames.shape
+    if height < 2 * radius + 1 or width < 2 * radius + 1:
+        raise ValueError(
+            f"frames must be at least {2 * radius + 1} x {2 * radius + 1} px (2 r + 1, kernel "
+            f"radius r = {radius} at sigma {sigma} px), got {height} x {width}"
+        )
+    idx = np.asarray(gradient_frames)
+    if idx.ndim != 1 or not (np.issubdtype(idx.dtype, np.integer) or idx.size == 0):
+        raise ValueError(
+            f"gradient_frames must be a 1-D integer array, got ndim {idx.ndim}, dtype {idx.dtype}"
+        )
+    idx = idx.astype(np.int64)
+    if idx.size and (idx.min() < 0 or idx.max() >= n_frames):
+        raise ValueError(
+            f"gradient_frames must lie in [0, {n_frames}), got values from {idx.min()} to "
+            f"{idx.max()}"
+        )
+    if idx.size > 1 and np.any(np.diff(idx) <= 0):
+        raise ValueError(f"gradient_frames must be strictly increasing, got {idx.tolist()}")
+    n_grad = idx.shape[0]
+    smoothed = _check_out("out_smoothed", out_smoothed, (n_frames, height, width))
+    gx = _check_out("out_gx", out_gx, (n_grad, height, width))
+    gy = _check_out("out_gy", out_gy, (n_grad, height, width))
+    outs = {"out_smoothed": smoothed, "out_gx": gx, "out_gy": gy}
+    for name, arr in outs.items():
+        if np.may_share_memory(arr, frames):
+            raise ValueError(f"{name} must not overlap frames (rows are read after writing)")
+    if np.may_share_memory(smoothed, gx) or np.may_share_memory(smoothed, gy):
+        raise ValueError("out_smoothed must not overlap out_gx or out_gy")
+    if n_grad and np.may_share_memory(gx, gy):
+        raise ValueError("out_gx and out_gy must not overlap")
+    grad_index = np.full(n_frames, -1, dtype=np.int64)
+    grad_index[idx] = np.arange(n_grad, dtype=np.int64)
+    _filter_kernel(frames, _folded(g), _folded(d), radius, grad_index, smoothed, gx, gy)
+    return smoothed, gx, gy
