@@ -4,31 +4,38 @@ What: :func:`smooth_and_gradients` gives, for a stack of float32 frames, every f
 (what :func:`divergence._moments.smooth` gives) and, for a chosen subset of frames, the smoothed
 gradient (what :func:`divergence._moments.gradients` gives): the same float32 kernels
 (:func:`~divergence._moments.gaussian_kernel`, :func:`~divergence._moments.gaussian_derivative_kernel`,
-radius ``ceil(3 sigma)``), the same ``BORDER_REFLECT_101`` borders, equal to float32 rounding.
+radius ``r = ceil(3 sigma)``), the same ``BORDER_REFLECT_101`` borders, equal to float32
+rounding (design §4, step 1: ``S_k = h * I_k`` and its spatial gradient).
 
 Why: OpenCV applies three separable filters per gradient frame (``g x g``, ``d x g``,
 ``g x d``: six 1-D passes) and shares nothing between them. Here the separable passes share
-work, five 1-D passes instead of six and only two for a frame without gradient:
+work, five 1-D passes instead of six (two for a frame without gradient), in three loops:
 
-- ``V = g_y * I`` (vertical Gaussian), then ``g_x * V`` is the smoothed row and ``d_x * V`` is
-  ``dS/dx``;
-- ``Hz = g_x * I`` (horizontal Gaussian, kept for the last ``2 r + 1`` rows in a ring buffer),
-  then ``d_y * Hz`` is ``dS/dy`` (computed only for the frames whose gradient is wanted).
+- from the same input rows, ``V = g_y * I`` and ``U = d_y * I`` (vertical Gaussian and
+  derivative);
+- from ``V``, ``g_x * V`` (the smoothed row) and ``d_x * V`` (``dS/dx``);
+- from ``U``, ``g_x * U`` (``dS/dy``).
 
-The frame is streamed row by row: one padded row buffer for ``V``, one for the input row, and
-the ring of ``Hz`` rows (about 10 KB at W = 320) stay in the first-level cache; no full-image
-temporary is made. The symmetric Gaussian and the antisymmetric derivative kernels are applied
-folded, ``g_0 a_0 + sum_j g_j (a_j + a_-j)`` and ``sum_j d_j (a_j - a_-j)``: half the products,
-and a constant frame gives gradients of exactly zero (``a_j - a_-j`` is exactly 0). Every
-innermost loop runs over the pixels of one row and writes a single array (LLVM vectorises
-those); the reflected border columns are written into the padded buffers outside those loops,
-and reflected rows are resolved once per row.
+(The ``dS/dy`` path ``d_y * (g_x * I)`` would need a ring buffer of horizontally filtered rows
+and a copy of each input row into a padded buffer; ``g_x * (d_y * I)`` is the same filter and
+needs neither.) The frame is streamed row by row: the padded ``V`` and ``U`` rows (2.6 KB at
+W = 320) stay in the first-level cache; no full-image temporary is made. The symmetric Gaussian
+and the antisymmetric derivative kernels are applied folded, ``g_0 a_0 + sum_j g_j (a_j +
+a_-j)`` and ``sum_j d_j (a_j - a_-j)``: half the products, and a constant frame gives gradients
+of exactly zero (``a_j - a_-j`` is exactly 0). Every innermost loop runs over the pixels of one
+row, takes three taps at a time and has no branch or integer division; the reflected border
+columns are written into the padded row buffers outside those loops, and reflected rows are
+resolved once per row. Loops writing two arrays (V and U; smoothed and dS/dx) vectorise here
+(AVX2 code, checked with ``inspect_asm``) and were faster than separate passes.
 
-Accuracy: every output is a float32 sum of at most ``K = 2 r + 1`` rounded terms in each of two
-passes, so it differs from the exact real-number filter of the float32 kernels by at most
-``2 gamma_K |k_x|_1 |k_y|_1 max|I|`` (``gamma_K = K u / (1 - K u)``, ``u = 2^-24``) to first
-order; OpenCV's result obeys the same bound, so the two differ by at most twice that
-(tests/test_filters.py asserts it).
+Accuracy: every output is two 1-D passes, each a float32 sum in which a term goes through at
+most ``m = K + 2`` roundings (``K = 2 r + 1`` taps: pair sum, product, chain of additions; the
+zero taps padding the count to a multiple of 3 add exact zeros to finite sums), so by the
+standard bound ``|fl(sum c_j a_j) - sum c_j a_j| <= gamma_m sum |c_j a_j|`` (``gamma_m = m u /
+(1 - m u)``, ``u = 2^-24``) it lies within ``2 gamma_m (1 + gamma_m) |k_x|_1 |k_y|_1 max|I|`` of
+the exact real-number filter of the float32 kernels. OpenCV's float32 ``sepFilter2D`` obeys the
+same bound, so the two differ by at most twice it (tests/test_filters.py asserts both). For
+non-finite input the output is non-finite near it, but may be NaN where OpenCV gives inf.
 """
 
 from __future__ import annotations
@@ -58,15 +65,13 @@ def _pad_ends(buf, r, w):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _pass(src, c, off0, offp, offm, w, anti, out):
-    # One folded 1-D filter pass writing the w values of ``out``:
-    #   symmetric:     out[x] = c[0] s(off0) + sum_j c[j] (s(offp[j-1]) + s(offm[j-1])),
-    #   antisymmetric: out[x] =                sum_j c[j] (s(offp[j-1]) - s(offm[j-1])),
-    # with s(o) = src[o + x]. Taps three at a time (the tap count is padded to a multiple of 3
-    # with zero coefficients on the centre sample, which add exact zeros to a finite sum): one
-    # loop per three taps instead of one per tap halves the loads and stores of ``out``. Every
-    # loop writes ``out`` only and reads views (an index that may be negative, to numba, blocks
-    # the vectoriser).
+def _pass(src, c, off0, offp, offm, w, out):
+    # One folded symmetric 1-D filter pass writing the w values of ``out``:
+    #   out[x] = c[0] s(off0) + sum_j c[j] (s(offp[j-1]) + s(offm[j-1])),  s(o) = src[o + x].
+    # Taps three at a time (the tap count is padded to a multiple of 3 with zero coefficients
+    # on the centre sample, which add exact zeros to a finite sum): one loop per three taps
+    # instead of one per tap cuts the loads and stores of ``out``. Every loop writes ``out``
+    # only and reads views (an index that may be negative, to numba, blocks the vectoriser).
     s0 = src[off0 : off0 + w]
     c0 = c[0]
     for q in range(offp.shape[0] // 3):
@@ -80,20 +85,58 @@ def _pass(src, c, off0, offp, offm, w, anti, out):
         c1 = c[j + 1]
         c2 = c[j + 2]
         c3 = c[j + 3]
-        if q == 0 and anti:
-            for x in range(w):
-                out[x] = c1 * (a1[x] - b1[x]) + c2 * (a2[x] - b2[x]) + c3 * (a3[x] - b3[x])
-        elif q == 0:
+        if q == 0:
             for x in range(w):
                 out[x] = (
                     c0 * s0[x] + c1 * (a1[x] + b1[x]) + c2 * (a2[x] + b2[x]) + c3 * (a3[x] + b3[x])
                 )
-        elif anti:
-            for x in range(w):
-                out[x] += c1 * (a1[x] - b1[x]) + c2 * (a2[x] - b2[x]) + c3 * (a3[x] - b3[x])
         else:
             for x in range(w):
                 out[x] += c1 * (a1[x] + b1[x]) + c2 * (a2[x] + b2[x]) + c3 * (a3[x] + b3[x])
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _dual_pass(src, g, d, off0, offp, offm, w, out_s, out_a):
+    # _pass with g into out_s and, sharing the loads, the antisymmetric pass with d into out_a:
+    #   out_a[x] = sum_j d[j] (s(offp[j-1]) - s(offm[j-1])).
+    # This loop writes two arrays and still vectorises (checked: ymm code, and it was faster
+    # than two separate passes at 320 x 210).
+    s0 = src[off0 : off0 + w]
+    g0 = g[0]
+    for q in range(offp.shape[0] // 3):
+        j = 3 * q
+        a1 = src[offp[j] : offp[j] + w]
+        b1 = src[offm[j] : offm[j] + w]
+        a2 = src[offp[j + 1] : offp[j + 1] + w]
+        b2 = src[offm[j + 1] : offm[j + 1] + w]
+        a3 = src[offp[j + 2] : offp[j + 2] + w]
+        b3 = src[offm[j + 2] : offm[j + 2] + w]
+        g1 = g[j + 1]
+        g2 = g[j + 2]
+        g3 = g[j + 3]
+        d1 = d[j + 1]
+        d2 = d[j + 2]
+        d3 = d[j + 3]
+        if q == 0:
+            for x in range(w):
+                p1 = a1[x]
+                m1 = b1[x]
+                p2 = a2[x]
+                m2 = b2[x]
+                p3 = a3[x]
+                m3 = b3[x]
+                out_s[x] = g0 * s0[x] + g1 * (p1 + m1) + g2 * (p2 + m2) + g3 * (p3 + m3)
+                out_a[x] = d1 * (p1 - m1) + d2 * (p2 - m2) + d3 * (p3 - m3)
+        else:
+            for x in range(w):
+                p1 = a1[x]
+                m1 = b1[x]
+                p2 = a2[x]
+                m2 = b2[x]
+                p3 = a3[x]
+                m3 = b3[x]
+                out_s[x] += g1 * (p1 + m1) + g2 * (p2 + m2) + g3 * (p3 + m3)
+                out_a[x] += d1 * (p1 - m1) + d2 * (p2 - m2) + d3 * (p3 - m3)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -126,15 +169,16 @@ def _filter_kernel(frames, g, d, r, grad_index, smoothed, gx, gy):
                 else:
                     vp[j] = y0
                     vm[j] = y0
-            _pass(flat, g, y0, vp, vm, width, False, v)
-            _pad_ends(vbuf, r, width)
-            _pass(vbuf, g, r, hp, hm, width, False, smoothed[k, y])
             if fi < 0:
+                _pass(flat, g, y0, vp, vm, width, v)
+                _pad_ends(vbuf, r, width)
+                _pass(vbuf, g, r, hp, hm, width, smoothed[k, y])
                 continue
-            _pass(vbuf, d, r, hp, hm, width, True, gx[fi, y])
-            _pass(flat, d, y0, vp, vm, width, True, u)
+            _dual_pass(flat, g, d, y0, vp, vm, width, v, u)
+            _pad_ends(vbuf, r, width)
             _pad_ends(ubuf, r, width)
-            _pass(ubuf, g, r, hp, hm, width, False, gy[fi, y])
+            _dual_pass(vbuf, g, d, r, hp, hm, width, smoothed[k, y], gx[fi, y])
+            _pass(ubuf, g, r, hp, hm, width, gy[fi, y])
 
 
 def _folded(kernel: np.ndarray) -> np.ndarray:

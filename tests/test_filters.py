@@ -73,7 +73,7 @@ def _frames(rng, n, h, w):
     return rng.uniform(0.0, 255.0, (n, h, w)).astype(np.float32)
 
 
-@pytest.mark.parametrize("sigma", [0.7, 1.0, 1.5])
+@pytest.mark.parametrize("sigma", [0.3, 0.5, 0.7, 1.0, 1.5])  # radius 1, 2, 3, 3, 5
 @pytest.mark.parametrize(
     ("n", "h", "w", "idx"),
     [
