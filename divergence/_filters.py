@@ -225,14 +225,18 @@ def smooth_and_gradients(
     ``(gx[i], gy[i]) == _moments.gradients(frames[gradient_frames[i]], sigma_px)``, all to float32
     rounding (module docstring: the bound).
     """
-    if not isinstance(frames, np.ndarray) or frames.ndim != 3:
-        got = frames.ndim if isinstance(frames, np.ndarray) else type(frames).__name__
-        raise ValueError(f"frames must be a 3-D (N, H, W) numpy array, got ndim {got}")
+    if not isinstance(frames, np.ndarray):
+        raise ValueError(f"frames must be a 3-D (N, H, W) numpy array, got {type(frames).__name__}")
+    if frames.ndim != 3:
+        raise ValueError(f"frames must be a 3-D (N, H, W) numpy array, got ndim {frames.ndim}")
     if frames.dtype != np.float32:
         raise ValueError(f"frames must be float32, got {frames.dtype}")
     if not frames.flags.c_contiguous:
         raise ValueError("frames must be C-contiguous, got a non-contiguous array")
-    sigma = float(sigma_px)
+    try:
+        sigma = float(sigma_px)
+    except (TypeError, ValueError):
+        sigma = float("nan")
     if not np.isfinite(sigma) or sigma <= 0.0:
         raise ValueError(f"sigma_px must be a positive finite number of pixels, got {sigma_px!r}")
     g, d = _moments._float32_kernels(sigma)

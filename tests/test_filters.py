@@ -213,6 +213,8 @@ def _good():
         ({"frames": np.zeros((3, 16, 32), np.float32)[:, :, ::2]}, "C-contiguous"),
         ({"sigma_px": 0.0}, "positive finite number of pixels, got 0.0"),
         ({"sigma_px": float("nan")}, "positive finite"),
+        ({"sigma_px": "one"}, "positive finite number of pixels, got 'one'"),
+        ({"frames": [[[0.0] * 16] * 16] * 3}, "numpy array, got list"),
         ({"gradient_frames": np.array([0, 3])}, r"in \[0, 3\), got values from 0 to 3"),
         ({"gradient_frames": np.array([-1])}, r"in \[0, 3\), got values from -1"),
         ({"gradient_frames": np.array([2, 1])}, r"strictly increasing, got \[2, 1\]"),
