@@ -15,8 +15,8 @@ products, ``|fl(sum c_j a_j) - sum c_j a_j| <= gamma_m sum |c_j| |a_j|`` with
 ``gamma_m = m u / (1 - m u)``, ``u = 2^-24``, so after the second pass the result is within
 ``2 gamma_m (1 + gamma_m) |k_x|_1 |k_y|_1 max|I|`` of the exact real filter of the float32
 kernels. OpenCV's float32 path obeys the same bound (its sums, folded or not, round a term at
-most K + 2 times too), so the two
-differ by at most twice it. Against the float64 oracle (exact to ~1e-16) once suffices.
+most K + 2 times too), so the two differ by at most twice it. Against the float64 oracle (exact
+to ~1e-16) once suffices.
 """
 
 from __future__ import annotations
