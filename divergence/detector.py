@@ -133,7 +133,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from divergence import _moments
+from divergence import _filters, _moments
 from divergence.hazard import HazardLevels, label_hazard
 
 __all__ = ["Detection", "DetectorParams", "detect"]
@@ -418,7 +418,6 @@ def central_frames(n_frames: int) -> range:
 
 def _accumulate(
     raw: np.ndarray,
-    smoothed: np.ndarray,
     params: DetectorParams,
     gradient_floor: float,
     shift: np.ndarray | None,
@@ -429,7 +428,8 @@ def _accumulate(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
-    ``raw``, ``smoothed``: ``(N, H, W)`` float32 frames before and after smoothing. ``shift``:
+    ``raw``: ``(N, H, W)`` float32 frames (smoothed here, with their gradients at every
+    ``frame_step``-th central frame, by :func:`divergence._filters.smooth_and_gradients`). ``shift``:
     ``(2, H, W)`` integer px / frame by which frame k+m is sampled at ``x + m shift`` (exact, no
     interpolation), and ``flow`` the smooth flow it was rounded from, or both None. Returns the
     block sums ``(ceil(H / pool), n_phi, 7, ceil(W / pool))`` float64 of
@@ -438,7 +438,7 @@ def _accumulate(
     region ``(H, W)`` uint8 (1 where samples can exist: away from the border, shifted samples
     inside the frame).
     """
-    n_frames, height, width = smoothed.shape
+    n_frames, height, width = raw.shape
     phis = params.phis
     half = temporal_stencil(n_frames) // 2
     if shift is None:
@@ -447,10 +447,7 @@ def _accumulate(
     # The shifted samples must be as far from the border as the unshifted ones.
     region = _moments.sampling_region(shift, margin, half)
     frames = np.array(central_frames(n_frames)[::frame_step], dtype=np.int64)
-    gx = np.empty((len(frames), height, width), dtype=np.float32)
-    gy = np.empty_like(gx)
-    for i, k in enumerate(frames):
-        _moments.gradients(raw[k], params.smoothing_sigma_px, gx[i], gy[i])
+    smoothed, gx, gy = _filters.smooth_and_gradients(raw, params.smoothing_sigma_px, frames)
     blocks = _moments.accumulate_blocks(
         smoothed,
         gx,
@@ -571,14 +568,6 @@ def _upsample_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- public
 
 
-def _smooth_all(stack: np.ndarray, sigma_px: float) -> np.ndarray:
-    """Every frame of ``(N, H, W)`` float32 ``stack`` smoothed (written in place, no stacking)."""
-    out = np.empty_like(stack)
-    for i, frame in enumerate(stack):
-        _moments.smooth(frame, sigma_px, out[i])
-    return out
-
-
 def _coarse_flow(
     stack: np.ndarray, params: DetectorParams, model: _ErrorModel, levels: int
 ) -> np.ndarray:
@@ -586,7 +575,6 @@ def _coarse_flow(
     pyrDown levels, coarsest first: each level is shifted by the flow of the one below it."""
     _, height, width = stack.shape
     coarse = np.stack([cv2.pyrDown(f) for f in stack])
-    coarse_s = _smooth_all(coarse, params.smoothing_sigma_px)
     coarse_window = max(5, (params.window_px // 2) | 1)
     shift = flow = None
     if levels > 1:
@@ -596,7 +584,7 @@ def _coarse_flow(
     # other central frame is enough for it.
     margin = _border_margin(params)
     blocks, region = _accumulate(
-        coarse, coarse_s, params, model.gradient_floor, shift, flow, margin, frame_step=2
+        coarse, params, model.gradient_floor, shift, flow, margin, frame_step=2
     )
     fit = _fit_directions(blocks, region, params, model, coarse_window, outputs=("a", "a_se"))
     flow = _moments.flow_from_offsets(
@@ -619,9 +607,8 @@ def _measure(
         flow = _coarse_flow(stack, params, model, params.coarse_levels)
         too_fast = np.hypot(flow[0], flow[1]) > params.max_image_motion_px
         shift = np.rint(flow)
-    smoothed = _smooth_all(stack, params.smoothing_sigma_px)
     blocks, region = _accumulate(
-        stack, smoothed, params, model.gradient_floor, shift, flow, margin, pool=fine_pool
+        stack, params, model.gradient_floor, shift, flow, margin, pool=fine_pool
     )
     fit = _fit_directions(
         blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")
