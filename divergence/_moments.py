@@ -690,45 +690,76 @@ def directional_fits(
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _upsample2_kernel(values, keep, out):
-    # values (n, h, w) float64, keep (n, h, w) bool: cv2.resize(where(keep, values, 0), 2x,
-    # INTER_LINEAR) cropped to out (n, H, W): block centres at 2 j + 1 / 2, weights 1/4 and 3/4
-    # (exact), the border row and column replicated; horizontal first, then vertical, as OpenCV.
+    # values (n, h, w) float64, keep (n, h, w) bool: where(keep, values, 0) interpolated to
+    # out (n, H, W), H <= 2 h, W <= 2 w: block j's centre at pixel 2 j + 1 / 2, so pixel 2 i
+    # takes blocks i - 1, i with weights 1/4, 3/4 and pixel 2 i + 1 blocks i, i + 1 with 3/4,
+    # 1/4; beyond the first and last centre the border block is replicated. Rows first, then
+    # columns. Branch-free inner loops (they vectorise).
     n, h, w = values.shape
     height, width = out.shape[1:]
-    row = np.empty((h, width))
+    z = np.empty(w)
+    rows = np.empty((h, 2 * w))
     for k in range(n):
         for r in range(h):
             src = values[k, r]
             ok = keep[k, r]
-            dst = row[r]
-            for big in range(width):
-                i = big // 2
-                if big % 2 == 0:
-                    lo, hi, w_lo, w_hi = i - 1, i, 0.25, 0.75
-                else:
-                    lo, hi, w_lo, w_hi = i, i + 1, 0.75, 0.25
-                if lo < 0:
-                    lo, hi, w_lo, w_hi = 0, 0, 1.0, 0.0
-                if hi > w - 1:
-                    lo, hi, w_lo, w_hi = w - 1, w - 1, 1.0, 0.0
-                v_lo = src[lo] if ok[lo] else 0.0
-                v_hi = src[hi] if ok[hi] else 0.0
-                dst[big] = v_lo * w_lo + v_hi * w_hi
+            for q in range(w):
+                z[q] = src[q] if ok[q] else 0.0
+            dst = rows[r]
+            dst[0] = z[0]
+            dst[2 * w - 1] = z[w - 1]
+            for i in range(1, w):
+                dst[2 * i] = z[i - 1] * 0.25 + z[i] * 0.75
+            for i in range(w - 1):
+                dst[2 * i + 1] = z[i] * 0.75 + z[i + 1] * 0.25
         for big in range(height):
             i = big // 2
-            if big % 2 == 0:
-                lo, hi, w_lo, w_hi = i - 1, i, 0.25, 0.75
-            else:
-                lo, hi, w_lo, w_hi = i, i + 1, 0.75, 0.25
-            if lo < 0:
-                lo, hi, w_lo, w_hi = 0, 0, 1.0, 0.0
-            if hi > h - 1:
-                lo, hi, w_lo, w_hi = h - 1, h - 1, 1.0, 0.0
-            a = row[lo]
-            b = row[hi]
             dst = out[k, big]
-            for x in range(width):
-                dst[x] = a[x] * w_lo + b[x] * w_hi
+            if big == 0 or big == 2 * h - 1:
+                a = rows[0] if big == 0 else rows[h - 1]
+                for x in range(width):
+                    dst[x] = a[x]
+                continue
+            if big % 2 == 0:
+                a = rows[i - 1]
+                b = rows[i]
+                for x in range(width):
+                    dst[x] = a[x] * 0.25 + b[x] * 0.75
+            else:
+                a = rows[i]
+                b = rows[i + 1]
+                for x in range(width):
+                    dst[x] = a[x] * 0.75 + b[x] * 0.25
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nearest2_kernel(mask, out):
+    # out[k, p, q] = mask[k, p // 2, q // 2]
+    n, height, width = out.shape
+    for k in range(n):
+        for big in range(height):
+            src = mask[k, big // 2]
+            dst = out[k, big]
+            for q in range(width // 2):
+                v = src[q]
+                dst[2 * q] = v
+                dst[2 * q + 1] = v
+            if width % 2:
+                dst[width - 1] = src[width // 2]
+
+
+def nearest2(mask: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Block grid ``(n, h, w)`` bool to pixels ``(n, height, width)``: pixel p takes block
+    ``p // 2`` (``height <= 2 h``, ``width <= 2 w``)."""
+    mask = np.ascontiguousarray(mask, dtype=bool)
+    n, h, w = mask.shape
+    if not (0 < height <= 2 * h and 0 < width <= 2 * w):
+        raise ValueError(
+            f"nearest2 needs an output of at most {2 * h} x {2 * w}, got {height} x {width}"
+        )
+    out = np.empty((n, height, width), dtype=bool)
+    _nearest2_kernel(mask, out)
+    return out
 
 
 def upsample2(values: np.ndarray, keep: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -774,22 +805,42 @@ def all_finite(array: np.ndarray) -> bool:
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _region_kernel(shift, margin, half, region):
+    # The samples x + m shift, m = -half .. half, lie on a segment: inside the (convex) margin
+    # rectangle when its two ends (and the pixel, m = 0) are.
     height, width = region.shape
+    x_hi = width - margin
+    y_hi = height - margin
     for y in range(height):
+        sx = shift[0, y]
+        sy = shift[1, y]
+        dst = region[y]
+        row_ok = (margin <= y) & (y < y_hi)
         for x in range(width):
-            inside = margin <= y < height - margin and margin <= x < width - margin
-            for m in range(-half, half + 1):
-                xs = x + m * shift[0, y, x]
-                ys = y + m * shift[1, y, x]
-                inside = inside and margin <= xs < width - margin and margin <= ys < height - margin
-            region[y, x] = 1 if inside else 0
+            xa = x + half * sx[x]
+            xb = x - half * sx[x]
+            ya = y + half * sy[x]
+            yb = y - half * sy[x]
+            inside = (
+                row_ok
+                & (margin <= x)
+                & (x < x_hi)
+                & (margin <= xa)
+                & (xa < x_hi)
+                & (margin <= xb)
+                & (xb < x_hi)
+                & (margin <= ya)
+                & (ya < y_hi)
+                & (margin <= yb)
+                & (yb < y_hi)
+            )
+            dst[x] = np.uint8(1) if inside else np.uint8(0)
 
 
 def sampling_region(shift: np.ndarray, margin: int, half: int) -> np.ndarray:
     """``(H, W)`` uint8: 1 where a sample may be taken, the pixel and its shifted samples
     ``x + m shift`` (m = -half .. half, ``shift`` ``(2, H, W)`` integer px) all at least
     ``margin`` px inside the frame."""
-    shift = np.ascontiguousarray(shift, dtype=np.int64)
+    shift = np.ascontiguousarray(shift, dtype=np.int32)
     region = np.empty(shift.shape[1:], dtype=np.uint8)
     _region_kernel(shift, int(margin), int(half), region)
     return region
@@ -872,19 +923,26 @@ def flow_from_offsets(
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _finish_kernel(d, se, enough, too_fast, z, d_caution, out_d, out_se, informative):
-    n_phi, height, width = d.shape
+    # Planes (n_phi, P) and too_fast (P,): branch-free loops over the pixels (they vectorise).
+    n_phi, size = d.shape
     nan = np.nan
     for j in range(n_phi):
-        for r in range(height):
-            for q in range(width):
-                e = enough[j, r, q]
-                v = d[j, r, q]
-                s = se[j, r, q]
-                size = abs(v)
-                decided = (size >= z * s) or (size + z * s < d_caution)
-                informative[j, r, q] = e and decided and not too_fast[r, q]
-                out_d[j, r, q] = v if e else nan
-                out_se[j, r, q] = s if e else nan
+        dj = d[j]
+        sj = se[j]
+        ej = enough[j]
+        inf_j = informative[j]
+        od = out_d[j]
+        os = out_se[j]
+        for p in range(size):
+            v = dj[p]
+            s = sj[p]
+            size_v = abs(v)
+            decided = (size_v >= z * s) | (size_v + z * s < d_caution)
+            inf_j[p] = ej[p] & decided & ~too_fast[p]
+        for p in range(size):
+            od[p] = dj[p] if ej[p] else nan
+        for p in range(size):
+            os[p] = sj[p] if ej[p] else nan
 
 
 def finish(
@@ -903,18 +961,19 @@ def finish(
     """
     d = np.ascontiguousarray(d, dtype=np.float64)
     se = np.ascontiguousarray(se, dtype=np.float64)
+    n_phi = d.shape[0]
     out_d = np.empty_like(d)
     out_se = np.empty_like(se)
     informative = np.empty(d.shape, dtype=bool)
     _finish_kernel(
-        d,
-        se,
-        np.ascontiguousarray(enough, dtype=bool),
-        np.ascontiguousarray(too_fast, dtype=bool),
+        d.reshape(n_phi, -1),
+        se.reshape(n_phi, -1),
+        np.ascontiguousarray(enough, dtype=bool).reshape(n_phi, -1),
+        np.ascontiguousarray(too_fast, dtype=bool).reshape(-1),
         float(significance),
         float(d_caution),
-        out_d,
-        out_se,
-        informative,
+        out_d.reshape(n_phi, -1),
+        out_se.reshape(n_phi, -1),
+        informative.reshape(n_phi, -1),
     )
     return out_d, out_se, informative

@@ -17,7 +17,7 @@ on the obstacle away from its boundary, the fraction of those pixels labelled da
 fraction of background pixels away from boundaries labelled danger; and, on pure pan, tilt and
 roll sequences, the fractions of the image labelled danger and caution.
 
-    python -m divergence.benchmark [--out results/benchmark/benchmark.json] [--repeats 7]
+    python -m divergence.benchmark [--out results/benchmark/benchmark.json] [--repeats 15]
 """
 
 from __future__ import annotations
@@ -90,14 +90,19 @@ def rotation_fractions(det: Detection) -> dict[str, float]:
     }
 
 
-def _median_time(fn, repeats: int) -> float:
-    fn()  # warm up (allocations, OpenCV's first-call costs)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def _median_times(fns: dict, repeats: int) -> dict[str, float]:
+    """Median wall time (s) of each function, the runs interleaved (a, b, c, a, b, c, ...) so
+    that a shared machine's drift falls on all of them alike; one warm-up run each first
+    (compilation, allocations, OpenCV's first-call costs)."""
+    for fn in fns.values():
         fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(t)) for name, t in times.items()}
 
 
 def _rotation_sequences(k_matrix, n_frames, width, height, seed):
@@ -126,7 +131,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output file")
     parser.add_argument("--frames", type=Path, default=None, help="a rendered sequence (.npz)")
-    parser.add_argument("--repeats", type=int, default=7, help="timed repetitions (median)")
+    parser.add_argument("--repeats", type=int, default=15, help="timed repetitions (median)")
     parser.add_argument("--n-frames", type=int, default=24, help="frames of the synthetic sequence")
     parser.add_argument("--speed", type=float, default=0.003, help="[m / frame] synthetic speed")
     parser.add_argument("--seed", type=int, default=0, help="texture seed of the synthetic scene")
@@ -167,11 +172,15 @@ def main(argv: list[str] | None = None) -> dict:
     n_frames, height, width = frames.shape
     params = DetectorParams()
 
-    det_s = _median_time(lambda: detect(frames, k_matrix, speed_m_per_frame=speed), args.repeats)
-    dis_s = _median_time(
-        lambda: detect_dis(frames, k_matrix, speed_m_per_frame=speed), args.repeats
+    timed = _median_times(
+        {
+            "detector": lambda: detect(frames, k_matrix, speed_m_per_frame=speed),
+            "baseline": lambda: detect_dis(frames, k_matrix, speed_m_per_frame=speed),
+            "flow": lambda: dis_flows(frames),
+        },
+        args.repeats,
     )
-    flow_s = _median_time(lambda: dis_flows(frames), args.repeats)
+    det_s, dis_s, flow_s = timed["detector"], timed["baseline"], timed["flow"]
 
     det = detect(frames, k_matrix, speed_m_per_frame=speed)
     base = detect_dis(frames, k_matrix, speed_m_per_frame=speed)

@@ -514,8 +514,7 @@ def _fit_directions(
     if pool != 2:
         raise ValueError(f"pool must be 1 or 2, got {pool!r}")
     full = {name: _moments.upsample2(out[name], enough, height, width) for name in outputs}
-    # Nearest block: pixel p lies in block p // 2.
-    full["enough"] = enough.repeat(2, axis=1).repeat(2, axis=2)[:, :height, :width]
+    full["enough"] = _moments.nearest2(enough, height, width)  # pixel p lies in block p // 2
     return full
 
 

@@ -101,22 +101,26 @@ def hazard_score(divergence: np.ndarray, informative: np.ndarray | None = None) 
                 f"informative mask must have the divergence's shape {d.shape}, got {ok.shape}"
             )
     score = np.empty(d.shape[1:])
-    _score_kernel(d, ok, score)
+    _score_kernel(d.reshape(d.shape[0], -1), ok.reshape(d.shape[0], -1), score.reshape(-1))
     return score
 
 
 @numba.njit(cache=True, nogil=True)
 def _score_kernel(d, ok, score):
     # max |D| over the directions that are informative and finite; NaN where there is none.
-    n_phi, height, width = d.shape
-    for r in range(height):
-        for c in range(width):
-            best = -1.0
-            for j in range(n_phi):
-                v = d[j, r, c]
-                if ok[j, r, c] and np.isfinite(v):
-                    best = max(best, abs(v))
-            score[r, c] = best if best >= 0.0 else np.nan
+    # Planes (n_phi, P): branch-free loops over the pixels (they vectorise).
+    n_phi, size = d.shape
+    for p in range(size):
+        score[p] = -1.0
+    for j in range(n_phi):
+        dj = d[j]
+        oj = ok[j]
+        for p in range(size):
+            v = abs(dj[p])
+            better = oj[p] & (v < np.inf) & (v > score[p])  # NaN compares False
+            score[p] = v if better else score[p]
+    for p in range(size):
+        score[p] = score[p] if score[p] >= 0.0 else np.nan
 
 
 def label_hazard(

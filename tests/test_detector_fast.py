@@ -308,3 +308,13 @@ def test_all_finite(dtype):
         b = a.copy()
         b[2, 3, 4] = bad
         assert not _moments.all_finite(b)
+
+
+def test_nearest2_takes_the_block_of_each_pixel():
+    mask = np.random.default_rng(18).random((2, 5, 7)) > 0.5
+    for height, width in ((10, 14), (9, 13)):
+        got = _moments.nearest2(mask, height, width)
+        rows, cols = np.arange(height) // 2, np.arange(width) // 2
+        np.testing.assert_array_equal(got, mask[:, rows][:, :, cols])
+    with pytest.raises(ValueError, match="at most 10 x 14"):
+        _moments.nearest2(mask, 11, 14)
