@@ -804,6 +804,26 @@ def all_finite(array: np.ndarray) -> bool:
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
+def _block_counts_kernel(region, pool, out):
+    height, width = region.shape
+    for y in range(height):
+        dst = out[y // pool]
+        src = region[y]
+        for x in range(width):
+            dst[x // pool] += src[x]
+
+
+def block_counts(region: np.ndarray, pool: int) -> np.ndarray:
+    """``(ceil(H / pool), ceil(W / pool))`` float64: the nonzero pixels of the ``(H, W)`` uint8
+    0/1 ``region`` in each ``pool x pool`` block (partial blocks at the far edges)."""
+    region = np.ascontiguousarray(region, dtype=np.uint8)
+    height, width = region.shape
+    out = np.zeros((-(-height // pool), -(-width // pool)))
+    _block_counts_kernel(region, int(pool), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _region_kernel(shift, margin, half, region):
     # The samples x + m shift, m = -half .. half, lie on a segment: inside the (convex) margin
     # rectangle when its two ends (and the pixel, m = 0) are.

@@ -497,9 +497,7 @@ def _fit_directions(
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
     # part of the window where samples can exist (away from the border, shifted samples inside)
     # lies within a quarter window of p, so the estimate interpolates and does not extrapolate.
-    padded = np.zeros((grid_h * pool, grid_w * pool))
-    padded[:height, :width] = region
-    support = padded.reshape(grid_h, pool, grid_w, pool).sum(axis=(1, 3))
+    support = _moments.block_counts(region, pool)
     moments = np.stack([support, support * x[None, :], support * y[:, None]], axis=-1)
     s0, sx, sy = np.moveaxis(_moments.box_sum(moments, pooled_window), -1, 0)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -526,12 +524,15 @@ def _resize(image: np.ndarray, factor: int, height: int, width: int, interpolati
     return big[:height, :width]
 
 
-def _global_motion_px(frames: np.ndarray, params: DetectorParams) -> float:
+def _global_motion_px(
+    frames: np.ndarray, params: DetectorParams, half_res: np.ndarray | None = None
+) -> float:
     """RMS image motion (px / frame) from a quarter-resolution copy (module docstring, Limits).
 
     Measured on three frame triplets (start, middle, end of the sequence); the median is
     returned: the sequence's typical motion (an approach speeds up towards its end, where the
-    pixels beyond the limit are refused one by one by the coarse flow).
+    pixels beyond the limit are refused one by one by the coarse flow). ``half_res``: the
+    frames already reduced once by ``cv2.pyrDown`` (the coarse pass's), or None.
     """
     levels = 2
     model = error_model(params, 3)
@@ -539,8 +540,11 @@ def _global_motion_px(frames: np.ndarray, params: DetectorParams) -> float:
     n = frames.shape[0]
     measured = []
     for centre in sorted({1, n // 2, n - 2}):
-        small = frames[centre - 1 : centre + 2]
-        for _ in range(levels):
+        if half_res is None:  # ``half_res``: the frames reduced once, when already made
+            small = [cv2.pyrDown(f) for f in frames[centre - 1 : centre + 2]]
+        else:
+            small = half_res[centre - 1 : centre + 2]
+        for _ in range(levels - 1):
             small = [cv2.pyrDown(f) for f in small]
         prev, mid, nxt = (_moments.smooth(f, params.smoothing_sigma_px) for f in small)
         gx, gy = _moments.gradients(small[1], params.smoothing_sigma_px)
@@ -568,12 +572,18 @@ def _upsample_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
 
 
 def _coarse_flow(
-    stack: np.ndarray, params: DetectorParams, model: _ErrorModel, levels: int
+    stack: np.ndarray,
+    params: DetectorParams,
+    model: _ErrorModel,
+    levels: int,
+    coarse: np.ndarray | None = None,
 ) -> np.ndarray:
     """Local mean flow ``(2, H, W)`` (px / frame at the resolution of ``stack``) from ``levels``
-    pyrDown levels, coarsest first: each level is shifted by the flow of the one below it."""
+    pyrDown levels, coarsest first: each level is shifted by the flow of the one below it.
+    ``coarse``: ``stack`` reduced once by ``cv2.pyrDown``, if already made."""
     _, height, width = stack.shape
-    coarse = np.stack([cv2.pyrDown(f) for f in stack])
+    if coarse is None:
+        coarse = _pyr_down(stack)
     coarse_window = max(5, (params.window_px // 2) | 1)
     shift = flow = None
     if levels > 1:
@@ -592,10 +602,21 @@ def _coarse_flow(
     return _upsample_flow(flow, height, width)
 
 
+def _pyr_down(stack: np.ndarray) -> np.ndarray:
+    """Every frame of ``(N, H, W)`` reduced once by ``cv2.pyrDown``."""
+    first = cv2.pyrDown(stack[0])
+    out = np.empty((stack.shape[0], *first.shape), dtype=first.dtype)
+    out[0] = first
+    for i in range(1, stack.shape[0]):
+        cv2.pyrDown(stack[i], dst=out[i])
+    return out
+
+
 def _measure(
-    stack: np.ndarray, params: DetectorParams, n_frames: int
+    stack: np.ndarray, params: DetectorParams, n_frames: int, half_res: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Coarse passes, shift, fine pass at the working level: (D, stderr, enough, too_fast)."""
+    """Coarse passes, shift, fine pass at the working level: (D, stderr, enough, too_fast).
+    ``half_res``: ``stack`` reduced once by ``cv2.pyrDown``, if already made."""
     _, height, width = stack.shape
     model = error_model(params, n_frames)
     margin = _border_margin(params)
@@ -603,7 +624,7 @@ def _measure(
     shift = flow = None
     too_fast = np.zeros((height, width), dtype=bool)
     if params.coarse_to_fine:
-        flow = _coarse_flow(stack, params, model, params.coarse_levels)
+        flow = _coarse_flow(stack, params, model, params.coarse_levels, half_res)
         too_fast = np.hypot(flow[0], flow[1]) > params.max_image_motion_px
         shift = np.rint(flow)
     blocks, region = _accumulate(
@@ -655,7 +676,7 @@ def detect(
     scale = 2**params.pyramid_level
     if params.pyramid_level:
         for _ in range(params.pyramid_level):
-            work = np.stack([cv2.pyrDown(f) for f in work])
+            work = _pyr_down(work)
         level_params = replace(
             params,
             window_px=max(5, round(params.window_px / scale) | 1),
@@ -670,7 +691,9 @@ def detect(
     )
     thresholds["working_scale"] = (float(scale), "full-resolution px per working px")
 
-    motion = scale * _global_motion_px(work, level_params)
+    # The coarse pass's half-resolution frames, made once (the motion check uses three triplets).
+    half_res = _pyr_down(work) if params.coarse_to_fine else None
+    motion = scale * _global_motion_px(work, level_params, half_res)
     thresholds["measured_rms_motion"] = (motion, "px / frame")
     if motion > params.max_image_motion_px:
         raise ValueError(
@@ -678,7 +701,7 @@ def detect(
             f"to max_image_motion_px = {params.max_image_motion_px} px / frame (take frames closer "
             "in time or move slower)"
         )
-    divergence, stderr, enough, too_fast = _measure(work, level_params, n_frames)
+    divergence, stderr, enough, too_fast = _measure(work, level_params, n_frames, half_res)
     if params.pyramid_level:
         divergence, stderr = (
             np.stack(

@@ -318,3 +318,13 @@ def test_nearest2_takes_the_block_of_each_pixel():
         np.testing.assert_array_equal(got, mask[:, rows][:, :, cols])
     with pytest.raises(ValueError, match="at most 10 x 14"):
         _moments.nearest2(mask, 11, 14)
+
+
+def test_block_counts_sum_each_block_of_the_region():
+    region = (np.random.default_rng(19).random((9, 13)) > 0.4).astype(np.uint8)
+    for pool in (1, 2, 3):
+        got = _moments.block_counts(region, pool)
+        gh, gw = -(-9 // pool), -(-13 // pool)
+        padded = np.zeros((gh * pool, gw * pool))
+        padded[:9, :13] = region
+        np.testing.assert_array_equal(got, padded.reshape(gh, pool, gw, pool).sum(axis=(1, 3)))
