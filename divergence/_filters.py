@@ -140,9 +140,10 @@ def _dual_pass(src, g, d, off0, offp, offm, w, out_s, out_a):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _filter_kernel(frames, g, d, r, grad_index, smoothed, gx, gy):
+def _filter_kernel(frames, g, d, r, grad_index, rows_first, smoothed, gx, gy):
     # g, d: the kernels folded about their centre, c[0] the centre tap, c[j] tap j (d[0] = 0),
-    # zero-padded to 1 + a multiple of 3 taps; r: the true radius.
+    # zero-padded to 1 + a multiple of 3 taps; r: the true radius. rows_first: the outputs are
+    # (H, N, W) and (H, F, W) instead of (N, H, W) and (F, H, W).
     n_frames, height, width = frames.shape
     n_taps = g.shape[0] - 1
     vbuf = np.empty(width + 2 * r, dtype=np.float32)  # V = g_y * I, one row, padded
@@ -169,16 +170,19 @@ def _filter_kernel(frames, g, d, r, grad_index, smoothed, gx, gy):
                 else:
                     vp[j] = y0
                     vm[j] = y0
+            out_s = smoothed[y, k] if rows_first else smoothed[k, y]
             if fi < 0:
                 _pass(flat, g, y0, vp, vm, width, v)
                 _pad_ends(vbuf, r, width)
-                _pass(vbuf, g, r, hp, hm, width, smoothed[k, y])
+                _pass(vbuf, g, r, hp, hm, width, out_s)
                 continue
+            out_x = gx[y, fi] if rows_first else gx[fi, y]
+            out_y = gy[y, fi] if rows_first else gy[fi, y]
             _dual_pass(flat, g, d, y0, vp, vm, width, v, u)
             _pad_ends(vbuf, r, width)
             _pad_ends(ubuf, r, width)
-            _dual_pass(vbuf, g, d, r, hp, hm, width, smoothed[k, y], gx[fi, y])
-            _pass(ubuf, g, r, hp, hm, width, gy[fi, y])
+            _dual_pass(vbuf, g, d, r, hp, hm, width, out_s, out_x)
+            _pass(ubuf, g, r, hp, hm, width, out_y)
 
 
 def _folded(kernel: np.ndarray) -> np.ndarray:
@@ -211,6 +215,8 @@ def smooth_and_gradients(
     out_smoothed: np.ndarray | None = None,
     out_gx: np.ndarray | None = None,
     out_gy: np.ndarray | None = None,
+    *,
+    rows_first: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every frame smoothed, and the smoothed gradient of the frames ``gradient_frames``.
 
@@ -223,7 +229,9 @@ def smooth_and_gradients(
     Returns ``(smoothed, gx, gy)``: ``smoothed`` ``(N, H, W)`` float32, ``smoothed[k] ==
     _moments.smooth(frames[k], sigma_px)``; ``gx``, ``gy`` ``(F, H, W)`` float32 [grey / px],
     ``(gx[i], gy[i]) == _moments.gradients(frames[gradient_frames[i]], sigma_px)``, all to float32
-    rounding (module docstring: the bound).
+    rounding (module docstring: the bound). ``rows_first``: return (and take as ``out_*``)
+    ``(H, N, W)`` and ``(H, F, W)`` arrays instead, every frame's row y side by side (the layout
+    :func:`divergence._moments.accumulate_blocks` reads row by row), the same values.
     """
     if not isinstance(frames, np.ndarray):
         raise ValueError(f"frames must be a 3-D (N, H, W) numpy array, got {type(frames).__name__}")
@@ -261,9 +269,13 @@ def smooth_and_gradients(
     if idx.size > 1 and np.any(np.diff(idx) <= 0):
         raise ValueError(f"gradient_frames must be strictly increasing, got {idx.tolist()}")
     n_grad = idx.shape[0]
-    smoothed = _check_out("out_smoothed", out_smoothed, (n_frames, height, width))
-    gx = _check_out("out_gx", out_gx, (n_grad, height, width))
-    gy = _check_out("out_gy", out_gy, (n_grad, height, width))
+    if rows_first:
+        s_shape, g_shape = (height, n_frames, width), (height, n_grad, width)
+    else:
+        s_shape, g_shape = (n_frames, height, width), (n_grad, height, width)
+    smoothed = _check_out("out_smoothed", out_smoothed, s_shape)
+    gx = _check_out("out_gx", out_gx, g_shape)
+    gy = _check_out("out_gy", out_gy, g_shape)
     outs = {"out_smoothed": smoothed, "out_gx": gx, "out_gy": gy}
     for name, arr in outs.items():
         if np.may_share_memory(arr, frames):
@@ -274,5 +286,7 @@ def smooth_and_gradients(
         raise ValueError("out_gx and out_gy must not overlap")
     grad_index = np.full(n_frames, -1, dtype=np.int64)
     grad_index[idx] = np.arange(n_grad, dtype=np.int64)
-    _filter_kernel(frames, _folded(g), _folded(d), radius, grad_index, smoothed, gx, gy)
+    _filter_kernel(
+        frames, _folded(g), _folded(d), radius, grad_index, bool(rows_first), smoothed, gx, gy
+    )
     return smoothed, gx, gy

@@ -245,7 +245,10 @@ def _accumulate_blocks_kernel(
     # so no sum cancels, and the buffer (36 KB at W = 320) stays in the first-level cache. Once
     # per image row it is added, in float64, to the block sums. No integer division in the
     # loops: a division by the runtime ``pool`` per element cost more than all the rest.
-    n_frames = gx.shape[0]
+    # smoothed (H, N, W), gx and gy (H, F, W): the rows y of every frame side by side, so one
+    # image row's data are contiguous (streams that the prefetcher follows).
+    n_frames = gx.shape[1]
+    n_all = smoothed.shape[1]
     n_phi = cos_phi.shape[0]
     height, width = region.shape
     f32 = np.float32
@@ -262,10 +265,12 @@ def _accumulate_blocks_kernel(
     block = np.empty(width, dtype=np.int64)
     for x in range(width):
         block[x] = x // pool
-    # Flat offsets of the samples x + m shift of frame k + m, m = -2, -1, 1, 2 (clamped: outside
-    # the region, where they may leave the frame, the samples are masked out anyway).
+    # Flat offsets of the samples x + m shift of frame 0 (frame k + m adds (k + m) W), m = -2,
+    # -1, 1, 2 (clamped: outside the region, where they may leave the frame, the samples are
+    # masked out anyway).
     offsets = np.empty((4, width), dtype=np.uint32)  # unsigned: no wraparound test, vectorises
-    flat = smoothed.reshape(smoothed.shape[0], height * width)
+    flat = smoothed.reshape(height * n_all * width)
+    row_stride = n_all * width
     cf = cos_phi.astype(f32)
     sf = sin_phi.astype(f32)
     c8 = f32(8.0 / 12.0)
@@ -285,7 +290,7 @@ def _accumulate_blocks_kernel(
             for x in range(width):
                 xs = min(max(x + m * shift[0, y, x], 0), width - 1)
                 ys = min(max(y + m * shift[1, y, x], 0), height - 1)
-                offsets[i, x] = ys * width + xs
+                offsets[i, x] = ys * row_stride + xs
         for j in range(n_phi):
             c = cf[j]
             s = sf[j]
@@ -298,15 +303,15 @@ def _accumulate_blocks_kernel(
                     f32(shift[1, y, x]) - flow[1, y, x]
                 )
         for f in range(n_frames):
-            a = gx[f, y]
-            b = gy[f, y]
+            a = gx[y, f]
+            b = gy[y, f]
             k = frames[f]
             # Temporal derivative, 5-frame (half = 2) or 3-frame stencil, of the shifted frames.
             if half == 2:
-                s_m2 = flat[k - 2]
-                s_m1 = flat[k - 1]
-                s_p1 = flat[k + 1]
-                s_p2 = flat[k + 2]
+                s_m2 = flat[(k - 2) * width :]
+                s_m1 = flat[(k - 1) * width :]
+                s_p1 = flat[(k + 1) * width :]
+                s_p2 = flat[(k + 2) * width :]
                 o_m2 = offsets[0]
                 o_m1 = offsets[1]
                 o_p1 = offsets[2]
@@ -316,8 +321,8 @@ def _accumulate_blocks_kernel(
                         s_p2[o_p2[x]] - s_m2[o_m2[x]]
                     ) * c1
             else:
-                s_m1 = flat[k - 1]
-                s_p1 = flat[k + 1]
+                s_m1 = flat[(k - 1) * width :]
+                s_p1 = flat[(k + 1) * width :]
                 o_m1 = offsets[1]
                 o_p1 = offsets[2]
                 for x in range(width):
@@ -413,6 +418,8 @@ def accumulate_blocks(
     gradient_floor: float,
     bin_tolerance_rad: float,
     pool: int,
+    *,
+    rows_first: bool = False,
 ) -> np.ndarray:
     """Sums over frames and ``pool x pool`` pixel blocks of the brightness-constancy products.
 
@@ -429,9 +436,18 @@ def accumulate_blocks(
     of it (``g_e = g . e_j``, ``g_p = g . e_perp``, ``e_perp = (-sin, cos)``). Returns
     ``(ceil(H / pool), n_phi, 7, ceil(W / pool))`` float64: the sums of :data:`BLOCK_SUMS`,
     ``g_e^2, g_e y, y^2, 1, g_e g_p, g_p^2, g_p y`` (float32 over one pixel's frames, then
-    float64 over the block).
+    float64 over the block). ``rows_first``: ``smoothed`` is ``(H, N, W)`` and ``gx``, ``gy`` are
+    ``(H, F, W)`` (:func:`divergence._filters.smooth_and_gradients` with ``rows_first``: the
+    kernel's layout, no copy); otherwise they are transposed into it here.
     """
-    height, width = gx.shape[1:]
+    f32 = np.float32
+    if not rows_first:
+        smoothed, gx, gy = (
+            np.ascontiguousarray(np.asarray(a, dtype=f32).transpose(1, 0, 2))
+            for a in (smoothed, gx, gy)
+        )
+    n_all = smoothed.shape[1]
+    height, width = gx.shape[0], gx.shape[2]
     cos_phi, sin_phi = np.cos(phis), np.sin(phis)
     # Axis-aligned directions exactly: g_e = g_x or g_y, no rounding from cos(pi / 2).
     cos_phi[np.abs(cos_phi) < 1e-12] = 0.0
@@ -439,10 +455,9 @@ def accumulate_blocks(
     tiling = bin_tolerance_rad >= np.pi / (2 * len(phis)) - 1e-9
     cos2_delta = 0.0 if tiling else float(np.cos(bin_tolerance_rad) ** 2)
     out = np.zeros((-(-height // pool), len(phis), 7, -(-width // pool)))
-    f32 = np.float32
-    if not 1 <= half <= 2 or frames.min() < half or frames.max() >= smoothed.shape[0] - half:
+    if not 1 <= half <= 2 or frames.min() < half or frames.max() >= n_all - half:
         raise ValueError(
-            f"frames must lie {half} frames inside the {smoothed.shape[0]} smoothed frames, got "
+            f"frames must lie {half} frames inside the {n_all} smoothed frames, got "
             f"{frames.min()} .. {frames.max()}"
         )
     _accumulate_blocks_kernel(

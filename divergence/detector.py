@@ -447,7 +447,9 @@ def _accumulate(
     # The shifted samples must be as far from the border as the unshifted ones.
     region = _moments.sampling_region(shift, margin, half)
     frames = np.array(central_frames(n_frames)[::frame_step], dtype=np.int64)
-    smoothed, gx, gy = _filters.smooth_and_gradients(raw, params.smoothing_sigma_px, frames)
+    smoothed, gx, gy = _filters.smooth_and_gradients(
+        raw, params.smoothing_sigma_px, frames, rows_first=True
+    )
     blocks = _moments.accumulate_blocks(
         smoothed,
         gx,
@@ -461,6 +463,7 @@ def _accumulate(
         gradient_floor,
         float(np.deg2rad(params.bin_tolerance_deg)),
         pool,
+        rows_first=True,
     )
     return blocks, region
 

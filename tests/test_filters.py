@@ -245,3 +245,16 @@ def test_outputs_overlapping_inputs_raise():
     both = np.zeros((2, 16, 16), np.float32)
     with pytest.raises(ValueError, match="out_gx and out_gy must not overlap"):
         _filters.smooth_and_gradients(frames, 1.0, np.array([1]), None, both[:1], both[:1])
+
+
+def test_rows_first_layout_holds_the_same_values():
+    frames = np.random.default_rng(21).normal(128.0, 30.0, (6, 19, 23)).astype(np.float32)
+    idx = np.array([1, 2, 4])
+    smoothed, gx, gy = _filters.smooth_and_gradients(frames, 1.0, idx)
+    s_rows, gx_rows, gy_rows = _filters.smooth_and_gradients(frames, 1.0, idx, rows_first=True)
+    assert s_rows.shape == (19, 6, 23) and gx_rows.shape == (19, 3, 23)
+    np.testing.assert_array_equal(s_rows, smoothed.transpose(1, 0, 2))
+    np.testing.assert_array_equal(gx_rows, gx.transpose(1, 0, 2))
+    np.testing.assert_array_equal(gy_rows, gy.transpose(1, 0, 2))
+    with pytest.raises(ValueError, match=r"out_gx must be float32 of shape \(19, 3, 23\)"):
+        _filters.smooth_and_gradients(frames, 1.0, idx, out_gx=np.empty_like(gx), rows_first=True)
