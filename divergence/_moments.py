@@ -513,26 +513,11 @@ def _moment_images_kernel(blocks, j, x, y, m):
 
 
 @numba.njit(inline="always", error_model="numpy")
-def _solve_window(b, r, q, xp, yp):
-    # One window: b (4, H, W, 4) window sums of _moment_images_kernel's images at (r, q), the
-    # window centre (xp, yp). Returns windowed_affine_fit's a, bx, by, m_inv_aa, m_inv_xx,
-    # m_inv_xy, m_inv_yy, rss, n (same formulas, same order of operations).
-    s0 = b[0, r, q, 0]
-    sx = b[0, r, q, 1]
-    sy = b[0, r, q, 2]
-    sxx = b[0, r, q, 3]
-    sxy = b[1, r, q, 0]
-    syy = b[1, r, q, 1]
-    f0 = b[1, r, q, 2]
-    fx = b[1, r, q, 3]
-    fy = b[2, r, q, 0]
-    c0 = b[2, r, q, 1]
-    cx = b[2, r, q, 2]
-    cy = b[2, r, q, 3]
-    pp = b[3, r, q, 0]
-    hv = b[3, r, q, 1]
-    qq = b[3, r, q, 2]
-    n = b[3, r, q, 3]
+def _solve_sums(s0, sx, sy, sxx, sxy, syy, f0, fx, fy, c0, cx, cy, pp, hv, qq, n, xp, yp):
+    # One window: its 16 window sums (_moment_images_kernel's images, in order) and centre
+    # (xp, yp). Returns windowed_affine_fit's a, bx, by, m_inv_aa, m_inv_xx, m_inv_xy,
+    # m_inv_yy, rss, n (same formulas, same order of operations). Selects, no branches: the
+    # loops calling it vectorise.
     mx = sx - xp * s0
     my = sy - yp * s0
     mxx = sxx - 2.0 * xp * sx + xp * xp * s0
@@ -542,7 +527,9 @@ def _solve_window(b, r, q, xp, yp):
     ry = fy - yp * f0
     kx = cx - xp * c0
     ky = cy - yp * c0
-    ip = 1.0 / pp if pp > 1e-12 * max(s0, 1e-300) else 0.0
+    use = pp > 1e-12 * max(s0, 1e-300)
+    ip = 1.0 / pp
+    ip = ip if use else 0.0
     a00 = s0 - c0 * c0 * ip
     a01 = mx - c0 * kx * ip
     a02 = my - c0 * ky * ip
@@ -560,63 +547,107 @@ def _solve_window(b, r, q, xp, yp):
     k22 = a00 * a11 - a01 * a01
     det = a00 * k00 + a01 * k01 + a02 * k02
     scale = a00 * a11 * a22
-    ok = (n >= 4) and (scale > 0) and (det > 1e-9 * scale)
-    inv_det = 1.0 / det if ok else np.nan
+    ok = (n >= 4) & (scale > 0) & (det > 1e-9 * scale)
+    inv_det = 1.0 / det
+    inv_det = inv_det if ok else np.nan
     a = (k00 * b0 + k01 * b1 + k02 * b2) * inv_det
     bx = (k01 * b0 + k11 * b1 + k12 * b2) * inv_det
     by = (k02 * b0 + k12 * b1 + k22 * b2) * inv_det
     c = (hv - c0 * a - kx * bx - ky * by) * ip
     rss = qq - (a * f0 + bx * rx + by * ry + c * hv)
-    rss = rss if np.isnan(rss) else max(rss, 0.0)
+    rss = rss if (rss != rss) else max(rss, 0.0)  # NaN stays NaN
     return a, bx, by, k00 * inv_det, k11 * inv_det, k12 * inv_det, k22 * inv_det, rss, n
 
 
 @numba.njit(inline="always", error_model="numpy")
 def _nan_max(value, floor):
     # np.maximum: NaN propagates (Python's max would return the floor).
-    return value if (value > floor or np.isnan(value)) else floor
+    return value if (value > floor) | (value != value) else floor
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _affine_solve_kernel(b, x, y, out):
-    # out (9, H, W): _solve_window's values at every window.
+def _planar_kernel(window, planar):
+    # window (4, H, W, 4), the box filters' 4-channel output -> planar (16, H, W): channel
+    # 4 g + c, so that the solves read 16 contiguous rows (they vectorise; interleaved they
+    # did not).
+    height, width = window.shape[1:3]
+    for g in range(4):
+        for c in range(4):
+            for r in range(height):
+                src = window[g, r]
+                dst = planar[4 * g + c, r]
+                for q in range(width):
+                    dst[q] = src[q, c]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _affine_solve_kernel(w, x, y, out):
+    # w (16, H, W) planar window sums; out (9, H, W): _solve_sums' values at every window.
     height, width = out.shape[1:]
     for r in range(height):
+        yp = y[r]
+        w0, w1, w2, w3 = w[0, r], w[1, r], w[2, r], w[3, r]
+        w4, w5, w6, w7 = w[4, r], w[5, r], w[6, r], w[7, r]
+        w8, w9, w10, w11 = w[8, r], w[9, r], w[10, r], w[11, r]
+        w12, w13, w14, w15 = w[12, r], w[13, r], w[14, r], w[15, r]
+        o0, o1, o2, o3, o4 = out[0, r], out[1, r], out[2, r], out[3, r], out[4, r]
+        o5, o6, o7, o8 = out[5, r], out[6, r], out[7, r], out[8, r]
         for q in range(width):
-            values = _solve_window(b, r, q, x[q], y[r])
-            for i in range(9):
-                out[i, r, q] = values[i]
+            a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n = _solve_sums(
+                w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
+                w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
+                x[q], yp,
+            )  # fmt: skip
+            o0[q] = a
+            o1[q] = bx
+            o2[q] = by
+            o3[q] = m_aa
+            o4[q] = m_xx
+            o5[q] = m_xy
+            o6[q] = m_yy
+            o7[q] = rss
+            o8[q] = n
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _directional_solve_kernel(b, x, y, c, s, correlation, sigma_t2, out):
-    # out (5, H, W): D = c bx + s by, its stderr, a, its stderr, n for the direction (c, s):
-    # s^2 = max(rss / max(n - 4, 1), sigma_t^2), var = correlation s^2 (M^-1 entry), the
-    # detector's error model (divergence.detector module docstring).
+def _directional_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
+    # w (16, H, W) planar window sums; out (5, H, W): D = c bx + s by, its stderr, a, its
+    # stderr, n for the direction (c, s): s^2 = max(rss / max(n - 4, 1), sigma_t^2), var =
+    # correlation s^2 (M^-1 entry), the detector's error model (divergence.detector docstring).
     height, width = out.shape[1:]
     cc = c * c
     cs2 = 2.0 * c * s
     ss = s * s
     for r in range(height):
+        yp = y[r]
+        w0, w1, w2, w3 = w[0, r], w[1, r], w[2, r], w[3, r]
+        w4, w5, w6, w7 = w[4, r], w[5, r], w[6, r], w[7, r]
+        w8, w9, w10, w11 = w[8, r], w[9, r], w[10, r], w[11, r]
+        w12, w13, w14, w15 = w[12, r], w[13, r], w[14, r], w[15, r]
+        o0, o1, o2, o3, o4 = out[0, r], out[1, r], out[2, r], out[3, r], out[4, r]
         for q in range(width):
-            a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n = _solve_window(b, r, q, x[q], y[r])
+            a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n = _solve_sums(
+                w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
+                w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
+                x[q], yp,
+            )  # fmt: skip
             s2 = _nan_max(rss / max(n - 4.0, 1.0), sigma_t2)
             slope = cc * m_xx + cs2 * m_xy + ss * m_yy
             var_d = correlation * s2 * slope
             var_a = correlation * s2 * m_aa
-            out[0, r, q] = c * bx + s * by
-            out[1, r, q] = np.sqrt(_nan_max(var_d, 0.0))
-            out[2, r, q] = a
-            out[3, r, q] = np.sqrt(_nan_max(var_a, 0.0))
-            out[4, r, q] = n
+            o0[q] = c * bx + s * by
+            o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+            o2[q] = a
+            o3[q] = np.sqrt(_nan_max(var_a, 0.0))
+            o4[q] = n
 
 
 _FIT_KEYS = ("a", "bx", "by", "m_inv_aa", "m_inv_xx", "m_inv_xy", "m_inv_yy", "rss", "n")
 
 
-def _window_sums(blocks: np.ndarray, j: int, x, y, window_px: int, moments, window) -> None:
-    """Window sums ``window`` (4, H, W, 4) of direction j's 16 moment images (``moments``: a
-    scratch array of the same shape)."""
+def _window_sums(blocks: np.ndarray, j: int, x, y, window_px: int, moments, window, planar):
+    """Window sums ``planar`` (16, H, W) of direction j's 16 moment images (``moments``,
+    ``window``: (4, H, W, 4) scratch arrays for the 4-channel box filters)."""
     _moment_images_kernel(blocks, j, x, y, moments)
     for g in range(4):
         cv2.boxFilter(
@@ -627,6 +658,7 @@ def _window_sums(blocks: np.ndarray, j: int, x, y, window_px: int, moments, wind
             normalize=False,
             borderType=cv2.BORDER_CONSTANT,
         )
+    _planar_kernel(window, planar)
 
 
 def _check_window(window_px: int) -> None:
@@ -650,9 +682,10 @@ def windowed_affine_fit_sums(
     height, _, _, width = blocks.shape
     moments = np.empty((4, height, width, 4))
     window = np.empty_like(moments)
-    _window_sums(blocks, 0, x, y, window_px, moments, window)
+    planar = np.empty((16, height, width))
+    _window_sums(blocks, 0, x, y, window_px, moments, window, planar)
     out = np.empty((9, height, width))
-    _affine_solve_kernel(window, x, y, out)
+    _affine_solve_kernel(planar, x, y, out)
     return dict(zip(_FIT_KEYS, out, strict=True))
 
 
@@ -684,19 +717,22 @@ def directional_fits(
     height, n_phi, _, width = blocks.shape
     moments = np.empty((4, height, width, 4))
     window = np.empty_like(moments)
+    planar = np.empty((16, height, width))
     out = np.empty((5, n_phi, height, width))
+    one = np.empty((5, height, width))  # C-contiguous: the kernel's rows then vectorise
     for j, phi in enumerate(np.asarray(phis, dtype=np.float64)):
-        _window_sums(blocks, j, x, y, window_px, moments, window)
+        _window_sums(blocks, j, x, y, window_px, moments, window, planar)
         _directional_solve_kernel(
-            window,
+            planar,
             x,
             y,
             float(np.cos(phi)),
             float(np.sin(phi)),
             float(correlation),
             float(sigma_t) ** 2,
-            out[:, j],
+            one,
         )
+        out[:, j] = one
     return out
 
 
