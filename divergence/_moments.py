@@ -572,9 +572,9 @@ def _planar_kernel(window, planar):
     # did not).
     height, width = window.shape[1:3]
     for g in range(4):
-        for c in range(4):
-            for r in range(height):
-                src = window[g, r]
+        for r in range(height):
+            src = window[g, r]  # (W, 4), in cache for its four channels
+            for c in range(4):
                 dst = planar[4 * g + c, r]
                 for q in range(width):
                     dst[q] = src[q, c]
