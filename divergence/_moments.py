@@ -843,14 +843,15 @@ def _all_finite_kernel(flat):
     # x * 0 is 0 for finite x and NaN for NaN or +-inf, and NaN survives the sum. The sum is
     # allowed to reassociate (no other fast-math flag: NaN is not assumed away), so it vectorises:
     # 4 times faster than a loop testing isfinite, 2 times faster than min() and max().
-    acc = 0.0
+    zero = flat.dtype.type(0)
+    acc = zero
     for i in range(flat.shape[0]):
-        acc += flat[i] * 0.0
-    return acc == 0.0
+        acc += flat[i] * zero
+    return acc == zero
 
 
 def all_finite(array: np.ndarray) -> bool:
-    """True when every value of a float array is finite (one pass, no temporaries)."""
+    """True when every value of a float32 or float64 array is finite (one pass, no temporaries)."""
     return bool(_all_finite_kernel(np.ascontiguousarray(array).reshape(-1)))
 
 

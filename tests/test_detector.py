@@ -264,9 +264,9 @@ def test_bad_frames_are_rejected(frames, match):
         detect(frames, K, speed_m_per_frame=SPEED)
 
 
-@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 1e39])
 def test_non_finite_pixels_are_rejected(bad):
-    frames = _frames()
+    frames = _frames().astype(np.float64)  # 1e39: finite in float64, infinite in float32
     frames[2, 10, 10] = bad
     with pytest.raises(ValueError, match="finite"):
         detect(frames, K, speed_m_per_frame=SPEED)
