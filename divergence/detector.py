@@ -266,7 +266,8 @@ def check_frames(frames: object) -> np.ndarray:
         )
     if arr.dtype != np.uint8 and not np.issubdtype(arr.dtype, np.floating):
         raise ValueError(f"frames must be uint8 or floating point, got dtype {arr.dtype}")
-    stack = np.ascontiguousarray(arr, dtype=np.float32)
+    with np.errstate(over="ignore"):  # beyond float32's range: infinite, refused just below
+        stack = np.ascontiguousarray(arr, dtype=np.float32)
     # Checked after the conversion: a value beyond float32's range is infinite for the detector.
     if arr.dtype != np.uint8 and not _moments.all_finite(stack):
         raise ValueError("frames must be finite, got NaN or infinite pixels (or beyond float32)")
