@@ -1,10 +1,14 @@
 """Private helpers of the detector: filter kernels, noise gains, windowed weighted least squares.
 
 Nothing here is public. Arrays are float32 while frames are processed and float64 once moment
-images are filtered (the windowed sums of ``w x^2`` cancel badly in float32). The per-frame work
-and the fit run in Numba kernels (single-threaded, compiled on first use and cached on disk):
-:func:`accumulate_blocks` and :func:`windowed_affine_fit_sums`; :func:`windowed_affine_fit` is
-the plain numpy fit they replace, kept as the test oracle (tests/test_detector_fast.py)."""
+images are filtered (the windowed sums of ``w x^2`` cancel badly in float32). The per-frame work,
+the fit and the small per-pixel passes run in Numba kernels (single-threaded, compiled on first
+use and cached on disk): :func:`accumulate_blocks`, :func:`directional_fits` (and
+:func:`windowed_affine_fit_sums`), :func:`upsample2`, :func:`nearest2`, :func:`sampling_region`,
+:func:`block_counts`, :func:`flow_from_offsets`, :func:`finish`, :func:`all_finite`;
+:func:`windowed_affine_fit` is the plain numpy fit they replace, kept as the test oracle, and
+each kernel is tested against a numpy statement of its definition (tests/test_detector_fast.py).
+The frames' smoothing and gradients are in :mod:`divergence._filters`. Speed: docs/detector.md."""
 
 from __future__ import annotations
 
@@ -853,6 +857,36 @@ def _all_finite_kernel(flat):
 def all_finite(array: np.ndarray) -> bool:
     """True when every value of a float32 or float64 array is finite (one pass, no temporaries)."""
     return bool(_all_finite_kernel(np.ascontiguousarray(array).reshape(-1)))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _rounded_shift_kernel(flow, shift):
+    for i in range(flow.shape[0]):
+        shift[i] = np.int32(np.rint(flow[i]))
+
+
+def rounded_shift(flow: np.ndarray) -> np.ndarray:
+    """``np.rint(flow)`` as int32 (the integer shift of the coarse-to-fine step), one pass."""
+    flow = np.ascontiguousarray(flow, dtype=np.float32)
+    if not np.abs(flow).max(initial=0.0) < 2**30:
+        raise ValueError("flow must be finite and below 2^30 px / frame to be rounded to a shift")
+    shift = np.empty(flow.shape, dtype=np.int32)
+    _rounded_shift_kernel(flow.reshape(-1), shift.reshape(-1))
+    return shift
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _faster_than_kernel(u, v, limit, out):
+    for i in range(u.shape[0]):
+        out[i] = np.hypot(np.float64(u[i]), np.float64(v[i])) > limit
+
+
+def faster_than(flow: np.ndarray, limit_px: float) -> np.ndarray:
+    """``(H, W)`` bool: where the flow ``(2, H, W)`` (px / frame) is longer than ``limit_px``."""
+    flow = np.ascontiguousarray(flow, dtype=np.float32)
+    out = np.empty(flow.shape[1:], dtype=bool)
+    _faster_than_kernel(flow[0].reshape(-1), flow[1].reshape(-1), float(limit_px), out.reshape(-1))
+    return out
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")

@@ -48,8 +48,10 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    2 x 2 pixel blocks first (each sample is then placed at its block's centre, at most 0.7 px
    away, against a window spread of 6 px), the fit runs on the block grid and its results are
    interpolated back to the pixels. ``pyramid_level`` > 0 runs everything on a pyrDown copy
-   (faster, coarser; not the default, see docs/detector.md). The accumulation and the fit run
-   in compiled kernels (:mod:`divergence._moments`; speed and their tests: docs/detector.md).
+   (faster, coarser; not the default, see docs/detector.md). The filtering
+   (:mod:`divergence._filters`), the accumulation and the fit (:mod:`divergence._moments`) run
+   in compiled kernels, each tested against a numpy statement of its definition (speed:
+   docs/detector.md).
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -571,7 +573,10 @@ def _upsample_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
     scale_y = height / flow.shape[1]
     u = cv2.resize(flow[0].astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
     v = cv2.resize(flow[1].astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
-    return np.stack([u * scale_x, v * scale_y]).astype(np.float64)
+    out = np.empty((2, height, width), dtype=np.float32)  # float32: what the kernels read
+    np.multiply(u, np.float32(scale_x), out=out[0])
+    np.multiply(v, np.float32(scale_y), out=out[1])
+    return out
 
 
 # ----------------------------------------------------------------------------- public
@@ -594,7 +599,7 @@ def _coarse_flow(
     shift = flow = None
     if levels > 1:
         flow = _coarse_flow(coarse, params, model, levels - 1)
-        shift = np.rint(flow)
+        shift = _moments.rounded_shift(flow)
     # A coarse pass only places the shift (the finer pass measures what it leaves), so every
     # other central frame is enough for it.
     margin = _border_margin(params)
@@ -631,8 +636,8 @@ def _measure(
     too_fast = np.zeros((height, width), dtype=bool)
     if params.coarse_to_fine:
         flow = _coarse_flow(stack, params, model, params.coarse_levels, half_res)
-        too_fast = np.hypot(flow[0], flow[1]) > params.max_image_motion_px
-        shift = np.rint(flow)
+        shift = _moments.rounded_shift(flow)
+        too_fast = _moments.faster_than(flow, params.max_image_motion_px)
     blocks, region = _accumulate(
         stack, params, model.gradient_floor, shift, flow, margin, pool=fine_pool
     )

@@ -328,3 +328,17 @@ def test_block_counts_sum_each_block_of_the_region():
         padded = np.zeros((gh * pool, gw * pool))
         padded[:9, :13] = region
         np.testing.assert_array_equal(got, padded.reshape(gh, pool, gw, pool).sum(axis=(1, 3)))
+
+
+def test_rounded_shift_and_faster_than_are_rint_and_hypot():
+    flow = np.random.default_rng(20).uniform(-3.0, 3.0, (2, 11, 13)).astype(np.float32)
+    flow[0, 0, :4] = [0.5, -0.5, 1.5, -2.5]  # halves round to even, as np.rint
+    shift = _moments.rounded_shift(flow)
+    assert shift.dtype == np.int32
+    np.testing.assert_array_equal(shift, np.rint(flow).astype(np.int32))
+    np.testing.assert_array_equal(
+        _moments.faster_than(flow, 2.0), np.hypot(*flow.astype(np.float64)) > 2.0
+    )
+    flow[1, 3, 3] = np.nan
+    with pytest.raises(ValueError, match="flow must be finite"):
+        _moments.rounded_shift(flow)
