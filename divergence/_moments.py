@@ -333,29 +333,54 @@ def _accumulate_blocks_kernel(
                     t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * f32(0.5)
             # Bin: the direction maximising (g . e_j)^2, the nearest orientation mod pi; ties
             # go to the lowest j (the equality test sees the same float32 values).
-            for j in range(n_phi):
-                c = cf[j]
-                s = sf[j]
-                vj = v[j]
+            if n_phi == 4:
+                # The same rule in one pass for the paper's four directions: the four
+                # (g . e_j)^2 in registers, the same float32 operations as the loops below.
+                c0, c1_, c2, c3 = cf[0], cf[1], cf[2], cf[3]
+                s0, s1, s2, s3 = sf[0], sf[1], sf[2], sf[3]
                 for x in range(width):
-                    p = c * a[x] + s * b[x]
-                    vj[x] = p * p
-            for x in range(width):
-                best[x] = v[0, x]
-            for j in range(1, n_phi):
-                vj = v[j]
+                    ax = a[x]
+                    bx = b[x]
+                    p0 = c0 * ax + s0 * bx
+                    p1 = c1_ * ax + s1 * bx
+                    p2 = c2 * ax + s2 * bx
+                    p3 = c3 * ax + s3 * bx
+                    v0 = p0 * p0
+                    v1 = p1 * p1
+                    v2 = p2 * p2
+                    v3 = p3 * p3
+                    bst = max(max(max(v0, v1), v2), v3)
+                    mag2 = ax * ax + bx * bx
+                    ok = (reg[x] != 0) & (mag2 >= floor2_32) & (bst >= cos2_32 * mag2)
+                    j = f32(3.0)
+                    j = f32(2.0) if v2 == bst else j
+                    j = f32(1.0) if v1 == bst else j
+                    j = f32(0.0) if v0 == bst else j
+                    keep[x] = j if ok else f32(-1.0)
+            else:
+                for j in range(n_phi):
+                    c = cf[j]
+                    s = sf[j]
+                    vj = v[j]
+                    for x in range(width):
+                        p = c * a[x] + s * b[x]
+                        vj[x] = p * p
                 for x in range(width):
-                    best[x] = max(best[x], vj[x])
-            for x in range(width):
-                mag2 = a[x] * a[x] + b[x] * b[x]
-                ok = (reg[x] != 0) & (mag2 >= floor2_32) & (best[x] >= cos2_32 * mag2)
-                keep[x] = f32(n_phi) if ok else f32(-1.0)
-            for jj in range(n_phi):
-                j = n_phi - 1 - jj
-                fj = f32(j)
-                vj = v[j]
+                    best[x] = v[0, x]
+                for j in range(1, n_phi):
+                    vj = v[j]
+                    for x in range(width):
+                        best[x] = max(best[x], vj[x])
                 for x in range(width):
-                    keep[x] = fj if (keep[x] >= zero) & (vj[x] == best[x]) else keep[x]
+                    mag2 = a[x] * a[x] + b[x] * b[x]
+                    ok = (reg[x] != 0) & (mag2 >= floor2_32) & (best[x] >= cos2_32 * mag2)
+                    keep[x] = f32(n_phi) if ok else f32(-1.0)
+                for jj in range(n_phi):
+                    j = n_phi - 1 - jj
+                    fj = f32(j)
+                    vj = v[j]
+                    for x in range(width):
+                        keep[x] = fj if (keep[x] >= zero) & (vj[x] == best[x]) else keep[x]
             for j in range(n_phi):
                 c = cf[j]
                 s = sf[j]

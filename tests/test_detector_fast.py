@@ -17,9 +17,11 @@ from divergence import _moments
 PHIS = np.arange(4) * (np.pi / 4)
 
 
-def _reference_blocks(smoothed, gx, gy, frames, half, shift, flow, region, tol_rad, floor, pool):
+def _reference_blocks(
+    smoothed, gx, gy, frames, half, shift, flow, region, tol_rad, floor, pool, phis=PHIS
+):
     """Block sums (grid_h, n_phi, 7, grid_w) by the definition, in float64."""
-    n_phi = len(PHIS)
+    n_phi = len(phis)
     height, width = region.shape
     grid_h, grid_w = -(-height // pool), -(-width // pool)
     out = np.zeros((grid_h, n_phi, 7, grid_w))
@@ -39,7 +41,7 @@ def _reference_blocks(smoothed, gx, gy, frames, half, shift, flow, region, tol_r
         off = np.abs(theta - nearest * step)
         j_of = nearest.astype(int) % n_phi
         keep = (region > 0) & (a * a + b * b >= floor**2) & (off <= tol_rad + 1e-12)
-        for j, phi in enumerate(PHIS):
+        for j, phi in enumerate(phis):
             c, s = np.cos(phi), np.sin(phi)
             sel = keep & (j_of == j)
             ge = c * a + s * b
@@ -66,10 +68,20 @@ def _scene(seed, height, width, n_frames, max_shift):
 
 
 @pytest.mark.parametrize(
-    ("half", "pool", "tol_deg", "max_shift"),
-    [(2, 2, 22.5, 1), (1, 2, 22.5, 0), (2, 1, 15.0, 2), (1, 1, 10.0, 1)],
+    ("half", "pool", "tol_deg", "max_shift", "n_phi"),
+    [
+        (2, 2, 22.5, 1, 4),
+        (1, 2, 22.5, 0, 4),
+        (2, 1, 15.0, 2, 4),
+        (1, 1, 10.0, 1, 4),
+        # Other direction counts take the kernel's general binning loops (4: one fused pass).
+        (2, 2, 15.0, 1, 6),
+        (1, 1, 20.0, 1, 3),
+        (2, 2, 8.0, 1, 5),
+    ],
 )
-def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift):
+def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift, n_phi):
+    phis = np.arange(n_phi) * (np.pi / n_phi)
     height, width, n_frames = 23, 31, 2 * half + 3  # odd sizes: partial blocks at the edges
     smoothed, gx, gy, shift, flow, region = _scene(
         7 + half + pool, height, width, n_frames, max_shift
@@ -87,7 +99,7 @@ def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift
         shift,
         flow,
         region,
-        PHIS,
+        phis,
         floor,
         tol,
         pool,
@@ -104,11 +116,13 @@ def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift
         tol,
         floor,
         pool,
+        phis,
     )
-    assert got.shape == want.shape == (-(-height // pool), 4, 7, -(-width // pool))
+    assert got.shape == want.shape == (-(-height // pool), n_phi, 7, -(-width // pool))
     # Same samples in the same bins: the counts are exact.
     np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
-    assert want[:, :, 3].sum() > 0.5 * len(frames) * region.sum() * (1 if tol_deg == 22.5 else 0.2)
+    tiling = tol_deg >= 90.0 / n_phi  # the bins cover every orientation
+    assert want[:, :, 3].sum() > 0.5 * len(frames) * region.sum() * (1 if tiling else 0.2)
     # The products agree to float32 rounding (the kernel sums them in float32 per block row).
     for i in range(7):
         scale = np.abs(want[:, :, i]).max()
