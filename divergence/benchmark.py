@@ -90,10 +90,10 @@ def rotation_fractions(det: Detection) -> dict[str, float]:
     }
 
 
-def _median_times(fns: dict, repeats: int) -> dict[str, float]:
-    """Median wall time (s) of each function, the runs interleaved (a, b, c, a, b, c, ...) so
-    that a shared machine's drift falls on all of them alike; one warm-up run each first
-    (compilation, allocations, OpenCV's first-call costs)."""
+def _interleaved_times(fns: dict, repeats: int) -> dict[str, np.ndarray]:
+    """Wall times (s) of each function over ``repeats`` rounds, the runs interleaved (a, b, c,
+    a, b, c, ...) so that a shared machine's drift falls on all of them alike; one warm-up run
+    each first (compilation, allocations, OpenCV's first-call costs)."""
     for fn in fns.values():
         fn()
     times: dict[str, list[float]] = {name: [] for name in fns}
@@ -102,7 +102,7 @@ def _median_times(fns: dict, repeats: int) -> dict[str, float]:
             t0 = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t0)
-    return {name: float(np.median(t)) for name, t in times.items()}
+    return {name: np.asarray(t) for name, t in times.items()}
 
 
 def _rotation_sequences(k_matrix, n_frames, width, height, seed):
@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> dict:
     n_frames, height, width = frames.shape
     params = DetectorParams()
 
-    timed = _median_times(
+    timed = _interleaved_times(
         {
             "detector": lambda: detect(frames, k_matrix, speed_m_per_frame=speed),
             "baseline": lambda: detect_dis(frames, k_matrix, speed_m_per_frame=speed),
@@ -180,7 +180,10 @@ def main(argv: list[str] | None = None) -> dict:
         },
         args.repeats,
     )
-    det_s, dis_s, flow_s = timed["detector"], timed["baseline"], timed["flow"]
+    det_s, dis_s, flow_s = (float(np.median(timed[k])) for k in ("detector", "baseline", "flow"))
+    # The ratio within each round (the two runs a few tens of ms apart) spreads less than the
+    # times themselves on a machine whose speed drifts; its quartiles say how firm the ratio is.
+    round_ratio = np.quantile(timed["detector"] / timed["baseline"], [0.25, 0.5, 0.75])
 
     det = detect(frames, k_matrix, speed_m_per_frame=speed)
     base = detect_dis(frames, k_matrix, speed_m_per_frame=speed)
@@ -209,6 +212,13 @@ def main(argv: list[str] | None = None) -> dict:
         "dis_flow_only_ms_per_frame": 1e3 * flow_s / n_frames,
         "ratio_detector_to_baseline": det_s / dis_s,
         "ratio_detector_to_dis_flow_only": det_s / flow_s,
+        "ratio_per_round_quartiles": [float(q) for q in round_ratio],
+        "detector_ms_per_frame_range": [
+            1e3 * float(t) / n_frames for t in _range(timed["detector"])
+        ],
+        "baseline_ms_per_frame_range": [
+            1e3 * float(t) / n_frames for t in _range(timed["baseline"])
+        ],
         "size": [width, height],
         "frames": n_frames,
         "threads": 1,
@@ -237,6 +247,10 @@ def main(argv: list[str] | None = None) -> dict:
     return result
 
 
+def _range(times: np.ndarray) -> tuple[float, float]:
+    return float(times.min()), float(times.max())
+
+
 def _print_table(result: dict) -> None:
     w, h = result["size"]
     print(f"{w} x {h}, {result['frames']} frames, 1 thread, median of {result['repeats']}")
@@ -261,7 +275,11 @@ def _print_table(result: dict) -> None:
             rows.append((f"{motion} {key}", det[motion][key], base[motion][key]))
     for name, a, b in rows:
         print(f"  {name:34s}{a:12.4f}{b:14.4f}")
-    print(f"  ratio detector / baseline: {result['ratio_detector_to_baseline']:.3f}")
+    q25, q50, q75 = result["ratio_per_round_quartiles"]
+    print(
+        f"  ratio detector / baseline: {result['ratio_detector_to_baseline']:.3f} "
+        f"(per round: median {q50:.3f}, quartiles {q25:.3f}-{q75:.3f})"
+    )
 
 
 if __name__ == "__main__":

@@ -123,7 +123,14 @@ def write_results_readme(
             f"{b['size'][0]} x {b['size'][1]}, {b['frames']} frames, {b['threads']} thread, same run: "
             f"detector {b['detector_ms_per_frame']:.2f} ms/frame, DIS baseline "
             f"{b['baseline_ms_per_frame']:.2f} ms/frame, ratio {b['ratio_detector_to_baseline']:.2f} "
-            "(targets: ratio <= 1.0, under 2 ms/frame).",
+            "(targets: ratio <= 1.0, under 2 ms/frame)."
+            + (
+                " Ratio within each timing round: median {1:.2f}, quartiles {0:.2f}-{2:.2f}.".format(
+                    *b["ratio_per_round_quartiles"]
+                )
+                if "ratio_per_round_quartiles" in b
+                else ""
+            ),
             "",
         ]
     if timings:

@@ -324,6 +324,11 @@ def test_benchmark_writes_the_promised_json(tmp_path):
     assert written["ratio_detector_to_baseline"] == pytest.approx(
         result["detector_ms_per_frame"] / result["baseline_ms_per_frame"]
     )
+    q25, q50, q75 = written["ratio_per_round_quartiles"]
+    assert 0 < q25 <= q50 <= q75
+    for name in ("detector", "baseline"):
+        low, high = written[f"{name}_ms_per_frame_range"]
+        assert 0 < low <= written[f"{name}_ms_per_frame"] <= high
     for method in ("detector", "dis_baseline"):
         assert set(written["accuracy"][method]) == {"forward", "pan", "tilt", "roll"}
     # The synthetic Fig. 2: the detector flags the obstacle and not the wall.
