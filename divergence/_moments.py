@@ -3,8 +3,7 @@
 Nothing here is public. Arrays are float32 while frames are processed and float64 once moment
 images are filtered (the windowed sums of ``w x^2`` cancel badly in float32). The per-frame work,
 the fit and the small per-pixel passes run in Numba kernels (single-threaded, compiled on first
-use and cached on disk): :func:`accumulate_blocks`, :func:`directional_fits` (and
-:func:`windowed_affine_fit_sums`), :func:`upsample2`, :func:`nearest2`, :func:`sampling_region`,
+use and cached on disk): :func:`accumulate_blocks`, :func:`directional_fits`, :func:`upsample2`, :func:`nearest2`, :func:`sampling_region`,
 :func:`block_counts`, :func:`flow_from_offsets`, :func:`finish`, :func:`all_finite`;
 :func:`windowed_affine_fit` is the plain numpy fit they replace, kept as the test oracle, and
 each kernel is tested against a numpy statement of its definition (tests/test_detector_fast.py).
@@ -266,9 +265,6 @@ def _accumulate_blocks_kernel(
     ge = np.empty(width, dtype=f32)
     gp = np.empty(width, dtype=f32)
     yv = np.empty(width, dtype=f32)
-    block = np.empty(width, dtype=np.int64)
-    for x in range(width):
-        block[x] = x // pool
     # Flat offsets of the samples x + m shift of frame 0 (frame k + m adds (k + m) W), m = -2,
     # -1, 1, 2 (clamped: outside the region, where they may leave the frame, the samples are
     # masked out anyway).
@@ -426,12 +422,9 @@ def _accumulate_blocks_kernel(
                         o[q] += np.float64(r[2 * q]) + np.float64(r[2 * q + 1])
                     if width % 2:
                         o[width // 2] += np.float64(r[width - 1])
-                elif pool == 1:
+                else:  # pool == 1
                     for x in range(width):
                         o[x] += np.float64(r[x])
-                else:
-                    for x in range(width):
-                        o[block[x]] += np.float64(r[x])
 
 
 def accumulate_blocks(
@@ -469,6 +462,8 @@ def accumulate_blocks(
     ``(H, F, W)`` (:func:`divergence._filters.smooth_and_gradients` with ``rows_first``: the
     kernel's layout, no copy); otherwise they are transposed into it here.
     """
+    if pool not in (1, 2):
+        raise ValueError(f"pool must be 1 or 2, got {pool!r}")
     f32 = np.float32
     if not rows_first:
         smoothed, gx, gy = (
@@ -610,35 +605,6 @@ def _planar_kernel(window, planar):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _affine_solve_kernel(w, x, y, out):
-    # w (16, H, W) planar window sums; out (9, H, W): _solve_sums' values at every window.
-    height, width = out.shape[1:]
-    for r in range(height):
-        yp = y[r]
-        w0, w1, w2, w3 = w[0, r], w[1, r], w[2, r], w[3, r]
-        w4, w5, w6, w7 = w[4, r], w[5, r], w[6, r], w[7, r]
-        w8, w9, w10, w11 = w[8, r], w[9, r], w[10, r], w[11, r]
-        w12, w13, w14, w15 = w[12, r], w[13, r], w[14, r], w[15, r]
-        o0, o1, o2, o3, o4 = out[0, r], out[1, r], out[2, r], out[3, r], out[4, r]
-        o5, o6, o7, o8 = out[5, r], out[6, r], out[7, r], out[8, r]
-        for q in range(width):
-            a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n = _solve_sums(
-                w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
-                w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
-                x[q], yp,
-            )  # fmt: skip
-            o0[q] = a
-            o1[q] = bx
-            o2[q] = by
-            o3[q] = m_aa
-            o4[q] = m_xx
-            o5[q] = m_xy
-            o6[q] = m_yy
-            o7[q] = rss
-            o8[q] = n
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _directional_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
     # w (16, H, W) planar window sums; out (5, H, W): D = c bx + s by, its stderr, a, its
     # stderr, n for the direction (c, s): s^2 = max(rss / max(n - 4, 1), sigma_t^2), var =
@@ -671,9 +637,6 @@ def _directional_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
             o4[q] = n
 
 
-_FIT_KEYS = ("a", "bx", "by", "m_inv_aa", "m_inv_xx", "m_inv_xy", "m_inv_yy", "rss", "n")
-
-
 def _window_sums(blocks: np.ndarray, j: int, x, y, window_px: int, moments, window, planar):
     """Window sums ``planar`` (16, H, W) of direction j's 16 moment images (``moments``,
     ``window``: (4, H, W, 4) scratch arrays for the 4-channel box filters)."""
@@ -693,29 +656,6 @@ def _window_sums(blocks: np.ndarray, j: int, x, y, window_px: int, moments, wind
 def _check_window(window_px: int) -> None:
     if window_px < 1 or window_px % 2 == 0:
         raise ValueError(f"window_px must be a positive odd integer, got {window_px!r}")
-
-
-def windowed_affine_fit_sums(
-    sums: np.ndarray, x: np.ndarray, y: np.ndarray, window_px: int
-) -> dict[str, np.ndarray]:
-    """:func:`windowed_affine_fit` of the ``(7, H, W)`` sums in :data:`BLOCK_SUMS` order, fused.
-
-    ``x`` ``(W,)`` and ``y`` ``(H,)`` are the column and row coordinates (the fit's coordinate
-    images are their outer broadcast). Same outputs, float64 ``(H, W)``; compiled loops and
-    four 4-channel box filters instead of 16 box filters and some 60 full-image temporaries.
-    """
-    _check_window(window_px)
-    blocks = np.ascontiguousarray(np.asarray(sums, dtype=np.float64).transpose(1, 0, 2)[:, None])
-    x = np.ascontiguousarray(x, dtype=np.float64)
-    y = np.ascontiguousarray(y, dtype=np.float64)
-    height, _, _, width = blocks.shape
-    moments = np.empty((4, height, width, 4))
-    window = np.empty_like(moments)
-    planar = np.empty((16, height, width))
-    _window_sums(blocks, 0, x, y, window_px, moments, window, planar)
-    out = np.empty((9, height, width))
-    _affine_solve_kernel(planar, x, y, out)
-    return dict(zip(_FIT_KEYS, out, strict=True))
 
 
 DIRECTIONAL_FIT = ("d", "d_se", "a", "a_se", "n")

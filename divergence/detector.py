@@ -548,7 +548,7 @@ def _global_motion_px(
     n = frames.shape[0]
     measured = []
     for centre in sorted({1, n // 2, n - 2}):
-        if half_res is None:  # ``half_res``: the frames reduced once, when already made
+        if half_res is None:
             small = [cv2.pyrDown(f) for f in frames[centre - 1 : centre + 2]]
         else:
             small = half_res[centre - 1 : centre + 2]

@@ -164,31 +164,6 @@ def test_fused_accumulation_rejects_frames_without_stencil_neighbours():
         )
 
 
-@pytest.mark.parametrize("window_px", [5, 11])
-def test_fused_fit_equals_the_numpy_windowed_least_squares(window_px):
-    rng = np.random.default_rng(11)
-    height, width = 37, 52
-    sums = rng.random((7, height, width)) * 100.0
-    sums[3] = rng.integers(0, 40, (height, width))  # counts
-    sums[[1, 4, 6]] -= 50.0  # signed sums
-    sums[:, :12] = 0.0  # empty rows (more than a window): singular windows are NaN in both
-    x = np.arange(width) * 2.0 + 0.5 - (2 * width - 1) / 2.0
-    y = np.arange(height) * 2.0 + 0.5 - (2 * height - 1) / 2.0
-    xx, yy = np.meshgrid(x, y)
-    want = _moments.windowed_affine_fit(*sums, xx, yy, window_px)
-    got = _moments.windowed_affine_fit_sums(sums, x, y, window_px)
-    assert set(got) == set(want)
-    assert np.isnan(want["bx"]).any() and np.isfinite(want["bx"]).any()
-    for key in want:
-        np.testing.assert_array_equal(np.isnan(got[key]), np.isnan(want[key]), err_msg=key)
-        np.testing.assert_allclose(got[key], want[key], rtol=1e-12, atol=0, err_msg=key)
-
-
-def test_fused_fit_rejects_an_even_window():
-    with pytest.raises(ValueError, match="window_px must be a positive odd integer"):
-        _moments.windowed_affine_fit_sums(np.ones((7, 9, 9)), np.arange(9.0), np.arange(9.0), 4)
-
-
 def _random_sums(rng, height, width):
     sums = rng.random((7, height, width)) * 100.0
     sums[3] = rng.integers(0, 40, (height, width))  # counts
@@ -197,11 +172,12 @@ def _random_sums(rng, height, width):
     return sums
 
 
-def test_directional_fits_follow_the_error_model_from_the_numpy_fit():
+@pytest.mark.parametrize("window", [5, 7, 11])
+def test_directional_fits_follow_the_error_model_from_the_numpy_fit(window):
     # D = c bx + s by and the standard errors of the detector's error model, recomputed in numpy
     # from the oracle fit: sqrt(C s^2 e^T M^-1 e), s^2 = max(rss / max(n - 4, 1), sigma_t^2).
     rng = np.random.default_rng(12)
-    height, width, window = 31, 44, 7
+    height, width = 31, 44
     blocks = np.stack([_random_sums(rng, height, width) for _ in PHIS], axis=1)  # (7, n_phi, ..)
     blocks = np.ascontiguousarray(blocks.transpose(2, 1, 0, 3))  # (H, n_phi, 7, W)
     x = np.arange(width) * 2.0 + 0.5 - (2 * width - 1) / 2.0
@@ -356,3 +332,17 @@ def test_rounded_shift_and_faster_than_are_rint_and_hypot():
     flow[1, 3, 3] = np.nan
     with pytest.raises(ValueError, match="flow must be finite"):
         _moments.rounded_shift(flow)
+
+
+def test_directional_fits_reject_an_even_window():
+    blocks = np.ones((9, len(PHIS), 7, 9))
+    with pytest.raises(ValueError, match="window_px must be a positive odd integer"):
+        _moments.directional_fits(blocks, np.arange(9.0), np.arange(9.0), 4, PHIS, 4.2, 0.3)
+
+
+def test_accumulation_pools_one_or_two_pixels():
+    smoothed, gx, gy, shift, flow, region = _scene(5, 20, 24, 7, 1)
+    with pytest.raises(ValueError, match="pool must be 1 or 2, got 3"):
+        _moments.accumulate_blocks(
+            smoothed, gx[:3], gy[:3], np.arange(2, 5), 2, shift, flow, region, PHIS, 1.0, 0.4, 3
+        )
