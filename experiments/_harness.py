@@ -45,7 +45,7 @@ from divergence.hazard import HazardLevels, hazard_image, hazard_score
 from divergence.scoring import score_hazard_map
 from robots.camera import Intrinsics
 from robots.scene import Scene, fig2_scene
-from robots.textures import TEXTURE_FAMILIES
+from robots.textures import NAMED_IMAGES, TEXTURE_FAMILIES, check_texture
 
 CRUISE_SPEED_M_PER_FRAME = 0.003  # [m/frame] the robot's forward speed: the hazard levels' speed
 HFOV_DEG = 30.0  # [deg] the paper's camera: about 30 x 20 degrees
@@ -89,7 +89,8 @@ class Settings:
     """Every effective setting of a run (logged in metrics.json)."""
 
     seed: int = 0  # [-] scene textures and image noise
-    texture: str = "bark"  # obstacle texture family
+    texture: str = "bark"  # obstacle texture: family, named photograph or PNG / JPEG path
+    background_texture: str | None = None  # wall texture; None: stone (brick behind stone)
     obstacle_distance_m: float = 0.35  # [m] camera start to the obstacle's front face
     frames: int = 24  # [-] frames captured
     speed: float = 0.003  # [m/frame] or [deg/frame], as the motion's unit
@@ -138,7 +139,14 @@ def add_scene_flags(
     ap.add_argument(
         "--texture",
         default=texture,
-        help=f"{obstacle} texture family, one of {', '.join(TEXTURE_FAMILIES)} (default: %(default)s)",
+        help=f"{obstacle} texture: a family ({', '.join(TEXTURE_FAMILIES)}), a named photograph "
+        f"({', '.join(NAMED_IMAGES)}) or a PNG / JPEG file (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--background-texture",
+        default=None,
+        metavar="NAME|PATH",
+        help="texture of the wall behind, as --texture (default: stone, brick behind stone)",
     )
     ap.add_argument(
         "--obstacle-distance",
@@ -160,10 +168,7 @@ def check_scene_values(
     *, texture: str, obstacle_distance_m: float, noise_sigma_grey: float
 ) -> None:
     """ValueError for a bad texture, obstacle distance or noise level (shared by every experiment)."""
-    if texture not in TEXTURE_FAMILIES:
-        raise ValueError(
-            f"unknown texture {texture!r}: expected one of {', '.join(TEXTURE_FAMILIES)}"
-        )
+    check_texture(texture)
     if not (math.isfinite(obstacle_distance_m) and obstacle_distance_m > 0):
         raise ValueError(
             f"obstacle distance must be positive (in front of the camera), got {obstacle_distance_m!r} m"
@@ -217,6 +222,7 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     return Settings(
         seed=args.seed,
         texture=args.texture,
+        background_texture=args.background_texture,
         obstacle_distance_m=args.obstacle_distance,
         frames=args.frames,
         speed=args.speed,
@@ -233,6 +239,8 @@ def check_settings(settings: Settings) -> None:
         obstacle_distance_m=settings.obstacle_distance_m,
         noise_sigma_grey=settings.noise_sigma_grey,
     )
+    if settings.background_texture is not None:
+        check_texture(settings.background_texture)
     if settings.frames < 5:
         raise ValueError(
             f"frames must be at least 5 (the detector needs 3, plus a margin), got {settings.frames}"
@@ -567,6 +575,7 @@ def run(experiment: Experiment, settings: Settings, out: Path, *, progress: bool
         camera_start_world_T_camera=start,
         obstacle_distance_m=settings.obstacle_distance_m,
         texture=settings.texture,
+        background_texture=settings.background_texture,
         seed=settings.seed,
         obstacle_size_m=OBSTACLE_SIZE_M,
     )

@@ -43,6 +43,7 @@ from experiments._harness import (
 )
 from robots.camera import Intrinsics
 from robots.scene import Scene, gap_scene
+from robots.textures import check_texture
 
 POLICIES = ("detector", "dis", "straight")
 TURN_STEP_RAD = math.radians(2.0)  # [rad/frame] how fast a turn is carried out (captured as a pan)
@@ -62,7 +63,8 @@ class GapSettings:
     )
     gap_offset_m: float = 0.05  # [m] the gap's centre, to the camera's left of its start heading
     obstacle_distance_m: float = 0.40  # [m] camera start to the slabs' front faces
-    texture: str = "bark"  # slab texture family
+    texture: str = "bark"  # slab texture: family, named photograph or PNG / JPEG path
+    background_texture: str | None = None  # wall texture; None: stone (brick behind stone)
     noise_sigma_grey: float = 1.0  # [grey levels] additive Gaussian image noise
     policy: str = "detector"  # what steers: the detector, the DIS baseline, or nothing (straight)
     max_steps: int = 16  # [-] the run stops after this many steps
@@ -74,6 +76,8 @@ class GapSettings:
             obstacle_distance_m=self.obstacle_distance_m,
             noise_sigma_grey=self.noise_sigma_grey,
         )
+        if self.background_texture is not None:
+            check_texture(self.background_texture)
         if self.policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
         if not (math.isfinite(self.gap_width_m) and self.gap_width_m > 0):
@@ -91,6 +95,7 @@ def build_scene(settings: GapSettings, start: np.ndarray) -> Scene:
         gap_width_m=settings.gap_width_m,
         gap_offset_m=settings.gap_offset_m,
         texture=settings.texture,
+        background_texture=settings.background_texture,
         seed=settings.seed,
         background_distance_m=BACKGROUND_DISTANCE_M,
     )
@@ -409,6 +414,7 @@ def main(argv: list[str] | None = None) -> int:
             gap_offset_m=args.gap_offset,
             obstacle_distance_m=args.obstacle_distance,
             texture=args.texture,
+            background_texture=args.background_texture,
             noise_sigma_grey=args.noise,
             policy=args.policy,
             max_steps=args.max_steps,

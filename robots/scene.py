@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from robots.camera import check_pose
-from robots.textures import check_family, make_texture, texture_file_name, write_texture
+from robots.textures import TEXTURE_FAMILIES, check_texture, texture_png, texture_rgb
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,7 @@ class Obstacle:
     center_m: tuple[float, float, float]  # [m] box centre, world frame
     size_m: tuple[float, float, float]  # [m] (width along its face, height, thickness)
     yaw_rad: float = 0.0  # [rad] about world z; 0: front face normal points to -x
-    texture: str = "bark"  # texture family, see robots.textures.TEXTURE_FAMILIES
+    texture: str = "bark"  # family, named photograph or image file: robots.textures.check_texture
     seed: int = 0  # texture seed
 
     def __post_init__(self) -> None:
@@ -46,7 +46,7 @@ class Obstacle:
             raise ValueError(f"Obstacle {self.name!r} size_m must be positive, got {self.size_m!r}")
         if not np.isfinite(self.yaw_rad):
             raise ValueError(f"Obstacle {self.name!r} yaw_rad must be finite, got {self.yaw_rad!r}")
-        check_family(self.texture)
+        check_texture(self.texture)
         _check_seed(self.seed)
 
 
@@ -58,7 +58,7 @@ class Background:
     width_m: float  # [m] extent along world y
     height_m: float  # [m] extent along world z
     center_yz_m: tuple[float, float]  # [m] world (y, z) of the wall's centre
-    texture: str = "stone"  # texture family
+    texture: str = "stone"  # family, named photograph or image file
     seed: int = 1  # texture seed
 
     def __post_init__(self) -> None:
@@ -69,7 +69,7 @@ class Background:
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"Background {name} must be positive, got {value!r}")
         _check_vector(self.center_yz_m, 2, "Background center_yz_m")
-        check_family(self.texture)
+        check_texture(self.texture)
         _check_seed(self.seed)
 
 
@@ -172,9 +172,16 @@ def _background_for(
     )
 
 
-def _other_family(texture: str) -> str:
-    check_family(texture)
+def _background_texture(texture: str, background_texture: str | None) -> str:
+    """The wall's texture: as given, else stone (brick behind a stone obstacle)."""
+    check_texture(texture)
+    if background_texture is not None:
+        return check_texture(background_texture)
     return "stone" if texture != "stone" else "brick"
+
+
+def _obstacle_name(texture: str) -> str:
+    return texture if texture in TEXTURE_FAMILIES else "image"
 
 
 def fig2_scene(
@@ -185,14 +192,16 @@ def fig2_scene(
     obstacle_size_m: tuple[float, float, float] = (0.12, 0.10, 0.03),
     texture: str = "bark",
     seed: int = 0,
+    background_texture: str | None = None,
 ) -> Scene:
     """The paper's Fig. 2: a piece of bark in front of a distant textured background.
 
     The obstacle's front face is ``obstacle_distance_m`` ahead of the start pose on its
     (horizontal) optical axis, facing the camera. The wall is ``background_distance_m`` ahead, in
-    another texture family (stone, or brick for stone obstacles), wide and tall enough to fill the
-    view of pans and tilts of up to 25 degrees past the default 30 x 20 degree field of view.
-    Texture seeds are derived from ``seed``.
+    ``background_texture`` (default: another family, stone, or brick for stone obstacles), wide
+    and tall enough to fill the view of pans and tilts of up to 25 degrees past the default
+    30 x 20 degree field of view. Textures are families, named photographs or image files
+    (:func:`robots.textures.check_texture`); seeds are derived from ``seed``.
     """
     position, axis = _start_axis(camera_start_world_T_camera)
     size = _check_vector(obstacle_size_m, 3, "obstacle_size_m")
@@ -204,7 +213,7 @@ def fig2_scene(
         )
     center = position + axis * (obstacle_distance_m + size[2] / 2.0)
     obstacle = Obstacle(
-        name="bark" if texture == "bark" else texture,
+        name=_obstacle_name(texture),
         center_m=tuple(float(c) for c in center),
         size_m=tuple(float(s) for s in size),
         yaw_rad=float(math.atan2(axis[1], axis[0])),
@@ -214,7 +223,7 @@ def fig2_scene(
     background = _background_for(
         position,
         background_distance_m,
-        _other_family(texture),
+        _background_texture(texture, background_texture),
         _derived_seed(seed, 1),
         (40.0, 30.0),
     )
@@ -231,6 +240,7 @@ def gap_scene(
     background_distance_m: float = 1.5,
     texture: str = "bark",
     seed: int = 0,
+    background_texture: str | None = None,
 ) -> Scene:
     """The paper's Fig. 7: two large slabs side by side with a gap between them.
 
@@ -272,7 +282,7 @@ def gap_scene(
     background = _background_for(
         position,
         background_distance_m,
-        _other_family(texture),
+        _background_texture(texture, background_texture),
         _derived_seed(seed, 9),
         (50.0, 25.0),
     )
@@ -340,10 +350,10 @@ def _texture_shape(
 
 @functools.lru_cache(maxsize=8)
 def _cached_texture(
-    family: str, seed: int, shape: tuple[int, int], band_limit_texels: float
+    texture: str, seed: int, shape: tuple[int, int], band_limit_texels: float
 ) -> np.ndarray:
-    """make_texture, remembered: scenes are rebuilt often (tests, every Rig), textures are pure."""
-    rgb = make_texture(family, seed, size_px=shape, band_limit_texels=band_limit_texels)
+    """The texture's array, remembered (tests and figures read textures; they are pure)."""
+    rgb = texture_rgb(texture, seed, shape, band_limit_texels=band_limit_texels)
     rgb.setflags(write=False)
     return rgb
 
@@ -365,11 +375,10 @@ def _textured_box(
     import pybullet as p  # local: scene descriptions are usable without PyBullet
 
     shape = _texture_shape(face_wh_m[0], face_wh_m[1], texel_m, settings.max_texels)
-    tex_path = asset_dir / texture_file_name(
-        family, seed, shape, band_limit_texels=settings.band_limit_texels
+    # From the content-keyed texture cache (robots.textures), or written to asset_dir without it.
+    tex_path = texture_png(
+        family, seed, shape, band_limit_texels=settings.band_limit_texels, fallback_dir=asset_dir
     )
-    if not tex_path.exists():
-        write_texture(tex_path, _cached_texture(family, seed, shape, settings.band_limit_texels))
     obj_path = asset_dir / f"box_{name}_{abs(hash((tuple(size_xyz_m), face_wh_m))) % 10**12}.obj"
     obj_path.write_text(_box_obj(size_xyz_m, face_wh_m))
     visual = p.createVisualShape(

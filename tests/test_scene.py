@@ -77,7 +77,9 @@ def test_gap_is_centred_to_the_left_by_the_offset():
 
 
 def test_scene_descriptions_validate():
-    with pytest.raises(ValueError, match="texture family"):
+    with pytest.raises(
+        ValueError, match=r"unknown texture .marble.; expected a family \(bark, brick"
+    ):
         Obstacle(name="a", center_m=(0, 0, 0), size_m=(1, 1, 1), texture="marble")
     with pytest.raises(ValueError, match="size_m"):
         Obstacle(name="a", center_m=(0, 0, 0), size_m=(1, 0, 1))
