@@ -20,7 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from divergence.hazard import Hazard
+from divergence.hazard import choose_section, grid_hazard_indices, section_edges
+
+__all__ = ["NavigationParams", "choose_section", "hazard_indices", "heading_change_rad", "yawed"]
 
 
 @dataclass(frozen=True)
@@ -56,42 +58,11 @@ class NavigationParams:
         return self.step_length_m / (self.frames_per_step - 1)
 
 
-def _section_edges(n: int, sections: int) -> np.ndarray:
-    return np.linspace(0, n, sections + 1).round().astype(int)
-
-
 def hazard_indices(labels: np.ndarray, params: NavigationParams = NavigationParams()) -> np.ndarray:
-    """Hazard index of each grid section, ``(grid_rows, grid_cols)``: danger + weight * caution."""
-    labels = np.asarray(labels)
-    if labels.ndim != 2:
-        raise ValueError(f"labels must be an (H, W) hazard map, got shape {labels.shape}")
-    h, w = labels.shape
-    if h < params.grid_rows or w < params.grid_cols:
-        raise ValueError(
-            f"a {h} x {w} map cannot be cut into {params.grid_rows} x {params.grid_cols}"
-        )
-    rows, cols = _section_edges(h, params.grid_rows), _section_edges(w, params.grid_cols)
-    index = np.zeros((params.grid_rows, params.grid_cols))
-    for i in range(params.grid_rows):
-        for j in range(params.grid_cols):
-            section = labels[rows[i] : rows[i + 1], cols[j] : cols[j + 1]]
-            danger = np.count_nonzero(section == Hazard.DANGER)
-            caution = np.count_nonzero(section == Hazard.CAUTION)
-            index[i, j] = danger + params.caution_weight * caution
-    return index
-
-
-def choose_section(indices: np.ndarray) -> tuple[int, int]:
-    """(row, col) of the lowest index; ties go to the centre, then to the left (module docs)."""
-    indices = np.asarray(indices, dtype=float)
-    if indices.ndim != 2 or indices.size == 0 or not np.isfinite(indices).all():
-        raise ValueError(f"indices must be a finite 2-D array, got {indices!r}")
-    n_rows, n_cols = indices.shape
-    best = indices.min()
-    candidates = [(r, c) for r in range(n_rows) for c in range(n_cols) if indices[r, c] == best]
-    centre_r, centre_c = (n_rows - 1) / 2, (n_cols - 1) / 2
-    return min(
-        candidates, key=lambda rc: (abs(rc[1] - centre_c), abs(rc[0] - centre_r), rc[1], rc[0])
+    """Hazard index of each grid section, ``(grid_rows, grid_cols)``: danger + weight * caution
+    (the rule's one home is :func:`divergence.hazard.grid_hazard_indices`)."""
+    return grid_hazard_indices(
+        labels, rows=params.grid_rows, cols=params.grid_cols, caution_weight=params.caution_weight
     )
 
 
@@ -104,7 +75,7 @@ def heading_change_rad(
     """
     indices = hazard_indices(labels, params)
     row, col = choose_section(indices)
-    cols = _section_edges(np.asarray(labels).shape[1], params.grid_cols)
+    cols = section_edges(np.asarray(labels).shape[1], params.grid_cols)
     u_centre = (cols[col] + cols[col + 1] - 1) / 2.0  # pixel-centre convention
     k = np.asarray(camera_matrix, dtype=float)
     yaw = -float(np.arctan2(u_centre - k[0, 2], k[0, 0]))

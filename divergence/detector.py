@@ -444,7 +444,6 @@ def _accumulate(
     inside the frame).
     """
     n_frames, height, width = raw.shape
-    phis = params.phis
     half = temporal_stencil(n_frames) // 2
     if shift is None:
         shift = np.zeros((2, height, width), dtype=np.int32)
@@ -455,7 +454,29 @@ def _accumulate(
     smoothed, gx, gy = _filters.smooth_and_gradients(
         raw, params.smoothing_sigma_px, frames, rows_first=True
     )
-    blocks = _moments.accumulate_blocks(
+    blocks = _accumulate_filtered(
+        smoothed, gx, gy, frames, half, shift, flow, region, params, gradient_floor, pool
+    )
+    return blocks, region
+
+
+def _accumulate_filtered(
+    smoothed: np.ndarray,
+    gx: np.ndarray,
+    gy: np.ndarray,
+    frames: np.ndarray,
+    half: int,
+    shift: np.ndarray,
+    flow: np.ndarray,
+    region: np.ndarray,
+    params: DetectorParams,
+    gradient_floor: float,
+    pool: int,
+) -> np.ndarray:
+    """:func:`_accumulate`'s sums from frames already filtered (rows-first ``(H, N, W)`` smoothed,
+    ``(H, F, W)`` gradients at the central frames ``frames``): the per-frame step that
+    :mod:`divergence.stream` also calls, one frame at a time, for its running sums."""
+    return _moments.accumulate_blocks(
         smoothed,
         gx,
         gy,
@@ -464,13 +485,12 @@ def _accumulate(
         shift,
         flow,
         region,
-        phis,
+        params.phis,
         gradient_floor,
         float(np.deg2rad(params.bin_tolerance_deg)),
         pool,
         rows_first=True,
     )
-    return blocks, region
 
 
 def _fit_directions(
