@@ -780,6 +780,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command; on bad input print one error line and return 2."""
     args = _parser().parse_args(argv)
     cv2.setNumThreads(1)
+    # FFmpeg's own log lines would come before ours on a file it cannot read; the error says it.
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     try:
         summary = run(args)
     except ValueError as error:  # InputError, and the detector's own checks

@@ -1,0 +1,333 @@
+"""The streaming detector equals the batch detector; the command's TTC is right; bad input is refused.
+
+Equality (synthetic two-plane approach, exact homographies): at the windows where the stream
+estimates its coarse flow the output is the batch detector's on the same N frames bit for bit;
+at every window it is the batch detector's with the held coarse flow (the batch's accumulation,
+fit and labels on the window's frames, given that flow) to float rounding: D and stderr within
+1e-7 / frame (the batch sums each pixel's products over frames in float32, the stream per frame
+in float64), informative masks and labels identical. Rendered clips (slow): a forward approach and
+a roll, written with cv2.VideoWriter and run through ``python -m divergence.stream``; the centre
+section's time to contact against the analytic ground truth, and the roll's danger fraction.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from divergence import _moments, _synthetic
+from divergence import detector as det_mod
+from divergence.detector import DetectorParams, detect
+from divergence.hazard import (
+    Hazard,
+    HazardLevels,
+    TimeToContactLevels,
+    grid_hazard_indices,
+    label_hazard,
+    region_time_to_contact_s,
+    time_to_contact_s,
+)
+from divergence.stream import StreamingDetector, main
+
+FPS = 30.0
+LEVELS = TimeToContactLevels(danger_ttc_s=2.0, caution_ttc_s=4.0)
+D_TOL = 1e-7  # [1 / frame] stream vs batch with the same coarse flow (float32 sums in the batch)
+
+
+@pytest.fixture(scope="module")
+def approach():
+    return _synthetic.two_plane_approach(n_frames=30, speed_m_per_frame=0.003)
+
+
+def _held_flow_reference(frames, stream, levels, speed):
+    """The batch detector's steps on ``frames`` with the stream's held coarse flow."""
+    params = DetectorParams()
+    n = frames.shape[0]
+    model = det_mod.error_model(params, n)
+    stack = det_mod.check_frames(frames)
+    blocks, region = det_mod._accumulate(
+        stack,
+        params,
+        model.gradient_floor,
+        stream._shift,
+        stream._flow,
+        det_mod._border_margin(params),
+    )
+    fit = det_mod._fit_directions(
+        blocks, region, params, model, params.window_px, pool=2, outputs=("d", "d_se")
+    )
+    d_caution = levels.thresholds_per_frame(speed)[1]
+    d, se, informative = _moments.finish(
+        fit["d"], fit["d_se"], fit["enough"], stream._too_fast, params.significance, d_caution
+    )
+    labels = label_hazard(d, speed_m_per_frame=speed, levels=levels, informative=informative)
+    return d, se, informative, labels
+
+
+def _assert_close(a, b, tol):
+    assert np.array_equal(np.isnan(a), np.isnan(b))
+    ok = np.isfinite(a)
+    assert np.max(np.abs(a[ok] - b[ok]), initial=0.0) <= tol
+
+
+@pytest.mark.parametrize(("window", "stride", "flow_every"), [(12, 1, 5), (12, 3, 6), (24, 1, 24)])
+def test_stream_equals_batch(approach, window, stride, flow_every):
+    frames = approach["frames"]
+    k_matrix = approach["K"]
+    levels, speed = LEVELS.as_distance_levels(FPS)
+    stream = StreamingDetector(
+        k_matrix, fps=FPS, window=window, stride=stride, levels=LEVELS, flow_every=flow_every
+    )
+    windows = 0
+    anchors = 0
+    for i, frame in enumerate(frames):
+        out = stream.push(frame)
+        if out is None:
+            continue
+        windows += 1
+        first = out.first_frame
+        assert (first, out.last_frame) == (i - window + 1, i)
+        assert first % stride == 0
+        seq = frames[first : first + window]
+        got = out.detection
+        if out.flow_first_frame == first:  # the flow was estimated on this window
+            anchors += 1
+            ref = detect(seq, k_matrix, speed_m_per_frame=speed, levels=levels)
+            np.testing.assert_array_equal(got.divergence, ref.divergence)
+            np.testing.assert_array_equal(got.stderr, ref.stderr)
+            np.testing.assert_array_equal(got.labels, ref.labels)
+            assert got.thresholds == ref.thresholds | {"flow_age_frames": (0.0, "frames")}
+        d, se, informative, labels = _held_flow_reference(seq, stream, levels, speed)
+        _assert_close(got.divergence, d, D_TOL)
+        _assert_close(got.stderr, se, D_TOL)
+        np.testing.assert_array_equal(got.informative, informative)
+        np.testing.assert_array_equal(got.labels, labels)
+    assert windows == len(range(0, frames.shape[0] - window + 1, stride))
+    assert anchors >= 1 and (flow_every >= frames.shape[0] - window + 1 or anchors >= 2)
+
+
+def test_time_to_contact_and_regions_from_their_definitions():
+    d = np.full((2, 6, 9), np.nan)
+    informative = np.zeros(d.shape, bool)
+    d[0, 0, 0], informative[0, 0, 0] = 0.01, True  # 1 / (30 * 0.01) = 3.333 s
+    d[1, 0, 0], informative[1, 0, 0] = 0.02, True  # the soonest contact wins: 1.667 s
+    d[0, 0, 1], informative[0, 0, 1] = -0.05, True  # receding: no time to contact
+    d[0, 0, 2], informative[0, 0, 2] = 0.5, False  # not informative
+    ttc = time_to_contact_s(d, informative, 30.0)
+    assert ttc[0, 0] == pytest.approx(1.0 / 0.6)
+    assert np.isnan(ttc[0, 1]) and np.isnan(ttc[0, 2]) and np.isnan(ttc[3, 3])
+    labels = np.full((6, 9), Hazard.SAFE, np.uint8)
+    labels[0, 0] = Hazard.DANGER
+    labels[2:4, 3:6] = Hazard.NO_INFORMATION
+    ttc = np.full((6, 9), 10.0)
+    ttc[0, 0] = 1.5
+    region = region_time_to_contact_s(ttc, labels)
+    assert region[0, 0] == 1.5  # the danger pixel, not the section's safe ones
+    assert np.isnan(region[1, 1]) and region[2, 2] == 10.0  # no information; safe part
+    labels[4, 8] = Hazard.CAUTION
+    expected = np.zeros((3, 3))
+    expected[0, 0], expected[2, 2] = 1.0, 0.1
+    np.testing.assert_array_equal(grid_hazard_indices(labels), expected)
+
+
+def test_ttc_levels_are_the_distance_rule_at_one_metre_per_second():
+    levels, speed = TimeToContactLevels(danger_ttc_s=1.5, caution_ttc_s=3.0).as_distance_levels(25)
+    assert speed == 1.0 / 25 and levels == HazardLevels(1.5, 3.0)
+    assert TimeToContactLevels(1.5, 3.0).thresholds_per_frame(25) == pytest.approx(
+        (1 / 37.5, 1 / 75.0)
+    )
+    for bad in (
+        {"danger_ttc_s": 0.0},
+        {"caution_ttc_s": -1.0},
+        {"danger_ttc_s": 3, "caution_ttc_s": 2},
+    ):
+        with pytest.raises(ValueError, match="ttc_s"):
+            TimeToContactLevels(**bad)
+
+
+def test_stream_refuses_bad_frames_and_settings(approach):
+    k_matrix = approach["K"]
+    with pytest.raises(ValueError, match="window"):
+        StreamingDetector(k_matrix, fps=FPS, window=4)
+    with pytest.raises(ValueError, match="stride"):
+        StreamingDetector(k_matrix, fps=FPS, stride=0)
+    with pytest.raises(ValueError, match="fps"):
+        StreamingDetector(k_matrix, fps=0.0)
+    stream = StreamingDetector(k_matrix, fps=FPS, window=6)
+    stream.push(approach["frames"][0])
+    with pytest.raises(ValueError, match="size"):
+        stream.push(approach["frames"][1][:, :-2])
+    with pytest.raises(ValueError, match="grey"):
+        stream.push(np.zeros((210, 320, 3), np.uint8))
+    bad = approach["frames"][1].copy()
+    bad[3, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        stream.push(bad)
+
+
+# ----------------------------------------------------------------------------- the command
+
+
+def _texture_frames(n: int, width: int = 96, height: int = 72, seed: int = 3) -> np.ndarray:
+    tex = _synthetic.texture(seed, (height + 60, width + 60))
+    homs = _synthetic.translation_homographies(n, (0.5, 0.25))
+    frames = _synthetic.render(homs, tex, width, height, (30.0, 30.0))
+    return np.clip(frames + 0.5, 0, 255).astype(np.uint8)
+
+
+def _write_folder(path: Path, frames: np.ndarray) -> None:
+    path.mkdir()
+    for i, frame in enumerate(frames):
+        cv2.imwrite(str(path / f"frame_{i:04d}.png"), frame)
+
+
+def _run(tmp_path: Path, *args: str) -> tuple[int, str, str]:
+    proc = subprocess.run(
+        [sys.executable, "-m", "divergence.stream", *args],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+        check=False,
+    )
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+def test_command_on_a_folder_and_a_glob(tmp_path):
+    frames = _texture_frames(10)
+    _write_folder(tmp_path / "in", frames)
+    for source in (str(tmp_path / "in"), str(tmp_path / "in" / "frame_*.png")):
+        out = tmp_path / ("out_glob" if "*" in source else "out_dir")
+        code = main([source, "--out", str(out), "--fps", "10", "--window", "6", "--stride", "2"])
+        assert code == 0
+        assert sorted(p.name for p in out.iterdir()) == [
+            "overlay.mp4",
+            "summary.png",
+            "windows.jsonl",
+        ]
+        lines = [json.loads(s) for s in (out / "windows.jsonl").read_text().splitlines()]
+        assert [(r["first_frame"], r["last_frame"]) for r in lines] == [(0, 5), (2, 7), (4, 9)]
+        assert lines[0]["time_s"] == pytest.approx(0.5)
+        assert len(lines[0]["region_ttc_s"]) == 3 and len(lines[0]["region_ttc_s"][0]) == 3
+        capture = cv2.VideoCapture(str(out / "overlay.mp4"))
+        assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 10
+        capture.release()
+
+
+def _bad_inputs(tmp_path: Path) -> dict[str, tuple[list[str], str]]:
+    frames = _texture_frames(8)
+    _write_folder(tmp_path / "ok", frames)
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "text.mp4").write_text("not a video\n")
+    sizes = tmp_path / "sizes"
+    _write_folder(sizes, frames)
+    cv2.imwrite(str(sizes / "frame_0005.png"), cv2.resize(frames[5], (90, 72)))
+    ok = str(tmp_path / "ok")
+    return {
+        "missing": ([str(tmp_path / "nowhere.mp4")], "does not exist"),
+        "not a video": ([str(tmp_path / "text.mp4")], "cannot open"),
+        "empty folder": ([str(tmp_path / "empty"), "--fps", "10"], "no image files"),
+        "too few frames": ([ok, "--fps", "10", "--window", "9"], "fewer than the window"),
+        "changing size": ([str(sizes), "--fps", "10", "--window", "6"], "must not change size"),
+        "zero fps": ([ok, "--fps", "0", "--window", "6"], "--fps must be positive"),
+        "no fps": ([ok, "--window", "6"], "--fps is required"),
+        "small window": ([ok, "--fps", "10", "--window", "4"], "--window must be at least 5"),
+        "zero stride": ([ok, "--fps", "10", "--window", "6", "--stride", "0"], "--stride"),
+    }
+
+
+def test_command_bad_inputs_one_line_exit_2_nothing_written(tmp_path):
+    for name, (args, expected) in _bad_inputs(tmp_path).items():
+        out = tmp_path / f"out_{name.replace(' ', '_')}"
+        code, _stdout, stderr = _run(tmp_path, *args, "--out", str(out))
+        assert code == 2, name
+        lines = [
+            s for s in stderr.splitlines() if s.strip() and "frame/s" not in s and "%|" not in s
+        ]
+        assert len(lines) == 1 and expected in lines[0], (name, stderr)
+        assert "Traceback" not in stderr
+        assert not out.exists() or not any(out.iterdir()), name
+
+
+# ----------------------------------------------------------------------------- rendered clips
+
+
+def _render(motion: str, n_frames: int):
+    from control import trajectories
+    from robots.capture import Rig
+    from robots.scene import fig2_scene
+
+    start = trajectories.default_start_pose()
+    scene = fig2_scene(camera_start_world_T_camera=start, obstacle_distance_m=0.35)
+    if motion == "forward":
+        traj = trajectories.forward(start, n_frames=n_frames, speed_m_per_frame=0.003)
+    else:
+        traj = trajectories.roll(start, n_frames=n_frames, speed_rad_per_frame=np.deg2rad(0.3))
+    with Rig(scene) as rig:
+        return rig.capture(traj)
+
+
+def _write_video(path: Path, grey: np.ndarray, fps: float) -> None:
+    height, width = grey.shape[1:]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (width, height))
+    assert writer.isOpened()
+    for frame in np.clip(grey + 0.5, 0, 255).astype(np.uint8):
+        writer.write(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR))
+    writer.release()
+
+
+@pytest.mark.slow
+def test_rendered_forward_ttc_within_ten_percent(tmp_path):
+    from divergence import ground_truth as gt
+
+    n_frames, window = 36, 24
+    cap = _render("forward", n_frames)
+    _write_video(tmp_path / "forward.avi", cap.grey, FPS)
+    # Levels from the geometry: the obstacle (0.35 m at 3 mm / frame, about 3.5 s at 30 fps) is
+    # inside caution, the wall (1.5 m, about 16 s) outside it.
+    code = main(
+        [str(tmp_path / "forward.avi"), "--out", str(tmp_path / "out"), "--hfov-deg", "30",
+         "--danger-ttc-s", "1", "--caution-ttc-s", "8"]
+    )  # fmt: skip
+    assert code == 0
+    records = [json.loads(s) for s in (tmp_path / "out" / "windows.jsonl").read_text().splitlines()]
+    assert len(records) == n_frames - window + 1
+    k = cap.intrinsics.K
+    h, w = cap.grey.shape[1:]
+    rows, cols = slice(round(h / 3), round(2 * h / 3)), slice(round(w / 3), round(2 * w / 3))
+    informative = 0
+    for rec in records:
+        first = rec["first_frame"]
+        idx = [first + c for c in det_mod.central_frames(window)]
+        truth = gt.accumulated_divergence(
+            cap.depth_m, k, cap.twists, DetectorParams().phis, frames=idx
+        )
+        on = (cap.segmentation[idx] == 1).all(axis=0)[rows, cols]
+        true_ttc = 1.0 / (FPS * np.nanmax(truth, axis=0)[rows, cols][on])
+        assert on.mean() > 0.9  # the centre section is the obstacle
+        ttc = rec["region_ttc_s"][1][1]
+        if ttc is None:
+            continue
+        informative += 1
+        assert ttc == pytest.approx(float(np.median(true_ttc)), rel=0.10), rec
+    assert informative >= len(records) // 2
+
+
+@pytest.mark.slow
+def test_rendered_roll_danger_at_most_one_percent(tmp_path):
+    cap = _render("roll", 30)
+    _write_video(tmp_path / "roll.avi", cap.grey, FPS)
+    # The experiments' levels (0.5 m and 1 m at 3 mm / frame: 167 and 333 frames) at 30 fps.
+    code = main(
+        [str(tmp_path / "roll.avi"), "--out", str(tmp_path / "out"), "--hfov-deg", "30",
+         "--danger-ttc-s", f"{167 / FPS}", "--caution-ttc-s", f"{333 / FPS}"]
+    )  # fmt: skip
+    assert code == 0
+    records = [json.loads(s) for s in (tmp_path / "out" / "windows.jsonl").read_text().splitlines()]
+    assert len(records) == 30 - 24 + 1
+    assert max(r["danger_fraction"] for r in records) <= 0.01
