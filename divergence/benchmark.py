@@ -17,6 +17,12 @@ on the obstacle away from its boundary, the fraction of those pixels labelled da
 fraction of background pixels away from boundaries labelled danger; and, on pure pan, tilt and
 roll sequences, the fractions of the image labelled danger and caution.
 
+The streaming detector (divergence.stream) is timed in the same rounds: each round pushes the
+next N frames of a long synthetic approach (48 frames at 2 mm / frame, played forwards and
+backwards) into one StreamingDetector (window N, stride 1, and stride 8), so its figure is the
+steady state, flow re-estimations included; ``ratio_stream_to_baseline`` is its time per new
+frame over the DIS baseline's per frame pair.
+
     python -m divergence.benchmark [--out results/benchmark/benchmark.json] [--repeats 15]
 """
 
@@ -41,6 +47,7 @@ from divergence import ground_truth as gt  # noqa: E402
 from divergence.baseline import detect_dis, dis_flows  # noqa: E402
 from divergence.detector import Detection, DetectorParams, central_frames, detect  # noqa: E402
 from divergence.hazard import Hazard  # noqa: E402
+from divergence.stream import StreamingDetector  # noqa: E402
 
 DEFAULT_OUT = Path("results/benchmark/benchmark.json")
 
@@ -172,13 +179,22 @@ def main(argv: list[str] | None = None) -> dict:
     n_frames, height, width = frames.shape
     params = DetectorParams()
 
+    streams = {stride: _stream_runner(n_frames, stride, args.seed) for stride in (1, 8)}
     timed = _interleaved_times(
         {
             "detector": lambda: detect(frames, k_matrix, speed_m_per_frame=speed),
             "baseline": lambda: detect_dis(frames, k_matrix, speed_m_per_frame=speed),
             "flow": lambda: dis_flows(frames),
+            "stream": streams[1],
+            "stream_stride_8": streams[8],
         },
         args.repeats,
+    )
+    stream_s = float(np.median(timed["stream"])) / n_frames
+    stream8_s = float(np.median(timed["stream_stride_8"])) / n_frames
+    pair_s = float(np.median(timed["baseline"])) / (n_frames - 1)
+    stream_round = np.quantile(
+        timed["stream"] / timed["baseline"] * (n_frames - 1) / n_frames, [0.25, 0.5, 0.75]
     )
     det_s, dis_s, flow_s = (float(np.median(timed[k])) for k in ("detector", "baseline", "flow"))
     # The ratio within each round (the two runs a few tens of ms apart) spreads less than the
@@ -213,6 +229,13 @@ def main(argv: list[str] | None = None) -> dict:
         "ratio_detector_to_baseline": det_s / dis_s,
         "ratio_detector_to_dis_flow_only": det_s / flow_s,
         "ratio_per_round_quartiles": [float(q) for q in round_ratio],
+        "stream_ms_per_frame": 1e3 * stream_s,
+        "stream_stride_8_ms_per_frame": 1e3 * stream8_s,
+        "baseline_ms_per_frame_pair": 1e3 * pair_s,
+        "ratio_stream_to_baseline": stream_s / pair_s,
+        "ratio_stream_to_baseline_per_round_quartiles": [float(q) for q in stream_round],
+        "stream_setting": f"window {n_frames}, stride 1 (and 8), flow re-estimated every "
+        f"{n_frames} frames, one thread, steady state",
         "detector_ms_per_frame_range": [
             1e3 * float(t) / n_frames for t in _range(timed["detector"])
         ],
@@ -247,6 +270,22 @@ def main(argv: list[str] | None = None) -> dict:
     return result
 
 
+def _stream_runner(window: int, stride: int, seed: int):
+    """A function pushing the next ``window`` frames of a long approach into one stream."""
+    data = _synthetic.two_plane_approach(n_frames=48, speed_m_per_frame=0.002, seed=seed)
+    seq = data["frames"]
+    order = np.concatenate([np.arange(48), np.arange(46, 0, -1)])  # forwards, then back
+    stream = StreamingDetector(data["K"], fps=30.0, window=window, stride=stride)
+    state = {"i": 0}
+
+    def run() -> None:
+        for _ in range(window):
+            stream.push(seq[order[state["i"] % order.size]])
+            state["i"] += 1
+
+    return run
+
+
 def _range(times: np.ndarray) -> tuple[float, float]:
     return float(times.min()), float(times.max())
 
@@ -275,6 +314,12 @@ def _print_table(result: dict) -> None:
             rows.append((f"{motion} {key}", det[motion][key], base[motion][key]))
     for name, a, b in rows:
         print(f"  {name:34s}{a:12.4f}{b:14.4f}")
+    print(
+        f"  stream (window {result['frames']}, stride 1): {result['stream_ms_per_frame']:.3f} ms / "
+        f"new frame (stride 8: {result['stream_stride_8_ms_per_frame']:.3f}); DIS baseline "
+        f"{result['baseline_ms_per_frame_pair']:.3f} ms / frame pair; ratio "
+        f"{result['ratio_stream_to_baseline']:.3f}"
+    )
     q25, q50, q75 = result["ratio_per_round_quartiles"]
     print(
         f"  ratio detector / baseline: {result['ratio_detector_to_baseline']:.3f} "

@@ -308,12 +308,14 @@ def test_rendered_forward_ttc_within_ten_percent(tmp_path):
             cap.depth_m, k, cap.twists, DetectorParams().phis, frames=idx
         )
         on = (cap.segmentation[idx] == 1).all(axis=0)[rows, cols]
-        true_ttc = 1.0 / (FPS * np.nanmax(truth, axis=0)[rows, cols][on])
         assert on.mean() > 0.9  # the centre section is the obstacle
+        true_d = truth.max(axis=0)[rows, cols][on]  # NaN at depth discontinuities
+        true_ttc = 1.0 / (FPS * true_d[np.isfinite(true_d)])
         ttc = rec["region_ttc_s"][1][1]
         if ttc is None:
             continue
         informative += 1
+        print(f"window {first}: TTC {ttc:.3f} s, truth {np.median(true_ttc):.3f} s")
         assert ttc == pytest.approx(float(np.median(true_ttc)), rel=0.10), rec
     assert informative >= len(records) // 2
 
@@ -330,4 +332,5 @@ def test_rendered_roll_danger_at_most_one_percent(tmp_path):
     assert code == 0
     records = [json.loads(s) for s in (tmp_path / "out" / "windows.jsonl").read_text().splitlines()]
     assert len(records) == 30 - 24 + 1
+    print("roll danger fractions", [r["danger_fraction"] for r in records])
     assert max(r["danger_fraction"] for r in records) <= 0.01
