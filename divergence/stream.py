@@ -21,7 +21,7 @@ the information test and the labels are the batch's functions on these sums.
 The coarse flow (the integer shift by which frame k+m is sampled, and the smooth flow whose
 across-direction part enters every sample) must be the same for every frame of a window's sums.
 It is held: estimated by the batch's coarse pass on a full window, then kept for ``flow_every``
-frames (default: the window length). When it is re-estimated the window's sums are rebuilt from
+frames (default 4: held longer, a change of motion leaves the shift behind; see FLOW_EVERY). When it is re-estimated the window's sums are rebuilt from
 its frames by the batch's accumulation, so at that window the output is the batch detector's,
 bit for bit. In between, the output is the batch detector's on the same N frames with the held
 coarse flow, to float rounding (D and stderr within 1e-9 relative plus 1e-12 / frame, labels
@@ -87,6 +87,11 @@ __all__ = ["StreamWindow", "StreamingDetector", "main"]
 
 GRID = (3, 3)  # sections of the navigation rule (the paper: 3 x 3)
 CAUTION_WEIGHT = 0.1  # hazard index = danger + 0.1 caution (the paper)
+# [frames] the coarse flow is re-estimated every this many frames. Held longer, a change of
+# motion leaves the held shift behind: on a rendered approach followed by a pan, 24 gave 30 %
+# false danger in the pan's windows, 8 gave 2 % in one window, 4 matched re-estimating every
+# window (experiments/stream_demo.py; docs/detector.md, streaming).
+FLOW_EVERY = 4
 _DEFAULT_PARAMS = DetectorParams()
 _DEFAULT_TTC = TimeToContactLevels()
 
@@ -129,7 +134,8 @@ class StreamingDetector:
     levels : :class:`divergence.hazard.TimeToContactLevels` (times), or
         :class:`divergence.hazard.HazardLevels` (distances) with ``speed_m_per_frame``.
     speed_m_per_frame : known forward speed [m / frame], only with distance levels.
-    flow_every : the coarse flow is re-estimated every this many frames (default: ``window``).
+    flow_every : the coarse flow is re-estimated every this many frames (default
+        :data:`FLOW_EVERY`, 4).
     """
 
     def __init__(
@@ -154,7 +160,7 @@ class StreamingDetector:
         for name, value, low in (("window", window, 5), ("stride", stride, 1)):
             if not isinstance(value, int | np.integer) or value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-        flow_every = int(window) if flow_every is None else flow_every
+        flow_every = FLOW_EVERY if flow_every is None else flow_every
         if not isinstance(flow_every, int | np.integer) or flow_every < 1:
             raise ValueError(f"flow_every must be an integer >= 1, got {flow_every!r}")
         rate = float(fps) if isinstance(fps, int | float | np.number) else float("nan")
@@ -524,7 +530,7 @@ def overlay_frame(image: np.ndarray, result: StreamWindow | None) -> np.ndarray:
         cv2.line(out, (0, y), (w - 1, y), grid, 1)
     scale = max(0.35, h / 500.0)
     if result is None:
-        cv2.putText(out, "filling the window", (5, int(20 * scale / 0.4)), 0, scale, grid, 1)
+        _label(out, "filling the window", scale)
         return out
     col = result.steer[1]
     start = (w // 2, h - 6)
@@ -534,8 +540,15 @@ def overlay_frame(image: np.ndarray, result: StreamWindow | None) -> np.ndarray:
     text = "TTC -" if not np.isfinite(ttc) else f"TTC {ttc:.1f} s"
     if result.too_fast:
         text = "too fast"
-    cv2.putText(out, text, (5, int(20 * scale / 0.4)), 0, scale, (0, 255, 0), 1)
+    _label(out, text, scale)
     return out
+
+
+def _label(image: np.ndarray, text: str, scale: float) -> None:
+    """Green text on a black box in the top-left corner (readable over white danger)."""
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.rectangle(image, (2, 2), (8 + tw, 8 + th + base), (0, 0, 0), -1)
+    cv2.putText(image, text, (5, 5 + th), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 255, 0), 1)
 
 
 def window_record(result: StreamWindow, fps: float) -> dict:
@@ -706,9 +719,9 @@ def run(args: argparse.Namespace) -> dict:
         elapsed = time.perf_counter() - started
         title = (
             f"{Path(args.input).name}: {n_frames} frames at {fps:g} fps, {width} x {height}, "
-            f"window {args.window}, stride {args.stride}; noise {noise:g} grey "
+            f"window {args.window}, stride {args.stride}\nnoise {noise:g} grey "
             f"({'--noise-grey' if args.noise_grey is not None else 'default'}); danger < "
-            f"{args.danger_ttc_s:g} s, caution < {args.caution_ttc_s:g} s"
+            f"{args.danger_ttc_s:.3g} s, caution < {args.caution_ttc_s:.3g} s"
         )
         summary_figure(records, tmp["summary.png"], title)
         for name, path in tmp.items():
