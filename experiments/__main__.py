@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from divergence import benchmark
-    from experiments import _harness, _report, gap_run, gap_sweep, theory
+    from experiments import _harness, _report, gap_run, gap_sweep, stream_demo, theory
 
     timings = {}
 
@@ -51,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     timed("gap_run", lambda: gap_run.main(["--out", str(args.results / "gap_run")]))
     bench_out = args.results / "benchmark" / "benchmark.json"
     timed("benchmark", lambda: benchmark.main(["--out", str(bench_out)]) and 0)
+    timed("stream", lambda: stream_demo.main(["--out", str(args.results / "stream")]))
     timed(
         "gap_sweep",
         lambda: gap_sweep.main(

@@ -133,8 +133,52 @@ def write_results_readme(
             ),
             "",
         ]
+    lines += _stream_section(results, b)
     if timings:
         lines += ["## Run time", "", "| step | seconds |", "| --- | --- |"]
         lines += [f"| {k} | {v:.1f} |" for k, v in timings.items()]
         lines.append("")
     _replace_atomically(results / "README.md", "\n".join(lines).encode())
+
+
+def _stream_section(results: Path, bench: dict | None) -> list[str]:
+    """The streaming command on the rendered approach-then-pan clip (experiments.stream_demo)."""
+    m = _load(results / "stream" / "stream.json")
+    if m is None:
+        return []
+    out = [
+        "## Streaming: the command on a rendered clip (python -m experiments.stream_demo)",
+        "",
+        f"`{m['command']}` on an approach ({m['clip']['approach_frames']} frames at "
+        f"{m['clip']['speed_m_per_frame'] * 1e3:g} mm / frame) then a pan "
+        f"({m['clip']['pan_frames']} frames at {m['clip']['pan_deg_per_frame']:g} deg / frame), "
+        f"{m['clip']['fps']:g} fps. Approach windows: centre-section time to contact within "
+        f"{_fmt(m['approach_centre_ttc_max_rel_error'])} of the analytic truth (median "
+        f"{_fmt(m['approach_centre_ttc_median_rel_error'])}; informative in "
+        f"{m['approach_windows_informative']}). Pan-only windows: danger at most "
+        f"{_fmt(m['pan_only_max_danger_fraction'])}. Windows across the change of motion break "
+        f"the steady-motion assumption (danger up to {_fmt(m['mixed_max_danger_fraction'])}, "
+        f"centre time to contact down to {_fmt(m['mixed_min_centre_ttc_s'])} s).",
+        "",
+    ]
+    frames = sorted(p.name for p in (results / "stream").glob("frame_*.png"))
+    out += [
+        " ".join(f"![{n[:-4]}](stream/{n})" for n in frames),
+        "",
+        "![stream](stream/summary.png)",
+        "",
+    ]
+    if bench is not None and "stream_ms_per_frame" in bench:
+        out += [
+            f"Streaming cost (benchmark): {bench['stream_ms_per_frame']:.2f} ms per new frame "
+            f"(window {bench['frames']}, stride 1; stride 8: "
+            f"{bench['stream_stride_8_ms_per_frame']:.2f}), {bench['ratio_stream_to_baseline']:.2f} "
+            "times the DIS baseline's time per frame pair (target: at most 0.5, under 1 ms: "
+            + (
+                "met)."
+                if bench["ratio_stream_to_baseline"] <= 0.5 and bench["stream_ms_per_frame"] < 1
+                else "not met; docs/stream.md says what stands in the way)."
+            ),
+            "",
+        ]
+    return out
