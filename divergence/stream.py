@@ -293,7 +293,7 @@ class StreamingDetector:
             if due:
                 self._estimate_flow(first, stack, half_res)
             else:
-                self._update_sums(first, stack)
+                self._update_sums(first)
             fit = _det._fit_directions(
                 self._sums,
                 self._region,
@@ -355,12 +355,12 @@ class StreamingDetector:
         else:
             shift = np.zeros((2, *self._shape), dtype=np.int32)
             flow = np.zeros((2, *self._shape), dtype=np.float32)
-        self._sums, self._region = _det._accumulate(
-            stack, params, self._model.gradient_floor, shift, flow, self._margin, pool=2
-        )
         self._shift, self._flow, self._too_fast = shift, flow, too_fast
+        # As the batch's _accumulate, from the frames filtered on arrival (the same values).
+        self._region = _moments.sampling_region(shift, self._margin, self._half)
         central = _det.central_frames(self.window)
         self._sums_central = (first + central.start, first + central.stop - 1)
+        self._sums = self._contribution(*self._sums_central)
         self._flow_first = first
 
     def _contribution(self, k0: int, k1: int) -> np.ndarray:
@@ -386,7 +386,7 @@ class StreamingDetector:
             2,
         )
 
-    def _update_sums(self, first: int, stack: np.ndarray) -> None:
+    def _update_sums(self, first: int) -> None:
         central = _det.central_frames(self.window)
         new = (first + central.start, first + central.stop - 1)
         old = self._sums_central
@@ -397,17 +397,11 @@ class StreamingDetector:
         leave = (old[0], min(old[1], new[0] - 1))
         oldest_kept = self._n_pushed - self._ring
         changed = (enter[1] - enter[0] + 1) + max(0, leave[1] - leave[0] + 1)
+        if new[0] - self._half < oldest_kept:
+            raise AssertionError("the filtered-frame ring lost a frame of the window")
         if leave[0] - self._half < oldest_kept or changed >= len(central):
             # A long gap (windows without information between): rebuild under the held flow.
-            self._sums, _ = _det._accumulate(
-                stack,
-                self.params,
-                self._model.gradient_floor,
-                self._shift,
-                self._flow,
-                self._margin,
-                pool=2,
-            )
+            self._sums = self._contribution(*new)
             self._sums_central = new
             return
         self._sums += self._contribution(*enter)

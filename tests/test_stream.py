@@ -76,7 +76,10 @@ def _assert_close(a, b, tol):
     assert np.max(np.abs(a[ok] - b[ok]), initial=0.0) <= tol
 
 
-@pytest.mark.parametrize(("window", "stride", "flow_every"), [(12, 1, 5), (12, 3, 6), (24, 1, 24)])
+@pytest.mark.parametrize(
+    ("window", "stride", "flow_every"),
+    [(12, 1, 5), (12, 3, 6), (12, 5, 50), (24, 1, 4)],  # (12, 5, 50): sums rebuilt, held flow
+)
 def test_stream_equals_batch(approach, window, stride, flow_every):
     frames = approach["frames"]
     k_matrix = approach["K"]
@@ -110,6 +113,23 @@ def test_stream_equals_batch(approach, window, stride, flow_every):
         np.testing.assert_array_equal(got.labels, labels)
     assert windows == len(range(0, frames.shape[0] - window + 1, stride))
     assert anchors >= 1 and (flow_every >= frames.shape[0] - window + 1 or anchors >= 2)
+
+
+def test_too_fast_windows_carry_no_information_where_the_batch_refuses():
+    k_matrix = _synthetic.camera_matrix(320, 210)
+    tex = _synthetic.texture(7, (410, 520))
+    homs = _synthetic.translation_homographies(14, (3.5, 0.0))  # beyond 2 px / frame
+    frames = _synthetic.render(homs, tex, 320, 210, (100.0, 100.0))
+    levels, speed = LEVELS.as_distance_levels(FPS)
+    with pytest.raises(ValueError, match="too fast"):
+        detect(frames[:12], k_matrix, speed_m_per_frame=speed, levels=levels)
+    stream = StreamingDetector(k_matrix, fps=FPS, window=12, levels=LEVELS)
+    results = [r for r in (stream.push(f) for f in frames) if r is not None]
+    assert len(results) == 3
+    for r in results:
+        assert r.too_fast
+        assert (r.detection.labels == Hazard.NO_INFORMATION).all()
+        assert not r.detection.informative.any() and np.isnan(r.region_ttc_s).all()
 
 
 def test_time_to_contact_and_regions_from_their_definitions():
