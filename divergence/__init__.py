@@ -9,7 +9,10 @@ Public names (import them from their modules):
   ``ground_truth_labels``, ``flow_discontinuity_band``, ``spherical_divergence_of_flow``.
 - ``divergence.detector``: ``detect``, ``Detection``, ``DetectorParams``, ``central_frames``.
 - ``divergence.baseline``: ``detect_dis``, ``BaselineParams`` (OpenCV DIS, the dense-flow baseline).
-- ``divergence.hazard``: ``Hazard``, ``HazardLevels``, ``label_hazard``, ``hazard_image``.
+- ``divergence.hazard``: ``Hazard``, ``HazardLevels``, ``TimeToContactLevels``, ``label_hazard``,
+  ``hazard_image``, ``time_to_contact_s``, ``grid_hazard_indices``, ``choose_section``.
+- ``divergence.stream``: ``StreamingDetector``, ``StreamWindow``; ``python -m divergence.stream``
+  runs it over a video or a folder of images (docs/stream.md).
 - ``divergence.scoring``: ``score_hazard_map``, ``agreement``.
 - ``python -m divergence.benchmark``: detector vs DIS, ms per frame, side by side.
 

@@ -18,7 +18,7 @@ fraction of background pixels away from boundaries labelled danger; and, on pure
 roll sequences, the fractions of the image labelled danger and caution.
 
 The streaming detector (divergence.stream) is timed in the same rounds: each round pushes the
-next N frames of a long synthetic approach (48 frames at 2 mm / frame, played forwards and
+next 8 frames of a long synthetic approach (48 frames at 2 mm / frame, played forwards and
 backwards) into one StreamingDetector (window N, stride 1, and stride 8), so its figure is the
 steady state, flow re-estimations included; ``ratio_stream_to_baseline`` is its time per new
 frame over the DIS baseline's per frame pair.
@@ -47,9 +47,12 @@ from divergence import ground_truth as gt  # noqa: E402
 from divergence.baseline import detect_dis, dis_flows  # noqa: E402
 from divergence.detector import Detection, DetectorParams, central_frames, detect  # noqa: E402
 from divergence.hazard import Hazard  # noqa: E402
-from divergence.stream import StreamingDetector  # noqa: E402
+from divergence.stream import FLOW_EVERY, StreamingDetector  # noqa: E402
 
 DEFAULT_OUT = Path("results/benchmark/benchmark.json")
+# Frames pushed into the stream per timed round: a multiple of the stream's flow re-estimation
+# period (4) and of the larger stride timed (8), so that every round is the same steady state.
+STREAM_PUSHES = 8
 
 
 def _erode(mask: np.ndarray, radius_px: int) -> np.ndarray:
@@ -190,11 +193,11 @@ def main(argv: list[str] | None = None) -> dict:
         },
         args.repeats,
     )
-    stream_s = float(np.median(timed["stream"])) / n_frames
-    stream8_s = float(np.median(timed["stream_stride_8"])) / n_frames
+    stream_s = float(np.median(timed["stream"])) / STREAM_PUSHES
+    stream8_s = float(np.median(timed["stream_stride_8"])) / STREAM_PUSHES
     pair_s = float(np.median(timed["baseline"])) / (n_frames - 1)
     stream_round = np.quantile(
-        timed["stream"] / timed["baseline"] * (n_frames - 1) / n_frames, [0.25, 0.5, 0.75]
+        timed["stream"] / timed["baseline"] * (n_frames - 1) / STREAM_PUSHES, [0.25, 0.5, 0.75]
     )
     det_s, dis_s, flow_s = (float(np.median(timed[k])) for k in ("detector", "baseline", "flow"))
     # The ratio within each round (the two runs a few tens of ms apart) spreads less than the
@@ -234,8 +237,8 @@ def main(argv: list[str] | None = None) -> dict:
         "baseline_ms_per_frame_pair": 1e3 * pair_s,
         "ratio_stream_to_baseline": stream_s / pair_s,
         "ratio_stream_to_baseline_per_round_quartiles": [float(q) for q in stream_round],
-        "stream_setting": f"window {n_frames}, stride 1 (and 8), flow re-estimated every "
-        f"{n_frames} frames, one thread, steady state",
+        "stream_setting": f"window {n_frames}, stride 1 (and 8), coarse flow re-estimated every "
+        f"{FLOW_EVERY} frames, one thread, steady state ({STREAM_PUSHES} frames per round)",
         "detector_ms_per_frame_range": [
             1e3 * float(t) / n_frames for t in _range(timed["detector"])
         ],
@@ -271,15 +274,19 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _stream_runner(window: int, stride: int, seed: int):
-    """A function pushing the next ``window`` frames of a long approach into one stream."""
+    """A function pushing the next STREAM_PUSHES frames of a long approach into one stream
+    (warmed up by the first call, which fills the window)."""
     data = _synthetic.two_plane_approach(n_frames=48, speed_m_per_frame=0.002, seed=seed)
     seq = data["frames"]
     order = np.concatenate([np.arange(48), np.arange(46, 0, -1)])  # forwards, then back
     stream = StreamingDetector(data["K"], fps=30.0, window=window, stride=stride)
     state = {"i": 0}
+    for _ in range(window - STREAM_PUSHES):  # with the warm-up call: a full window
+        stream.push(seq[order[state["i"]]])
+        state["i"] += 1
 
     def run() -> None:
-        for _ in range(window):
+        for _ in range(STREAM_PUSHES):
             stream.push(seq[order[state["i"] % order.size]])
             state["i"] += 1
 
