@@ -248,7 +248,13 @@ def _bad_inputs(tmp_path: Path) -> dict[str, tuple[list[str], str]]:
     _write_folder(sizes, frames)
     cv2.imwrite(str(sizes / "frame_0005.png"), cv2.resize(frames[5], (90, 72)))
     ok = str(tmp_path / "ok")
+    short = tmp_path / "short.avi"
+    writer = cv2.VideoWriter(str(short), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (96, 72))
+    for frame in frames[:5]:
+        writer.write(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR))
+    writer.release()
     return {
+        "short video": ([str(short), "--window", "6"], "fewer than the window"),
         "missing": ([str(tmp_path / "nowhere.mp4")], "does not exist"),
         "not a video": ([str(tmp_path / "text.mp4")], "cannot open"),
         "empty folder": ([str(tmp_path / "empty"), "--fps", "10"], "no image files"),
