@@ -209,6 +209,14 @@ def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
         metavar="WxH",
         help="image size in pixels (default: %(default)s)",
     )
+    ap.add_argument(
+        "--video",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="also write a three-panel mp4 (arm, camera, hazard map) and a GIF beside it",
+    )
+    ap.add_argument("--gui", action="store_true", help="replay the run in PyBullet's GUI")
     return ap
 
 
@@ -555,8 +563,18 @@ def _divergence_figure(
 # ------------------------------------------------------------------------------------ the run
 
 
-def run(experiment: Experiment, settings: Settings, out: Path, *, progress: bool = False) -> dict:
-    """Run one experiment end to end and write its outputs into ``out``; returns metrics."""
+def run(
+    experiment: Experiment,
+    settings: Settings,
+    out: Path,
+    *,
+    progress: bool = False,
+    video: Path | None = None,
+    gui: bool = False,
+) -> dict:
+    """Run one experiment end to end and write its outputs into ``out``; returns metrics.
+    ``video``: also write experiments._video's three-panel video there; ``gui``: replay the run
+    in PyBullet's GUI (needs a display)."""
     from robots.capture import capture
 
     check_settings(settings)
@@ -694,6 +712,13 @@ def run(experiment: Experiment, settings: Settings, out: Path, *, progress: bool
     write_figure(out / "divergence.png", fig)
     plt.close(fig)
     write_json(out / "metrics.json", metrics)
+    if video is not None or gui:
+        from experiments import _video
+
+        if video is not None:
+            _video.write_video(video, scene, cap, frames, speed, levels)
+        if gui:
+            _video.replay_gui(scene, cap.q)
     return metrics
 
 
@@ -702,7 +727,18 @@ def main(experiment: Experiment, description: str, argv: list[str] | None = None
     args = parser(experiment, description).parse_args(argv)
     try:
         settings = settings_from_args(args)
-        metrics = run(experiment, settings, args.out, progress=sys.stderr.isatty())
+        if args.gui:
+            from experiments._video import check_gui
+
+            check_gui()
+        metrics = run(
+            experiment,
+            settings,
+            args.out,
+            progress=sys.stderr.isatty(),
+            video=args.video,
+            gui=args.gui,
+        )
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
