@@ -115,7 +115,7 @@ def compose(external, path_uv, camera_rgb, hazard, k: int) -> np.ndarray:
     _caption(middle, f"camera, frame {k}")
     if hazard is None:
         right = np.zeros_like(middle)
-        _caption(right, f"hazard: filling the {WINDOW}-frame window")
+        _caption(right, "hazard: no map yet")
     else:
         right = np.ascontiguousarray(np.repeat(hazard[..., None], 3, axis=2))
         _caption(right, "hazard (white danger, grey caution)")
@@ -125,18 +125,52 @@ def compose(external, path_uv, camera_rgb, hazard, k: int) -> np.ndarray:
 def write_video(
     path: Path, scene, cap, frames: np.ndarray, speed_m_per_frame: float, levels
 ) -> tuple[Path, Path]:
-    """Write the three-panel mp4 at ``path`` and a short GIF beside it; returns both paths."""
+    """Write the three-panel mp4 of one capture at ``path`` and a short GIF beside it; the
+    hazard panel is the streaming detector's sliding window over ``frames``."""
+    maps = hazard_panels(frames, cap.intrinsics.K, speed_m_per_frame, levels)
+    return write_panels(path, scene, cap.q, cap.rgb, cap.world_T_camera, maps)
+
+
+def write_gap_video(path: Path, result: dict) -> tuple[Path, Path]:
+    """The gap run's video: every captured frame (forward steps and turns); the hazard panel is
+    the map each step's decision was made on, shown from the end of that step on."""
+    captures = result["_captures"]  # [(Capture, "forward" | "turn")] in order
+    labels = [step.get("_labels") for step in result["_steps"]]
+    from divergence.hazard import hazard_image
+
+    q, rgb, poses, maps = [], [], [], []
+    current = None
+    forward_index = 0
+    for cap, kind in captures:
+        n = cap.q.shape[0]
+        q.append(cap.q)
+        rgb.append(cap.rgb)
+        poses.append(cap.world_T_camera)
+        maps.extend([current] * (n - 1))
+        if kind == "forward":
+            step_labels = labels[forward_index] if forward_index < len(labels) else None
+            forward_index += 1
+            if step_labels is not None:
+                current = hazard_image(step_labels)
+        maps.append(current)
+    return write_panels(
+        path, result["_scene"], np.concatenate(q), np.concatenate(rgb), np.concatenate(poses), maps
+    )
+
+
+def write_panels(path: Path, scene, q, rgb, poses, maps) -> tuple[Path, Path]:
+    """Render the third-person view of joint vectors ``q`` (N, nq), compose it with the camera's
+    ``rgb`` (N, H, W, 3) and the hazard ``maps`` (N entries, uint8 grey or None), and write the
+    mp4 at ``path`` and a GIF (every other frame, half size) beside it, each under a temporary
+    name first."""
     from PIL import Image
 
     path = Path(path)
-    height, width = cap.grey.shape[1:]
-    pose = external_pose(cap.world_T_camera[0])
-    external, k_ext = render_external(scene, cap.q, pose, 2 * width, 2 * height)
-    path_uv, _ = project(cap.world_T_camera[:, :3, 3], pose, k_ext)
-    maps = hazard_panels(frames, cap.intrinsics.K, speed_m_per_frame, levels)
-    panels = [
-        compose(external[k], path_uv, cap.rgb[k].copy(), maps[k], k) for k in range(len(maps))
-    ]
+    height, width = rgb.shape[1:3]
+    pose = external_pose(poses[0])
+    external, k_ext = render_external(scene, q, pose, 2 * width, 2 * height)
+    path_uv, _ = project(poses[:, :3, 3], pose, k_ext)
+    panels = [compose(external[k], path_uv, rgb[k].copy(), maps[k], k) for k in range(len(maps))]
     path.parent.mkdir(parents=True, exist_ok=True)
     gif = path.with_suffix(".gif")
     tmp_mp4 = path.with_name(f".{path.stem}.{os.getpid()}.tmp.mp4")

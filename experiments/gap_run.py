@@ -177,6 +177,7 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
         from tqdm import tqdm
 
         steps_bar = tqdm(steps_bar, desc=f"gap run ({settings.policy})", unit="step")
+    captures = []  # [(Capture, "forward" | "turn")], for --video
     with Rig(scene, intrinsics=intrinsics) as rig:
         for step in steps_bar:
             try:
@@ -188,6 +189,7 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
             except IKError as error:
                 left_workspace = str(error)
                 break
+            captures.append((cap, "forward"))
             min_clearance = min(min_clearance, float(cap.min_clearance_m.min()))
             pose = cap.world_T_camera[-1]
             path.extend(cap.world_T_camera[1:, :3, 3].tolist())
@@ -236,6 +238,7 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
                 except IKError as error:
                     left_workspace = str(error)
                     break
+                captures.append((cap, "turn"))
                 min_clearance = min(min_clearance, float(cap.min_clearance_m.min()))
                 if cap.contacts.any():
                     collided = True
@@ -269,6 +272,7 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
         },
         "_steps": steps,
         "_scene": scene,
+        "_captures": captures,
     }
 
 
@@ -397,6 +401,14 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--max-steps", type=int, default=d.max_steps, help="step limit (default: %(default)s)"
     )
+    ap.add_argument(
+        "--video",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="also write a three-panel mp4 (arm, camera, hazard map) and a GIF beside it",
+    )
+    ap.add_argument("--gui", action="store_true", help="replay the run in PyBullet's GUI")
     return ap
 
 
@@ -413,11 +425,23 @@ def main(argv: list[str] | None = None) -> int:
             policy=args.policy,
             max_steps=args.max_steps,
         )
+        if args.gui:
+            from experiments._video import check_gui
+
+            check_gui()
         result = run(settings, progress=sys.stderr.isatty())
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     write_outputs(result, args.out)
+    if args.video is not None:
+        from experiments import _video
+
+        _video.write_gap_video(args.video, result)
+    if args.gui:
+        from experiments import _video
+
+        _video.replay_gui(result["_scene"], np.concatenate([c.q for c, _ in result["_captures"]]))
     print(
         f"gap run ({settings.policy}): {'success' if result['success'] else 'failure'} in {result['steps']} steps, "
         f"collided={result['collided']}, min clearance {result['min_clearance_m']:.3f} m; wrote {args.out}"

@@ -56,3 +56,31 @@ def test_experiment_writes_the_three_panel_video(tmp_path):
     with Image.open(video.with_suffix(".gif")) as gif:
         assert gif.n_frames == 7 and gif.size == (480, 105)
     assert not any(p.name.startswith(".") for p in video.parent.iterdir())
+
+
+def test_gap_video_shows_each_steps_map_from_the_end_of_its_step(monkeypatch):
+    from types import SimpleNamespace
+
+    def fake(n, value):
+        return SimpleNamespace(
+            q=np.full((n, 6), value), rgb=np.zeros((n, 4, 5, 3), np.uint8),
+            world_T_camera=np.tile(np.eye(4), (n, 1, 1)),
+        )  # fmt: skip
+
+    seen = {}
+    monkeypatch.setattr(
+        _video, "write_panels", lambda path, scene, q, rgb, poses, maps: seen.update(q=q, maps=maps)
+    )
+    labels0 = np.full((4, 5), 3, np.uint8)  # danger everywhere
+    labels1 = np.full((4, 5), 1, np.uint8)  # safe everywhere
+    result = {
+        "_captures": [(fake(3, 0.0), "forward"), (fake(2, 1.0), "turn"), (fake(3, 2.0), "forward")],
+        "_steps": [{"_labels": labels0}, {"_labels": labels1}],
+        "_scene": None,
+    }
+    _video.write_gap_video("unused.mp4", result)
+    assert seen["q"][:, 0].tolist() == [0, 0, 0, 1, 1, 2, 2, 2]
+    maps = seen["maps"]
+    assert maps[0] is None and maps[1] is None
+    assert (maps[2] == 255).all() and (maps[5] == 255).all() and (maps[6] == 255).all()
+    assert (maps[7] == 0).all()  # the second step's (safe: black) map from its last frame
