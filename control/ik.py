@@ -1,7 +1,7 @@
 """Inverse kinematics: the arm's joint angles that put a frame (the camera) at given poses.
 
 Damped least squares closed-loop IK (CLIK) on Pinocchio, one waypoint after another, each
-warm-started from the previous solution (design.md §7: it then converges in one or two
+warm-started from the previous solution (docs/design.md §7: it then converges in one or two
 iterations). For a target ``world_T_target`` and the frame's current pose ``world_T_frame``:
 
     e  = log6(world_T_frame^-1 world_T_target)        (6,) in the frame, [linear m, angular rad]
@@ -9,11 +9,12 @@ iterations). For a target ``world_T_target`` and the frame's current pose ``worl
     dq = J^T (J J^T + lambda^2 I)^-1 e,  q <- integrate(q, dq)   (step capped, joints kept in limits)
 
 until the position error is below ``position_tolerance_m`` and the rotation angle below
-``orientation_tolerance_rad``. The tolerances default far below the project's acceptance
-(0.1 mm and 0.01 deg at every frame, issue 2), so meeting them means meeting it.
+``orientation_tolerance_rad``. The tolerances default far below the project's acceptance limits
+(0.1 mm and 0.01 deg at every frame: ``POSITION_LIMIT_M``, ``ORIENTATION_LIMIT_DEG``), so meeting
+them means meeting the limits.
 
-Never a silently wrong result: :class:`IKError` (a ``ValueError``) is raised, naming the frame index
-and the pose, when a waypoint does not converge (unreachable, or a singularity it cannot leave),
+Never a silently wrong result: :class:`IKError` (a ``ValueError``) is raised, carrying the frame
+index and the target pose as attributes and naming them in its message, when a waypoint does not converge (unreachable, or a singularity it cannot leave),
 when the solution can only be had outside a joint limit, when the solution is singular (smallest
 singular value of J below ``min_singular_value``), or when consecutive frames need a joint jump
 larger than ``max_joint_jump_rad`` (a branch flip, not a motion the arm could follow).
@@ -29,13 +30,33 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-# The project's acceptance limits (issue 2): every frame must be within both.
+# The project's acceptance limits: every frame of every trajectory must be within both.
 POSITION_LIMIT_M = 1e-4  # [m]
 ORIENTATION_LIMIT_DEG = 0.01  # [deg]
 
 
 class IKError(ValueError):
-    """A pose the arm cannot reach exactly, within its joint limits, away from singularities."""
+    """A pose the arm cannot reach exactly, within its joint limits, away from singularities.
+
+    Attributes: ``frame_index`` (int, the failing frame of a trajectory; None for a single pose),
+    ``n_frames`` (int or None, the trajectory's length), ``world_T_target`` ((4, 4) the pose that
+    failed) and ``reason`` (str, why).
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        world_T_target: np.ndarray,
+        reason: str,
+        frame_index: int | None = None,
+        n_frames: int | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.frame_index = frame_index
+        self.n_frames = n_frames
+        self.world_T_target = np.array(world_T_target, dtype=np.float64)
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -202,7 +223,7 @@ def solve_pose(
     q, _, converged = _solve_waypoint(
         model, data, frame_id, pin.SE3(target[0]), q_seed, settings, max_iterations
     )
-    _check_solution(model, data, frame_id, q, converged, target[0], settings, "start pose")
+    _check_solution(model, data, frame_id, q, converged, target[0], settings, None, None)
     return q
 
 
@@ -214,8 +235,11 @@ def _check_solution(
     converged: bool,
     world_T_target: np.ndarray,
     settings: IKSettings,
-    where: str,
+    frame_index: int | None,
+    n_frames: int | None,
 ) -> None:
+    where = "start pose" if frame_index is None else f"frame {frame_index} of {n_frames}"
+    at = dict(world_T_target=world_T_target, frame_index=frame_index, n_frames=n_frames)
     if not converged:
         lower, upper = model.lowerPositionLimit, model.upperPositionLimit
         at_limit = np.flatnonzero((q <= lower) | (q >= upper))
@@ -228,7 +252,9 @@ def _check_solution(
         )
         raise IKError(
             f"IK failed at {where}: no convergence ({reason}); residual {position:.3e} m, "
-            f"{orientation:.3e} deg; target {format_pose(world_T_target)}"
+            f"{orientation:.3e} deg; target {format_pose(world_T_target)}",
+            reason=f"no convergence ({reason})",
+            **at,
         )
     jacobian = pin.computeFrameJacobian(model, data, q, frame_id, pin.ReferenceFrame.LOCAL)
     smallest = np.linalg.svd(jacobian, compute_uv=False)[-1]
@@ -236,7 +262,9 @@ def _check_solution(
         raise IKError(
             f"IK failed at {where}: the solution is singular (smallest singular value of the "
             f"Jacobian {smallest:.2e} < {settings.min_singular_value:.2e}); "
-            f"target {format_pose(world_T_target)}"
+            f"target {format_pose(world_T_target)}",
+            reason="singular",
+            **at,
         )
 
 
@@ -267,7 +295,6 @@ def solve_trajectory(
     orientation_error = np.empty(n_frames)
     iterations = np.empty(n_frames, dtype=int)
     for k in range(n_frames):
-        where = f"frame {k} of {n_frames}"
         q_next, iterations[k], converged = _solve_waypoint(
             model,
             data,
@@ -277,15 +304,21 @@ def solve_trajectory(
             settings,
             settings.max_iterations,
         )
-        _check_solution(model, data, camera_frame_id, q_next, converged, poses[k], settings, where)
+        _check_solution(
+            model, data, camera_frame_id, q_next, converged, poses[k], settings, k, n_frames
+        )
         if k > 0:
             jump = np.abs(q_next - q)
             j = int(np.argmax(jump))
             if jump[j] > settings.max_joint_jump_rad:
                 raise IKError(
-                    f"IK failed at {where}: joint {model.names[int(j) + 1]!r} would jump "
-                    f"{jump[j]:.3f} rad > {settings.max_joint_jump_rad} rad from frame {k - 1} "
-                    f"(a branch flip near a singularity); target {format_pose(poses[k])}"
+                    f"IK failed at frame {k} of {n_frames}: joint {model.names[int(j) + 1]!r} "
+                    f"would jump {jump[j]:.3f} rad > {settings.max_joint_jump_rad} rad from frame "
+                    f"{k - 1} (a branch flip near a singularity); target {format_pose(poses[k])}",
+                    reason="joint jump",
+                    world_T_target=poses[k],
+                    frame_index=k,
+                    n_frames=n_frames,
                 )
         q = q_next
         pin.framesForwardKinematics(model, data, q)

@@ -383,9 +383,7 @@ def reach_along_heading(
         solution = solve_trajectory(model, arm.camera_frame_id, sequence, q)
         solved = solution.q
     except IKError as error:
-        import re
-
-        failed = int(re.search(r"frame (\d+) of", str(error)).group(1))  # type: ignore[union-attr]
+        failed = error.frame_index
         solution = solve_trajectory(model, arm.camera_frame_id, sequence[:failed], q)
         solved = solution.q
     travel = max(0.0, (solved.shape[0] - n_turn) * step_m)

@@ -86,10 +86,12 @@ def test_roll_turns_only_the_last_joint(pin_arm, q_start):
     np.testing.assert_allclose(steps[:, :5], 0, atol=1e-7)
 
 
-def _frame_index(message):
-    found = re.search(r"frame (\d+) of", message)
-    assert found, message
-    return int(found.group(1))
+def _frame_index(error: ik.IKError) -> int:
+    # The attribute, and the message naming the same frame.
+    found = re.search(r"frame (\d+) of (\d+)", str(error))
+    assert found, str(error)
+    assert error.frame_index == int(found.group(1)) and error.n_frames == int(found.group(2))
+    return error.frame_index
 
 
 def test_unreachable_pose_raises_naming_the_frame_and_pose(pin_arm, q_start):
@@ -97,8 +99,10 @@ def test_unreachable_pose_raises_naming_the_frame_and_pose(pin_arm, q_start):
     poses[3, :3, 3] = [5.0, 0.0, 0.45]  # 5 m away: far beyond the UR10's 1.3 m reach
     with pytest.raises(ik.IKError) as raised:
         ik.solve_trajectory(pin_arm.model, pin_arm.camera_frame_id, poses, q_start)
-    assert _frame_index(str(raised.value)) == 3
+    assert _frame_index(raised.value) == 3
     assert "position [5.   0.   0.45] m" in str(raised.value)
+    np.testing.assert_array_equal(raised.value.world_T_target, poses[3])
+    assert raised.value.n_frames == 6 and "no convergence" in raised.value.reason
 
 
 def test_running_into_the_stretched_arm_raises_and_earlier_frames_are_exact(pin_arm, q_start):
@@ -109,7 +113,7 @@ def test_running_into_the_stretched_arm_raises_and_earlier_frames_are_exact(pin_
         ik.solve_trajectory(
             pin_arm.model, pin_arm.camera_frame_id, trajectory.world_T_camera, q_start
         )
-    k = _frame_index(str(raised.value))
+    k = _frame_index(raised.value)
     # Shoulder to wrist is at most 0.612 + 0.5723 m (UR10): the failing pose must be past what the
     # docs promise (0.6 m ahead) and every frame before it must be solvable exactly.
     assert 0.6 < k * 0.005 < 1.3
@@ -139,7 +143,7 @@ def test_a_joint_limit_in_the_way_raises_at_the_frame_that_breaks_it(pin_arm, q_
         model.lowerPositionLimit = np.r_[model.lowerPositionLimit[:5], q_start[5] - 0.05]
     with pytest.raises(ik.IKError, match="wrist_3_joint") as raised:
         ik.solve_trajectory(model, pin_arm.camera_frame_id, trajectory.world_T_camera, q_start)
-    assert _frame_index(str(raised.value)) == int(np.ceil(0.05 / w))
+    assert _frame_index(raised.value) == int(np.ceil(0.05 / w))
 
 
 def test_start_configuration_outside_the_limits_raises(pin_arm, q_start):
@@ -165,7 +169,7 @@ def test_a_branch_flip_between_frames_raises(pin_arm, q_start):
     poses = tr.pan(START, n_frames=2, speed_rad_per_frame=np.radians(40)).world_T_camera
     with pytest.raises(ik.IKError, match="jump") as raised:
         ik.solve_trajectory(pin_arm.model, pin_arm.camera_frame_id, poses, q_start)
-    assert _frame_index(str(raised.value)) == 1
+    assert _frame_index(raised.value) == 1
 
 
 def test_solve_pose_reaches_the_start_from_the_seed(pin_arm):
