@@ -30,6 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from divergence.poses import check_pose_sequence as _check_pose_sequence
+
 # The project's acceptance limits: every frame of every trajectory must be within both.
 POSITION_LIMIT_M = 1e-4  # [m]
 ORIENTATION_LIMIT_DEG = 0.01  # [deg]
@@ -120,25 +122,11 @@ def format_pose(world_T_frame: np.ndarray) -> str:
 
 
 def check_pose_sequence(world_T_frame_seq: np.ndarray) -> np.ndarray:
-    """Return a (N, 4, 4) float64 copy of a sequence of rigid transforms, or raise ValueError."""
-    poses = np.array(world_T_frame_seq, dtype=float)
-    if poses.ndim == 2:
-        poses = poses[None]
-    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or poses.shape[0] < 1:
-        raise ValueError(f"expected poses of shape (N, 4, 4) with N >= 1, got {poses.shape}")
-    if not np.all(np.isfinite(poses)):
-        raise ValueError("poses must be finite; got NaN or infinite entries")
-    rotations = poses[:, :3, :3]
-    orthogonality = np.abs(rotations @ np.swapaxes(rotations, 1, 2) - np.eye(3)).max(axis=(1, 2))
-    bad = np.flatnonzero((orthogonality > 1e-9) | (np.linalg.det(rotations) < 0))
-    if bad.size:
-        raise ValueError(
-            f"poses must be rigid transforms (orthonormal rotation, det +1); frame {bad[0]} is not "
-            f"(|R R^T - I| = {orthogonality[bad[0]]:.2e})"
-        )
-    if np.abs(poses[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 0:
-        raise ValueError("poses must have last row [0, 0, 0, 1]")
-    return poses
+    """Return a (N, 4, 4) float64 copy of a sequence of rigid transforms, or raise ValueError.
+
+    One (4, 4) pose counts as N = 1; the check is :func:`divergence.poses.check_pose_sequence`.
+    """
+    return _check_pose_sequence(world_T_frame_seq, "poses")
 
 
 def _check_configuration(model: pin.Model, q: np.ndarray, name: str) -> np.ndarray:

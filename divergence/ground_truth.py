@@ -53,6 +53,7 @@ import numpy as np
 from scipy import ndimage
 
 from divergence.hazard import HazardLevels, label_hazard
+from divergence.poses import check_pose, check_pose_sequence
 
 __all__ = [
     "DEFAULT_MAX_RELATIVE_JUMP",
@@ -159,21 +160,7 @@ def _check_jump(max_relative_jump: float) -> float:
 
 def _check_pose(pose: object, name: str) -> np.ndarray:
     # A pinocchio.SE3 (or anything else) with a ``homogeneous`` 4 x 4 matrix is accepted as well.
-    t = np.asarray(getattr(pose, "homogeneous", pose), dtype=np.float64)
-    if t.shape != (4, 4):
-        raise ValueError(f"{name} must be a 4 x 4 homogeneous transform, got shape {t.shape}")
-    if not np.isfinite(t).all():
-        raise ValueError(f"{name} must be finite")
-    if not np.allclose(t[3], [0.0, 0.0, 0.0, 1.0], atol=1e-12):
-        raise ValueError(f"{name} must have last row (0, 0, 0, 1), got {t[3].tolist()}")
-    r = t[:3, :3]
-    error = float(np.abs(r.T @ r - np.eye(3)).max())
-    if error > 1e-6 or np.linalg.det(r) <= 0:
-        raise ValueError(
-            f"{name} must have a rotation block (orthonormal, det +1): |R^T R - I| = {error:.3g}, "
-            f"det = {np.linalg.det(r):.6g}"
-        )
-    return t
+    return check_pose(pose, name)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -548,8 +535,7 @@ def camera_twists(world_T_camera: np.ndarray) -> np.ndarray:
         raise ValueError(
             f"world_T_camera must be a sequence of at least two 4 x 4 poses (N, 4, 4), got {poses.shape}"
         )
-    for i, pose in enumerate(poses):
-        _check_pose(pose, f"world_T_camera[{i}]")
+    poses = check_pose_sequence(poses, "world_T_camera")
     return np.stack([np.concatenate(camera_twist(a, b)) for a, b in itertools.pairwise(poses)])
 
 

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from divergence.poses import check_pose as _check_pose
+
 # OpenGL's camera frame is x right, y up, z backward: the OpenCV frame turned pi about x.
 _OPENGL_T_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -149,22 +151,11 @@ def project(intrinsics: Intrinsics, camera_points: np.ndarray) -> np.ndarray:
 
 
 def check_pose(world_T_camera: np.ndarray, name: str = "world_T_camera") -> np.ndarray:
-    """Return the pose as a float64 4 x 4 array, or raise ValueError if it is not a rigid transform."""
-    pose = np.asarray(world_T_camera, dtype=np.float64)
-    if pose.shape != (4, 4):
-        raise ValueError(f"{name} must be a 4 x 4 homogeneous matrix, got shape {pose.shape}")
-    if not np.all(np.isfinite(pose)):
-        raise ValueError(f"{name} must be finite")
-    rotation = pose[:3, :3]
-    if (
-        not np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9)
-        or not np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-6)
-        or np.linalg.det(rotation) <= 0
-    ):
-        raise ValueError(
-            f"{name} must be a rigid transform (orthonormal rotation, last row 0 0 0 1)"
-        )
-    return pose
+    """Return the pose as a float64 4 x 4 array, or raise ValueError if it is not a rigid transform.
+
+    The one pose check of the project: :func:`divergence.poses.check_pose`.
+    """
+    return _check_pose(world_T_camera, name)
 
 
 def opengl_projection_matrix(intrinsics: Intrinsics) -> list[float]:

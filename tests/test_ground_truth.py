@@ -803,7 +803,7 @@ def test_bad_sequences_and_poses_are_rejected():
     bad[1, 0, 0] = -1.0
     with pytest.raises(ValueError, match=r"depths\[1\] must be positive"):
         gt.accumulated_divergence(bad, K, np.zeros((2, 6)), PHIS)
-    with pytest.raises(ValueError, match="rotation block"):
+    with pytest.raises(ValueError, match="must be a rigid transform"):
         gt.camera_twist(np.eye(4), np.diag([2.0, 1.0, 1.0, 1.0]))
     with pytest.raises(ValueError, match="4 x 4"):
         gt.camera_twists(np.eye(4))
