@@ -35,6 +35,7 @@ import numpy as np
 import pinocchio as pin
 
 from control.ik import check_pose_sequence
+from divergence.ground_truth import camera_twists
 
 KINDS = ("forward", "parallel", "pan", "tilt", "roll", "compose", "sequence")
 
@@ -65,22 +66,11 @@ class CameraTrajectory:
         return int(self.world_T_camera.shape[0])
 
     def twists(self) -> np.ndarray:
-        """(N - 1, 6) per-frame twists [T (m/frame), Omega (rad/frame)] in camera frame k."""
+        """(N - 1, 6) per-frame twists [T (m/frame), Omega (rad/frame)] in camera frame k.
+
+        :func:`divergence.ground_truth.camera_twists`, the project's one implementation.
+        """
         return camera_twists(self.world_T_camera)
-
-
-def camera_twists(world_T_camera: np.ndarray) -> np.ndarray:
-    """(N - 1, 6) ``log6(T_k^-1 T_{k+1})`` of (N, 4, 4) poses: [T m/frame, Omega rad/frame].
-
-    Expressed in camera frame k (design.md §2), the layout ``divergence`` expects.
-    """
-    poses = check_pose_sequence(world_T_camera)
-    return np.array(
-        [
-            pin.log6(pin.SE3(poses[k]).actInv(pin.SE3(poses[k + 1]))).vector
-            for k in range(poses.shape[0] - 1)
-        ]
-    ).reshape(-1, 6)
 
 
 def default_start_pose() -> np.ndarray:

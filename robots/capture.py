@@ -34,16 +34,13 @@ import numpy as np
 import pybullet as p
 
 from control.ik import IKError, IKSettings, solve_trajectory
-from control.trajectories import (
-    CameraTrajectory,
-    camera_twists,
-    default_start_pose,
-)
+from control.trajectories import CameraTrajectory, default_start_pose
 from control.trajectories import forward as forward_trajectory
 from control.trajectories import pan as pan_trajectory
 from control.trajectories import parallel as parallel_trajectory
 from control.trajectories import roll as roll_trajectory
 from control.trajectories import tilt as tilt_trajectory
+from divergence.ground_truth import camera_twists
 from robots.arm import (
     DEFAULT_ARM,
     CameraMount,
