@@ -262,12 +262,41 @@ def motion_field(
 ) -> np.ndarray:
     """Motion field of a static scene seen by a moving camera: (2, H, W) px / frame.
 
-    depth: (H, W) metres along the optical axis. intrinsics: K (3 x 3, px) or an object with ``.K``.
-    linear_velocity T (m / frame) and angular_velocity Omega (rad / frame): the camera's twist in its
-    own (OpenCV) axes. ``"perspective"``: image-plane flow (design.md §3, Longuet-Higgins & Prazdny),
-    ``[0]`` along u, ``[1]`` along v. ``"spherical"``: velocity on the image sphere of radius
-    :func:`sphere_radius_px` in each pixel's tangent frame (:func:`tangent_frames`), ``[0]`` along
-    e_x, ``[1]`` along e_y (paper Sec. II).
+    Parameters
+    ----------
+    depth : (H, W) array
+        Depth in metres along the optical axis, positive and finite.
+    intrinsics : (3, 3) array or object with ``.K``
+        Camera matrix in pixels.
+    linear_velocity, angular_velocity : (3,) arrays
+        The camera's twist in its own (OpenCV) axes: T in m / frame, Omega in rad / frame.
+    projection : {"perspective", "spherical"}
+        ``"perspective"``: image-plane flow (docs/design.md §3, Longuet-Higgins & Prazdny), ``[0]``
+        along u, ``[1]`` along v. ``"spherical"``: velocity on the image sphere of radius
+        :func:`sphere_radius_px` in each pixel's tangent frame (:func:`tangent_frames`), ``[0]``
+        along e_x, ``[1]`` along e_y (paper Sec. II).
+
+    Returns
+    -------
+    (2, H, W) float64 array
+        The flow in px / frame.
+
+    Raises
+    ------
+    ValueError
+        For a depth map that is not (H, W), finite and positive, a bad camera matrix, velocities
+        that are not finite 3-vectors, or an unknown projection.
+
+    Examples
+    --------
+    Approaching a fronto-parallel plane 2 m away at 1 cm / frame: the flow points away from the
+    principal point and grows with the distance from it, ``(x, y) Tz / Z``.
+
+    >>> import numpy as np
+    >>> k = np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]])
+    >>> flow = motion_field(np.full((48, 64), 2.0), k, [0, 0, 0.01], [0, 0, 0])
+    >>> round(float(flow[0, 24, 42]), 6)  # 10 px right of the principal point
+    0.05
     """
     z = _check_depth(depth)
     k = camera_matrix(intrinsics)
@@ -352,11 +381,39 @@ def directional_divergence(
     projection: Projection = "perspective",
     max_relative_jump: float = DEFAULT_MAX_RELATIVE_JUMP,
 ) -> np.ndarray:
-    """The paper's directional divergence ``D_phi`` (Sec. II) of the motion field: (len(phis), H, W).
+    """The paper's directional divergence ``D_phi`` (Sec. II) of the motion field.
 
-    Units 1 / frame. Inputs as :func:`motion_field`; phis in radians from +x towards +y (perspective:
-    pixel axes; spherical: each pixel's ``e_x`` towards ``e_y``). NaN exactly where
-    :func:`depth_discontinuities` (with the same ``max_relative_jump``) is True.
+    Parameters
+    ----------
+    depth, intrinsics, linear_velocity, angular_velocity, projection
+        As for :func:`motion_field`.
+    phis : (n,) array
+        Directions in radians from +x towards +y (perspective: pixel axes; spherical: each pixel's
+        ``e_x`` towards ``e_y``).
+    max_relative_jump : float
+        Relative jump of 1 / Z between 4-neighbours that counts as a depth edge.
+
+    Returns
+    -------
+    (n, H, W) float64 array
+        ``D_phi = e^T J e`` in 1 / frame; NaN exactly where :func:`depth_discontinuities` (with the
+        same ``max_relative_jump``) is True.
+
+    Raises
+    ------
+    ValueError
+        As :func:`motion_field`, and for empty or non-finite phis or a jump outside (0, 1).
+
+    Examples
+    --------
+    Approaching a surface at speed v from distance Z gives ``D_phi = v / Z`` in every direction
+    (docs/design.md §3 item 2):
+
+    >>> import numpy as np
+    >>> k = np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]])
+    >>> d = directional_divergence(np.full((48, 64), 2.0), k, [0, 0, 0.01], [0, 0, 0], [0, 1.0])
+    >>> np.allclose(d, 0.005)
+    True
     """
     z = _check_depth(depth)
     k = camera_matrix(intrinsics)
@@ -594,10 +651,12 @@ def accumulated_divergence(
     """Ground-truth ``D_phi`` accumulated over a sequence's frames: (len(phis), H, W), 1 / frame.
 
     depths: (N, H, W) metres; twists: (N - 1, 6) ``[linear, angular]`` from frame i to i + 1
-    (:func:`camera_twists`). frames: the frames k the detector uses, default ``1 .. N - 2`` (central
-    temporal differences over k - 1 .. k + 1). At frame k the velocity is the mean of the twists into
-    and out of k (just the one twist at the ends), which is what a central difference
-    ``(I_{k+1} - I_{k-1}) / 2`` measures on frame k's geometry; the result is the mean over frames of
+    (:func:`camera_twists`). frames: the frames k to accumulate over. To score the detector pass
+    the frames it measures, ``divergence.detector.central_frames(N)`` (``2 .. N - 3`` for its
+    5-frame temporal stencil); the default ``1 .. N - 2`` is every frame with a neighbour on each
+    side. At frame k the velocity is the mean of the twists into and out of k (just the one twist
+    at the ends), which is what a central temporal difference measures on frame k's geometry when
+    the motion is steady; the result is the mean over frames of
     ``D_phi(depth_k, velocity_k)``. Why the mean: the detector sums its least-squares moments over the
     frames before solving, so its slope is the moment-weighted mean of the per-frame slopes, and the
     weights (texture energy per frame) are the same from frame to frame of a steady sequence.
@@ -659,7 +718,10 @@ def ground_truth_labels(
 # A flow jump smaller than this across a depth edge is not a visible motion boundary: it is below what
 # a gradient-based detector resolves per frame (its normal-flow noise is of this order).
 DEFAULT_MIN_FLOW_JUMP_PX = 0.2  # [px / frame]
-DEFAULT_BAND_WIDTH_PX = 3  # [px] half-width of the band: about the detector's window radius
+# The default half-width covers the edge's own blur in a rendered frame (2 x 2 supersampling, the
+# detector's 1 px smoothing). Scoring a windowed estimator needs its window radius as well: the
+# experiments pass experiments._harness.boundary_margin_px (window radius plus smoothing).
+DEFAULT_BAND_WIDTH_PX = 3  # [px] half-width of the band
 
 
 def flow_discontinuity_band(
@@ -677,7 +739,7 @@ def flow_discontinuity_band(
     A motion boundary is a depth edge (as in :func:`depth_discontinuities`) across which the
     perspective flow (px / frame, velocity as in :func:`accumulated_divergence`) differs by more
     than ``min_flow_jump_px`` in magnitude of the vector difference, in any of ``frames`` (default
-    ``1 .. N - 2``). The band is every pixel within ``width_px`` (Euclidean, px) of a pixel of such
+    ``1 .. N - 2``; pass the detector's ``central_frames(N)`` to score it). The band is every pixel within ``width_px`` (Euclidean, px) of a pixel of such
     an edge, united over the frames.
     """
     z, xi, chosen = _check_sequence(depths, twists, frames)
