@@ -293,7 +293,7 @@ def _box_obj(size_xyz: np.ndarray, face_wh_m: tuple[float, float]) -> str:
     lines = ["# textured box written by robots.scene"]
     vts: list[tuple[float, float]] = []
     verts: list[tuple[float, float, float]] = []
-    faces: list[tuple[int, int, int]] = []
+    faces: list[tuple[int, int, int, int]] = []  # three vertex indices (1-based) and the normal
     normals: list[tuple[float, float, float]] = []
     # Each face: outward normal, the face's right and up axes as seen from outside (unit vectors),
     # and its half extents along them.
