@@ -6,7 +6,7 @@ iterations). For a target ``world_T_target`` and the frame's current pose ``worl
 
     e  = log6(world_T_frame^-1 world_T_target)        (6,) in the frame, [linear m, angular rad]
     J  = frame Jacobian in the LOCAL frame             (6, nq)
-    dq = J^T (J J^T + lambda^2 I)^-1 e,  q <- integrate(q, dq)   (step capped, joints kept in limits)
+    dq = J^T (J J^T + lambda^2 I)^-1 e,  q <- integrate(q, dq)   (step capped, within limits)
 
 until the position error is below ``position_tolerance_m`` and the rotation angle below
 ``orientation_tolerance_rad``. The tolerances default far below the project's acceptance limits
@@ -14,10 +14,11 @@ until the position error is below ``position_tolerance_m`` and the rotation angl
 them means meeting the limits.
 
 Never a silently wrong result: :class:`IKError` (a ``ValueError``) is raised, carrying the frame
-index and the target pose as attributes and naming them in its message, when a waypoint does not converge (unreachable, or a singularity it cannot leave),
-when the solution can only be had outside a joint limit, when the solution is singular (smallest
-singular value of J below ``min_singular_value``), or when consecutive frames need a joint jump
-larger than ``max_joint_jump_rad`` (a branch flip, not a motion the arm could follow).
+index and the target pose as attributes and naming them in its message, when a waypoint does not
+converge (unreachable, or a singularity it cannot leave), when the solution can only be had outside
+a joint limit, when the solution is singular (smallest singular value of J below
+``min_singular_value``), or when consecutive frames need a joint jump larger than
+``max_joint_jump_rad`` (a branch flip, not a motion the arm could follow).
 
 Configurations ``q`` are (nq,) radians in the model's joint order; poses are (4, 4) homogeneous
 matrices in metres.
@@ -264,7 +265,9 @@ def solve_trajectory(
     *,
     settings: IKSettings | None = None,
 ) -> IKSolution:
-    """Joint angles that put frame ``camera_frame_id`` at every pose of (N, 4, 4) ``world_T_camera_seq``.
+    """Joint angles putting frame ``camera_frame_id`` at every pose of ``world_T_camera_seq``.
+
+    ``world_T_camera_seq``: (N, 4, 4) poses.
 
     Frame 0 is solved from ``q_start`` (nq,) rad, each later frame from the previous solution.
     Every frame is checked (converged within the tolerances, joint limits, not singular, no joint

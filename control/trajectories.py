@@ -80,7 +80,8 @@ def default_start_pose() -> np.ndarray:
     heading changes it supports).
     """
     world_T_camera = np.eye(4)
-    # Columns: camera x (right) = world -y, camera y (down) = world -z, camera z (forward) = world +x.
+    # Columns: camera x (right) = world -y, camera y (down) = world -z,
+    # camera z (forward) = world +x.
     world_T_camera[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     world_T_camera[:3, 3] = DEFAULT_START_POSITION_M
     return world_T_camera

@@ -103,9 +103,11 @@ def perspective_rotation_residual(
     From design.md §3's field, ``u_rot = (x y / f) wx - (f + x^2 / f) wy + y wz`` and
     ``v_rot = (f + y^2 / f) wx - (x y / f) wy - x wz``, differentiated by hand::
 
-        D_phi = [wx (y (1 + sin^2 phi) + x sin phi cos phi) - wy (x (1 + cos^2 phi) + y sin phi cos phi)] / f
+        D_phi = [wx (y (1 + sin^2 phi) + x sin phi cos phi)
+                 - wy (x (1 + cos^2 phi) + y sin phi cos phi)] / f
 
-    Roll wz cancels. Its maximum over phi is ``(3 |wx y - wy x| + |(wx, wy)| r) / (2 f) <= 2 |w| r / f``.
+    Roll wz cancels. Its maximum over phi is
+    ``(3 |wx y - wy x| + |(wx, wy)| r) / (2 f) <= 2 |w| r / f``.
     """
     w = np.asarray(angular_velocity, dtype=np.float64)
     c, s = np.cos(phi), np.sin(phi)

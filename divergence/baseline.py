@@ -14,7 +14,8 @@ the detector is a comparison on the same frames:
 3. Standard error: from the two halves of the pairs, ``|D_A - D_B| / 2`` (D_A, D_B: D of the mean
    flow of the first and second half), a one-degree-of-freedom estimate of the error of the mean
    that costs two Jacobians, so the baseline's time is DIS's.
-4. Information and labels: the detector's rule (``|D| >= z stderr`` or ``|D| + z stderr < D_caution``)
+4. Information and labels: the detector's rule
+   (``|D| >= z stderr`` or ``|D| + z stderr < D_caution``)
    and :func:`divergence.hazard.label_hazard`, so the two are labelled alike.
 
 The returned :class:`divergence.detector.Detection` has the detector's layout.

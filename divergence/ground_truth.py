@@ -1,10 +1,10 @@
-"""Analytic ground truth: the motion field, its directional divergence, camera twists, hazard labels.
+"""Analytic ground truth: the motion field, its directional divergence, camera twists, labels.
 
 Everything here is computed from what a simulator knows exactly (a depth map, the intrinsics and the
 camera motion between frames), never from images. The conventions are the package's
 (:mod:`divergence`): OpenCV camera axes, depth Z along the optical axis in metres, pixel centres
-``(u, v)``, flow ``(2, H, W)`` in px / frame with ``[0] = u``, twists ``(linear, angular)`` per frame in
-the first frame's camera axes, directions phi from +x towards +y.
+``(u, v)``, flow ``(2, H, W)`` in px / frame with ``[0] = u``, twists ``(linear, angular)`` per
+frame in the first frame's camera axes, directions phi from +x towards +y.
 
 Perspective projection (design.md §3, Longuet-Higgins & Prazdny). With normalised coordinates
 ``(xn, yn) = K^-1 (u, v, 1)`` and ``rho = 1 / Z`` a static point moves in the camera frame as
@@ -13,11 +13,12 @@ Perspective projection (design.md §3, Longuet-Higgins & Prazdny). With normalis
     dxn = rho (xn Tz - Tx) + xn yn wx - (1 + xn^2) wy + yn wz
     dyn = rho (yn Tz - Ty) + (1 + yn^2) wx - xn yn wy - xn wz
 
-and the pixel flow is ``A (dxn, dyn)`` with ``A = K[:2, :2]`` (for ``fx = fy = f`` this is the formula
-of design.md §3 with ``x = f xn``). The Jacobian ``J = d(u, v) / d(u, v)_px = A J_n A^-1`` follows
-analytically from the formula; only ``grad rho`` is taken from the depth map, by central differences
-of rho (exact on planes, where rho is affine in the pixel coordinates). The paper's directional
-divergence (Sec. II) is ``D_phi = e^T J e`` with ``e = (cos phi, sin phi)`` in pixel axes.
+and the pixel flow is ``A (dxn, dyn)`` with ``A = K[:2, :2]`` (for ``fx = fy = f`` this is the
+formula of design.md §3 with ``x = f xn``). The Jacobian ``J = d(u, v) / d(u, v)_px = A J_n A^-1``
+follows analytically from the formula; only ``grad rho`` is taken from the depth map, by central
+differences of rho (exact on planes, where rho is affine in the pixel coordinates). The paper's
+directional divergence (Sec. II) is ``D_phi = e^T J e`` with ``e = (cos phi, sin phi)`` in pixel
+axes.
 
 Spherical projection (the paper's image sphere, Sec. II). Each pixel's ray ``d = (xn, yn, 1) / |.|``
 is a point of the image sphere of radius ``R_s = sqrt(|det A|)`` px (``= f`` for square pixels). Its
@@ -28,8 +29,9 @@ pixels near the centre, close to the image axes). The spherical field is the vel
 ``dd/dt = -(T - (T.d) d) / range - Omega x d``. Its directional divergence at p is the derivative
 along the great circle through p in direction ``e_phi = cos phi e_x + sin phi e_y`` of the field's
 component along the (parallel-transported) direction. It equals the perspective ``D_phi`` at the
-centre of a virtual camera whose optical axis is d and whose x, y axes are ``e_x, e_y`` (the gnomonic
-chart at p is isometric to first order there and has vanishing Christoffel symbols), which gives::
+centre of a virtual camera whose optical axis is d and whose x, y axes are ``e_x, e_y`` (the
+gnomonic chart at p is isometric to first order there and has vanishing Christoffel symbols),
+which gives::
 
     D_phi = (N.d) (T.d) - (N.e_x cos phi + N.e_y sin phi) (T.e_x cos phi + T.e_y sin phi)
 
@@ -37,10 +39,10 @@ where ``N`` is the local tangent plane of the scene written as ``N . P = 1`` (``
 Rotation contributes exactly nothing (its Jacobian is antisymmetric at the chart centre: the paper's
 ``D_phi f_rot = 0``); ``T.d`` is the paper's ``v_perp`` and the second term is its ``f_par`` term.
 
-Depth discontinuities. Two 4-neighbours are split by a depth edge when their inverse depths differ by
-more than ``max_relative_jump`` of the larger one. A pixel touching a depth edge has no derivative of
-rho: :func:`depth_discontinuities` marks it and every divergence returned here is NaN exactly there
-(the motion field itself is defined everywhere).
+Depth discontinuities. Two 4-neighbours are split by a depth edge when their inverse depths differ
+by more than ``max_relative_jump`` of the larger one. A pixel touching a depth edge has no
+derivative of rho: :func:`depth_discontinuities` marks it and every divergence returned here is NaN
+exactly there (the motion field itself is defined everywhere).
 """
 
 from __future__ import annotations
@@ -77,8 +79,8 @@ Projection = Literal["perspective", "spherical"]
 _PROJECTIONS = ("perspective", "spherical")
 
 # A relative jump of 1 / Z above this between 4-neighbours is a depth edge. A smooth plane changes
-# rho by about tan(slant) / f per pixel, so with f >= 300 px only slants beyond ~86 deg look like edges;
-# an obstacle 0.5 m in front of a 3 m background jumps by 83 %.
+# rho by about tan(slant) / f per pixel, so with f >= 300 px only slants beyond ~86 deg look like
+# edges; an obstacle 0.5 m in front of a 3 m background jumps by 83 %.
 DEFAULT_MAX_RELATIVE_JUMP = 0.05  # [1] fraction of the larger inverse depth
 
 
@@ -177,7 +179,7 @@ def _normalised_coordinates(k: np.ndarray, shape: tuple[int, int]) -> tuple[np.n
 
 
 def sphere_radius_px(intrinsics: object) -> float:
-    """Radius ``R_s = sqrt(|fx fy|)`` (px) of the image sphere used by ``projection="spherical"``."""
+    """Radius ``R_s = sqrt(|fx fy|)`` (px) of the image sphere of ``projection="spherical"``."""
     k = camera_matrix(intrinsics)
     return float(np.sqrt(abs(np.linalg.det(k[:2, :2]))))
 
@@ -226,9 +228,10 @@ def depth_discontinuities(
 ) -> np.ndarray:
     """Pixels where the derivative of inverse depth is undefined: bool (H, W).
 
-    depth: (H, W) metres along the optical axis. Two 4-neighbours a, b are split by a depth edge when
-    ``|rho_a - rho_b| > max_relative_jump * max(rho_a, rho_b)`` with ``rho = 1 / Z``; both pixels of
-    every such pair are marked. The divergence functions here return NaN exactly on this mask.
+    depth: (H, W) metres along the optical axis. Two 4-neighbours a, b are split by a depth edge
+    when ``|rho_a - rho_b| > max_relative_jump * max(rho_a, rho_b)`` with ``rho = 1 / Z``; both
+    pixels of every such pair are marked. The divergence functions here return NaN exactly on this
+    mask.
     """
     z = _check_depth(depth)
     jump = _check_jump(max_relative_jump)
@@ -532,7 +535,7 @@ def _left_jacobian_inverse(w: np.ndarray) -> np.ndarray:
 
 
 def se3_exp(twist: Sequence[float] | np.ndarray) -> np.ndarray:
-    """``exp`` of a twist ``(linear (3,), angular (3,))`` (m, rad): the 4 x 4 transform ``a_T_b``."""
+    """``exp`` of a twist ``(linear (3,), angular (3,))`` (m, rad): the (4, 4) ``a_T_b``."""
     xi = _check_vector(twist, "twist", 6)
     v, w = xi[:3], xi[3:]
     theta = float(np.linalg.norm(w))
@@ -554,7 +557,8 @@ def se3_exp(twist: Sequence[float] | np.ndarray) -> np.ndarray:
 def se3_log(a_T_b: np.ndarray) -> np.ndarray:
     """``log6`` of a 4 x 4 transform: the twist ``(linear (3,), angular (3,))`` in frame a (m, rad).
 
-    The same convention as ``pinocchio.log6`` (``linear`` then ``angular``); rotation angle in [0, pi].
+    The same convention as ``pinocchio.log6`` (``linear`` then ``angular``); rotation angle in
+    [0, pi].
     """
     t = _check_pose(a_T_b, "a_T_b")
     w = _so3_log(t[:3, :3])
@@ -570,8 +574,8 @@ def camera_twist(
     camera axes OpenCV, metres.
 
     Returns ``(linear (3,), angular (3,))`` in camera frame a's axes, metres and radians per frame
-    interval (design.md §2). For a camera moving with a constant twist xi, ``b = a exp(xi)`` and this
-    returns xi exactly: the velocity whose motion field :func:`motion_field` computes.
+    interval (design.md §2). For a camera moving with a constant twist xi, ``b = a exp(xi)`` and
+    this returns xi exactly: the velocity whose motion field :func:`motion_field` computes.
     """
     a = _check_pose(world_T_camera_a, "world_T_camera_a")
     b = _check_pose(world_T_camera_b, "world_T_camera_b")
@@ -590,7 +594,8 @@ def camera_twists(world_T_camera: np.ndarray) -> np.ndarray:
     poses = np.asarray(world_T_camera, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or poses.shape[0] < 2:
         raise ValueError(
-            f"world_T_camera must be a sequence of at least two 4 x 4 poses (N, 4, 4), got {poses.shape}"
+            "world_T_camera must be a sequence of at least two 4 x 4 poses (N, 4, 4), got "
+            f"{poses.shape}"
         )
     poses = check_pose_sequence(poses, "world_T_camera")
     return np.stack([np.concatenate(camera_twist(a, b)) for a, b in itertools.pairwise(poses)])
@@ -611,7 +616,8 @@ def _check_sequence(
     xi = np.asarray(twists, dtype=np.float64)
     if xi.shape != (z.shape[0] - 1, 6):
         raise ValueError(
-            f"twists must have shape (N - 1, 6) = ({z.shape[0] - 1}, 6) for {z.shape[0]} depth maps, "
+            f"twists must have shape (N - 1, 6) = ({z.shape[0] - 1}, 6) for {z.shape[0]} depth "
+            "maps, "
             f"got shape {xi.shape}"
         )
     if not np.isfinite(xi).all():
@@ -657,9 +663,9 @@ def accumulated_divergence(
     side. At frame k the velocity is the mean of the twists into and out of k (just the one twist
     at the ends), which is what a central temporal difference measures on frame k's geometry when
     the motion is steady; the result is the mean over frames of
-    ``D_phi(depth_k, velocity_k)``. Why the mean: the detector sums its least-squares moments over the
-    frames before solving, so its slope is the moment-weighted mean of the per-frame slopes, and the
-    weights (texture energy per frame) are the same from frame to frame of a steady sequence.
+    ``D_phi(depth_k, velocity_k)``. Why the mean: the detector sums its least-squares moments over
+    the frames before solving, so its slope is the moment-weighted mean of the per-frame slopes, and
+    the weights (texture energy per frame) are the same from frame to frame of a steady sequence.
     NaN wherever any used frame has a depth discontinuity.
     """
     z, xi, chosen = _check_sequence(depths, twists, frames)
@@ -715,8 +721,8 @@ def ground_truth_labels(
     )
 
 
-# A flow jump smaller than this across a depth edge is not a visible motion boundary: it is below what
-# a gradient-based detector resolves per frame (its normal-flow noise is of this order).
+# A flow jump smaller than this across a depth edge is not a visible motion boundary: it is below
+# what a gradient-based detector resolves per frame (its normal-flow noise is of this order).
 DEFAULT_MIN_FLOW_JUMP_PX = 0.2  # [px / frame]
 # The default half-width covers the edge's own blur in a rendered frame (2 x 2 supersampling, the
 # detector's 1 px smoothing). Scoring a windowed estimator needs its window radius as well: the
@@ -739,8 +745,8 @@ def flow_discontinuity_band(
     A motion boundary is a depth edge (as in :func:`depth_discontinuities`) across which the
     perspective flow (px / frame, velocity as in :func:`accumulated_divergence`) differs by more
     than ``min_flow_jump_px`` in magnitude of the vector difference, in any of ``frames`` (default
-    ``1 .. N - 2``; pass the detector's ``central_frames(N)`` to score it). The band is every pixel within ``width_px`` (Euclidean, px) of a pixel of such
-    an edge, united over the frames.
+    ``1 .. N - 2``; pass the detector's ``central_frames(N)`` to score it). The band is every pixel
+    within ``width_px`` (Euclidean, px) of a pixel of such an edge, united over the frames.
     """
     z, xi, chosen = _check_sequence(depths, twists, frames)
     k = camera_matrix(intrinsics)

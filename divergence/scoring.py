@@ -33,7 +33,8 @@ def _check_mask(name: str, mask: np.ndarray | None, shape: tuple[int, ...]) -> n
     mask = np.asarray(mask)
     if mask.shape != shape or mask.dtype != bool:
         raise ValueError(
-            f"{name} must be a boolean mask of shape {shape}, got dtype {mask.dtype} and shape {mask.shape}"
+            f"{name} must be a boolean mask of shape {shape}, got dtype {mask.dtype} and shape "
+            f"{mask.shape}"
         )
     return mask
 
@@ -49,7 +50,8 @@ def agreement(labels: np.ndarray, reference: np.ndarray, valid: np.ndarray | Non
     reference = np.asarray(reference)
     if labels.shape != reference.shape:
         raise ValueError(
-            f"labels and reference must have the same shape, got {labels.shape} and {reference.shape}"
+            "labels and reference must have the same shape, got "
+            f"{labels.shape} and {reference.shape}"
         )
     counted = reference != Hazard.NO_INFORMATION
     valid = _check_mask("valid", valid, labels.shape)

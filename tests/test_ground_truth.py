@@ -22,7 +22,7 @@ PHIS = np.linspace(0.0, np.pi, 8, endpoint=False)
 
 
 def examples(n: int) -> settings:
-    """Hypothesis settings: n examples, no deadline, the same examples on every run (reproducible)."""
+    """Hypothesis settings: n examples, no deadline, the same examples on every run."""
     return settings(max_examples=n, deadline=None, derandomize=True)
 
 
@@ -36,7 +36,7 @@ vector = st.tuples(speed, speed, speed).map(np.array)
 
 
 def plane(beta: float, alpha: float, z0: float) -> np.ndarray:
-    """Plane through (0, 0, z0) whose normal is tilted by beta from the optical axis (towards alpha).
+    """Plane through (0, 0, z0), its normal tilted by beta from the optical axis (towards alpha).
 
     With beta <= 75 deg and a half field of view below 15 deg every pixel sees it in front, and with
     f = 300 px its inverse depth changes by under 2 % per pixel, well inside the 5 % edge rule.
@@ -152,7 +152,7 @@ def test_flow_with_non_square_pixels_and_skew_matches_moved_points():
 
 
 def _finite_difference_divergence(q, k, linear, angular, phis, h=1e-3):
-    """D_phi from central differences of the field, sampled h px off the grid by shifting (cx, cy)."""
+    """D_phi from central differences of the field, sampled h px off the grid (shifted cx, cy)."""
 
     def field_at(du, dv):
         shifted = k.copy()
@@ -376,7 +376,8 @@ def test_parallel_translation_in_perspective_is_the_papers_value_at_the_axis_eve
     q = plane(beta, alpha, z0)
     linear = v_par * np.array([np.cos(heading), np.sin(heading), 0.0])
     d = gt.directional_divergence(analytic.plane_depth(q, k, shape), k, linear, [0, 0, 0], PHIS)
-    # plane() tilts the normal pointing away from the camera by alpha: the facing one is at alpha + pi.
+    # plane() tilts the normal pointing away from the camera by alpha: the facing one is at
+    # alpha + pi.
     expected = analytic.paper_parallel(v_par, z0, beta, alpha + np.pi - heading, PHIS - heading)
     np.testing.assert_allclose(d[:, 12, 16], expected, rtol=1e-9, atol=1e-14)
     # The translational flow is affine in the image on a plane, so D is the same at every pixel.
