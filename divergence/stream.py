@@ -21,12 +21,13 @@ the information test and the labels are the batch's functions on these sums.
 The coarse flow (the integer shift by which frame k+m is sampled, and the smooth flow whose
 across-direction part enters every sample) must be the same for every frame of a window's sums.
 It is held: estimated by the batch's coarse pass on a full window, then kept for ``flow_every``
-frames (default 4: held longer, a change of motion leaves the shift behind; see FLOW_EVERY). When it is re-estimated the window's sums are rebuilt from
-its frames by the batch's accumulation, so at that window the output is the batch detector's,
-bit for bit. In between, the output is the batch detector's on the same N frames with the held
-coarse flow, to float rounding (D and stderr within 1e-9 relative plus 1e-12 / frame, labels
-identical: tests/test_stream.py). The batch detector would estimate the coarse flow from each
-window afresh; re-estimating it every window and rebuilding only what changed does not pay: its
+frames (default 4: held longer, a change of motion leaves the shift behind; see FLOW_EVERY).
+When it is re-estimated the window's sums are rebuilt from its frames (filtered on arrival) by
+the batch's accumulation step, so at that window the output is the batch detector's, bit for bit.
+In between, the output is the batch detector's on the same N frames with the held coarse flow,
+to float rounding (D and stderr within 1e-7 / frame, informative masks and labels identical:
+tests/test_stream.py). The batch detector would estimate the coarse flow from each window
+afresh; re-estimating it every window and rebuilding only what changed does not pay: its
 rounding to an integer shift changes at 2-5 % of the pixels from one window to the next, in
 every image row, so nearly all sums would be rebuilt (measured on the synthetic approach).
 ``flow_every=1`` gives the batch detector's output for every window, at the batch's cost.

@@ -1,4 +1,4 @@
-"""The streaming detector equals the batch detector; the command's TTC is right; bad input is refused.
+"""The streaming detector equals the batch detector, the command's TTC is right, bad input refused.
 
 Equality (synthetic two-plane approach, exact homographies): at the windows where the stream
 estimates its coarse flow the output is the batch detector's on the same N frames bit for bit;
