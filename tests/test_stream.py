@@ -1,6 +1,7 @@
 """The streaming detector equals the batch detector, the command's TTC is right, bad input refused.
 
-Equality (synthetic two-plane approach, exact homographies): at the windows where the stream
+Equality (the synthetic two-plane approach, exact homographies, and a rendered approach with
+added noise, slow): at the windows where the stream
 estimates its coarse flow the output is the batch detector's on the same N frames bit for bit;
 at every window it is the batch detector's with the held coarse flow (the batch's accumulation,
 fit and labels on the window's frames, given that flow) to float rounding: D and stderr within
@@ -81,8 +82,18 @@ def _assert_close(a, b, tol):
     [(12, 1, 5), (12, 3, 6), (12, 5, 50), (24, 1, 4)],  # (12, 5, 50): sums rebuilt, held flow
 )
 def test_stream_equals_batch(approach, window, stride, flow_every):
-    frames = approach["frames"]
-    k_matrix = approach["K"]
+    _check_stream_equals_batch(approach["frames"], approach["K"], window, stride, flow_every)
+
+
+@pytest.mark.slow
+def test_stream_equals_batch_on_a_rendered_approach(rendered_forward):
+    frames = rendered_forward.grey + np.random.default_rng(0).normal(
+        0.0, 1.0, rendered_forward.grey.shape
+    )
+    _check_stream_equals_batch(frames.astype(np.float32), rendered_forward.intrinsics.K, 24, 1, 4)
+
+
+def _check_stream_equals_batch(frames, k_matrix, window, stride, flow_every):
     levels, speed = LEVELS.as_distance_levels(FPS)
     stream = StreamingDetector(
         k_matrix, fps=FPS, window=window, stride=stride, levels=LEVELS, flow_every=flow_every
@@ -307,12 +318,17 @@ def _write_video(path: Path, grey: np.ndarray, fps: float) -> None:
     writer.release()
 
 
+@pytest.fixture(scope="module")
+def rendered_forward():
+    return _render("forward", 36)
+
+
 @pytest.mark.slow
-def test_rendered_forward_ttc_within_ten_percent(tmp_path):
+def test_rendered_forward_ttc_within_ten_percent(tmp_path, rendered_forward):
     from divergence import ground_truth as gt
 
     n_frames, window = 36, 24
-    cap = _render("forward", n_frames)
+    cap = rendered_forward
     _write_video(tmp_path / "forward.avi", cap.grey, FPS)
     # Levels from the geometry: the obstacle (0.35 m at 3 mm / frame, about 3.5 s at 30 fps) is
     # inside caution, the wall (1.5 m, about 16 s) outside it.
