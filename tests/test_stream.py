@@ -1,14 +1,14 @@
 """The streaming detector equals the batch detector, the command's TTC is right, bad input refused.
 
-Equality (the synthetic two-plane approach, exact homographies, and a rendered approach with
-added noise, slow): at the windows where the stream
-estimates its coarse flow the output is the batch detector's on the same N frames bit for bit;
-at every window it is the batch detector's with the held coarse flow (the batch's accumulation,
-fit and labels on the window's frames, given that flow) to float rounding: D and stderr within
-1e-7 / frame (the batch sums each pixel's products over frames in float32, the stream per frame
-in float64), informative masks and labels identical. Rendered clips (slow): a forward approach and
-a roll, written with cv2.VideoWriter and run through ``python -m divergence.stream``; the centre
-section's time to contact against the analytic ground truth, and the roll's danger fraction.
+Equality (the synthetic two-plane approach, exact homographies; and, slow, a rendered approach
+with added noise): at the windows where the stream estimates its coarse flow the output is the
+batch detector's on the same N frames bit for bit; at every window it is the batch detector's
+with the held coarse flow (the batch's accumulation, fit and labels on the window's frames, given
+that flow) to float rounding: D and stderr within 1e-7 / frame (the batch sums each pixel's
+products over frames in float32, the stream per frame in float64), informative masks and labels
+identical. Rendered clips (slow): a forward approach and a roll, written with cv2.VideoWriter and
+run through ``python -m divergence.stream``; the centre section's time to contact against the
+analytic ground truth, and the roll's danger fraction.
 """
 
 from __future__ import annotations
