@@ -213,6 +213,73 @@ def windowed_affine_fit(
     }
 
 
+def windowed_fit_affine_across(
+    weight: np.ndarray,
+    weighted_value: np.ndarray,
+    weighted_square: np.ndarray,
+    count: np.ndarray,
+    cross: np.ndarray,
+    perp_weight: np.ndarray,
+    perp_value: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    window_px: int,
+) -> dict[str, np.ndarray]:
+    """As :func:`windowed_affine_fit` with the across-flow affine too: per-pixel least squares of
+    ``y_i = g_e,i (a + bx X_i + by Y_i) + g_p,i (c0 + cx X_i + cy Y_i)``, ``X = x - x_p``,
+    ``Y = y - y_p``, over the window. Plain numpy: the 6 x 6 normal equations built from window
+    sums and solved by ``np.linalg.solve`` pixel by pixel (the test oracle of the compiled fit).
+    Returns ``a, bx, by`` (NaN where singular), ``m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy`` (the
+    (a, bx, by) block of the inverse of the 6 x 6 normal matrix), ``rss`` and ``n``.
+    """
+    height, width = weight.shape
+    basis = [np.ones_like(x, dtype=np.float64), x.astype(np.float64), y.astype(np.float64)]
+    sums = {}
+    for name, image in (("w", weight), ("k", cross), ("p", perp_weight)):
+        for i in range(3):
+            for j in range(i, 3):
+                sums[name, i, j] = box_sum(
+                    image.astype(np.float64) * basis[i] * basis[j], window_px
+                )
+    for name, image in (("f", weighted_value), ("h", perp_value)):
+        for i in range(3):
+            sums[name, i] = box_sum(image.astype(np.float64) * basis[i], window_px)
+    q = box_sum(weighted_square.astype(np.float64), window_px)
+    n = box_sum(count.astype(np.float64), window_px)
+    out = {k: np.full((height, width), np.nan) for k in ("a", "bx", "by", "m_inv_aa")}
+    out.update({k: np.full((height, width), np.nan) for k in ("m_inv_xx", "m_inv_xy", "m_inv_yy")})
+    out["rss"] = np.full((height, width), np.nan)
+    for r in range(height):
+        for c in range(width):
+            xp, yp = x[r, c], y[r, c]
+            # The basis about the centre: 1, X = x - xp, Y = y - yp, from the raw sums.
+            t = np.array([[1.0, 0.0, 0.0], [-xp, 1.0, 0.0], [-yp, 0.0, 1.0]])
+            blocks = {}
+            for name in ("w", "k", "p"):
+                raw = np.empty((3, 3))
+                for i in range(3):
+                    for j in range(3):
+                        raw[i, j] = sums[name, min(i, j), max(i, j)][r, c]
+                blocks[name] = t @ raw @ t.T
+            rhs = {name: t @ np.array([sums[name, i][r, c] for i in range(3)]) for name in "fh"}
+            m = np.block([[blocks["w"], blocks["k"]], [blocks["k"], blocks["p"]]])
+            b = np.concatenate([rhs["f"], rhs["h"]])
+            if n[r, c] < 6 or not np.isfinite(m).all():
+                continue
+            if np.linalg.cond(m) > 1e12:
+                continue
+            inv = np.linalg.inv(m)
+            theta = np.linalg.solve(m, b)
+            out["a"][r, c], out["bx"][r, c], out["by"][r, c] = theta[:3]
+            out["m_inv_aa"][r, c] = inv[0, 0]
+            out["m_inv_xx"][r, c] = inv[1, 1]
+            out["m_inv_xy"][r, c] = inv[1, 2]
+            out["m_inv_yy"][r, c] = inv[2, 2]
+            out["rss"][r, c] = max(q[r, c] - theta @ b, 0.0)
+    out["n"] = n
+    return out
+
+
 # ----------------------------------------------------------------------------- fused kernels
 # Numba, single-threaded, compiled on first use and cached on disk (``cache=True``).
 
@@ -591,11 +658,11 @@ def _nan_max(value, floor):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _planar_kernel(window, planar):
-    # window (4, H, W, 4), the box filters' 4-channel output -> planar (16, H, W): channel
-    # 4 g + c, so that the solves read 16 contiguous rows (they vectorise; interleaved they
+    # window (G, H, W, 4), the box filters' 4-channel output -> planar (4 G, H, W): channel
+    # 4 g + c, so that the solves read contiguous rows (they vectorise; interleaved they
     # did not).
     height, width = window.shape[1:3]
-    for g in range(4):
+    for g in range(window.shape[0]):
         for r in range(height):
             src = window[g, r]  # (W, 4), in cache for its four channels
             for c in range(4):
@@ -637,11 +704,182 @@ def _directional_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
             o4[q] = n
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _moment_images_affine_kernel(blocks, j, x, y, m):
+    # As _moment_images_kernel for the affine across-flow: m (7, H, W, 4), the 26 images
+    # (AFFINE_MOMENTS order) whose window sums the fit needs, and two zero channels.
+    height = blocks.shape[0]
+    width = blocks.shape[3]
+    for r in range(height):
+        yr = y[r]
+        sums = blocks[r, j]
+        for q in range(width):
+            xq = x[q]
+            xx = xq * xq
+            xy = xq * yr
+            yy = yr * yr
+            w = sums[0, q]
+            fw = sums[1, q]
+            cr = sums[4, q]
+            pp = sums[5, q]
+            pv = sums[6, q]
+            m[0, r, q, 0] = w
+            m[0, r, q, 1] = w * xq
+            m[0, r, q, 2] = w * yr
+            m[0, r, q, 3] = w * xx
+            m[1, r, q, 0] = w * xy
+            m[1, r, q, 1] = w * yy
+            m[1, r, q, 2] = fw
+            m[1, r, q, 3] = fw * xq
+            m[2, r, q, 0] = fw * yr
+            m[2, r, q, 1] = cr
+            m[2, r, q, 2] = cr * xq
+            m[2, r, q, 3] = cr * yr
+            m[3, r, q, 0] = cr * xx
+            m[3, r, q, 1] = cr * xy
+            m[3, r, q, 2] = cr * yy
+            m[3, r, q, 3] = pp
+            m[4, r, q, 0] = pp * xq
+            m[4, r, q, 1] = pp * yr
+            m[4, r, q, 2] = pp * xx
+            m[4, r, q, 3] = pp * xy
+            m[5, r, q, 0] = pp * yy
+            m[5, r, q, 1] = pv
+            m[5, r, q, 2] = pv * xq
+            m[5, r, q, 3] = pv * yr
+            m[6, r, q, 0] = sums[2, q]
+            m[6, r, q, 1] = sums[3, q]
+            m[6, r, q, 2] = 0.0
+            m[6, r, q, 3] = 0.0
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _centred(s0, sx, sy, sxx, sxy, syy, xp, yp):
+    # Window sums of A (x - xp)^i (y - yp)^j, i + j <= 2, from those of A x^i y^j.
+    mx = sx - xp * s0
+    my = sy - yp * s0
+    mxx = sxx - 2.0 * xp * sx + xp * xp * s0
+    mxy = sxy - xp * sy - yp * sx + xp * yp * s0
+    myy = syy - 2.0 * yp * sy + yp * yp * s0
+    return s0, mx, my, mxx, mxy, myy
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _affine_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
+    # w (28, H, W) planar window sums (AFFINE_MOMENTS order); out (5, H, W) as
+    # _directional_solve_kernel, for y = g_e (a + b . X) + g_p (c0 + c . X): the across-flow
+    # block (c0, cx, cy) is eliminated by its Schur complement, leaving a 3 x 3 system in
+    # (a, bx, by); s^2 = max(rss / max(n - 6, 1), sigma_t^2). Where the across block is
+    # singular (no across gradient in the window) it falls back to a constant c, and to no c
+    # where there is no across gradient at all.
+    height, width = out.shape[1:]
+    cc = c * c
+    cs2 = 2.0 * c * s
+    ss = s * s
+    for r in range(height):
+        yp = y[r]
+        for q in range(width):
+            xp = x[q]
+            e00, e10, e01, e20, e11, e02 = _centred(
+                w[0, r, q], w[1, r, q], w[2, r, q], w[3, r, q], w[4, r, q], w[5, r, q], xp, yp
+            )
+            f0 = w[6, r, q]
+            f1 = w[7, r, q] - xp * f0
+            f2 = w[8, r, q] - yp * f0
+            k00, k10, k01, k20, k11, k02 = _centred(
+                w[9, r, q], w[10, r, q], w[11, r, q], w[12, r, q], w[13, r, q], w[14, r, q], xp, yp
+            )
+            p00, p10, p01, p20, p11, p02 = _centred(
+                w[15, r, q], w[16, r, q], w[17, r, q], w[18, r, q], w[19, r, q], w[20, r, q],
+                xp, yp,
+            )  # fmt: skip
+            h0 = w[21, r, q]
+            h1 = w[22, r, q] - xp * h0
+            h2 = w[23, r, q] - yp * h0
+            qq = w[24, r, q]
+            n = w[25, r, q]
+            # Inverse of the across block P (symmetric 3 x 3) by cofactors.
+            q00 = p20 * p02 - p11 * p11
+            q01 = -(p10 * p02 - p11 * p01)
+            q02 = p10 * p11 - p20 * p01
+            q11 = p00 * p02 - p01 * p01
+            q12 = -(p00 * p11 - p10 * p01)
+            q22 = p00 * p20 - p10 * p10
+            det_p = p00 * q00 + p10 * q01 + p01 * q02
+            diag_p = p00 * p20 * p02
+            some = p00 > 1e-12 * max(e00, 1e-300)
+            full = some & (diag_p > 0) & (det_p > 1e-9 * diag_p)
+            inv_p = 1.0 / det_p if full else 0.0
+            i00 = q00 * inv_p if full else (1.0 / p00 if some else 0.0)
+            i01 = q01 * inv_p
+            i02 = q02 * inv_p
+            i11 = q11 * inv_p
+            i12 = q12 * inv_p
+            i22 = q22 * inv_p
+            # T = K P^-1 (K: the along-across block, symmetric in the basis 1, X, Y).
+            t00 = k00 * i00 + k10 * i01 + k01 * i02
+            t01 = k00 * i01 + k10 * i11 + k01 * i12
+            t02 = k00 * i02 + k10 * i12 + k01 * i22
+            t10 = k10 * i00 + k20 * i01 + k11 * i02
+            t11 = k10 * i01 + k20 * i11 + k11 * i12
+            t12 = k10 * i02 + k20 * i12 + k11 * i22
+            t20 = k01 * i00 + k11 * i01 + k02 * i02
+            t21 = k01 * i01 + k11 * i11 + k02 * i12
+            t22 = k01 * i02 + k11 * i12 + k02 * i22
+            # Schur complement A = E - T K and r' = f - T h.
+            a00 = e00 - (t00 * k00 + t01 * k10 + t02 * k01)
+            a01 = e10 - (t00 * k10 + t01 * k20 + t02 * k11)
+            a02 = e01 - (t00 * k01 + t01 * k11 + t02 * k02)
+            a11 = e20 - (t10 * k10 + t11 * k20 + t12 * k11)
+            a12 = e11 - (t10 * k01 + t11 * k11 + t12 * k02)
+            a22 = e02 - (t20 * k01 + t21 * k11 + t22 * k02)
+            b0 = f0 - (t00 * h0 + t01 * h1 + t02 * h2)
+            b1 = f1 - (t10 * h0 + t11 * h1 + t12 * h2)
+            b2 = f2 - (t20 * h0 + t21 * h1 + t22 * h2)
+            m00 = a11 * a22 - a12 * a12
+            m01 = -(a01 * a22 - a12 * a02)
+            m02 = a01 * a12 - a11 * a02
+            m11 = a00 * a22 - a02 * a02
+            m12 = -(a00 * a12 - a01 * a02)
+            m22 = a00 * a11 - a01 * a01
+            det = a00 * m00 + a01 * m01 + a02 * m02
+            scale = a00 * a11 * a22
+            ok = (n >= 6) & (scale > 0) & (det > 1e-9 * scale)
+            inv_det = 1.0 / det
+            inv_det = inv_det if ok else np.nan
+            a = (m00 * b0 + m01 * b1 + m02 * b2) * inv_det
+            bx = (m01 * b0 + m11 * b1 + m12 * b2) * inv_det
+            by = (m02 * b0 + m12 * b1 + m22 * b2) * inv_det
+            # The across parameters: P^-1 (h - K theta).
+            u0 = h0 - (k00 * a + k10 * bx + k01 * by)
+            u1 = h1 - (k10 * a + k20 * bx + k11 * by)
+            u2 = h2 - (k01 * a + k11 * bx + k02 * by)
+            g0 = i00 * u0 + i01 * u1 + i02 * u2
+            g1 = i01 * u0 + i11 * u1 + i12 * u2
+            g2 = i02 * u0 + i12 * u1 + i22 * u2
+            rss = qq - (a * f0 + bx * f1 + by * f2 + g0 * h0 + g1 * h1 + g2 * h2)
+            rss = rss if (rss != rss) else max(rss, 0.0)
+            s2 = _nan_max(rss / max(n - 6.0, 1.0), sigma_t2)
+            slope = (cc * m11 + cs2 * m12 + ss * m22) * inv_det
+            var_d = correlation * s2 * slope
+            var_a = correlation * s2 * m00 * inv_det
+            out[0, r, q] = c * bx + s * by
+            out[1, r, q] = np.sqrt(_nan_max(var_d, 0.0))
+            out[2, r, q] = a
+            out[3, r, q] = np.sqrt(_nan_max(var_a, 0.0))
+            out[4, r, q] = n
+
+
 def _window_sums(blocks: np.ndarray, j: int, x, y, window_px: int, moments, window, planar):
-    """Window sums ``planar`` (16, H, W) of direction j's 16 moment images (``moments``,
-    ``window``: (4, H, W, 4) scratch arrays for the 4-channel box filters)."""
-    _moment_images_kernel(blocks, j, x, y, moments)
-    for g in range(4):
+    """Window sums ``planar`` (4 G, H, W) of direction j's moment images (``moments``,
+    ``window``: (G, H, W, 4) scratch arrays for the 4-channel box filters; G = 4: the 16 images
+    of the constant across-flow fit, G = 7: the 26 of the affine one, :data:`AFFINE_MOMENTS`)."""
+    groups = moments.shape[0]
+    if groups == 4:
+        _moment_images_kernel(blocks, j, x, y, moments)
+    else:
+        _moment_images_affine_kernel(blocks, j, x, y, moments)
+    for g in range(groups):
         cv2.boxFilter(
             moments[g],
             cv2.CV_64F,
@@ -651,6 +889,19 @@ def _window_sums(blocks: np.ndarray, j: int, x, y, window_px: int, moments, wind
             borderType=cv2.BORDER_CONSTANT,
         )
     _planar_kernel(window, planar)
+
+
+# The 26 moment images of the affine across-flow fit (then two zero channels), in the order of
+# _moment_images_affine_kernel: the per-block sums of BLOCK_SUMS times 1, x, y, x^2, x y, y^2.
+AFFINE_MOMENTS = (
+    *(f"w{m}" for m in ("", "x", "y", "xx", "xy", "yy")),
+    *(f"value{m}" for m in ("", "x", "y")),
+    *(f"cross{m}" for m in ("", "x", "y", "xx", "xy", "yy")),
+    *(f"perp_weight{m}" for m in ("", "x", "y", "xx", "xy", "yy")),
+    *(f"perp_value{m}" for m in ("", "x", "y")),
+    "square",
+    "n",
+)
 
 
 def _check_window(window_px: int) -> None:
@@ -669,6 +920,8 @@ def directional_fits(
     phis: np.ndarray,
     correlation: float,
     sigma_t: float,
+    *,
+    affine_across: bool = True,
 ) -> np.ndarray:
     """Windowed fits of every direction from :func:`accumulate_blocks`' sums, with stderrs.
 
@@ -676,22 +929,26 @@ def directional_fits(
     ``(n_phi,)``. Returns ``(5, n_phi, H, W)`` float64 in :data:`DIRECTIONAL_FIT` order:
     ``D_phi = cos phi bx + sin phi by``, its standard error ``sqrt(C s^2 e^T (M^-1)_slope e)``,
     the offset a, its standard error ``sqrt(C s^2 (M^-1)_aa)``, and the window's sample count,
-    with ``s^2 = max(rss / max(n - 4, 1), sigma_t^2)`` (:func:`windowed_affine_fit`'s a, bx, by,
-    M^-1 and rss; C = ``correlation``; divergence.detector's error model). NaN where singular.
+    with ``s^2 = max(rss / max(n - p, 1), sigma_t^2)`` (C = ``correlation``; divergence.detector's
+    error model). NaN where singular. ``affine_across``: the across-flow is affine over the
+    window (p = 6 parameters; :func:`windowed_fit_affine_across` is the oracle), else constant
+    (p = 4; :func:`windowed_affine_fit`).
     """
     _check_window(window_px)
     blocks = np.ascontiguousarray(blocks, dtype=np.float64)
     x = np.ascontiguousarray(x, dtype=np.float64)
     y = np.ascontiguousarray(y, dtype=np.float64)
     height, n_phi, _, width = blocks.shape
-    moments = np.empty((4, height, width, 4))
+    groups = 7 if affine_across else 4
+    moments = np.empty((groups, height, width, 4))
     window = np.empty_like(moments)
-    planar = np.empty((16, height, width))
+    planar = np.empty((4 * groups, height, width))
+    solve = _affine_solve_kernel if affine_across else _directional_solve_kernel
     out = np.empty((5, n_phi, height, width))
     one = np.empty((5, height, width))  # C-contiguous: the kernel's rows then vectorise
     for j, phi in enumerate(np.asarray(phis, dtype=np.float64)):
         _window_sums(blocks, j, x, y, window_px, moments, window, planar)
-        _directional_solve_kernel(
+        solve(
             planar,
             x,
             y,

@@ -135,7 +135,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from divergence import _filters, _moments
+from divergence import _filters, _moments, noise
 from divergence.hazard import HazardLevels, label_hazard
 
 __all__ = ["Detection", "DetectorParams", "detect"]
@@ -154,7 +154,9 @@ class DetectorParams:
     bin_tolerance_deg: float = 22.5  # [deg] max angle between gradient and e_phi (22.5: bins tile)
     smoothing_sigma_px: float = 1.0  # [px] Gaussian pre-smoothing of every frame
     window_px: int = 21  # [px] side of the square least-squares window (odd)
-    noise_sigma_grey: float = 1.0  # [grey level] per-pixel image noise std the error model assumes
+    # [grey level] per-pixel image noise std the error model assumes; None: estimated from the
+    # frames (divergence.noise, reported in Detection.thresholds)
+    noise_sigma_grey: float | None = 1.0
     gradient_floor_k: float = 3.0  # [noise gradient std] gradient floor g_min = k sigma_g
     significance: float = 3.0  # [standard errors] z of the information test
     min_independent_samples: float = 30.0  # [-] independent samples per window and direction
@@ -166,10 +168,16 @@ class DetectorParams:
     def __post_init__(self) -> None:
         if not isinstance(self.n_directions, int | np.integer) or self.n_directions < 2:
             raise ValueError(f"n_directions must be an integer >= 2, got {self.n_directions!r}")
+        if self.noise_sigma_grey is not None and (
+            not np.isfinite(self.noise_sigma_grey) or self.noise_sigma_grey <= 0
+        ):
+            raise ValueError(
+                f"noise_sigma_grey must be positive and finite, or None (estimated from the "
+                f"frames), got {self.noise_sigma_grey!r}"
+            )
         positive = (
             "bin_tolerance_deg",
             "smoothing_sigma_px",
-            "noise_sigma_grey",
             "gradient_floor_k",
             "significance",
             "min_independent_samples",
@@ -321,6 +329,8 @@ class _ErrorModel:
 def error_model(params: DetectorParams, n_frames: int) -> _ErrorModel:
     """The a-priori quantities of the module docstring, computed from the filter kernels
     (cached: the result is immutable and depends on the parameters and frame count only)."""
+    if params.noise_sigma_grey is None:
+        raise ValueError("the error model needs a noise std: estimate it first (divergence.noise)")
     h = _moments.smoothing_kernel_2d(params.smoothing_sigma_px)
     d = _moments.gradient_kernel_2d(params.smoothing_sigma_px)
     stencil = STENCILS[temporal_stencil(n_frames)]
@@ -481,6 +491,7 @@ def _fit_directions(
     window_px: int,
     pool: int = 2,
     outputs: tuple[str, ...] = ("d", "d_se", "a", "a_se", "n"),
+    affine_across: bool = True,
 ) -> dict[str, np.ndarray]:
     """Windowed fits for every direction: D, its stderr, the offset a and its stderr, counts.
 
@@ -499,7 +510,14 @@ def _fit_directions(
     y = np.arange(grid_h) * float(pool) + (pool - 1) / 2.0 - (height - 1) / 2.0
     pooled_window = max(5, round(window_px / pool) | 1)
     fits = _moments.directional_fits(
-        blocks, x, y, pooled_window, params.phis, model.correlation, model.sigma_t
+        blocks,
+        x,
+        y,
+        pooled_window,
+        params.phis,
+        model.correlation,
+        model.sigma_t,
+        affine_across=affine_across,
     )
     out = dict(zip(_moments.DIRECTIONAL_FIT, fits, strict=True))
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
@@ -606,7 +624,10 @@ def _coarse_flow(
     blocks, region = _accumulate(
         coarse, params, model.gradient_floor, shift, flow, margin, frame_step=2
     )
-    fit = _fit_directions(blocks, region, params, model, coarse_window, outputs=("a", "a_se"))
+    # The coarse pass needs only the offsets a: the constant across-flow fit suffices there.
+    fit = _fit_directions(
+        blocks, region, params, model, coarse_window, outputs=("a", "a_se"), affine_across=False
+    )
     flow = _moments.flow_from_offsets(
         fit["a"], fit["a_se"], fit["enough"], params.phis, 3 * coarse_window
     )
@@ -624,10 +645,17 @@ def _pyr_down(stack: np.ndarray) -> np.ndarray:
 
 
 def _measure(
-    stack: np.ndarray, params: DetectorParams, n_frames: int, half_res: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Coarse passes, shift, fine pass at the working level: (D, stderr, enough, too_fast).
-    ``half_res``: ``stack`` reduced once by ``cv2.pyrDown``, if already made."""
+    stack: np.ndarray,
+    params: DetectorParams,
+    n_frames: int,
+    half_res: np.ndarray | None = None,
+    estimate_noise: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """Coarse passes, shift, fine pass at the working level: (D, stderr, enough, too_fast, the
+    noise std used by the fine pass). ``half_res``: ``stack`` reduced once by ``cv2.pyrDown``,
+    if already made. ``estimate_noise``: ``params.noise_sigma_grey`` is a provisional upper
+    bound (:func:`divergence.noise.provisional_noise_sigma`) for the coarse pass; the fine pass
+    uses the motion-compensated estimate along the coarse flow."""
     _, height, width = stack.shape
     model = error_model(params, n_frames)
     margin = _border_margin(params)
@@ -638,13 +666,18 @@ def _measure(
         flow = _coarse_flow(stack, params, model, params.coarse_levels, half_res)
         shift = _moments.rounded_shift(flow)
         too_fast = _moments.faster_than(flow, params.max_image_motion_px)
+    if estimate_noise:
+        # A floor against a degenerate estimate (noise-free synthetic frames): 1e-3 grey.
+        sigma = max(noise.estimate_noise_sigma(stack, flow, margin=margin), 1e-3)
+        params = replace(params, noise_sigma_grey=sigma)
+        model = error_model(params, n_frames)
     blocks, region = _accumulate(
         stack, params, model.gradient_floor, shift, flow, margin, pool=fine_pool
     )
     fit = _fit_directions(
         blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")
     )
-    return fit["d"], fit["d_se"], fit["enough"], too_fast
+    return fit["d"], fit["d_se"], fit["enough"], too_fast, float(params.noise_sigma_grey)
 
 
 def detect(
@@ -691,9 +724,39 @@ def detect(
         level_params = replace(
             params,
             window_px=max(5, round(params.window_px / scale) | 1),
-            noise_sigma_grey=params.noise_sigma_grey * _PYRDOWN_NOISE_GAIN**params.pyramid_level,
             max_image_motion_px=params.max_image_motion_px / scale,
         )
+        if params.noise_sigma_grey is not None:
+            level_params = replace(
+                level_params,
+                noise_sigma_grey=params.noise_sigma_grey
+                * _PYRDOWN_NOISE_GAIN**params.pyramid_level,
+            )
+    estimate = params.noise_sigma_grey is None
+    if estimate:
+        if n_frames < 5:
+            raise ValueError(
+                f"noise_sigma_grey=None (estimated from the frames) needs at least 5 frames, got "
+                f"{n_frames}"
+            )
+        # Working-level noise, measured there: an upper bound for the coarse pass first.
+        provisional = noise.provisional_noise_sigma(work, margin=_border_margin(level_params))
+        level_params = replace(level_params, noise_sigma_grey=max(provisional, 1e-3))
+
+    # The coarse pass's half-resolution frames, made once (the motion check uses three triplets).
+    half_res = _pyr_down(work) if params.coarse_to_fine else None
+    motion = scale * _global_motion_px(work, level_params, half_res)
+    if motion > params.max_image_motion_px:
+        raise ValueError(
+            f"image motion too fast: about {motion:.2f} px / frame RMS, the detector handles up "
+            f"to max_image_motion_px = {params.max_image_motion_px} px / frame (take frames closer "
+            "in time or move slower)"
+        )
+    divergence, stderr, enough, too_fast, sigma = _measure(
+        work, level_params, n_frames, half_res, estimate_noise=estimate
+    )
+    if estimate:
+        level_params = replace(level_params, noise_sigma_grey=sigma)
     thresholds = derived_thresholds(
         level_params,
         speed_m_per_frame=speed_m_per_frame,
@@ -701,18 +764,10 @@ def detect(
         n_frames=n_frames,
     )
     thresholds["working_scale"] = (float(scale), "full-resolution px per working px")
-
-    # The coarse pass's half-resolution frames, made once (the motion check uses three triplets).
-    half_res = _pyr_down(work) if params.coarse_to_fine else None
-    motion = scale * _global_motion_px(work, level_params, half_res)
     thresholds["measured_rms_motion"] = (motion, "px / frame")
-    if motion > params.max_image_motion_px:
-        raise ValueError(
-            f"image motion too fast: about {motion:.2f} px / frame RMS, the detector handles up "
-            f"to max_image_motion_px = {params.max_image_motion_px} px / frame (take frames closer "
-            "in time or move slower)"
-        )
-    divergence, stderr, enough, too_fast = _measure(work, level_params, n_frames, half_res)
+    thresholds["noise_sigma_estimated"] = (float(estimate), "1 if estimated from the frames")
+    if estimate:
+        thresholds["noise_sigma_provisional"] = (provisional, "grey level")
     if params.pyramid_level:
         divergence, stderr = (
             np.stack(

@@ -184,7 +184,9 @@ def test_directional_fits_follow_the_error_model_from_the_numpy_fit(window):
     y = np.arange(height) * 2.0 + 0.5 - (2 * height - 1) / 2.0
     xx, yy = np.meshgrid(x, y)
     correlation, sigma_t = 4.2, 0.3
-    got = _moments.directional_fits(blocks, x, y, window, PHIS, correlation, sigma_t)
+    got = _moments.directional_fits(
+        blocks, x, y, window, PHIS, correlation, sigma_t, affine_across=False
+    )
     assert got.shape == (5, len(PHIS), height, width)
     for j, phi in enumerate(PHIS):
         fit = _moments.windowed_affine_fit(*blocks[:, j].transpose(1, 0, 2), xx, yy, window)
@@ -202,6 +204,55 @@ def test_directional_fits_follow_the_error_model_from_the_numpy_fit(window):
         for i, key in enumerate(_moments.DIRECTIONAL_FIT):
             np.testing.assert_array_equal(np.isnan(got[i, j]), np.isnan(want[key]), err_msg=key)
             np.testing.assert_allclose(got[i, j], want[key], rtol=1e-12, atol=0, err_msg=key)
+
+
+def _sample_sums(rng, height, width, n_samples=6):
+    # Block sums of actual samples (g_e, g_p, y): the normal matrices are positive definite, as
+    # the detector's are, and the 6 x 6 oracle solves them directly.
+    sums = np.zeros((7, height, width))
+    for _ in range(n_samples):
+        keep = rng.random((height, width)) < 0.7
+        ge = rng.normal(size=(height, width)) * 10.0 * keep
+        gp = rng.normal(size=(height, width)) * 4.0 * keep
+        yv = (ge * 0.3 + gp * 0.1 + rng.normal(size=(height, width))) * keep
+        for i, v in enumerate((ge * ge, ge * yv, yv * yv, keep, ge * gp, gp * gp, gp * yv)):
+            sums[i] += v
+    sums[:, :8] = 0.0  # empty rows: singular windows
+    return sums
+
+
+@pytest.mark.parametrize("window", [5, 7, 11])
+def test_affine_across_fit_equals_the_six_parameter_least_squares(window):
+    # The compiled fit with an affine across-flow (Schur complement of the across block, 3 x 3
+    # cofactors) against the 6 x 6 normal equations solved by numpy, pixel by pixel:
+    # D = c bx + s by, stderr sqrt(C s^2 e^T M^-1 e) with s^2 = max(rss / max(n - 6, 1), sigma_t^2).
+    rng = np.random.default_rng(3)
+    height, width = 23, 30
+    blocks = np.stack([_sample_sums(rng, height, width) for _ in PHIS], axis=1)
+    blocks = np.ascontiguousarray(blocks.transpose(2, 1, 0, 3))
+    x = np.arange(width) * 2.0 + 0.5 - (2 * width - 1) / 2.0
+    y = np.arange(height) * 2.0 + 0.5 - (2 * height - 1) / 2.0
+    xx, yy = np.meshgrid(x, y)
+    correlation, sigma_t = 4.2, 0.3
+    got = _moments.directional_fits(blocks, x, y, window, PHIS, correlation, sigma_t)
+    for j, phi in enumerate(PHIS):
+        fit = _moments.windowed_fit_affine_across(*blocks[:, j].transpose(1, 0, 2), xx, yy, window)
+        c, s = np.cos(phi), np.sin(phi)
+        s2 = np.maximum(fit["rss"] / np.maximum(fit["n"] - 6.0, 1.0), sigma_t**2)
+        slope = c * c * fit["m_inv_xx"] + 2 * c * s * fit["m_inv_xy"] + s * s * fit["m_inv_yy"]
+        want = {
+            "d": c * fit["bx"] + s * fit["by"],
+            "d_se": np.sqrt(correlation * s2 * slope),
+            "a": fit["a"],
+            "a_se": np.sqrt(correlation * s2 * fit["m_inv_aa"]),
+        }
+        assert np.isnan(want["d"]).any() and np.isfinite(want["d"]).any()
+        for i, key in enumerate(("d", "d_se", "a", "a_se")):
+            np.testing.assert_array_equal(np.isnan(got[i, j]), np.isnan(want[key]), err_msg=key)
+            ok = np.isfinite(want[key])
+            scale = np.abs(want[key][ok]).max()
+            np.testing.assert_allclose(got[i, j][ok], want[key][ok], rtol=1e-9, atol=1e-9 * scale)
+        np.testing.assert_array_equal(got[4, j], fit["n"])
 
 
 @pytest.mark.parametrize(("h", "w", "height", "width"), [(6, 7, 12, 14), (12, 16, 23, 31)])

@@ -1,0 +1,154 @@
+"""The calibration study: exact divergence of its sequences, its targets on a fixed subset of
+cells, the noise estimate against known added noise, and the files it writes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from divergence import calibration as cal
+from divergence import noise
+from divergence.detector import DetectorParams, detect
+
+SETTINGS = cal.CalibrationSettings()
+PHIS = DetectorParams().phis
+
+
+def _velocity(g, x, y):
+    w3 = g[2, 0] * x + g[2, 1] * y + g[2, 2]
+    return g[0, 0] * x + g[0, 1] * y + g[0, 2] - x * w3, g[1, 0] * x + g[1, 1] * y + g[
+        1, 2
+    ] - y * w3
+
+
+@pytest.mark.parametrize(
+    "motion",
+    [
+        cal.Motion("pan", 0.3),
+        cal.Motion("tilt", 0.2),
+        cal.Motion("roll", 0.5),
+        cal.Motion("zoom", 0.01),
+    ],
+)
+def test_true_divergence_is_the_derivative_of_the_projected_velocity(motion):
+    # D_phi = d(e . v) / d(e . x) by central differences of the velocity field of the generator.
+    k = cal._synthetic.camera_matrix(64, 48)
+    g = cal.generator(motion, k)
+    d = cal.true_divergence(g, PHIS, 48, 64)
+    y, x = np.mgrid[0:48, 0:64].astype(np.float64)
+    h = 1e-3
+    for j, phi in enumerate(PHIS):
+        e = np.array([np.cos(phi), np.sin(phi)])
+        up = _velocity(g, x + h * e[0], y + h * e[1])
+        dn = _velocity(g, x - h * e[0], y - h * e[1])
+        want = ((up[0] - dn[0]) * e[0] + (up[1] - dn[1]) * e[1]) / (2 * h)
+        np.testing.assert_allclose(d[j], want, rtol=1e-6, atol=1e-12)
+    if motion.name == "roll":
+        np.testing.assert_allclose(d, 0.0, atol=1e-15)
+    if motion.name == "zoom":
+        np.testing.assert_allclose(d, motion.rate, rtol=1e-12)
+
+
+def test_translation_sequence_moves_the_texture_by_the_rate():
+    # One px / frame along x: frame k+1 is frame k moved one pixel right (area sampling of the
+    # same texture at the same sub-pixel phase), up to the bilinear warp of the fine grid.
+    seq = cal.make_sequence("stone", cal.Motion("translation", 1.0, 0.0), SETTINGS, PHIS)
+    a, b = seq.frames[10], seq.frames[11]
+    assert np.abs(b[:, 1:] - a[:, :-1]).max() < 0.05
+    assert np.abs(b - a).mean() > 1.0  # it does move
+    np.testing.assert_array_equal(seq.d_true, 0.0)
+
+
+SUBSET = [
+    ("bark", cal.Motion("translation", 0.8), 1.0, "given"),
+    ("stone", cal.Motion("roll", 0.3), 2.0, "estimated"),
+    ("portrait", cal.Motion("roll", 0.3), 1.0, "given"),
+    ("portrait", cal.Motion("translation", 0.8), 0.5, "estimated"),
+    ("brick", cal.Motion("pan", 0.1), 1.0, "given"),
+]
+
+
+@pytest.mark.parametrize(("texture", "motion", "noise_grey", "model"), SUBSET)
+def test_calibration_targets_hold_on_a_fixed_subset(texture, motion, noise_grey, model):
+    # An honest standard error: |z| <= 3 for at least 99 % and |z| <= 2 for 95 % of the
+    # informative pixel-directions; where D = 0 at most 0.5 % danger and 2 % caution; and still
+    # informative (a mute model would pass the first two).
+    seq = cal.make_sequence(texture, motion, SETTINGS, PHIS)
+    metrics, z = cal.run_cell(seq, motion, noise_grey, SETTINGS, noise_model=model, noise_seed=7)
+    assert metrics["n"] == z.size > 50_000
+    assert metrics["coverage_3"] >= 0.99
+    assert metrics["coverage_2"] >= 0.95
+    if motion.name in cal.ZERO_D_MOTIONS:
+        assert metrics["danger_fraction"] <= 0.005
+        assert metrics["caution_fraction"] <= 0.02
+    assert metrics["informative_fraction"] >= 0.5
+
+
+@pytest.mark.parametrize("texture", ["bark", "brick", "stone", "portrait"])
+def test_estimated_noise_is_within_15_percent_of_the_added_noise(texture):
+    # Known added noise (Gaussian, then 8-bit rounding: total variance sigma^2 + 1 / 12), from 0.5
+    # to 8 grey levels, estimated by the detector itself (noise_sigma_grey=None).
+    motion = cal.Motion("translation", 1.2)
+    seq = cal.make_sequence(texture, motion, SETTINGS, PHIS)
+    params = DetectorParams(noise_sigma_grey=None)
+    for i, sigma in enumerate((0.5, 1.0, 2.0, 4.0, 8.0)):
+        frames = cal.add_noise(seq.frames, sigma, 100 + i)
+        det = detect(frames, seq.k_matrix, speed_m_per_frame=0.003, params=params)
+        total = np.sqrt(sigma**2 + 1.0 / 12.0)
+        estimate, unit = det.thresholds["noise_sigma_grey"]
+        assert unit == "grey level"
+        assert det.thresholds["noise_sigma_estimated"][0] == 1.0
+        assert abs(estimate / total - 1.0) <= 0.15, (texture, sigma, estimate, total)
+
+
+def test_noise_estimate_of_pure_noise_and_its_errors():
+    rng = np.random.default_rng(5)
+    frames = (rng.standard_normal((9, 40, 50)) * 3.0).astype(np.float32)
+    assert abs(noise.estimate_noise_sigma(frames) / 3.0 - 1.0) < 0.03
+    with pytest.raises(ValueError, match="N >= 5"):
+        noise.estimate_noise_sigma(frames[:4])
+    with pytest.raises(ValueError, match="flow must be finite"):
+        noise.estimate_noise_sigma(frames, np.zeros((2, 3, 3)))
+    with pytest.raises(ValueError, match="needs at least 5 frames"):
+        k = cal._synthetic.camera_matrix(64, 64)
+        detect(
+            np.zeros((4, 64, 64), np.uint8),
+            k,
+            speed_m_per_frame=0.003,
+            params=DetectorParams(noise_sigma_grey=None, window_px=5),
+        )
+
+
+def test_study_writes_the_promised_json_and_figure(tmp_path):
+    out = tmp_path / "cal"
+    assert cal.main(["--out", str(out), "--texture", "stone", "--motion", "roll"]) == 0
+    doc = json.loads((out / "calibration.json").read_text())
+    keys = {
+        "texture",
+        "motion",
+        "noise_grey",
+        "n",
+        "coverage_1",
+        "coverage_2",
+        "coverage_3",
+        "z_scale",
+        "danger_fraction",
+        "caution_fraction",
+        "median_rel_error",
+        "informative_fraction",
+    }
+    assert doc["cells"] and all(keys <= set(c) for c in doc["cells"])
+    assert {c["texture"] for c in doc["cells"]} == {"stone"}
+    assert doc["settings"]["width_px"] == 320
+    assert (out / "calibration.png").stat().st_size > 10_000
+
+
+def test_bad_image_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="not a file"):
+        cal.texture_image(str(tmp_path / "missing.png"), (64, 64), seed=0)
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not an image")
+    with pytest.raises(ValueError, match="could not be read"):
+        cal.texture_image(str(bad), (64, 64), seed=0)
