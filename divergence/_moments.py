@@ -303,6 +303,7 @@ def _accumulate_blocks_kernel(
     floor2,
     cos2_delta,
     pool,
+    noise_grad2,
     out,
 ):
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
@@ -479,6 +480,24 @@ def _accumulate_blocks_kernel(
                 r = acc[j, 6]
                 for x in range(width):
                     r[x] += gp[x] * yv[x]
+        # Errors in variables: y carries -nu . r (nu the gradient noise, r = flow - shift the
+        # residual motion), correlated with the regressors g_e, g_p through nu, so that
+        # E[sum g_e y] is short of sigma_g^2 sum r_e and E[sum g_p y] of sigma_g^2 sum r_p
+        # (divergence.detector, change 6); added here, count times r, per pixel.
+        if noise_grad2 > 0.0:
+            eiv = f32(noise_grad2)
+            for j in range(n_phi):
+                c = cf[j]
+                s = sf[j]
+                cnt = acc[j, 3]
+                al = alpha[j]
+                be = beta[j]
+                r = acc[j, 1]
+                for x in range(width):
+                    r[x] += eiv * cnt[x] * (c * flow[0, y, x] + s * flow[1, y, x] - al[x])
+                r = acc[j, 6]
+                for x in range(width):
+                    r[x] -= eiv * cnt[x] * be[x]
         by = y // pool
         for j in range(n_phi):
             for i in range(7):
@@ -509,6 +528,7 @@ def accumulate_blocks(
     pool: int,
     *,
     rows_first: bool = False,
+    noise_gradient_sigma: float = 0.0,
 ) -> np.ndarray:
     """Sums over frames and ``pool x pool`` pixel blocks of the brightness-constancy products.
 
@@ -528,6 +548,9 @@ def accumulate_blocks(
     float64 over the block). ``rows_first``: ``smoothed`` is ``(H, N, W)`` and ``gx``, ``gy`` are
     ``(H, F, W)`` (:func:`divergence._filters.smooth_and_gradients` with ``rows_first``: the
     kernel's layout, no copy); otherwise they are transposed into it here.
+    ``noise_gradient_sigma``: sigma_g, the noise std of one gradient component; the sums
+    ``g_e y`` and ``g_p y`` then get ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` per sample, with
+    ``r = flow - shift`` (the errors-in-variables correction; 0: none).
     """
     if pool not in (1, 2):
         raise ValueError(f"pool must be 1 or 2, got {pool!r}")
@@ -565,6 +588,7 @@ def accumulate_blocks(
         float(gradient_floor) ** 2,
         cos2_delta,
         int(pool),
+        float(noise_gradient_sigma) ** 2,
         out,
     )
     return out

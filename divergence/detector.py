@@ -37,7 +37,8 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    D errors of 7.7e-4 / frame with it and 1e-5 without. (The normal flow ``sign(n . e) u_n`` of
    design.md has the error ``f (cos Delta - 1) + c sin Delta``, a bias of up to ``|flow| sin(delta)``.)
 4. Estimate: least squares of ``y = g_e (a + b_x (x - x_p) + b_y (y - y_p)) + g_p c`` over a
-   ``window_px`` square about each pixel p and over all central frames (in flow units this is the
+   ``window_px`` square about each pixel p and over all central frames (change 5: in the fine
+   pass the across-flow is affine too, ``c = c_0 + c_x (x - x_p) + c_y (y - y_p)``, see below) (in flow units this is the
    fit of ``f`` with weights ``g_e^2``, and the residual is in grey levels, homoscedastic for the
    noise). ``D_phi = b_x cos phi + b_y sin phi``, the slope of the projected flow along phi, the
    paper's ``D_phi f = d f_phi / d r_phi``; a, the slope across phi and c are nuisance parameters.
@@ -52,6 +53,30 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    (:mod:`divergence._filters`), the accumulation and the fit (:mod:`divergence._moments`) run
    in compiled kernels, each tested against a numpy statement of its definition (speed:
    docs/detector.md).
+5. Affine across-flow (fine pass). The term ``g_p (e_perp . (s - w))`` of y assumes the across-flow
+   is the coarse flow w; what w misses is the across residual ``delta(x)``, and a constant c
+   removes only its mean over the window. Its variation across the window, tied to the texture
+   through the coarse fit, enters every frame alike, ``g_p (delta(x) - c)``, and leaks into the
+   slope wherever ``sum g_e g_p (x - x_p)^2`` is not zero (edges not aligned with a bin centre).
+   Measured in the calibration study (:mod:`divergence.calibration`, 1 grey level): with w
+   replaced by the exact flow the tails vanished (portrait, roll 0.3 deg / frame: rms z 1.36 ->
+   0.60); with ``c`` affine (two more nuisance parameters, 6 in all; dof ``n - 6``) the coarse w
+   gives the same (0.65). The fit needs no new accumulated sums: the window sums of the block
+   sums ``g_e g_p``, ``g_p^2``, ``g_p y`` times 1, x, y, x^2, x y, y^2 (26 moment images instead of
+   16); the across block is eliminated by its Schur complement. The coarse pass, which only
+   places the shift, keeps the constant c.
+6. Errors in variables. The regressors are the noisy gradient ``g + nu`` (nu: noise, std sigma_g
+   per component), and y holds the shift term ``(g + nu) . s`` while the shifted stencil sees the
+   true ``g . (u - s)``: so ``y = (g + nu)_e f + (g + nu)_p c - nu . r - tau`` exactly (to first
+   order), r = u - s the residual motion, tau the temporal noise. The term ``-nu . r`` correlates
+   with the regressors: ``E[sum g_e y]`` falls short by ``sigma_g^2 sum r_e`` (and the across sum
+   by ``sigma_g^2 sum r_p``), a bias of ``-r sigma_g^2 / g_e^2`` in the flow that varies with the
+   local gradient strength, so it reaches the slope. The accumulation adds ``sigma_g^2 r`` per
+   sample, with r = w - s from the coarse flow. Measured (calibration study, 4 grey levels, D = 0):
+   danger 1.2 -> 0.3 % (brick, translating), 1.9 -> 0.6 % and 2.8 -> 1.2 % (portrait, translating
+   and rolling). What is left comes from the gradient floor: a sample is kept when
+   ``|g + nu| >= g_min``, which favours noise along g, so near the floor ``E[g_e nu_e]`` exceeds
+   sigma_g^2 (not modelled).
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -65,7 +90,13 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
 - Gradient floor: ``g_min = gradient_floor_k * sigma_g``. Pure-noise gradient magnitudes are Rayleigh
   with scale sigma_g, so ``P(|g| > g_min) = exp(-k^2 / 2)`` (1.1 % for k = 3): below the floor the
   orientation, hence the bin, is noise.
-- Residual variance: ``s^2 = max(RSS / (n - 4), sigma_t^2)``. The residual carries what the noise
+- Noise unknown (``noise_sigma_grey=None``): sigma_n is estimated from the frames by
+  :mod:`divergence.noise` (a motion-compensated 4th temporal difference along the coarse shift,
+  robust spread; within 3 % of the added noise from 0.5 to 8 grey levels on the study's textures,
+  12 % at worst on the portrait zooming at 0.02 / frame), an upper bound (the unshifted
+  difference) serving the coarse pass; the value is reported as ``noise_sigma_grey``.
+- Residual variance: ``s^2 = max(RSS / (n - p), sigma_t^2)`` (p = 6 parameters in the fine pass,
+  4 in the coarse one). The residual carries what the noise
   model cannot know a priori (bin error ``|u - w| tan Delta`` times ``g . e``, linearisation error,
   rendering artefacts); the a-priori noise is a floor, so the detector never claims more precision
   than the noise allows.
@@ -86,7 +117,16 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   moves slowly; they enter s^2 but are divided by the number of frames, so for them the
   standard error is optimistic: on the synthetic approach sequences the rms error was about 5
   times the reported standard error. The information test below relies on it only at the
-  caution level, where both are small.
+  caution level, where both are small. The calibration study (``python -m
+  divergence.calibration``) measures it on sequences with exact D: repeated noise seeds on one
+  texture split the error into a part that changes with the noise (0.4 to 0.46 of the stderr:
+  the noise model is conservative) and a part tied to the texture (rms 0.7 to 1.7 stderr, tails
+  to 5-8 before change 5). What remains after change 5 (docs/detector.md, calibration): on
+  zooms the texture-tied part grows with the divergence and with the smoothing scale (brick,
+  zoom 0.005 / frame: rms z 1.18, 1.30, 1.76 at sigma 0.7, 1, 1.5 px; 0.02 / frame: 2.07, 2.48,
+  2.58), as the smoothing does not commute with a non-translational motion
+  (``d/dk (h * I) = -u . grad S - sigma^2 A : Hess S`` for an affine flow with gradient A), and
+  with the 2 x 2 pooling (pool 1: 1.30 -> 1.02); neither is modelled yet.
 - Data sufficiency: a window and direction is information only with at least
   ``n_min = min_independent_samples * C`` samples (``min_independent_samples`` independent ones),
   and only if the window is not one-sided: the centroid of the part of the window where samples
@@ -440,6 +480,7 @@ def _accumulate(
     margin: int,
     frame_step: int = 1,
     pool: int = 2,
+    noise_gradient_sigma: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
@@ -479,6 +520,7 @@ def _accumulate(
         float(np.deg2rad(params.bin_tolerance_deg)),
         pool,
         rows_first=True,
+        noise_gradient_sigma=noise_gradient_sigma,
     )
     return blocks, region
 
@@ -622,7 +664,14 @@ def _coarse_flow(
     # other central frame is enough for it.
     margin = _border_margin(params)
     blocks, region = _accumulate(
-        coarse, params, model.gradient_floor, shift, flow, margin, frame_step=2
+        coarse,
+        params,
+        model.gradient_floor,
+        shift,
+        flow,
+        margin,
+        frame_step=2,
+        noise_gradient_sigma=model.sigma_grad,
     )
     # The coarse pass needs only the offsets a: the constant across-flow fit suffices there.
     fit = _fit_directions(
@@ -672,7 +721,14 @@ def _measure(
         params = replace(params, noise_sigma_grey=sigma)
         model = error_model(params, n_frames)
     blocks, region = _accumulate(
-        stack, params, model.gradient_floor, shift, flow, margin, pool=fine_pool
+        stack,
+        params,
+        model.gradient_floor,
+        shift,
+        flow,
+        margin,
+        pool=fine_pool,
+        noise_gradient_sigma=model.sigma_grad,
     )
     fit = _fit_directions(
         blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")

@@ -18,9 +18,11 @@ PHIS = np.arange(4) * (np.pi / 4)
 
 
 def _reference_blocks(
-    smoothed, gx, gy, frames, half, shift, flow, region, tol_rad, floor, pool, phis=PHIS
+    smoothed, gx, gy, frames, half, shift, flow, region, tol_rad, floor, pool, phis=PHIS, eiv=0.0
 ):
-    """Block sums (grid_h, n_phi, 7, grid_w) by the definition, in float64."""
+    """Block sums (grid_h, n_phi, 7, grid_w) by the definition, in float64; ``eiv``: sigma_g^2 of
+    the errors-in-variables terms ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` added per sample to the
+    sums of g_e y and g_p y (r = flow - shift)."""
     n_phi = len(phis)
     height, width = region.shape
     grid_h, grid_w = -(-height // pool), -(-width // pool)
@@ -49,7 +51,17 @@ def _reference_blocks(
             alpha = c * shift[0] + s * shift[1]
             beta = -s * (shift[0] - flow[0]) + c * (shift[1] - flow[1])
             y = alpha * ge + beta * gp - st
-            products = (ge * ge, ge * y, y * y, np.ones_like(y), ge * gp, gp * gp, gp * y)
+            r_e = c * (flow[0] - shift[0]) + s * (flow[1] - shift[1])
+            r_p = -s * (flow[0] - shift[0]) + c * (flow[1] - shift[1])
+            products = (
+                ge * ge,
+                ge * y + eiv * r_e,
+                y * y,
+                np.ones_like(y),
+                ge * gp,
+                gp * gp,
+                gp * y + eiv * r_p,
+            )
             for i, p in enumerate(products):
                 np.add.at(out[:, j, i, :], (yy[sel] // pool, xx[sel] // pool), p[sel])
     return out
@@ -68,19 +80,20 @@ def _scene(seed, height, width, n_frames, max_shift):
 
 
 @pytest.mark.parametrize(
-    ("half", "pool", "tol_deg", "max_shift", "n_phi"),
+    ("half", "pool", "tol_deg", "max_shift", "n_phi", "sigma_g"),
     [
-        (2, 2, 22.5, 1, 4),
-        (1, 2, 22.5, 0, 4),
-        (2, 1, 15.0, 2, 4),
-        (1, 1, 10.0, 1, 4),
+        (2, 2, 22.5, 1, 4, 0.0),
+        (2, 2, 22.5, 1, 4, 1.7),
+        (1, 2, 22.5, 0, 4, 0.0),
+        (2, 1, 15.0, 2, 4, 0.9),
+        (1, 1, 10.0, 1, 4, 0.0),
         # Other direction counts take the kernel's general binning loops (4: one fused pass).
-        (2, 2, 15.0, 1, 6),
-        (1, 1, 20.0, 1, 3),
-        (2, 2, 8.0, 1, 5),
+        (2, 2, 15.0, 1, 6, 0.0),
+        (1, 1, 20.0, 1, 3, 1.1),
+        (2, 2, 8.0, 1, 5, 0.0),
     ],
 )
-def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift, n_phi):
+def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift, n_phi, sigma_g):
     phis = np.arange(n_phi) * (np.pi / n_phi)
     height, width, n_frames = 23, 31, 2 * half + 3  # odd sizes: partial blocks at the edges
     smoothed, gx, gy, shift, flow, region = _scene(
@@ -103,6 +116,7 @@ def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift
         floor,
         tol,
         pool,
+        noise_gradient_sigma=sigma_g,
     )
     want = _reference_blocks(
         smoothed,
@@ -117,6 +131,7 @@ def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift
         floor,
         pool,
         phis,
+        eiv=sigma_g**2,
     )
     assert got.shape == want.shape == (-(-height // pool), n_phi, 7, -(-width // pool))
     # Same samples in the same bins: the counts are exact.
