@@ -20,7 +20,8 @@ Sampling is area integration, as a camera sensor does: the texture is upsampled 
 ``supersample`` times the frame resolution (bicubic), warped there (bilinear), and averaged down
 with ``cv2.resize(..., INTER_AREA)``. Then a photometric change (optional, see ``PHOTOMETRIC``),
 seeded Gaussian noise of ``noise_grey`` grey levels, and 8-bit quantisation (round, clip to
-0..255) are applied. The noise the detector is told in a ``given`` cell is the total,
+0..255) are applied; in the cells with a photometric change the detector runs with
+``photometric_normalisation=True`` (:mod:`divergence.photometric`). The noise the detector is told in a ``given`` cell is the total,
 ``sqrt(noise_grey^2 + 1 / 12)`` (quantisation adds a uniform error of variance 1 / 12); in an
 ``estimated`` cell the detector estimates it from the frames (``noise_sigma_grey=None``).
 
@@ -391,6 +392,9 @@ def run_cell(
     total = float(np.sqrt(noise_grey**2 + 1.0 / 12.0))
     base = params or DetectorParams()
     base = replace(base, noise_sigma_grey=total if noise_model == "given" else None)
+    if photometric_kind != "none":
+        # Light that changes: the detector's photometric normalisation (opt-in) is switched on.
+        base = replace(base, photometric_normalisation=True)
     levels = HazardLevels()
     det = detect(
         noisy,

@@ -77,6 +77,15 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    and rolling). What is left comes from the gradient floor: a sample is kept when
    ``|g + nu| >= g_min``, which favours noise along g, so near the floor ``E[g_e nu_e]`` exceeds
    sigma_g^2 (not modelled).
+7. Light that changes (``photometric_normalisation=True``, off by default: it costs about a third
+   of the detector's time). A gain ``G_k(x)``, affine over the image per frame pair, is measured
+   after the coarse pass from the motion-compensated frame differences and divided out before
+   the fine pass (:mod:`divergence.photometric`, derivation there), three times over (the coarse
+   flow absorbs about 16 % of a brightness change, so each pass leaves a sixth of what it
+   found); a given noise std is scaled by ``max 1 / G``. Measured on the study's D = 0 cells at
+   1 grey level (stone, portrait; +1 %/frame gain, +-2 % flicker at a period of 6 frames, a ramp
+   growing by 1 % of the width per frame): danger 0.1-72 % and caution 0.4-37 % without it,
+   at most 0.01 % and 0.05 % with it, coverage at 3 standard errors 0.996-1.0.
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -175,7 +184,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from divergence import _filters, _moments, noise
+from divergence import _filters, _moments, noise, photometric
 from divergence.hazard import HazardLevels, label_hazard
 
 __all__ = ["Detection", "DetectorParams", "detect"]
@@ -184,6 +193,10 @@ _DEFAULT_LEVELS = HazardLevels()
 # Per-pixel noise std after one cv2.pyrDown: the 5-tap binomial [1 4 6 4 1] / 16 in 2-D has
 # sum k^2 = (70 / 256)^2, so the std shrinks by 70 / 256 (neighbours stay slightly correlated).
 _PYRDOWN_NOISE_GAIN = 70.0 / 256.0
+# Photometric normalisation passes: each measures what the last left. The coarse flow absorbs
+# part of a brightness change (measured: about 16 %), so the gain left falls by about 6 times
+# per pass: 1 %/frame -> 0.16 -> 0.025 %/frame after three.
+_PHOTOMETRIC_ITERATIONS = 3
 
 
 @dataclass(frozen=True)
@@ -204,6 +217,9 @@ class DetectorParams:
     coarse_to_fine: bool = True  # [-] shift by a coarse flow before the fine pass
     coarse_levels: int = 1  # [-] pyrDown levels of coarse flow; handles about 2^levels px / frame
     pyramid_level: int = 0  # [-] pyrDown steps before measuring (0: full resolution)
+    # [-] divide out a measured brightness gain per frame, affine over the image
+    # (divergence.photometric: exposure changes, flicker, drifting light)
+    photometric_normalisation: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_directions, int | np.integer) or self.n_directions < 2:
@@ -699,9 +715,10 @@ def _measure(
     n_frames: int,
     half_res: np.ndarray | None = None,
     estimate_noise: bool = False,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float]:
     """Coarse passes, shift, fine pass at the working level: (D, stderr, enough, too_fast, the
-    noise std used by the fine pass). ``half_res``: ``stack`` reduced once by ``cv2.pyrDown``,
+    noise std used by the fine pass, the largest measured gain rate |g_0| in 1 / frame, 0 without
+    photometric normalisation). ``half_res``: ``stack`` reduced once by ``cv2.pyrDown``,
     if already made. ``estimate_noise``: ``params.noise_sigma_grey`` is a provisional upper
     bound (:func:`divergence.noise.provisional_noise_sigma`) for the coarse pass; the fine pass
     uses the motion-compensated estimate along the coarse flow."""
@@ -715,6 +732,33 @@ def _measure(
         flow = _coarse_flow(stack, params, model, params.coarse_levels, half_res)
         shift = _moments.rounded_shift(flow)
         too_fast = _moments.faster_than(flow, params.max_image_motion_px)
+    gain_rate = 0.0
+    if params.photometric_normalisation:
+        if half_res is None:
+            half_res = _pyr_down(stack)
+        if flow is None:
+            flow = np.zeros((2, height, width), dtype=np.float32)
+        stack, gains, noise_scale = photometric.normalise(
+            stack, half_res, flow, params.smoothing_sigma_px, margin
+        )
+        for _ in range(_PHOTOMETRIC_ITERATIONS - 1):
+            # The coarse flow absorbed part of the brightness change: measure it again on the
+            # normalised frames, and what gain is left.
+            half_res = _pyr_down(stack)
+            if params.coarse_to_fine:
+                flow = _coarse_flow(stack, params, model, params.coarse_levels, half_res)
+                shift = _moments.rounded_shift(flow)
+                too_fast = _moments.faster_than(flow, params.max_image_motion_px)
+            stack, more, scale = photometric.normalise(
+                stack, half_res, flow, params.smoothing_sigma_px, margin
+            )
+            gains = gains + more
+            noise_scale *= scale
+        gain_rate = float(np.abs(gains[:, 0]).max(initial=0.0))
+        if not estimate_noise:
+            # Frame k's noise is sigma / G_k: the given value scaled by max 1 / G, an upper bound.
+            params = replace(params, noise_sigma_grey=params.noise_sigma_grey * noise_scale)
+            model = error_model(params, n_frames)
     if estimate_noise:
         # A floor against a degenerate estimate (noise-free synthetic frames): 1e-3 grey.
         sigma = max(noise.estimate_noise_sigma(stack, flow, margin=margin), 1e-3)
@@ -733,7 +777,14 @@ def _measure(
     fit = _fit_directions(
         blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")
     )
-    return fit["d"], fit["d_se"], fit["enough"], too_fast, float(params.noise_sigma_grey)
+    return (
+        fit["d"],
+        fit["d_se"],
+        fit["enough"],
+        too_fast,
+        float(params.noise_sigma_grey),
+        gain_rate,
+    )
 
 
 def detect(
@@ -808,11 +859,10 @@ def detect(
             f"to max_image_motion_px = {params.max_image_motion_px} px / frame (take frames closer "
             "in time or move slower)"
         )
-    divergence, stderr, enough, too_fast, sigma = _measure(
+    divergence, stderr, enough, too_fast, sigma, gain_rate = _measure(
         work, level_params, n_frames, half_res, estimate_noise=estimate
     )
-    if estimate:
-        level_params = replace(level_params, noise_sigma_grey=sigma)
+    level_params = replace(level_params, noise_sigma_grey=sigma)
     thresholds = derived_thresholds(
         level_params,
         speed_m_per_frame=speed_m_per_frame,
@@ -824,6 +874,8 @@ def detect(
     thresholds["noise_sigma_estimated"] = (float(estimate), "1 if estimated from the frames")
     if estimate:
         thresholds["noise_sigma_provisional"] = (provisional, "grey level")
+    if params.photometric_normalisation:
+        thresholds["photometric_gain_rate_max"] = (gain_rate, "1 / frame")
     if params.pyramid_level:
         divergence, stderr = (
             np.stack(

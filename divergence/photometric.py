@@ -35,6 +35,7 @@ normalisation changes the frames by far less than the noise.
 from __future__ import annotations
 
 import cv2
+import numba
 import numpy as np
 
 from divergence import _filters
@@ -105,19 +106,36 @@ def estimate_gains(
     return gains
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _divide_kernel(frames, gains, mid, out):
+    # out[k] = frames[k] / G_k, ln G_k = sum_{j < k} ln(1 + gamma_j) - (the same at mid), gamma_j
+    # affine in (X, Y); returns max 1 / G. One pass per pixel over the frames.
+    n, height, width = frames.shape
+    worst = 1.0
+    logs = np.empty(n)
+    for y in range(height):
+        cy = (y - (height - 1) / 2.0) / width
+        for x in range(width):
+            cx = (x - (width - 1) / 2.0) / width
+            logs[0] = 0.0
+            for k in range(n - 1):
+                gamma = gains[k, 0] + gains[k, 1] * cx + gains[k, 2] * cy
+                logs[k + 1] = logs[k] + np.log1p(max(gamma, -0.5))
+            ref = logs[mid]
+            for k in range(n):
+                inv = np.exp(ref - logs[k])
+                worst = max(worst, inv)
+                out[k, y, x] = np.float32(frames[k, y, x] * inv)
+    return worst
+
+
 def gain_fields(gains: np.ndarray, height: int, width: int) -> np.ndarray:
     """``G_k(x)`` ``(N, H, W)`` float32 from the per-pair rates, 1 at the middle frame
     ``(N - 1) // 2`` (module docstring), on an ``H x W`` grid (X, Y as in :func:`estimate_gains`)."""
     n = gains.shape[0] + 1
-    yy, xx = np.mgrid[0:height, 0:width]
-    cx = (xx - (width - 1) / 2.0) / width
-    cy = (yy - (height - 1) / 2.0) / width
-    log_g = np.zeros((n, height, width))
-    for k in range(n - 1):
-        gamma = gains[k, 0] + gains[k, 1] * cx + gains[k, 2] * cy
-        log_g[k + 1] = log_g[k] + np.log1p(np.maximum(gamma, -0.5))
-    log_g -= log_g[(n - 1) // 2]
-    return np.exp(log_g).astype(np.float32)
+    inverse = np.empty((n, height, width), dtype=np.float32)
+    _divide_kernel(np.ones((n, height, width), np.float32), gains, (n - 1) // 2, inverse)
+    return (1.0 / inverse).astype(np.float32)
 
 
 def normalise(
@@ -138,6 +156,8 @@ def normalise(
     flow_half[0] *= w / width
     flow_half[1] *= h / height
     gains = estimate_gains(half_res, flow_half, sigma_px, margin)
-    fields = gain_fields(gains, height, width)
-    out = (frames / fields).astype(np.float32)
-    return out, gains, float((1.0 / fields).max())
+    out = np.empty_like(frames, dtype=np.float32)
+    worst = _divide_kernel(
+        np.ascontiguousarray(frames, dtype=np.float32), gains, (frames.shape[0] - 1) // 2, out
+    )
+    return out, gains, float(worst)
