@@ -285,7 +285,37 @@ def windowed_fit_affine_across(
 
 # Order of the per-block sums in the last axis of :func:`accumulate_blocks`'s output, the order
 # of :func:`windowed_affine_fit`'s arguments.
-BLOCK_SUMS = ("w", "value", "square", "n", "cross", "perp_weight", "perp_value")
+BLOCK_SUMS = (
+    "w",
+    "value",
+    "square",
+    "n",
+    "cross",
+    "perp_weight",
+    "perp_value",
+    # Moments of the samples' offsets (dx, dy) = +-0.5 px from their 2 x 2 block's centre
+    # (zero with pool 1): the fit then uses every sample at its own position, exactly.
+    "w_dx",
+    "w_dy",
+    "w_dxdy",
+    "value_dx",
+    "value_dy",
+    "cross_dx",
+    "cross_dy",
+    "cross_dxdy",
+    "perp_weight_dx",
+    "perp_weight_dy",
+    "perp_weight_dxdy",
+    "perp_value_dx",
+    "perp_value_dy",
+)
+N_BLOCK_SUMS = len(BLOCK_SUMS)
+# For each position sum: the plain sum it weights and its kind (0: dx, 1: dy, 2: dx dy).
+_POSITION_SOURCE = np.array([0, 0, 0, 1, 1, 4, 4, 4, 5, 5, 5, 6, 6], dtype=np.int64)
+_POSITION_KIND = np.array([0, 1, 2, 0, 1, 0, 1, 2, 0, 1, 2, 0, 1], dtype=np.int64)
+_N_POSITION = 13
+# Sum over a 2 x 2 block of dx^2 (and of dy^2) per sample: (+-0.5)^2.
+POOL2_OFFSET_VARIANCE = 0.25
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -304,6 +334,8 @@ def _accumulate_blocks_kernel(
     cos2_delta,
     pool,
     noise_grad2,
+    commutator,
+    use_commutator,
     out,
 ):
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
@@ -395,6 +427,25 @@ def _accumulate_blocks_kernel(
                 o_p1 = offsets[2]
                 for x in range(width):
                     t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * f32(0.5)
+            if use_commutator:
+                # Smoothing and a non-translational motion do not commute: for an affine flow
+                # with gradient A, d/dk (h * I) = -u . grad S - sigma^2 A : Hess S. The
+                # stencil's S_t gets sigma^2 A : Hess S back (A from the coarse flow, the
+                # Hessian by central differences of the smoothed gradients).
+                a_up = gx[y + 1, f]
+                a_dn = gx[y - 1, f]
+                b_up = gy[y + 1, f]
+                b_dn = gy[y - 1, f]
+                cxx = commutator[0, y]
+                cxy = commutator[1, y]
+                cyy = commutator[2, y]
+                half32 = f32(0.5)
+                quarter = f32(0.25)
+                for x in range(1, width - 1):
+                    hxx = (a[x + 1] - a[x - 1]) * half32
+                    hyy = (b_up[x] - b_dn[x]) * half32
+                    hxy = ((a_up[x] - a_dn[x]) + (b[x + 1] - b[x - 1])) * quarter
+                    t[x] += cxx[x] * hxx + cxy[x] * hxy + cyy[x] * hyy
             # Bin: the direction maximising (g . e_j)^2, the nearest orientation mod pi; ties
             # go to the lowest j (the equality test sees the same float32 values).
             if n_phi == 4:
@@ -499,6 +550,7 @@ def _accumulate_blocks_kernel(
                 for x in range(width):
                     r[x] -= eiv * cnt[x] * be[x]
         by = y // pool
+        dy = f32(0.5) if (y % 2) else f32(-0.5)
         for j in range(n_phi):
             for i in range(7):
                 r = acc[j, i]
@@ -511,6 +563,27 @@ def _accumulate_blocks_kernel(
                 else:  # pool == 1
                     for x in range(width):
                         o[x] += np.float64(r[x])
+            if pool == 2:
+                # The samples' offsets from their block's centre (+-0.5 px in x and y), as
+                # moments: sum A dx, sum A dy (and sum A dx dy for the weights), POSITION_SUMS.
+                for k in range(_N_POSITION):
+                    src = _POSITION_SOURCE[k]
+                    kind = _POSITION_KIND[k]
+                    r = acc[j, src]
+                    o = out[by, j, 7 + k]
+                    if kind == 1:  # dy: the row's offset times the block sum
+                        for q in range(width // 2):
+                            o[q] += np.float64(dy) * (
+                                np.float64(r[2 * q]) + np.float64(r[2 * q + 1])
+                            )
+                        if width % 2:
+                            o[width // 2] += np.float64(dy) * np.float64(r[width - 1])
+                    else:  # dx, or dx dy (kind 2)
+                        scale = 0.5 if kind == 0 else 0.5 * np.float64(dy)
+                        for q in range(width // 2):
+                            o[q] += scale * (np.float64(r[2 * q + 1]) - np.float64(r[2 * q]))
+                        if width % 2:
+                            o[width // 2] -= scale * np.float64(r[width - 1])
 
 
 def accumulate_blocks(
@@ -529,6 +602,7 @@ def accumulate_blocks(
     *,
     rows_first: bool = False,
     noise_gradient_sigma: float = 0.0,
+    commutator: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sums over frames and ``pool x pool`` pixel blocks of the brightness-constancy products.
 
@@ -551,6 +625,10 @@ def accumulate_blocks(
     ``noise_gradient_sigma``: sigma_g, the noise std of one gradient component; the sums
     ``g_e y`` and ``g_p y`` then get ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` per sample, with
     ``r = flow - shift`` (the errors-in-variables correction; 0: none).
+    ``commutator``: ``(3, H, W)`` float32 ``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` (A the flow
+    gradient, sigma the smoothing): ``S_t`` then gets ``+ sigma^2 A : Hess S`` per sample, the
+    Hessian by central differences of the gradients in x and y (rows y +- 1 must exist wherever
+    ``region`` is set); None: no correction.
     """
     if pool not in (1, 2):
         raise ValueError(f"pool must be 1 or 2, got {pool!r}")
@@ -568,7 +646,7 @@ def accumulate_blocks(
     sin_phi[np.abs(sin_phi) < 1e-12] = 0.0
     tiling = bin_tolerance_rad >= np.pi / (2 * len(phis)) - 1e-9
     cos2_delta = 0.0 if tiling else float(np.cos(bin_tolerance_rad) ** 2)
-    out = np.zeros((-(-height // pool), len(phis), 7, -(-width // pool)))
+    out = np.zeros((-(-height // pool), len(phis), N_BLOCK_SUMS, -(-width // pool)))
     if not 1 <= half <= 2 or frames.min() < half or frames.max() >= n_all - half:
         raise ValueError(
             f"frames must lie {half} frames inside the {n_all} smoothed frames, got "
@@ -589,16 +667,35 @@ def accumulate_blocks(
         cos2_delta,
         int(pool),
         float(noise_gradient_sigma) ** 2,
+        np.zeros((3, 1, 1), dtype=f32)
+        if commutator is None
+        else np.ascontiguousarray(commutator, dtype=f32),
+        commutator is not None,
         out,
     )
     return out
 
 
+@numba.njit(inline="always", error_model="numpy")
+def _exact_moments(a0, adx, ady, adxdy, xq, yr, v):
+    # Sums of A x^i y^j (i + j <= 2) over a block's samples at their own positions x = X + dx,
+    # from the block sum a0 and the offset moments (sum A dx, sum A dy, sum A dx dy; sum A dx^2
+    # = sum A dy^2 = v a0).
+    ax = a0 * xq + adx
+    ay = a0 * yr + ady
+    axx = a0 * (xq * xq + v) + 2.0 * xq * adx
+    axy = a0 * (xq * yr) + xq * ady + yr * adx + adxdy
+    ayy = a0 * (yr * yr + v) + 2.0 * yr * ady
+    return a0, ax, ay, axx, axy, ayy
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _moment_images_kernel(blocks, j, x, y, m):
-    # blocks (H, n_phi, 7, W) float64, sums in BLOCK_SUMS order (accumulate_blocks' layout), j the
-    # direction; x (W,), y (H,) coordinates; m (4, H, W, 4): the 16 images whose window sums the
-    # fit needs, four 4-channel images for cv2.boxFilter.
+def _moment_images_kernel(blocks, j, x, y, v, m):
+    # blocks (H, n_phi, N_BLOCK_SUMS, W) float64, sums in BLOCK_SUMS order (accumulate_blocks'
+    # layout), j the direction; x (W,), y (H,) the block centres; v the per-sample offset
+    # variance (0.25 with pool 2, 0 with pool 1); m (4, H, W, 4): the 16 images whose window
+    # sums the fit needs, four 4-channel images for cv2.boxFilter, every sample at its own
+    # position (the offset moments of BLOCK_SUMS).
     height = blocks.shape[0]
     width = blocks.shape[3]
     for r in range(height):
@@ -606,21 +703,23 @@ def _moment_images_kernel(blocks, j, x, y, m):
         sums = blocks[r, j]
         for q in range(width):
             xq = x[q]
-            w = sums[0, q]
+            w0, wx, wy, wxx, wxy, wyy = _exact_moments(
+                sums[0, q], sums[7, q], sums[8, q], sums[9, q], xq, yr, v
+            )
             fw = sums[1, q]
             xw = sums[4, q]
-            m[0, r, q, 0] = w
-            m[0, r, q, 1] = w * xq
-            m[0, r, q, 2] = w * yr
-            m[0, r, q, 3] = w * (xq * xq)
-            m[1, r, q, 0] = w * (xq * yr)
-            m[1, r, q, 1] = w * (yr * yr)
+            m[0, r, q, 0] = w0
+            m[0, r, q, 1] = wx
+            m[0, r, q, 2] = wy
+            m[0, r, q, 3] = wxx
+            m[1, r, q, 0] = wxy
+            m[1, r, q, 1] = wyy
             m[1, r, q, 2] = fw
-            m[1, r, q, 3] = fw * xq
-            m[2, r, q, 0] = fw * yr
+            m[1, r, q, 3] = fw * xq + sums[10, q]
+            m[2, r, q, 0] = fw * yr + sums[11, q]
             m[2, r, q, 1] = xw
-            m[2, r, q, 2] = xw * xq
-            m[2, r, q, 3] = xw * yr
+            m[2, r, q, 2] = xw * xq + sums[12, q]
+            m[2, r, q, 3] = xw * yr + sums[13, q]
             m[3, r, q, 0] = sums[5, q]
             m[3, r, q, 1] = sums[6, q]
             m[3, r, q, 2] = sums[2, q]
@@ -729,7 +828,7 @@ def _directional_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _moment_images_affine_kernel(blocks, j, x, y, m):
+def _moment_images_affine_kernel(blocks, j, x, y, v, m):
     # As _moment_images_kernel for the affine across-flow: m (7, H, W, 4), the 26 images
     # (AFFINE_MOMENTS order) whose window sums the fit needs, and two zero channels.
     height = blocks.shape[0]
@@ -739,38 +838,41 @@ def _moment_images_affine_kernel(blocks, j, x, y, m):
         sums = blocks[r, j]
         for q in range(width):
             xq = x[q]
-            xx = xq * xq
-            xy = xq * yr
-            yy = yr * yr
-            w = sums[0, q]
+            w0, wx, wy, wxx, wxy, wyy = _exact_moments(
+                sums[0, q], sums[7, q], sums[8, q], sums[9, q], xq, yr, v
+            )
+            c0, cx, cy, cxx, cxy, cyy = _exact_moments(
+                sums[4, q], sums[12, q], sums[13, q], sums[14, q], xq, yr, v
+            )
+            p0, px, py, pxx, pxy, pyy = _exact_moments(
+                sums[5, q], sums[15, q], sums[16, q], sums[17, q], xq, yr, v
+            )
             fw = sums[1, q]
-            cr = sums[4, q]
-            pp = sums[5, q]
             pv = sums[6, q]
-            m[0, r, q, 0] = w
-            m[0, r, q, 1] = w * xq
-            m[0, r, q, 2] = w * yr
-            m[0, r, q, 3] = w * xx
-            m[1, r, q, 0] = w * xy
-            m[1, r, q, 1] = w * yy
+            m[0, r, q, 0] = w0
+            m[0, r, q, 1] = wx
+            m[0, r, q, 2] = wy
+            m[0, r, q, 3] = wxx
+            m[1, r, q, 0] = wxy
+            m[1, r, q, 1] = wyy
             m[1, r, q, 2] = fw
-            m[1, r, q, 3] = fw * xq
-            m[2, r, q, 0] = fw * yr
-            m[2, r, q, 1] = cr
-            m[2, r, q, 2] = cr * xq
-            m[2, r, q, 3] = cr * yr
-            m[3, r, q, 0] = cr * xx
-            m[3, r, q, 1] = cr * xy
-            m[3, r, q, 2] = cr * yy
-            m[3, r, q, 3] = pp
-            m[4, r, q, 0] = pp * xq
-            m[4, r, q, 1] = pp * yr
-            m[4, r, q, 2] = pp * xx
-            m[4, r, q, 3] = pp * xy
-            m[5, r, q, 0] = pp * yy
+            m[1, r, q, 3] = fw * xq + sums[10, q]
+            m[2, r, q, 0] = fw * yr + sums[11, q]
+            m[2, r, q, 1] = c0
+            m[2, r, q, 2] = cx
+            m[2, r, q, 3] = cy
+            m[3, r, q, 0] = cxx
+            m[3, r, q, 1] = cxy
+            m[3, r, q, 2] = cyy
+            m[3, r, q, 3] = p0
+            m[4, r, q, 0] = px
+            m[4, r, q, 1] = py
+            m[4, r, q, 2] = pxx
+            m[4, r, q, 3] = pxy
+            m[5, r, q, 0] = pyy
             m[5, r, q, 1] = pv
-            m[5, r, q, 2] = pv * xq
-            m[5, r, q, 3] = pv * yr
+            m[5, r, q, 2] = pv * xq + sums[18, q]
+            m[5, r, q, 3] = pv * yr + sums[19, q]
             m[6, r, q, 0] = sums[2, q]
             m[6, r, q, 1] = sums[3, q]
             m[6, r, q, 2] = 0.0
@@ -894,15 +996,17 @@ def _affine_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
             out[4, r, q] = n
 
 
-def _window_sums(blocks: np.ndarray, j: int, x, y, window_px: int, moments, window, planar):
+def _window_sums(
+    blocks: np.ndarray, j: int, x, y, window_px: int, moments, window, planar, v: float = 0.0
+):
     """Window sums ``planar`` (4 G, H, W) of direction j's moment images (``moments``,
     ``window``: (G, H, W, 4) scratch arrays for the 4-channel box filters; G = 4: the 16 images
     of the constant across-flow fit, G = 7: the 26 of the affine one, :data:`AFFINE_MOMENTS`)."""
     groups = moments.shape[0]
     if groups == 4:
-        _moment_images_kernel(blocks, j, x, y, moments)
+        _moment_images_kernel(blocks, j, x, y, v, moments)
     else:
-        _moment_images_affine_kernel(blocks, j, x, y, moments)
+        _moment_images_affine_kernel(blocks, j, x, y, v, moments)
     for g in range(groups):
         cv2.boxFilter(
             moments[g],
@@ -946,6 +1050,7 @@ def directional_fits(
     sigma_t: float,
     *,
     affine_across: bool = True,
+    offset_variance: float = 0.0,
 ) -> np.ndarray:
     """Windowed fits of every direction from :func:`accumulate_blocks`' sums, with stderrs.
 
@@ -956,7 +1061,10 @@ def directional_fits(
     with ``s^2 = max(rss / max(n - p, 1), sigma_t^2)`` (C = ``correlation``; divergence.detector's
     error model). NaN where singular. ``affine_across``: the across-flow is affine over the
     window (p = 6 parameters; :func:`windowed_fit_affine_across` is the oracle), else constant
-    (p = 4; :func:`windowed_affine_fit`).
+    (p = 4; :func:`windowed_affine_fit`). ``offset_variance``: ``sum dx^2`` per sample of the
+    offsets from the block centres (:data:`POOL2_OFFSET_VARIANCE` for blocks of
+    :func:`accumulate_blocks` with pool 2, 0 with pool 1): with the offset moments of
+    :data:`BLOCK_SUMS` every sample then sits at its own position.
     """
     _check_window(window_px)
     blocks = np.ascontiguousarray(blocks, dtype=np.float64)
@@ -971,7 +1079,7 @@ def directional_fits(
     out = np.empty((5, n_phi, height, width))
     one = np.empty((5, height, width))  # C-contiguous: the kernel's rows then vectorise
     for j, phi in enumerate(np.asarray(phis, dtype=np.float64)):
-        _window_sums(blocks, j, x, y, window_px, moments, window, planar)
+        _window_sums(blocks, j, x, y, window_px, moments, window, planar, float(offset_variance))
         solve(
             planar,
             x,

@@ -46,9 +46,13 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    ``g_e^2, g_e g_p, g_p^2, g_e y, g_p y, y^2`` and the count are kept (change 4 relative to a
    per-frame fit: the moment images are box-filtered once, after the accumulation; the paper's
    "accumulating this sparse, approximate data over time"). For speed the sums are added over
-   2 x 2 pixel blocks first (each sample is then placed at its block's centre, at most 0.7 px
-   away, against a window spread of 6 px), the fit runs on the block grid and its results are
-   interpolated back to the pixels. ``pyramid_level`` > 0 runs everything on a pyrDown copy
+   2 x 2 pixel blocks first, the fit runs on the block grid and its results are interpolated
+   back to the pixels. Each block also keeps the moments of its samples' offsets (dx, dy =
+   +-0.5 px) from its centre, ``sum A dx``, ``sum A dy`` (and ``sum A dx dy`` for the weights),
+   so that the window sums of ``A x^i y^j`` are those of every sample at its own position
+   (change 9; placing the samples at the block centre made an error ``b . delta`` per sample,
+   b the slope, that is the same in every frame where the texture moves slowly: brick zooming
+   at 0.005 / frame, rms z 0.91 -> 0.65, at 0.015 / frame 1.51 -> 1.04). ``pyramid_level`` > 0 runs everything on a pyrDown copy
    (faster, coarser; not the default, see docs/detector.md). The filtering
    (:mod:`divergence._filters`), the accumulation and the fit (:mod:`divergence._moments`) run
    in compiled kernels, each tested against a numpy statement of its definition (speed:
@@ -86,6 +90,15 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    1 grey level (stone, portrait; +1 %/frame gain, +-2 % flicker at a period of 6 frames, a ramp
    growing by 1 % of the width per frame): danger 0.1-72 % and caution 0.4-37 % without it,
    at most 0.01 % and 0.05 % with it, coverage at 3 standard errors 0.996-1.0.
+8. Smoothing and motion do not commute. For a flow with gradient A (locally affine),
+   ``h * (u . grad I) = u . grad S + sigma^2 A : Hess S`` (the Gaussian's ``x h = -sigma^2 grad h``),
+   so the smoothed frames obey ``S_t + u . grad S = -sigma^2 A : Hess S``, a term tied to the
+   texture and the same at every frame. The fine pass adds ``sigma^2 A : Hess S`` back to S_t,
+   with A the central differences of the coarse flow and the Hessian the central differences
+   of the smoothed gradients. Measured (1 grey level): brick zooming at 0.005 / frame, coverage
+   at 3 stderr 0.944 -> 0.986, at 0.015 / frame 0.878 -> 0.946; bark 0.995 -> 0.999. The camera's
+   own blur (pixel area, optics) adds its second moment to sigma^2; the detector does not know
+   it, so that part stays (about 1 / 12 px^2 for area sampling against sigma^2 = 1).
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -197,6 +210,7 @@ _PYRDOWN_NOISE_GAIN = 70.0 / 256.0
 # part of a brightness change (measured: about 16 %), so the gain left falls by about 6 times
 # per pass: 1 %/frame -> 0.16 -> 0.025 %/frame after three.
 _PHOTOMETRIC_ITERATIONS = 3
+_COMMUTATOR = True
 
 
 @dataclass(frozen=True)
@@ -497,6 +511,7 @@ def _accumulate(
     frame_step: int = 1,
     pool: int = 2,
     noise_gradient_sigma: float = 0.0,
+    commutator: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
@@ -537,8 +552,18 @@ def _accumulate(
         pool,
         rows_first=True,
         noise_gradient_sigma=noise_gradient_sigma,
+        commutator=_commutator_terms(flow, params.smoothing_sigma_px) if commutator else None,
     )
     return blocks, region
+
+
+def _commutator_terms(flow: np.ndarray, sigma_px: float) -> np.ndarray:
+    """``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` ``(3, H, W)`` float32 of the flow ``(2, H, W)``: its
+    gradient A by central differences (change 8 of the module docstring)."""
+    du_dy, du_dx = np.gradient(flow[0].astype(np.float64))
+    dv_dy, dv_dx = np.gradient(flow[1].astype(np.float64))
+    s2 = float(sigma_px) ** 2
+    return (s2 * np.stack([du_dx, du_dy + dv_dx, dv_dy])).astype(np.float32)
 
 
 def _fit_directions(
@@ -576,6 +601,7 @@ def _fit_directions(
         model.correlation,
         model.sigma_t,
         affine_across=affine_across,
+        offset_variance=_moments.POOL2_OFFSET_VARIANCE if pool == 2 else 0.0,
     )
     out = dict(zip(_moments.DIRECTIONAL_FIT, fits, strict=True))
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
@@ -773,6 +799,7 @@ def _measure(
         margin,
         pool=fine_pool,
         noise_gradient_sigma=model.sigma_grad,
+        commutator=_COMMUTATOR and flow is not None,
     )
     fit = _fit_directions(
         blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")

@@ -20,14 +20,18 @@ PHIS = np.arange(4) * (np.pi / 4)
 def _reference_blocks(
     smoothed, gx, gy, frames, half, shift, flow, region, tol_rad, floor, pool, phis=PHIS, eiv=0.0
 ):
-    """Block sums (grid_h, n_phi, 7, grid_w) by the definition, in float64; ``eiv``: sigma_g^2 of
-    the errors-in-variables terms ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` added per sample to the
-    sums of g_e y and g_p y (r = flow - shift)."""
+    """Block sums (grid_h, n_phi, N_BLOCK_SUMS, grid_w) by the definition, in float64; ``eiv``:
+    sigma_g^2 of the errors-in-variables terms ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` added per
+    sample to the sums of g_e y and g_p y (r = flow - shift). With pool 2 the offset moments:
+    each product times dx, dy (and dx dy) of the sample from its block's centre (+-0.5 px)."""
     n_phi = len(phis)
     height, width = region.shape
     grid_h, grid_w = -(-height // pool), -(-width // pool)
-    out = np.zeros((grid_h, n_phi, 7, grid_w))
+    out = np.zeros((grid_h, n_phi, _moments.N_BLOCK_SUMS, grid_w))
     yy, xx = np.mgrid[0:height, 0:width]
+    dx = np.where(xx % 2, 0.5, -0.5) if pool == 2 else np.zeros(xx.shape)
+    dy = np.where(yy % 2, 0.5, -0.5) if pool == 2 else np.zeros(yy.shape)
+    names = _moments.BLOCK_SUMS
     stencil = {2: {-2: 1 / 12, -1: -8 / 12, 1: 8 / 12, 2: -1 / 12}, 1: {-1: -0.5, 1: 0.5}}[half]
     for f, k in enumerate(frames):
         a = gx[f].astype(np.float64)
@@ -62,7 +66,15 @@ def _reference_blocks(
                 gp * gp,
                 gp * y + eiv * r_p,
             )
-            for i, p in enumerate(products):
+            by_name = dict(zip(names[:7], products, strict=True))
+            for i, name in enumerate(names):
+                base, _, offset = name.partition("_d")
+                if not offset:
+                    p = by_name[name]
+                else:
+                    base = name[: -len("_" + name.rsplit("_", 1)[1])]
+                    factor = {"dx": dx, "dy": dy, "dxdy": dx * dy}[name.rsplit("_", 1)[1]]
+                    p = by_name[base] * factor
                 np.add.at(out[:, j, i, :], (yy[sel] // pool, xx[sel] // pool), p[sel])
     return out
 
@@ -133,14 +145,18 @@ def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift
         phis,
         eiv=sigma_g**2,
     )
-    assert got.shape == want.shape == (-(-height // pool), n_phi, 7, -(-width // pool))
+    assert got.shape == want.shape
+    assert got.shape == (-(-height // pool), n_phi, _moments.N_BLOCK_SUMS, -(-width // pool))
     # Same samples in the same bins: the counts are exact.
     np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
     tiling = tol_deg >= 90.0 / n_phi  # the bins cover every orientation
     assert want[:, :, 3].sum() > 0.5 * len(frames) * region.sum() * (1 if tiling else 0.2)
     # The products agree to float32 rounding (the kernel sums them in float32 per block row).
-    for i in range(7):
+    for i in range(_moments.N_BLOCK_SUMS):
         scale = np.abs(want[:, :, i]).max()
+        if pool == 1 and i >= 7:
+            np.testing.assert_array_equal(got[:, :, i], 0.0)
+            continue
         np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
 
 
@@ -179,6 +195,13 @@ def test_fused_accumulation_rejects_frames_without_stencil_neighbours():
         )
 
 
+def _pad_offsets(blocks):
+    # (H, n_phi, 7, W) plain sums -> the layout of BLOCK_SUMS with zero offset moments.
+    out = np.zeros((*blocks.shape[:2], _moments.N_BLOCK_SUMS, blocks.shape[3]))
+    out[:, :, :7] = blocks
+    return out
+
+
 def _random_sums(rng, height, width):
     sums = rng.random((7, height, width)) * 100.0
     sums[3] = rng.integers(0, 40, (height, width))  # counts
@@ -195,6 +218,8 @@ def test_directional_fits_follow_the_error_model_from_the_numpy_fit(window):
     height, width = 31, 44
     blocks = np.stack([_random_sums(rng, height, width) for _ in PHIS], axis=1)  # (7, n_phi, ..)
     blocks = np.ascontiguousarray(blocks.transpose(2, 1, 0, 3))  # (H, n_phi, 7, W)
+    plain = blocks
+    blocks = _pad_offsets(blocks)
     x = np.arange(width) * 2.0 + 0.5 - (2 * width - 1) / 2.0
     y = np.arange(height) * 2.0 + 0.5 - (2 * height - 1) / 2.0
     xx, yy = np.meshgrid(x, y)
@@ -204,7 +229,7 @@ def test_directional_fits_follow_the_error_model_from_the_numpy_fit(window):
     )
     assert got.shape == (5, len(PHIS), height, width)
     for j, phi in enumerate(PHIS):
-        fit = _moments.windowed_affine_fit(*blocks[:, j].transpose(1, 0, 2), xx, yy, window)
+        fit = _moments.windowed_affine_fit(*plain[:, j].transpose(1, 0, 2), xx, yy, window)
         c, s = np.cos(phi), np.sin(phi)
         s2 = np.maximum(fit["rss"] / np.maximum(fit["n"] - 4.0, 1.0), sigma_t**2)
         slope = c * c * fit["m_inv_xx"] + 2 * c * s * fit["m_inv_xy"] + s * s * fit["m_inv_yy"]
@@ -244,14 +269,15 @@ def test_affine_across_fit_equals_the_six_parameter_least_squares(window):
     rng = np.random.default_rng(3)
     height, width = 23, 30
     blocks = np.stack([_sample_sums(rng, height, width) for _ in PHIS], axis=1)
-    blocks = np.ascontiguousarray(blocks.transpose(2, 1, 0, 3))
+    plain = np.ascontiguousarray(blocks.transpose(2, 1, 0, 3))
+    blocks = _pad_offsets(plain)
     x = np.arange(width) * 2.0 + 0.5 - (2 * width - 1) / 2.0
     y = np.arange(height) * 2.0 + 0.5 - (2 * height - 1) / 2.0
     xx, yy = np.meshgrid(x, y)
     correlation, sigma_t = 4.2, 0.3
     got = _moments.directional_fits(blocks, x, y, window, PHIS, correlation, sigma_t)
     for j, phi in enumerate(PHIS):
-        fit = _moments.windowed_fit_affine_across(*blocks[:, j].transpose(1, 0, 2), xx, yy, window)
+        fit = _moments.windowed_fit_affine_across(*plain[:, j].transpose(1, 0, 2), xx, yy, window)
         c, s = np.cos(phi), np.sin(phi)
         s2 = np.maximum(fit["rss"] / np.maximum(fit["n"] - 6.0, 1.0), sigma_t**2)
         slope = c * c * fit["m_inv_xx"] + 2 * c * s * fit["m_inv_xy"] + s * s * fit["m_inv_yy"]
@@ -268,6 +294,65 @@ def test_affine_across_fit_equals_the_six_parameter_least_squares(window):
             scale = np.abs(want[key][ok]).max()
             np.testing.assert_allclose(got[i, j][ok], want[key][ok], rtol=1e-9, atol=1e-9 * scale)
         np.testing.assert_array_equal(got[4, j], fit["n"])
+
+
+@pytest.mark.parametrize("affine", [True, False])
+def test_pooled_fit_puts_every_sample_at_its_own_position(affine):
+    # Per-pixel sums pooled into 2 x 2 blocks with their offset moments: the fit on the block
+    # grid (window of 7 blocks) equals least squares over the 14 x 14 pixels of those blocks
+    # with every pixel at its own coordinates, solved here by numpy (6 or 4 parameters).
+    rng = np.random.default_rng(8)
+    height, width = 30, 36  # pixels; 15 x 18 blocks
+    pixel = _sample_sums(rng, height, width)  # (7, H, W)
+    pixel[:, :6] = 0.0
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float64)
+    dx, dy = np.where(xx % 2, 0.5, -0.5), np.where(yy % 2, 0.5, -0.5)
+    gh, gw = height // 2, width // 2
+    blocks = np.zeros((gh, 1, _moments.N_BLOCK_SUMS, gw))
+    for i, name in enumerate(_moments.BLOCK_SUMS):
+        base, _, kind = name.rpartition("_")
+        if kind in ("dx", "dy", "dxdy"):
+            src = (
+                pixel[_moments.BLOCK_SUMS.index(base)] * {"dx": dx, "dy": dy, "dxdy": dx * dy}[kind]
+            )
+        else:
+            src = pixel[i]
+        blocks[:, 0, i] = src.reshape(gh, 2, gw, 2).sum(axis=(1, 3))
+    xc = np.arange(gw) * 2.0 + 0.5
+    yc = np.arange(gh) * 2.0 + 0.5
+    phi = np.array([np.pi / 4])
+    got = _moments.directional_fits(
+        blocks, xc, yc, 7, phi, 1.0, 1e-6, affine_across=affine, offset_variance=0.25
+    )
+    c, s = np.cos(phi[0]), np.sin(phi[0])
+    n_par = 6 if affine else 4
+    for r in range(3, gh - 3):
+        for q in range(3, gw - 3):
+            rows = slice(2 * (r - 3), 2 * (r + 4))
+            cols = slice(2 * (q - 3), 2 * (q + 4))
+            w, fv, sq, n, cr, pp, pv = (a[rows, cols].ravel() for a in pixel)
+            if n.sum() < 10:
+                assert np.isnan(got[0, 0, r, q]) or n.sum() >= n_par
+                continue
+            X = xx[rows, cols].ravel() - xc[q]
+            Y = yy[rows, cols].ravel() - yc[r]
+            phi_e = np.stack([np.ones_like(X), X, Y])
+            phi_p = phi_e if affine else phi_e[:1]
+            m = np.block(
+                [
+                    [(phi_e * w) @ phi_e.T, (phi_e * cr) @ phi_p.T],
+                    [(phi_p * cr) @ phi_e.T, (phi_p * pp) @ phi_p.T],
+                ]
+            )
+            b = np.concatenate([phi_e @ fv, phi_p @ pv])
+            theta = np.linalg.solve(m, b)
+            inv = np.linalg.inv(m)
+            rss = max(sq.sum() - theta @ b, 0.0)
+            s2 = max(rss / max(n.sum() - n_par, 1.0), 1e-12)
+            var_d = s2 * (c * c * inv[1, 1] + 2 * c * s * inv[1, 2] + s * s * inv[2, 2])
+            np.testing.assert_allclose(got[0, 0, r, q], c * theta[1] + s * theta[2], rtol=1e-8)
+            np.testing.assert_allclose(got[1, 0, r, q], np.sqrt(var_d), rtol=1e-8)
+            np.testing.assert_allclose(got[2, 0, r, q], theta[0], rtol=1e-8)
 
 
 @pytest.mark.parametrize(("h", "w", "height", "width"), [(6, 7, 12, 14), (12, 16, 23, 31)])
@@ -401,7 +486,7 @@ def test_rounded_shift_and_faster_than_are_rint_and_hypot():
 
 
 def test_directional_fits_reject_an_even_window():
-    blocks = np.ones((9, len(PHIS), 7, 9))
+    blocks = np.ones((9, len(PHIS), _moments.N_BLOCK_SUMS, 9))
     with pytest.raises(ValueError, match="window_px must be a positive odd integer"):
         _moments.directional_fits(blocks, np.arange(9.0), np.arange(9.0), 4, PHIS, 4.2, 0.3)
 
