@@ -310,10 +310,10 @@ BLOCK_SUMS = (
     "perp_value_dy",
 )
 N_BLOCK_SUMS = len(BLOCK_SUMS)
-# For each position sum: the plain sum it weights and its kind (0: dx, 1: dy, 2: dx dy).
-_POSITION_SOURCE = np.array([0, 0, 0, 1, 1, 4, 4, 4, 5, 5, 5, 6, 6], dtype=np.int64)
-_POSITION_KIND = np.array([0, 1, 2, 0, 1, 0, 1, 2, 0, 1, 2, 0, 1], dtype=np.int64)
-_N_POSITION = 13
+# For each plain sum (BLOCK_SUMS[:7]): the index of its first offset moment (dx, then dy, then
+# dx dy where it has one), -1 for none.
+_FIRST_OFFSET = np.array([7, 10, -1, -1, 12, 15, 18], dtype=np.int64)
+_HAS_DXDY = np.array([True, False, False, False, True, True, False])
 # Sum over a 2 x 2 block of dx^2 (and of dy^2) per sample: (+-0.5)^2.
 POOL2_OFFSET_VARIANCE = 0.25
 
@@ -550,40 +550,62 @@ def _accumulate_blocks_kernel(
                 for x in range(width):
                     r[x] -= eiv * cnt[x] * be[x]
         by = y // pool
-        dy = f32(0.5) if (y % 2) else f32(-0.5)
+        if pool == 1:
+            for j in range(n_phi):
+                for i in range(7):
+                    r = acc[j, i]
+                    o = out[by, j, i]
+                    for x in range(width):
+                        o[x] += np.float64(r[x])
+            continue
+        # Pool 2: the plain block sums and the moments of the samples' offsets (dx, dy = +-0.5
+        # px) from their block's centre, sum A dx, sum A dy (and sum A dx dy for the weights),
+        # in one pass per sum (BLOCK_SUMS order).
+        dy = 0.5 if (y % 2) else -0.5
+        half_w = width // 2
         for j in range(n_phi):
             for i in range(7):
                 r = acc[j, i]
                 o = out[by, j, i]
-                if pool == 2:
-                    for q in range(width // 2):
+                first = _FIRST_OFFSET[i]
+                if first < 0:  # square, n: no offset moments
+                    for q in range(half_w):
                         o[q] += np.float64(r[2 * q]) + np.float64(r[2 * q + 1])
                     if width % 2:
-                        o[width // 2] += np.float64(r[width - 1])
-                else:  # pool == 1
-                    for x in range(width):
-                        o[x] += np.float64(r[x])
-            if pool == 2:
-                # The samples' offsets from their block's centre (+-0.5 px in x and y), as
-                # moments: sum A dx, sum A dy (and sum A dx dy for the weights), POSITION_SUMS.
-                for k in range(_N_POSITION):
-                    src = _POSITION_SOURCE[k]
-                    kind = _POSITION_KIND[k]
-                    r = acc[j, src]
-                    o = out[by, j, 7 + k]
-                    if kind == 1:  # dy: the row's offset times the block sum
-                        for q in range(width // 2):
-                            o[q] += np.float64(dy) * (
-                                np.float64(r[2 * q]) + np.float64(r[2 * q + 1])
-                            )
-                        if width % 2:
-                            o[width // 2] += np.float64(dy) * np.float64(r[width - 1])
-                    else:  # dx, or dx dy (kind 2)
-                        scale = 0.5 if kind == 0 else 0.5 * np.float64(dy)
-                        for q in range(width // 2):
-                            o[q] += scale * (np.float64(r[2 * q + 1]) - np.float64(r[2 * q]))
-                        if width % 2:
-                            o[width // 2] -= scale * np.float64(r[width - 1])
+                        o[half_w] += np.float64(r[width - 1])
+                    continue
+                ox = out[by, j, first]
+                oy = out[by, j, first + 1]
+                if _HAS_DXDY[i]:
+                    oxy = out[by, j, first + 2]
+                    for q in range(half_w):
+                        ev = np.float64(r[2 * q])
+                        od = np.float64(r[2 * q + 1])
+                        total = ev + od
+                        diff = 0.5 * (od - ev)
+                        o[q] += total
+                        ox[q] += diff
+                        oy[q] += dy * total
+                        oxy[q] += dy * diff
+                    if width % 2:
+                        ev = np.float64(r[width - 1])
+                        o[half_w] += ev
+                        ox[half_w] -= 0.5 * ev
+                        oy[half_w] += dy * ev
+                        oxy[half_w] -= 0.5 * dy * ev
+                else:
+                    for q in range(half_w):
+                        ev = np.float64(r[2 * q])
+                        od = np.float64(r[2 * q + 1])
+                        total = ev + od
+                        o[q] += total
+                        ox[q] += 0.5 * (od - ev)
+                        oy[q] += dy * total
+                    if width % 2:
+                        ev = np.float64(r[width - 1])
+                        o[half_w] += ev
+                        ox[half_w] -= 0.5 * ev
+                        oy[half_w] += dy * ev
 
 
 def accumulate_blocks(
@@ -892,7 +914,7 @@ def _centred(s0, sx, sy, sxx, sxy, syy, xp, yp):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _affine_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
-    # w (28, H, W) planar window sums (AFFINE_MOMENTS order); out (5, H, W) as
+    # w (7, H, W, 4) window sums, channel 4 g + c of AFFINE_MOMENTS; out (5, H, W) as
     # _directional_solve_kernel, for y = g_e (a + b . X) + g_p (c0 + c . X): the across-flow
     # block (c0, cx, cy) is eliminated by its Schur complement, leaving a 3 x 3 system in
     # (a, bx, by); s^2 = max(rss / max(n - 6, 1), sigma_t^2). Where the across block is
@@ -904,26 +926,29 @@ def _affine_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
     ss = s * s
     for r in range(height):
         yp = y[r]
+        # The box filters' interleaved output, read in place (this loop does not vectorise,
+        # so a planar copy would only cost time).
+        v0, v1, v2, v3, v4, v5, v6 = w[0, r], w[1, r], w[2, r], w[3, r], w[4, r], w[5, r], w[6, r]
+        orow = out[:, r, :]
         for q in range(width):
             xp = x[q]
             e00, e10, e01, e20, e11, e02 = _centred(
-                w[0, r, q], w[1, r, q], w[2, r, q], w[3, r, q], w[4, r, q], w[5, r, q], xp, yp
+                v0[q, 0], v0[q, 1], v0[q, 2], v0[q, 3], v1[q, 0], v1[q, 1], xp, yp
             )
-            f0 = w[6, r, q]
-            f1 = w[7, r, q] - xp * f0
-            f2 = w[8, r, q] - yp * f0
+            f0 = v1[q, 2]
+            f1 = v1[q, 3] - xp * f0
+            f2 = v2[q, 0] - yp * f0
             k00, k10, k01, k20, k11, k02 = _centred(
-                w[9, r, q], w[10, r, q], w[11, r, q], w[12, r, q], w[13, r, q], w[14, r, q], xp, yp
+                v2[q, 1], v2[q, 2], v2[q, 3], v3[q, 0], v3[q, 1], v3[q, 2], xp, yp
             )
             p00, p10, p01, p20, p11, p02 = _centred(
-                w[15, r, q], w[16, r, q], w[17, r, q], w[18, r, q], w[19, r, q], w[20, r, q],
-                xp, yp,
-            )  # fmt: skip
-            h0 = w[21, r, q]
-            h1 = w[22, r, q] - xp * h0
-            h2 = w[23, r, q] - yp * h0
-            qq = w[24, r, q]
-            n = w[25, r, q]
+                v3[q, 3], v4[q, 0], v4[q, 1], v4[q, 2], v4[q, 3], v5[q, 0], xp, yp
+            )
+            h0 = v5[q, 1]
+            h1 = v5[q, 2] - xp * h0
+            h2 = v5[q, 3] - yp * h0
+            qq = v6[q, 0]
+            n = v6[q, 1]
             # Inverse of the across block P (symmetric 3 x 3) by cofactors.
             q00 = p20 * p02 - p11 * p11
             q01 = -(p10 * p02 - p11 * p01)
@@ -935,8 +960,14 @@ def _affine_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
             diag_p = p00 * p20 * p02
             some = p00 > 1e-12 * max(e00, 1e-300)
             full = some & (diag_p > 0) & (det_p > 1e-9 * diag_p)
-            inv_p = 1.0 / det_p if full else 0.0
-            i00 = q00 * inv_p if full else (1.0 / p00 if some else 0.0)
+            # Every value computed, then selected (a conditional division is a branch, and a
+            # branch keeps the loop from vectorising).
+            inv_p = 1.0 / det_p
+            inv_p = inv_p if full else 0.0
+            inv_p00 = 1.0 / p00
+            inv_p00 = inv_p00 if some else 0.0
+            i00 = q00 * inv_p
+            i00 = i00 if full else inv_p00
             i01 = q01 * inv_p
             i02 = q02 * inv_p
             i11 = q11 * inv_p
@@ -989,11 +1020,11 @@ def _affine_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
             slope = (cc * m11 + cs2 * m12 + ss * m22) * inv_det
             var_d = correlation * s2 * slope
             var_a = correlation * s2 * m00 * inv_det
-            out[0, r, q] = c * bx + s * by
-            out[1, r, q] = np.sqrt(_nan_max(var_d, 0.0))
-            out[2, r, q] = a
-            out[3, r, q] = np.sqrt(_nan_max(var_a, 0.0))
-            out[4, r, q] = n
+            orow[0, q] = c * bx + s * by
+            orow[1, q] = np.sqrt(_nan_max(var_d, 0.0))
+            orow[2, q] = a
+            orow[3, q] = np.sqrt(_nan_max(var_a, 0.0))
+            orow[4, q] = n
 
 
 def _window_sums(
@@ -1016,7 +1047,8 @@ def _window_sums(
             normalize=False,
             borderType=cv2.BORDER_CONSTANT,
         )
-    _planar_kernel(window, planar)
+    if groups == 4:
+        _planar_kernel(window, planar)
 
 
 # The 26 moment images of the affine across-flow fit (then two zero channels), in the order of
@@ -1074,14 +1106,14 @@ def directional_fits(
     groups = 7 if affine_across else 4
     moments = np.empty((groups, height, width, 4))
     window = np.empty_like(moments)
-    planar = np.empty((4 * groups, height, width))
+    planar = np.empty((16, height, width)) if not affine_across else None
     solve = _affine_solve_kernel if affine_across else _directional_solve_kernel
     out = np.empty((5, n_phi, height, width))
     one = np.empty((5, height, width))  # C-contiguous: the kernel's rows then vectorise
     for j, phi in enumerate(np.asarray(phis, dtype=np.float64)):
         _window_sums(blocks, j, x, y, window_px, moments, window, planar, float(offset_variance))
         solve(
-            planar,
+            planar if not affine_across else window,
             x,
             y,
             float(np.cos(phi)),
