@@ -81,8 +81,8 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    and rolling). What is left comes from the gradient floor: a sample is kept when
    ``|g + nu| >= g_min``, which favours noise along g, so near the floor ``E[g_e nu_e]`` exceeds
    sigma_g^2 (not modelled).
-7. Light that changes (``photometric_normalisation=True``, off by default: it costs about a third
-   of the detector's time). A gain ``G_k(x)``, affine over the image per frame pair, is measured
+7. Light that changes (``photometric_normalisation=True``, off by default: it about doubles the
+   detector's time). A gain ``G_k(x)``, affine over the image per frame pair, is measured
    after the coarse pass from the motion-compensated frame differences and divided out before
    the fine pass (:mod:`divergence.photometric`, derivation there), three times over (the coarse
    flow absorbs about 16 % of a brightness change, so each pass leaves a sixth of what it

@@ -95,7 +95,7 @@ def estimate_noise_sigma(
     flow: np.ndarray | None = None,
     *,
     margin: int = 4,
-    stride: int = 1,
+    stride: int = 2,
     max_residual_px: float = 0.25,
 ) -> float:
     """Per-pixel noise std (grey levels) of a sequence, from motion-compensated 4th temporal
@@ -107,7 +107,9 @@ def estimate_noise_sigma(
     residual ``flow - s`` is at most ``max_residual_px`` in each component (or, if that is
     fewer, the quarter with the smallest residual) are used: the texture's leak into d4 goes as
     ``r^4``, 16 times less at 0.25 px than at 0.5 px.
-    margin: px kept from the border. stride: every stride-th row and column (speed).
+    margin: px kept from the border. stride: every stride-th row and column (speed: at 2 a
+    320 x 210 sequence of 24 frames still gives some 10^5 differences, a relative precision of
+    ``1 / sqrt(2 n)``, 0.2 %).
     Raises ValueError when there are fewer than 5 frames or no sample.
     """
     frames = np.ascontiguousarray(frames, dtype=np.float32)
@@ -140,5 +142,5 @@ def estimate_noise_sigma(
 
 def provisional_noise_sigma(frames: np.ndarray, *, margin: int = 4) -> float:
     """Upper bound of the noise std before any flow is known: the unshifted estimate (module
-    docstring), on every other pixel."""
-    return estimate_noise_sigma(frames, None, margin=margin, stride=2)
+    docstring), on every fourth pixel of every fourth row."""
+    return estimate_noise_sigma(frames, None, margin=margin, stride=4)

@@ -19,12 +19,13 @@ with ``g_m`` and ``S_m`` the means of the gradients and brightnesses of the two 
 trapezoid rule for the sub-pixel residual: its error is third order in r and has zero mean over a
 texture; the texture seen at x + s in frame k+1 is the one at x - r in frame k). So
 ``e = S_{k+1}(x + s) - S_k(x) + g_m . r`` is regressed on ``S_m [1, X, Y]`` over the
-image, by least squares, twice: the second time without the pixels whose residual exceeds 3
-robust standard deviations of the first (motion boundaries, occlusions, a wrong coarse flow).
+image, by least squares, twice: the second time without the pixels whose residual (about the
+first fit) exceeds 3 times the rms residual about zero gain (motion boundaries, occlusions, a
+wrong coarse flow), on every other pixel of every other row.
 This runs at half resolution (the coarse pass's frames): a gain is smooth, and 16 000 samples
 per frame pair estimate g_0 to about ``sigma_t / (128 sqrt(16000))``, 1e-5 at 1 grey level.
 
-Normalisation. ``ln G_k = sum_{j < k} ln(1 + gamma_j)``, referred to the middle frame (G = 1
+Normalisation. ``G_k = prod_{j < k} (1 + gamma_j)``, referred to the middle frame (G = 1
 there), and every frame is divided by ``G_k(x)``. The noise of frame k becomes ``sigma_n / G_k``:
 a given noise std is therefore scaled by ``max 1 / G`` (the error model's floor stays an upper
 bound), an estimated one is measured on the normalised frames. Where the brightness does not
@@ -53,77 +54,128 @@ def estimate_gains(
     frames). flow_half: ``(2, h, w)`` px / frame at that resolution. margin: px left out at the
     border (and the shifted samples must stay inside it).
     """
-    n, h, w = half_res.shape
+    n = half_res.shape[0]
     frames = np.arange(n, dtype=np.int64)
     smoothed, gx, gy = _filters.smooth_and_gradients(
         np.ascontiguousarray(half_res, dtype=np.float32), sigma_px, frames
     )
     shift = np.rint(flow_half).astype(np.int64)
-    rx = (flow_half[0] - shift[0]).astype(np.float64)
-    ry = (flow_half[1] - shift[1]).astype(np.float64)
-    yy, xx = np.mgrid[0:h, 0:w]
-    xs = xx + shift[0]
-    ys = yy + shift[1]
-    inside = (
-        (xx >= margin)
-        & (xx < w - margin)
-        & (yy >= margin)
-        & (yy < h - margin)
-        & (xs >= margin)
-        & (xs < w - margin)
-        & (ys >= margin)
-        & (ys < h - margin)
-    )
-    inside[1::2] = False  # every other row and column: 4 times fewer samples, plenty
-    inside[:, 1::2] = False
-    xi, yi = xx[inside], yy[inside]
-    xsi, ysi = xs[inside], ys[inside]
-    rxi, ryi = rx[inside], ry[inside]
-    cx = (xi - (w - 1) / 2.0) / w
-    cy = (yi - (h - 1) / 2.0) / w
     gains = np.zeros((n - 1, 3))
-    if xi.size < 100:
-        return gains
-    for k in range(n - 1):
-        a = smoothed[k][yi, xi].astype(np.float64)
-        b = smoothed[k + 1][ysi, xsi].astype(np.float64)
-        gmx = 0.5 * (gx[k][yi, xi] + gx[k + 1][ysi, xsi])
-        gmy = 0.5 * (gy[k][yi, xi] + gy[k + 1][ysi, xsi])
-        e = b - a + (gmx * rxi + gmy * ryi)
-        sm = 0.5 * (a + b)
-        design = np.stack([sm, sm * cx, sm * cy], axis=1)
-        keep = np.ones(e.size, dtype=bool)
-        coef = np.zeros(3)
-        for _ in range(2):
-            d_kept = design[keep]
-            coef = np.linalg.solve(d_kept.T @ d_kept, d_kept.T @ e[keep])
-            resid = e - design @ coef
-            spread = 1.4826 * np.median(np.abs(resid[keep]))
-            keep = np.abs(resid) <= 3.0 * max(spread, 1e-12)
-            if keep.sum() < 100:
-                break
-        gains[k] = coef
+    _gains_kernel(
+        smoothed,
+        gx,
+        gy,
+        shift,
+        np.ascontiguousarray(flow_half, dtype=np.float64),
+        int(margin),
+        gains,
+    )
     return gains
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
+def _solve3(a, b):
+    # Symmetric 3 x 3 system by cofactors; zeros where singular.
+    k00 = a[1, 1] * a[2, 2] - a[1, 2] * a[1, 2]
+    k01 = -(a[0, 1] * a[2, 2] - a[1, 2] * a[0, 2])
+    k02 = a[0, 1] * a[1, 2] - a[1, 1] * a[0, 2]
+    k11 = a[0, 0] * a[2, 2] - a[0, 2] * a[0, 2]
+    k12 = -(a[0, 0] * a[1, 2] - a[0, 1] * a[0, 2])
+    k22 = a[0, 0] * a[1, 1] - a[0, 1] * a[0, 1]
+    det = a[0, 0] * k00 + a[0, 1] * k01 + a[0, 2] * k02
+    out = np.zeros(3)
+    if not det > 1e-12 * abs(a[0, 0] * a[1, 1] * a[2, 2]) or det == 0.0:
+        return out
+    out[0] = (k00 * b[0] + k01 * b[1] + k02 * b[2]) / det
+    out[1] = (k01 * b[0] + k11 * b[1] + k12 * b[2]) / det
+    out[2] = (k02 * b[0] + k12 * b[1] + k22 * b[2]) / det
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _gains_kernel(smoothed, gx, gy, shift, flow, margin, gains):
+    # Per frame pair k: least squares of e = S_{k+1}(x + s) - S_k(x) + g_m . r on S_m [1, X, Y]
+    # over every other pixel of every other row whose shifted sample stays margin px inside;
+    # then again without the samples whose residual exceeds 3 times the first fit's rms.
+    n, h, w = smoothed.shape
+    a = np.zeros((3, 3))
+    b = np.zeros(3)
+    for k in range(n - 1):
+        coef = np.zeros(3)
+        limit = np.inf
+        for rep in range(2):
+            a[:] = 0.0
+            b[:] = 0.0
+            count = 0
+            sq = 0.0
+            for y in range(margin, h - margin, 2):
+                cy = (y - (h - 1) / 2.0) / w
+                for x in range(margin, w - margin, 2):
+                    sx = shift[0, y, x]
+                    sy = shift[1, y, x]
+                    xs = x + sx
+                    ys = y + sy
+                    if not (margin <= xs < w - margin and margin <= ys < h - margin):
+                        continue
+                    cx = (x - (w - 1) / 2.0) / w
+                    rx = flow[0, y, x] - sx
+                    ry = flow[1, y, x] - sy
+                    s0 = np.float64(smoothed[k, y, x])
+                    s1 = np.float64(smoothed[k + 1, ys, xs])
+                    gmx = 0.5 * (np.float64(gx[k, y, x]) + np.float64(gx[k + 1, ys, xs]))
+                    gmy = 0.5 * (np.float64(gy[k, y, x]) + np.float64(gy[k + 1, ys, xs]))
+                    e = s1 - s0 + gmx * rx + gmy * ry
+                    sm = 0.5 * (s0 + s1)
+                    d0 = sm
+                    d1 = sm * cx
+                    d2 = sm * cy
+                    resid = e - (coef[0] * d0 + coef[1] * d1 + coef[2] * d2)
+                    if rep == 1 and abs(resid) > limit:
+                        continue
+                    a[0, 0] += d0 * d0
+                    a[0, 1] += d0 * d1
+                    a[0, 2] += d0 * d2
+                    a[1, 1] += d1 * d1
+                    a[1, 2] += d1 * d2
+                    a[2, 2] += d2 * d2
+                    b[0] += d0 * e
+                    b[1] += d1 * e
+                    b[2] += d2 * e
+                    sq += resid * resid
+                    count += 1
+            if count < 100:
+                break
+            a[1, 0] = a[0, 1]
+            a[2, 0] = a[0, 2]
+            a[2, 1] = a[1, 2]
+            coef = _solve3(a, b)
+            if rep == 0:
+                # The first pass's residuals are about zero gain: their rms bounds the clipping
+                # from above (outliers and a real gain both widen it).
+                limit = 3.0 * np.sqrt(sq / count)
+        gains[k, 0] = coef[0]
+        gains[k, 1] = coef[1]
+        gains[k, 2] = coef[2]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _divide_kernel(frames, gains, mid, out):
-    # out[k] = frames[k] / G_k, ln G_k = sum_{j < k} ln(1 + gamma_j) - (the same at mid), gamma_j
-    # affine in (X, Y); returns max 1 / G. One pass per pixel over the frames.
+    # out[k] = frames[k] / G_k, G_{k+1} = G_k (1 + gamma_k), G_mid = 1, gamma_k affine in
+    # (X, Y); returns max 1 / G. One pass per pixel over the frames (products, no logarithms).
     n, height, width = frames.shape
     worst = 1.0
-    logs = np.empty(n)
+    g = np.empty(n)
     for y in range(height):
         cy = (y - (height - 1) / 2.0) / width
         for x in range(width):
             cx = (x - (width - 1) / 2.0) / width
-            logs[0] = 0.0
+            g[0] = 1.0
             for k in range(n - 1):
                 gamma = gains[k, 0] + gains[k, 1] * cx + gains[k, 2] * cy
-                logs[k + 1] = logs[k] + np.log1p(max(gamma, -0.5))
-            ref = logs[mid]
+                g[k + 1] = g[k] * max(1.0 + gamma, 0.5)
+            ref = g[mid]
             for k in range(n):
-                inv = np.exp(ref - logs[k])
+                inv = ref / g[k]
                 worst = max(worst, inv)
                 out[k, y, x] = np.float32(frames[k, y, x] * inv)
     return worst
