@@ -537,7 +537,19 @@ def _accumulate(
         raw, params.smoothing_sigma_px, frames, rows_first=True
     )
     blocks = _accumulate_filtered(
-        smoothed, gx, gy, frames, half, shift, flow, region, params, gradient_floor, pool
+        smoothed,
+        gx,
+        gy,
+        frames,
+        half,
+        shift,
+        flow,
+        region,
+        params,
+        gradient_floor,
+        pool,
+        noise_gradient_sigma=noise_gradient_sigma,
+        commutator=_commutator_terms(flow, params.smoothing_sigma_px) if commutator else None,
     )
     return blocks, region
 
@@ -554,10 +566,14 @@ def _accumulate_filtered(
     params: DetectorParams,
     gradient_floor: float,
     pool: int,
+    *,
+    noise_gradient_sigma: float = 0.0,
+    commutator: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`_accumulate`'s sums from frames already filtered (rows-first ``(H, N, W)`` smoothed,
     ``(H, F, W)`` gradients at the central frames ``frames``): the per-frame step that
-    :mod:`divergence.stream` also calls, one frame at a time, for its running sums."""
+    :mod:`divergence.stream` also calls, one frame at a time, for its running sums.
+    ``commutator``: the ``(3, H, W)`` terms of :func:`_commutator_terms`, or None."""
     return _moments.accumulate_blocks(
         smoothed,
         gx,
@@ -573,7 +589,7 @@ def _accumulate_filtered(
         pool,
         rows_first=True,
         noise_gradient_sigma=noise_gradient_sigma,
-        commutator=_commutator_terms(flow, params.smoothing_sigma_px) if commutator else None,
+        commutator=commutator,
     )
 
 

@@ -65,13 +65,13 @@ import os
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from divergence import _filters, _moments
+from divergence import _filters, _moments, noise
 from divergence import detector as _det
 from divergence.detector import Detection, DetectorParams
 from divergence.hazard import (
@@ -158,6 +158,11 @@ class StreamingDetector:
                 f"the stream runs at full resolution: pyramid_level must be 0, got "
                 f"{params.pyramid_level!r}"
             )
+        if params.photometric_normalisation:
+            raise ValueError(
+                "the stream does not normalise gains (photometric_normalisation must be False): "
+                "the gains are referred to each window's middle frame"
+            )
         for name, value, low in (("window", window, 5), ("stride", stride, 1)):
             if not isinstance(value, int | np.integer) or value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
@@ -203,12 +208,7 @@ class StreamingDetector:
             )
         self._shape = (height, width)
         self._margin = margin
-        self._model = _det.error_model(params, n)
         self._half = _det.temporal_stencil(n) // 2
-        self._thresholds = _det.derived_thresholds(
-            params, speed_m_per_frame=self._speed, levels=self._levels, n_frames=n
-        )
-        self._thresholds["working_scale"] = (1.0, "full-resolution px per working px")
         self._d_caution = self._levels.thresholds_per_frame(self._speed)[1]
         # Raw and half-resolution frames in double rings: frame i at i % N and i % N + N, so a
         # window is a contiguous (N, H, W) view. Filtered frames (smoothed, gradient) in a ring
@@ -279,9 +279,15 @@ class StreamingDetector:
         params, n = self.params, self.window
         stack, half_res = self._frames(first)
         coarse = half_res if params.coarse_to_fine else None
-        motion = _det._global_motion_px(stack, params, coarse)
-        thresholds = dict(self._thresholds)
-        thresholds["measured_rms_motion"] = (motion, "px / frame")
+        # As detect: with the noise estimated from the frames, the coarse pass and the motion
+        # check take the window's provisional estimate (an upper bound).
+        estimate = params.noise_sigma_grey is None
+        provisional = None
+        motion_params = params
+        if estimate:
+            provisional = noise.provisional_noise_sigma(stack, margin=self._margin)
+            motion_params = replace(params, noise_sigma_grey=max(provisional, 1e-3))
+        motion = _det._global_motion_px(stack, motion_params, coarse)
         too_fast = motion > params.max_image_motion_px
         if too_fast:
             height, width = self._shape
@@ -292,13 +298,13 @@ class StreamingDetector:
         else:
             due = self._flow_first is None or first - self._flow_first >= self.flow_every
             if due:
-                self._estimate_flow(first, stack, half_res)
+                self._estimate_flow(first, stack, half_res, motion_params, provisional)
             else:
                 self._update_sums(first)
             fit = _det._fit_directions(
                 self._sums,
                 self._region,
-                params,
+                self._params,
                 self._model,
                 params.window_px,
                 pool=2,
@@ -312,6 +318,8 @@ class StreamingDetector:
                 params.significance,
                 self._d_caution,
             )
+        thresholds = dict(self._thresholds) if self._flow_first is not None else {}
+        thresholds["measured_rms_motion"] = (motion, "px / frame")
         thresholds["flow_age_frames"] = (
             float(first - self._flow_first) if self._flow_first is not None else float("nan"),
             "frames",
@@ -344,18 +352,50 @@ class StreamingDetector:
             too_fast=bool(too_fast),
         )
 
-    def _estimate_flow(self, first: int, stack: np.ndarray, half_res: np.ndarray) -> None:
-        """The batch's coarse pass on this window, then its accumulation of the window's sums."""
-        params = self.params
-        shift = flow = None
+    def _estimate_flow(
+        self,
+        first: int,
+        stack: np.ndarray,
+        half_res: np.ndarray,
+        params: DetectorParams,
+        provisional: float | None,
+    ) -> None:
+        """The batch's coarse pass on this window (and, with the noise estimated, its noise
+        estimate along the coarse flow), then its accumulation of the window's sums. ``params``:
+        the stream's, with the provisional noise when it is estimated."""
+        n = self.window
+        model = _det.error_model(params, n)
         too_fast = np.zeros(self._shape, dtype=bool)
+        commutator = None
         if params.coarse_to_fine:
-            flow = _det._coarse_flow(stack, params, self._model, params.coarse_levels, half_res)
+            flow = _det._coarse_flow(stack, params, model, params.coarse_levels, half_res)
             shift = _moments.rounded_shift(flow)
             too_fast = _moments.faster_than(flow, params.max_image_motion_px)
+            if _det._COMMUTATOR:
+                commutator = _det._commutator_terms(flow, params.smoothing_sigma_px)
         else:
             shift = np.zeros((2, *self._shape), dtype=np.int32)
             flow = np.zeros((2, *self._shape), dtype=np.float32)
+        if provisional is not None:
+            # The fine pass's noise: the motion-compensated estimate along the coarse flow.
+            sigma = noise.estimate_noise_sigma(
+                stack, flow if params.coarse_to_fine else None, margin=self._margin
+            )
+            params = replace(params, noise_sigma_grey=max(sigma, 1e-3))
+            model = _det.error_model(params, n)
+        self._params, self._model = params, model
+        self._commutator = commutator
+        thresholds = _det.derived_thresholds(
+            params, speed_m_per_frame=self._speed, levels=self._levels, n_frames=n
+        )
+        thresholds["working_scale"] = (1.0, "full-resolution px per working px")
+        thresholds["noise_sigma_estimated"] = (
+            float(provisional is not None),
+            "1 if estimated from the frames",
+        )
+        if provisional is not None:
+            thresholds["noise_sigma_provisional"] = (provisional, "grey level")
+        self._thresholds = thresholds
         self._shift, self._flow, self._too_fast = shift, flow, too_fast
         # As the batch's _accumulate, from the frames filtered on arrival (the same values).
         self._region = _moments.sampling_region(shift, self._margin, self._half)
@@ -382,9 +422,11 @@ class StreamingDetector:
             self._shift,
             self._flow,
             self._region,
-            self.params,
+            self._params,
             self._model.gradient_floor,
             2,
+            noise_gradient_sigma=self._model.sigma_grad,
+            commutator=self._commutator,
         )
 
     def _update_sums(self, first: int) -> None:
@@ -567,7 +609,13 @@ def window_record(result: StreamWindow, fps: float) -> dict:
             "direction": steer_names.get(result.steer[1], str(result.steer[1])),
         },
         "too_fast": result.too_fast,
+        "noise_sigma_grey": _threshold(result, "noise_sigma_grey"),
     }
+
+
+def _threshold(result: StreamWindow, name: str) -> float | None:
+    value = result.detection.thresholds.get(name)
+    return None if value is None or not np.isfinite(value[0]) else float(value[0])
 
 
 def _region_fractions(labels: np.ndarray, code: int) -> list[list[float]]:
@@ -649,8 +697,8 @@ def run(args: argparse.Namespace) -> dict:
         raise InputError(
             f"{args.input} has {source.count} frames, fewer than the window of {args.window}"
         )
-    noise = args.noise_grey if args.noise_grey is not None else DetectorParams().noise_sigma_grey
-    params = DetectorParams(noise_sigma_grey=noise)
+    # Without --noise-grey the noise is estimated from the frames (with each coarse flow).
+    params = DetectorParams(noise_sigma_grey=args.noise_grey)
     levels = TimeToContactLevels(danger_ttc_s=args.danger_ttc_s, caution_ttc_s=args.caution_ttc_s)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -712,10 +760,13 @@ def run(args: argparse.Namespace) -> dict:
         writer.release()
         writer = None
         elapsed = time.perf_counter() - started
+        sigmas = [r["noise_sigma_grey"] for r in records if r["noise_sigma_grey"] is not None]
+        noise = float(np.median(sigmas)) if sigmas else float("nan")
+        noise_source = "--noise-grey" if args.noise_grey is not None else "estimated, median"
         title = (
             f"{Path(args.input).name}: {n_frames} frames at {fps:g} fps, {width} x {height}, "
-            f"window {args.window}, stride {args.stride}\nnoise {noise:g} grey "
-            f"({'--noise-grey' if args.noise_grey is not None else 'default'}); danger < "
+            f"window {args.window}, stride {args.stride}\nnoise {noise:.3g} grey "
+            f"({noise_source}); danger < "
             f"{args.danger_ttc_s:.3g} s, caution < {args.caution_ttc_s:.3g} s"
         )
         summary_figure(records, tmp["summary.png"], title)
@@ -733,7 +784,7 @@ def run(args: argparse.Namespace) -> dict:
         "seconds": elapsed,
         "frames_per_second": rate,
         "noise_sigma_grey": noise,
-        "noise_source": "--noise-grey" if args.noise_grey is not None else "default",
+        "noise_source": noise_source,
         "size": [width, height],
         "fps": fps,
     }
@@ -779,7 +830,7 @@ def _parser() -> argparse.ArgumentParser:
         "--noise-grey",
         type=float,
         default=None,
-        help="[grey levels] per-pixel image noise std (default: the detector's default)",
+        help="[grey levels] per-pixel image noise std (default: estimated from the frames)",
     )
     return parser
 
@@ -798,7 +849,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(
         f"{summary['frames']} frames, {summary['windows']} windows in {summary['seconds']:.1f} s: "
-        f"{summary['frames_per_second']:.1f} frames / s; noise {summary['noise_sigma_grey']:g} "
+        f"{summary['frames_per_second']:.1f} frames / s; noise {summary['noise_sigma_grey']:.3g} "
         f"grey ({summary['noise_source']}); wrote {args.out}/overlay.mp4, windows.jsonl, "
         "summary.png"
     )

@@ -47,8 +47,9 @@ def approach():
 
 
 def _held_flow_reference(frames, stream, levels, speed):
-    """The batch detector's steps on ``frames`` with the stream's held coarse flow."""
-    params = DetectorParams()
+    """The batch detector's fine pass (detector._measure's calls) on ``frames`` with the
+    stream's held coarse flow and noise."""
+    params = stream._params
     n = frames.shape[0]
     model = det_mod.error_model(params, n)
     stack = det_mod.check_frames(frames)
@@ -59,6 +60,8 @@ def _held_flow_reference(frames, stream, levels, speed):
         stream._shift,
         stream._flow,
         det_mod._border_margin(params),
+        noise_gradient_sigma=model.sigma_grad,
+        commutator=det_mod._COMMUTATOR and params.coarse_to_fine,
     )
     fit = det_mod._fit_directions(
         blocks, region, params, model, params.window_px, pool=2, outputs=("d", "d_se")
@@ -85,6 +88,13 @@ def test_stream_equals_batch(approach, window, stride, flow_every):
     _check_stream_equals_batch(approach["frames"], approach["K"], window, stride, flow_every)
 
 
+def test_stream_equals_batch_with_the_noise_estimated_from_the_frames(approach):
+    # noise_sigma_grey=None: the batch estimates the noise per window; the stream with its flow.
+    noisy = approach["frames"] + np.random.default_rng(1).normal(0, 1.5, approach["frames"].shape)
+    params = DetectorParams(noise_sigma_grey=None)
+    _check_stream_equals_batch(noisy.astype(np.float32), approach["K"], 12, 1, 5, params)
+
+
 @pytest.mark.slow
 def test_stream_equals_batch_on_a_rendered_approach(rendered_forward):
     frames = rendered_forward.grey + np.random.default_rng(0).normal(
@@ -93,10 +103,17 @@ def test_stream_equals_batch_on_a_rendered_approach(rendered_forward):
     _check_stream_equals_batch(frames.astype(np.float32), rendered_forward.intrinsics.K, 24, 1, 4)
 
 
-def _check_stream_equals_batch(frames, k_matrix, window, stride, flow_every):
+def _check_stream_equals_batch(frames, k_matrix, window, stride, flow_every, params=None):
+    params = DetectorParams() if params is None else params
     levels, speed = LEVELS.as_distance_levels(FPS)
     stream = StreamingDetector(
-        k_matrix, fps=FPS, window=window, stride=stride, levels=LEVELS, flow_every=flow_every
+        k_matrix,
+        fps=FPS,
+        window=window,
+        stride=stride,
+        levels=LEVELS,
+        flow_every=flow_every,
+        params=params,
     )
     windows = 0
     anchors = 0
@@ -112,7 +129,7 @@ def _check_stream_equals_batch(frames, k_matrix, window, stride, flow_every):
         got = out.detection
         if out.flow_first_frame == first:  # the flow was estimated on this window
             anchors += 1
-            ref = detect(seq, k_matrix, speed_m_per_frame=speed, levels=levels)
+            ref = detect(seq, k_matrix, speed_m_per_frame=speed, levels=levels, params=params)
             np.testing.assert_array_equal(got.divergence, ref.divergence)
             np.testing.assert_array_equal(got.stderr, ref.stderr)
             np.testing.assert_array_equal(got.labels, ref.labels)
