@@ -89,9 +89,10 @@ __all__ = ["StreamWindow", "StreamingDetector", "main"]
 GRID = (3, 3)  # sections of the navigation rule (the paper: 3 x 3)
 CAUTION_WEIGHT = 0.1  # hazard index = danger + 0.1 caution (the paper)
 # [frames] the coarse flow is re-estimated every this many frames. Held longer, a change of
-# motion leaves the held shift behind: on a rendered approach followed by a pan, 24 gave 30 %
-# false danger in the pan's windows, 8 gave 2 % in one window, 4 matched re-estimating every
-# window (experiments/stream_demo.py; docs/detector.md, streaming).
+# motion leaves the held shift behind: on a rendered approach followed by a pan
+# (experiments/stream_demo.py's clip), holding it 24 frames left 16 % false danger in every
+# pan-only window, 8 and 4 none, like re-estimating every window (docs/stream.md; with the
+# model before its calibration 8 gave 2 % in one window, 4 none).
 FLOW_EVERY = 4
 _DEFAULT_PARAMS = DetectorParams()
 _DEFAULT_TTC = TimeToContactLevels()
