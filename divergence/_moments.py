@@ -213,12 +213,109 @@ def windowed_affine_fit(
     }
 
 
+def windowed_fit_affine_across(
+    weight: np.ndarray,
+    weighted_value: np.ndarray,
+    weighted_square: np.ndarray,
+    count: np.ndarray,
+    cross: np.ndarray,
+    perp_weight: np.ndarray,
+    perp_value: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    window_px: int,
+) -> dict[str, np.ndarray]:
+    """As :func:`windowed_affine_fit` with the across-flow affine too: per-pixel least squares of
+    ``y_i = g_e,i (a + bx X_i + by Y_i) + g_p,i (c0 + cx X_i + cy Y_i)``, ``X = x - x_p``,
+    ``Y = y - y_p``, over the window. Plain numpy: the 6 x 6 normal equations built from window
+    sums and solved by ``np.linalg.solve`` pixel by pixel (the test oracle of the compiled fit).
+    Returns ``a, bx, by`` (NaN where singular), ``m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy`` (the
+    (a, bx, by) block of the inverse of the 6 x 6 normal matrix), ``rss`` and ``n``.
+    """
+    height, width = weight.shape
+    basis = [np.ones_like(x, dtype=np.float64), x.astype(np.float64), y.astype(np.float64)]
+    sums = {}
+    for name, image in (("w", weight), ("k", cross), ("p", perp_weight)):
+        for i in range(3):
+            for j in range(i, 3):
+                sums[name, i, j] = box_sum(
+                    image.astype(np.float64) * basis[i] * basis[j], window_px
+                )
+    for name, image in (("f", weighted_value), ("h", perp_value)):
+        for i in range(3):
+            sums[name, i] = box_sum(image.astype(np.float64) * basis[i], window_px)
+    q = box_sum(weighted_square.astype(np.float64), window_px)
+    n = box_sum(count.astype(np.float64), window_px)
+    out = {k: np.full((height, width), np.nan) for k in ("a", "bx", "by", "m_inv_aa")}
+    out.update({k: np.full((height, width), np.nan) for k in ("m_inv_xx", "m_inv_xy", "m_inv_yy")})
+    out["rss"] = np.full((height, width), np.nan)
+    for r in range(height):
+        for c in range(width):
+            xp, yp = x[r, c], y[r, c]
+            # The basis about the centre: 1, X = x - xp, Y = y - yp, from the raw sums.
+            t = np.array([[1.0, 0.0, 0.0], [-xp, 1.0, 0.0], [-yp, 0.0, 1.0]])
+            blocks = {}
+            for name in ("w", "k", "p"):
+                raw = np.empty((3, 3))
+                for i in range(3):
+                    for j in range(3):
+                        raw[i, j] = sums[name, min(i, j), max(i, j)][r, c]
+                blocks[name] = t @ raw @ t.T
+            rhs = {name: t @ np.array([sums[name, i][r, c] for i in range(3)]) for name in "fh"}
+            m = np.block([[blocks["w"], blocks["k"]], [blocks["k"], blocks["p"]]])
+            b = np.concatenate([rhs["f"], rhs["h"]])
+            if n[r, c] < 6 or not np.isfinite(m).all():
+                continue
+            if np.linalg.cond(m) > 1e12:
+                continue
+            inv = np.linalg.inv(m)
+            theta = np.linalg.solve(m, b)
+            out["a"][r, c], out["bx"][r, c], out["by"][r, c] = theta[:3]
+            out["m_inv_aa"][r, c] = inv[0, 0]
+            out["m_inv_xx"][r, c] = inv[1, 1]
+            out["m_inv_xy"][r, c] = inv[1, 2]
+            out["m_inv_yy"][r, c] = inv[2, 2]
+            out["rss"][r, c] = max(q[r, c] - theta @ b, 0.0)
+    out["n"] = n
+    return out
+
+
 # ----------------------------------------------------------------------------- fused kernels
 # Numba, single-threaded, compiled on first use and cached on disk (``cache=True``).
 
 # Order of the per-block sums in the last axis of :func:`accumulate_blocks`'s output, the order
 # of :func:`windowed_affine_fit`'s arguments.
-BLOCK_SUMS = ("w", "value", "square", "n", "cross", "perp_weight", "perp_value")
+BLOCK_SUMS = (
+    "w",
+    "value",
+    "square",
+    "n",
+    "cross",
+    "perp_weight",
+    "perp_value",
+    # Moments of the samples' offsets (dx, dy) = +-0.5 px from their 2 x 2 block's centre
+    # (zero with pool 1): the fit then uses every sample at its own position, exactly.
+    "w_dx",
+    "w_dy",
+    "w_dxdy",
+    "value_dx",
+    "value_dy",
+    "cross_dx",
+    "cross_dy",
+    "cross_dxdy",
+    "perp_weight_dx",
+    "perp_weight_dy",
+    "perp_weight_dxdy",
+    "perp_value_dx",
+    "perp_value_dy",
+)
+N_BLOCK_SUMS = len(BLOCK_SUMS)
+# For each plain sum (BLOCK_SUMS[:7]): the index of its first offset moment (dx, then dy, then
+# dx dy where it has one), -1 for none.
+_FIRST_OFFSET = np.array([7, 10, -1, -1, 12, 15, 18], dtype=np.int64)
+_HAS_DXDY = np.array([True, False, False, False, True, True, False])
+# Sum over a 2 x 2 block of dx^2 (and of dy^2) per sample: (+-0.5)^2.
+POOL2_OFFSET_VARIANCE = 0.25
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -236,6 +333,9 @@ def _accumulate_blocks_kernel(
     floor2,
     cos2_delta,
     pool,
+    noise_grad2,
+    commutator,
+    use_commutator,
     out,
 ):
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
@@ -327,6 +427,25 @@ def _accumulate_blocks_kernel(
                 o_p1 = offsets[2]
                 for x in range(width):
                     t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * f32(0.5)
+            if use_commutator:
+                # Smoothing and a non-translational motion do not commute: for an affine flow
+                # with gradient A, d/dk (h * I) = -u . grad S - sigma^2 A : Hess S. The
+                # stencil's S_t gets sigma^2 A : Hess S back (A from the coarse flow, the
+                # Hessian by central differences of the smoothed gradients).
+                a_up = gx[y + 1, f]
+                a_dn = gx[y - 1, f]
+                b_up = gy[y + 1, f]
+                b_dn = gy[y - 1, f]
+                cxx = commutator[0, y]
+                cxy = commutator[1, y]
+                cyy = commutator[2, y]
+                half32 = f32(0.5)
+                quarter = f32(0.25)
+                for x in range(1, width - 1):
+                    hxx = (a[x + 1] - a[x - 1]) * half32
+                    hyy = (b_up[x] - b_dn[x]) * half32
+                    hxy = ((a_up[x] - a_dn[x]) + (b[x + 1] - b[x - 1])) * quarter
+                    t[x] += cxx[x] * hxx + cxy[x] * hxy + cyy[x] * hyy
             # Bin: the direction maximising (g . e_j)^2, the nearest orientation mod pi; ties
             # go to the lowest j (the equality test sees the same float32 values).
             if n_phi == 4:
@@ -412,19 +531,81 @@ def _accumulate_blocks_kernel(
                 r = acc[j, 6]
                 for x in range(width):
                     r[x] += gp[x] * yv[x]
+        # Errors in variables: y carries -nu . r (nu the gradient noise, r = flow - shift the
+        # residual motion), correlated with the regressors g_e, g_p through nu, so that
+        # E[sum g_e y] is short of sigma_g^2 sum r_e and E[sum g_p y] of sigma_g^2 sum r_p
+        # (divergence.detector, change 6); added here, count times r, per pixel.
+        if noise_grad2 > 0.0:
+            eiv = f32(noise_grad2)
+            for j in range(n_phi):
+                c = cf[j]
+                s = sf[j]
+                cnt = acc[j, 3]
+                al = alpha[j]
+                be = beta[j]
+                r = acc[j, 1]
+                for x in range(width):
+                    r[x] += eiv * cnt[x] * (c * flow[0, y, x] + s * flow[1, y, x] - al[x])
+                r = acc[j, 6]
+                for x in range(width):
+                    r[x] -= eiv * cnt[x] * be[x]
         by = y // pool
+        if pool == 1:
+            for j in range(n_phi):
+                for i in range(7):
+                    r = acc[j, i]
+                    o = out[by, j, i]
+                    for x in range(width):
+                        o[x] += np.float64(r[x])
+            continue
+        # Pool 2: the plain block sums and the moments of the samples' offsets (dx, dy = +-0.5
+        # px) from their block's centre, sum A dx, sum A dy (and sum A dx dy for the weights),
+        # in one pass per sum (BLOCK_SUMS order).
+        dy = 0.5 if (y % 2) else -0.5
+        half_w = width // 2
         for j in range(n_phi):
             for i in range(7):
                 r = acc[j, i]
                 o = out[by, j, i]
-                if pool == 2:
-                    for q in range(width // 2):
+                first = _FIRST_OFFSET[i]
+                if first < 0:  # square, n: no offset moments
+                    for q in range(half_w):
                         o[q] += np.float64(r[2 * q]) + np.float64(r[2 * q + 1])
                     if width % 2:
-                        o[width // 2] += np.float64(r[width - 1])
-                else:  # pool == 1
-                    for x in range(width):
-                        o[x] += np.float64(r[x])
+                        o[half_w] += np.float64(r[width - 1])
+                    continue
+                ox = out[by, j, first]
+                oy = out[by, j, first + 1]
+                if _HAS_DXDY[i]:
+                    oxy = out[by, j, first + 2]
+                    for q in range(half_w):
+                        ev = np.float64(r[2 * q])
+                        od = np.float64(r[2 * q + 1])
+                        total = ev + od
+                        diff = 0.5 * (od - ev)
+                        o[q] += total
+                        ox[q] += diff
+                        oy[q] += dy * total
+                        oxy[q] += dy * diff
+                    if width % 2:
+                        ev = np.float64(r[width - 1])
+                        o[half_w] += ev
+                        ox[half_w] -= 0.5 * ev
+                        oy[half_w] += dy * ev
+                        oxy[half_w] -= 0.5 * dy * ev
+                else:
+                    for q in range(half_w):
+                        ev = np.float64(r[2 * q])
+                        od = np.float64(r[2 * q + 1])
+                        total = ev + od
+                        o[q] += total
+                        ox[q] += 0.5 * (od - ev)
+                        oy[q] += dy * total
+                    if width % 2:
+                        ev = np.float64(r[width - 1])
+                        o[half_w] += ev
+                        ox[half_w] -= 0.5 * ev
+                        oy[half_w] += dy * ev
 
 
 def accumulate_blocks(
@@ -442,6 +623,8 @@ def accumulate_blocks(
     pool: int,
     *,
     rows_first: bool = False,
+    noise_gradient_sigma: float = 0.0,
+    commutator: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sums over frames and ``pool x pool`` pixel blocks of the brightness-constancy products.
 
@@ -461,6 +644,13 @@ def accumulate_blocks(
     float64 over the block). ``rows_first``: ``smoothed`` is ``(H, N, W)`` and ``gx``, ``gy`` are
     ``(H, F, W)`` (:func:`divergence._filters.smooth_and_gradients` with ``rows_first``: the
     kernel's layout, no copy); otherwise they are transposed into it here.
+    ``noise_gradient_sigma``: sigma_g, the noise std of one gradient component; the sums
+    ``g_e y`` and ``g_p y`` then get ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` per sample, with
+    ``r = flow - shift`` (the errors-in-variables correction; 0: none).
+    ``commutator``: ``(3, H, W)`` float32 ``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` (A the flow
+    gradient, sigma the smoothing): ``S_t`` then gets ``+ sigma^2 A : Hess S`` per sample, the
+    Hessian by central differences of the gradients in x and y (rows y +- 1 must exist wherever
+    ``region`` is set); None: no correction.
     """
     if pool not in (1, 2):
         raise ValueError(f"pool must be 1 or 2, got {pool!r}")
@@ -478,7 +668,7 @@ def accumulate_blocks(
     sin_phi[np.abs(sin_phi) < 1e-12] = 0.0
     tiling = bin_tolerance_rad >= np.pi / (2 * len(phis)) - 1e-9
     cos2_delta = 0.0 if tiling else float(np.cos(bin_tolerance_rad) ** 2)
-    out = np.zeros((-(-height // pool), len(phis), 7, -(-width // pool)))
+    out = np.zeros((-(-height // pool), len(phis), N_BLOCK_SUMS, -(-width // pool)))
     if not 1 <= half <= 2 or frames.min() < half or frames.max() >= n_all - half:
         raise ValueError(
             f"frames must lie {half} frames inside the {n_all} smoothed frames, got "
@@ -498,16 +688,36 @@ def accumulate_blocks(
         float(gradient_floor) ** 2,
         cos2_delta,
         int(pool),
+        float(noise_gradient_sigma) ** 2,
+        np.zeros((3, 1, 1), dtype=f32)
+        if commutator is None
+        else np.ascontiguousarray(commutator, dtype=f32),
+        commutator is not None,
         out,
     )
     return out
 
 
+@numba.njit(inline="always", error_model="numpy")
+def _exact_moments(a0, adx, ady, adxdy, xq, yr, v):
+    # Sums of A x^i y^j (i + j <= 2) over a block's samples at their own positions x = X + dx,
+    # from the block sum a0 and the offset moments (sum A dx, sum A dy, sum A dx dy; sum A dx^2
+    # = sum A dy^2 = v a0).
+    ax = a0 * xq + adx
+    ay = a0 * yr + ady
+    axx = a0 * (xq * xq + v) + 2.0 * xq * adx
+    axy = a0 * (xq * yr) + xq * ady + yr * adx + adxdy
+    ayy = a0 * (yr * yr + v) + 2.0 * yr * ady
+    return a0, ax, ay, axx, axy, ayy
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _moment_images_kernel(blocks, j, x, y, m):
-    # blocks (H, n_phi, 7, W) float64, sums in BLOCK_SUMS order (accumulate_blocks' layout), j the
-    # direction; x (W,), y (H,) coordinates; m (4, H, W, 4): the 16 images whose window sums the
-    # fit needs, four 4-channel images for cv2.boxFilter.
+def _moment_images_kernel(blocks, j, x, y, v, m):
+    # blocks (H, n_phi, N_BLOCK_SUMS, W) float64, sums in BLOCK_SUMS order (accumulate_blocks'
+    # layout), j the direction; x (W,), y (H,) the block centres; v the per-sample offset
+    # variance (0.25 with pool 2, 0 with pool 1); m (4, H, W, 4): the 16 images whose window
+    # sums the fit needs, four 4-channel images for cv2.boxFilter, every sample at its own
+    # position (the offset moments of BLOCK_SUMS).
     height = blocks.shape[0]
     width = blocks.shape[3]
     for r in range(height):
@@ -515,21 +725,23 @@ def _moment_images_kernel(blocks, j, x, y, m):
         sums = blocks[r, j]
         for q in range(width):
             xq = x[q]
-            w = sums[0, q]
+            w0, wx, wy, wxx, wxy, wyy = _exact_moments(
+                sums[0, q], sums[7, q], sums[8, q], sums[9, q], xq, yr, v
+            )
             fw = sums[1, q]
             xw = sums[4, q]
-            m[0, r, q, 0] = w
-            m[0, r, q, 1] = w * xq
-            m[0, r, q, 2] = w * yr
-            m[0, r, q, 3] = w * (xq * xq)
-            m[1, r, q, 0] = w * (xq * yr)
-            m[1, r, q, 1] = w * (yr * yr)
+            m[0, r, q, 0] = w0
+            m[0, r, q, 1] = wx
+            m[0, r, q, 2] = wy
+            m[0, r, q, 3] = wxx
+            m[1, r, q, 0] = wxy
+            m[1, r, q, 1] = wyy
             m[1, r, q, 2] = fw
-            m[1, r, q, 3] = fw * xq
-            m[2, r, q, 0] = fw * yr
+            m[1, r, q, 3] = fw * xq + sums[10, q]
+            m[2, r, q, 0] = fw * yr + sums[11, q]
             m[2, r, q, 1] = xw
-            m[2, r, q, 2] = xw * xq
-            m[2, r, q, 3] = xw * yr
+            m[2, r, q, 2] = xw * xq + sums[12, q]
+            m[2, r, q, 3] = xw * yr + sums[13, q]
             m[3, r, q, 0] = sums[5, q]
             m[3, r, q, 1] = sums[6, q]
             m[3, r, q, 2] = sums[2, q]
@@ -591,11 +803,11 @@ def _nan_max(value, floor):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _planar_kernel(window, planar):
-    # window (4, H, W, 4), the box filters' 4-channel output -> planar (16, H, W): channel
-    # 4 g + c, so that the solves read 16 contiguous rows (they vectorise; interleaved they
+    # window (G, H, W, 4), the box filters' 4-channel output -> planar (4 G, H, W): channel
+    # 4 g + c, so that the solves read contiguous rows (they vectorise; interleaved they
     # did not).
     height, width = window.shape[1:3]
-    for g in range(4):
+    for g in range(window.shape[0]):
         for r in range(height):
             src = window[g, r]  # (W, 4), in cache for its four channels
             for c in range(4):
@@ -637,11 +849,196 @@ def _directional_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
             o4[q] = n
 
 
-def _window_sums(blocks: np.ndarray, j: int, x, y, window_px: int, moments, window, planar):
-    """Window sums ``planar`` (16, H, W) of direction j's 16 moment images (``moments``,
-    ``window``: (4, H, W, 4) scratch arrays for the 4-channel box filters)."""
-    _moment_images_kernel(blocks, j, x, y, moments)
-    for g in range(4):
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _moment_images_affine_kernel(blocks, j, x, y, v, m):
+    # As _moment_images_kernel for the affine across-flow: m (7, H, W, 4), the 26 images
+    # (AFFINE_MOMENTS order) whose window sums the fit needs, and two zero channels.
+    height = blocks.shape[0]
+    width = blocks.shape[3]
+    for r in range(height):
+        yr = y[r]
+        sums = blocks[r, j]
+        for q in range(width):
+            xq = x[q]
+            w0, wx, wy, wxx, wxy, wyy = _exact_moments(
+                sums[0, q], sums[7, q], sums[8, q], sums[9, q], xq, yr, v
+            )
+            c0, cx, cy, cxx, cxy, cyy = _exact_moments(
+                sums[4, q], sums[12, q], sums[13, q], sums[14, q], xq, yr, v
+            )
+            p0, px, py, pxx, pxy, pyy = _exact_moments(
+                sums[5, q], sums[15, q], sums[16, q], sums[17, q], xq, yr, v
+            )
+            fw = sums[1, q]
+            pv = sums[6, q]
+            m[0, r, q, 0] = w0
+            m[0, r, q, 1] = wx
+            m[0, r, q, 2] = wy
+            m[0, r, q, 3] = wxx
+            m[1, r, q, 0] = wxy
+            m[1, r, q, 1] = wyy
+            m[1, r, q, 2] = fw
+            m[1, r, q, 3] = fw * xq + sums[10, q]
+            m[2, r, q, 0] = fw * yr + sums[11, q]
+            m[2, r, q, 1] = c0
+            m[2, r, q, 2] = cx
+            m[2, r, q, 3] = cy
+            m[3, r, q, 0] = cxx
+            m[3, r, q, 1] = cxy
+            m[3, r, q, 2] = cyy
+            m[3, r, q, 3] = p0
+            m[4, r, q, 0] = px
+            m[4, r, q, 1] = py
+            m[4, r, q, 2] = pxx
+            m[4, r, q, 3] = pxy
+            m[5, r, q, 0] = pyy
+            m[5, r, q, 1] = pv
+            m[5, r, q, 2] = pv * xq + sums[18, q]
+            m[5, r, q, 3] = pv * yr + sums[19, q]
+            m[6, r, q, 0] = sums[2, q]
+            m[6, r, q, 1] = sums[3, q]
+            m[6, r, q, 2] = 0.0
+            m[6, r, q, 3] = 0.0
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _centred(s0, sx, sy, sxx, sxy, syy, xp, yp):
+    # Window sums of A (x - xp)^i (y - yp)^j, i + j <= 2, from those of A x^i y^j.
+    mx = sx - xp * s0
+    my = sy - yp * s0
+    mxx = sxx - 2.0 * xp * sx + xp * xp * s0
+    mxy = sxy - xp * sy - yp * sx + xp * yp * s0
+    myy = syy - 2.0 * yp * sy + yp * yp * s0
+    return s0, mx, my, mxx, mxy, myy
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _affine_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
+    # w (7, H, W, 4) window sums, channel 4 g + c of AFFINE_MOMENTS; out (5, H, W) as
+    # _directional_solve_kernel, for y = g_e (a + b . X) + g_p (c0 + c . X): the across-flow
+    # block (c0, cx, cy) is eliminated by its Schur complement, leaving a 3 x 3 system in
+    # (a, bx, by); s^2 = max(rss / max(n - 6, 1), sigma_t^2). Where the across block is
+    # singular (no across gradient in the window) it falls back to a constant c, and to no c
+    # where there is no across gradient at all.
+    height, width = out.shape[1:]
+    cc = c * c
+    cs2 = 2.0 * c * s
+    ss = s * s
+    for r in range(height):
+        yp = y[r]
+        # The box filters' interleaved output, read in place (this loop does not vectorise,
+        # so a planar copy would only cost time).
+        v0, v1, v2, v3, v4, v5, v6 = w[0, r], w[1, r], w[2, r], w[3, r], w[4, r], w[5, r], w[6, r]
+        orow = out[:, r, :]
+        for q in range(width):
+            xp = x[q]
+            e00, e10, e01, e20, e11, e02 = _centred(
+                v0[q, 0], v0[q, 1], v0[q, 2], v0[q, 3], v1[q, 0], v1[q, 1], xp, yp
+            )
+            f0 = v1[q, 2]
+            f1 = v1[q, 3] - xp * f0
+            f2 = v2[q, 0] - yp * f0
+            k00, k10, k01, k20, k11, k02 = _centred(
+                v2[q, 1], v2[q, 2], v2[q, 3], v3[q, 0], v3[q, 1], v3[q, 2], xp, yp
+            )
+            p00, p10, p01, p20, p11, p02 = _centred(
+                v3[q, 3], v4[q, 0], v4[q, 1], v4[q, 2], v4[q, 3], v5[q, 0], xp, yp
+            )
+            h0 = v5[q, 1]
+            h1 = v5[q, 2] - xp * h0
+            h2 = v5[q, 3] - yp * h0
+            qq = v6[q, 0]
+            n = v6[q, 1]
+            # Inverse of the across block P (symmetric 3 x 3) by cofactors.
+            q00 = p20 * p02 - p11 * p11
+            q01 = -(p10 * p02 - p11 * p01)
+            q02 = p10 * p11 - p20 * p01
+            q11 = p00 * p02 - p01 * p01
+            q12 = -(p00 * p11 - p10 * p01)
+            q22 = p00 * p20 - p10 * p10
+            det_p = p00 * q00 + p10 * q01 + p01 * q02
+            diag_p = p00 * p20 * p02
+            some = p00 > 1e-12 * max(e00, 1e-300)
+            full = some & (diag_p > 0) & (det_p > 1e-9 * diag_p)
+            # Every value computed, then selected (a conditional division is a branch, and a
+            # branch keeps the loop from vectorising).
+            inv_p = 1.0 / det_p
+            inv_p = inv_p if full else 0.0
+            inv_p00 = 1.0 / p00
+            inv_p00 = inv_p00 if some else 0.0
+            i00 = q00 * inv_p
+            i00 = i00 if full else inv_p00
+            i01 = q01 * inv_p
+            i02 = q02 * inv_p
+            i11 = q11 * inv_p
+            i12 = q12 * inv_p
+            i22 = q22 * inv_p
+            # T = K P^-1 (K: the along-across block, symmetric in the basis 1, X, Y).
+            t00 = k00 * i00 + k10 * i01 + k01 * i02
+            t01 = k00 * i01 + k10 * i11 + k01 * i12
+            t02 = k00 * i02 + k10 * i12 + k01 * i22
+            t10 = k10 * i00 + k20 * i01 + k11 * i02
+            t11 = k10 * i01 + k20 * i11 + k11 * i12
+            t12 = k10 * i02 + k20 * i12 + k11 * i22
+            t20 = k01 * i00 + k11 * i01 + k02 * i02
+            t21 = k01 * i01 + k11 * i11 + k02 * i12
+            t22 = k01 * i02 + k11 * i12 + k02 * i22
+            # Schur complement A = E - T K and r' = f - T h.
+            a00 = e00 - (t00 * k00 + t01 * k10 + t02 * k01)
+            a01 = e10 - (t00 * k10 + t01 * k20 + t02 * k11)
+            a02 = e01 - (t00 * k01 + t01 * k11 + t02 * k02)
+            a11 = e20 - (t10 * k10 + t11 * k20 + t12 * k11)
+            a12 = e11 - (t10 * k01 + t11 * k11 + t12 * k02)
+            a22 = e02 - (t20 * k01 + t21 * k11 + t22 * k02)
+            b0 = f0 - (t00 * h0 + t01 * h1 + t02 * h2)
+            b1 = f1 - (t10 * h0 + t11 * h1 + t12 * h2)
+            b2 = f2 - (t20 * h0 + t21 * h1 + t22 * h2)
+            m00 = a11 * a22 - a12 * a12
+            m01 = -(a01 * a22 - a12 * a02)
+            m02 = a01 * a12 - a11 * a02
+            m11 = a00 * a22 - a02 * a02
+            m12 = -(a00 * a12 - a01 * a02)
+            m22 = a00 * a11 - a01 * a01
+            det = a00 * m00 + a01 * m01 + a02 * m02
+            scale = a00 * a11 * a22
+            ok = (n >= 6) & (scale > 0) & (det > 1e-9 * scale)
+            inv_det = 1.0 / det
+            inv_det = inv_det if ok else np.nan
+            a = (m00 * b0 + m01 * b1 + m02 * b2) * inv_det
+            bx = (m01 * b0 + m11 * b1 + m12 * b2) * inv_det
+            by = (m02 * b0 + m12 * b1 + m22 * b2) * inv_det
+            # The across parameters: P^-1 (h - K theta).
+            u0 = h0 - (k00 * a + k10 * bx + k01 * by)
+            u1 = h1 - (k10 * a + k20 * bx + k11 * by)
+            u2 = h2 - (k01 * a + k11 * bx + k02 * by)
+            g0 = i00 * u0 + i01 * u1 + i02 * u2
+            g1 = i01 * u0 + i11 * u1 + i12 * u2
+            g2 = i02 * u0 + i12 * u1 + i22 * u2
+            rss = qq - (a * f0 + bx * f1 + by * f2 + g0 * h0 + g1 * h1 + g2 * h2)
+            rss = rss if (rss != rss) else max(rss, 0.0)
+            s2 = _nan_max(rss / max(n - 6.0, 1.0), sigma_t2)
+            slope = (cc * m11 + cs2 * m12 + ss * m22) * inv_det
+            var_d = correlation * s2 * slope
+            var_a = correlation * s2 * m00 * inv_det
+            orow[0, q] = c * bx + s * by
+            orow[1, q] = np.sqrt(_nan_max(var_d, 0.0))
+            orow[2, q] = a
+            orow[3, q] = np.sqrt(_nan_max(var_a, 0.0))
+            orow[4, q] = n
+
+
+def _window_sums(
+    blocks: np.ndarray, j: int, x, y, window_px: int, moments, window, planar, v: float = 0.0
+):
+    """Window sums ``planar`` (4 G, H, W) of direction j's moment images (``moments``,
+    ``window``: (G, H, W, 4) scratch arrays for the 4-channel box filters; G = 4: the 16 images
+    of the constant across-flow fit, G = 7: the 26 of the affine one, :data:`AFFINE_MOMENTS`)."""
+    groups = moments.shape[0]
+    if groups == 4:
+        _moment_images_kernel(blocks, j, x, y, v, moments)
+    else:
+        _moment_images_affine_kernel(blocks, j, x, y, v, moments)
+    for g in range(groups):
         cv2.boxFilter(
             moments[g],
             cv2.CV_64F,
@@ -650,7 +1047,21 @@ def _window_sums(blocks: np.ndarray, j: int, x, y, window_px: int, moments, wind
             normalize=False,
             borderType=cv2.BORDER_CONSTANT,
         )
-    _planar_kernel(window, planar)
+    if groups == 4:
+        _planar_kernel(window, planar)
+
+
+# The 26 moment images of the affine across-flow fit (then two zero channels), in the order of
+# _moment_images_affine_kernel: the per-block sums of BLOCK_SUMS times 1, x, y, x^2, x y, y^2.
+AFFINE_MOMENTS = (
+    *(f"w{m}" for m in ("", "x", "y", "xx", "xy", "yy")),
+    *(f"value{m}" for m in ("", "x", "y")),
+    *(f"cross{m}" for m in ("", "x", "y", "xx", "xy", "yy")),
+    *(f"perp_weight{m}" for m in ("", "x", "y", "xx", "xy", "yy")),
+    *(f"perp_value{m}" for m in ("", "x", "y")),
+    "square",
+    "n",
+)
 
 
 def _check_window(window_px: int) -> None:
@@ -669,6 +1080,9 @@ def directional_fits(
     phis: np.ndarray,
     correlation: float,
     sigma_t: float,
+    *,
+    affine_across: bool = True,
+    offset_variance: float = 0.0,
 ) -> np.ndarray:
     """Windowed fits of every direction from :func:`accumulate_blocks`' sums, with stderrs.
 
@@ -676,23 +1090,30 @@ def directional_fits(
     ``(n_phi,)``. Returns ``(5, n_phi, H, W)`` float64 in :data:`DIRECTIONAL_FIT` order:
     ``D_phi = cos phi bx + sin phi by``, its standard error ``sqrt(C s^2 e^T (M^-1)_slope e)``,
     the offset a, its standard error ``sqrt(C s^2 (M^-1)_aa)``, and the window's sample count,
-    with ``s^2 = max(rss / max(n - 4, 1), sigma_t^2)`` (:func:`windowed_affine_fit`'s a, bx, by,
-    M^-1 and rss; C = ``correlation``; divergence.detector's error model). NaN where singular.
+    with ``s^2 = max(rss / max(n - p, 1), sigma_t^2)`` (C = ``correlation``; divergence.detector's
+    error model). NaN where singular. ``affine_across``: the across-flow is affine over the
+    window (p = 6 parameters; :func:`windowed_fit_affine_across` is the oracle), else constant
+    (p = 4; :func:`windowed_affine_fit`). ``offset_variance``: ``sum dx^2`` per sample of the
+    offsets from the block centres (:data:`POOL2_OFFSET_VARIANCE` for blocks of
+    :func:`accumulate_blocks` with pool 2, 0 with pool 1): with the offset moments of
+    :data:`BLOCK_SUMS` every sample then sits at its own position.
     """
     _check_window(window_px)
     blocks = np.ascontiguousarray(blocks, dtype=np.float64)
     x = np.ascontiguousarray(x, dtype=np.float64)
     y = np.ascontiguousarray(y, dtype=np.float64)
     height, n_phi, _, width = blocks.shape
-    moments = np.empty((4, height, width, 4))
+    groups = 7 if affine_across else 4
+    moments = np.empty((groups, height, width, 4))
     window = np.empty_like(moments)
-    planar = np.empty((16, height, width))
+    planar = np.empty((16, height, width)) if not affine_across else None
+    solve = _affine_solve_kernel if affine_across else _directional_solve_kernel
     out = np.empty((5, n_phi, height, width))
     one = np.empty((5, height, width))  # C-contiguous: the kernel's rows then vectorise
     for j, phi in enumerate(np.asarray(phis, dtype=np.float64)):
-        _window_sums(blocks, j, x, y, window_px, moments, window, planar)
-        _directional_solve_kernel(
-            planar,
+        _window_sums(blocks, j, x, y, window_px, moments, window, planar, float(offset_variance))
+        solve(
+            planar if not affine_across else window,
             x,
             y,
             float(np.cos(phi)),
