@@ -503,6 +503,131 @@ def _sorted_cells(cells: list[Cell]) -> list[Cell]:
     return sorted(cells, key=lambda c: (c.texture, c.motion.name, c.motion.rate, order[c]))
 
 
+# ----------------------------------------------------------------------------- rendered rig
+
+RIG_MOTIONS: dict[str, float] = {
+    # [m / frame] for translations, [deg / frame] for rotations: the rig's experiments' speeds
+    "forward": 0.003,
+    "parallel": 0.001,
+    "pan": 0.12,
+    "tilt": 0.12,
+    "roll": 0.3,
+}
+
+
+def rig_cells(
+    *,
+    textures: tuple[str, ...] = ("bark",),
+    noise_levels: tuple[float, ...] = (1.0,),
+    settings: CalibrationSettings = CalibrationSettings(),
+    progress=None,
+) -> list[dict]:
+    """Rendered rig sequences (the paper's Fig. 2 scene in PyBullet, needs the simulator) scored
+    against the analytic ground truth accumulated over the detector's central frames.
+
+    Per texture and motion of :data:`RIG_MOTIONS` one capture (``settings``' size, field of view
+    and frame count), then per noise level seeded noise, 8-bit rounding, detection with the noise
+    given, and the metrics of :func:`score` over the pixels at least ``edge_band_px`` from every
+    depth discontinuity of the used frames and ``border_px`` from the border, with these
+    readings for a rendered scene: danger and caution are the fractions of scored pixels so
+    labelled where the ground truth labels them safe (false alarms), and the median relative
+    error is over the pixels whose true ``|D|`` exceeds the caution level.
+    """
+    import math
+
+    from control import trajectories
+    from divergence.ground_truth import accumulated_divergence, depth_discontinuities
+    from divergence.hazard import label_hazard
+    from robots.camera import Intrinsics
+    from robots.capture import capture
+    from robots.scene import fig2_scene
+
+    intrinsics = Intrinsics.from_fov(settings.width_px, settings.height_px, settings.hfov_deg)
+    start = trajectories.default_start_pose()
+    n = settings.n_frames
+    used = list(central_frames(n))
+    levels = HazardLevels()
+    records = []
+    for tex in textures:
+        scene = fig2_scene(
+            camera_start_world_T_camera=start,
+            obstacle_distance_m=0.35,
+            texture=tex,
+            seed=settings.seed,
+            obstacle_size_m=(0.09, 0.07, 0.03),
+        )
+        for name, rate in RIG_MOTIONS.items():
+            if name in ("forward", "parallel"):
+                traj = getattr(trajectories, name)(start, n_frames=n, speed_m_per_frame=rate)
+            else:
+                traj = getattr(trajectories, name)(
+                    start, n_frames=n, speed_rad_per_frame=math.radians(rate)
+                )
+            cap = capture(scene, traj, intrinsics=intrinsics)
+            translation = float(np.linalg.norm(cap.twists[:, :3], axis=1).mean())
+            speed = translation if translation > 1e-9 else settings.speed_m_per_frame
+            phis = DetectorParams().phis
+            truth = accumulated_divergence(cap.depth_m, intrinsics.K, cap.twists, phis, frames=used)
+            edges = np.zeros(truth.shape[1:], dtype=bool)
+            for k in used:
+                edges |= depth_discontinuities(cap.depth_m[k])
+            band = 2 * settings.edge_band_px + 1
+            near_edge = cv2.dilate(edges.astype(np.uint8), np.ones((band, band), np.uint8)) > 0
+            scored = ~near_edge & np.isfinite(truth).all(axis=0)
+            b = settings.border_px
+            scored[:b] = scored[-b:] = False
+            scored[:, :b] = scored[:, -b:] = False
+            truth_labels = label_hazard(
+                np.nan_to_num(truth), speed_m_per_frame=speed, levels=levels
+            )
+            _, d_caution = levels.thresholds_per_frame(speed)
+            for i, noise_grey in enumerate(noise_levels):
+                frames = add_noise(
+                    cap.grey.astype(np.float32), noise_grey, settings.seed * 1000 + i
+                )
+                total = float(np.sqrt(noise_grey**2 + 1.0 / 12.0))
+                det = detect(
+                    frames,
+                    intrinsics.K,
+                    speed_m_per_frame=speed,
+                    params=DetectorParams(noise_sigma_grey=total),
+                    levels=levels,
+                )
+                inf = det.informative & scored[None]
+                z = (det.divergence[inf] - truth[inf]) / det.stderr[inf]
+                az = np.abs(z)
+                safe = scored & (truth_labels == Hazard.SAFE)
+                big = inf & (np.abs(truth) > d_caution)
+                rel = np.abs(det.divergence[big] - truth[big]) / np.abs(truth[big])
+                record = {
+                    "texture": texture_label(tex),
+                    "motion": f"rig {name} {rate:g}{'m' if name in ('forward', 'parallel') else 'deg'}",
+                    "noise_grey": noise_grey,
+                    "photometric": "none",
+                    "noise_model": "given",
+                    "n": int(az.size),
+                    **{
+                        f"coverage_{q}": float((az <= q).mean()) if az.size else None
+                        for q in (1, 2, 3)
+                    },
+                    "z_scale": float(np.median(az) / 0.6745) if az.size else None,
+                    "danger_fraction": float((det.labels[safe] == Hazard.DANGER).mean())
+                    if safe.any()
+                    else None,
+                    "caution_fraction": float((det.labels[safe] == Hazard.CAUTION).mean())
+                    if safe.any()
+                    else None,
+                    "median_rel_error": float(np.median(rel)) if rel.size else None,
+                    "informative_fraction": float(inf.sum() / (scored.sum() * len(phis))),
+                    "z_tail_99": float(np.quantile(az, 0.99)) if az.size else None,
+                    "noise_used_grey": total,
+                }
+                records.append(record)
+                if progress is not None:
+                    progress(record)
+    return records
+
+
 # ----------------------------------------------------------------------------- report
 
 TARGETS = {
@@ -628,6 +753,11 @@ def main(argv: list[str] | None = None) -> int:
         "--motion", action="append", default=[], choices=MOTIONS, help="only these motions"
     )
     parser.add_argument("--seed", type=int, default=0, help="texture and noise seed")
+    parser.add_argument(
+        "--rig",
+        action="store_true",
+        help="also the rendered rig sequences (needs the simulator; about a minute each)",
+    )
     args = parser.parse_args(argv)
     texs = list(args.texture) or [*textures.TEXTURE_FAMILIES, PORTRAIT]
     texs += list(args.image)
@@ -640,6 +770,8 @@ def main(argv: list[str] | None = None) -> int:
     cells = _sorted_cells(cells)
     start = time.perf_counter()
     records, z_by_texture = run_study(cells, settings)
+    if args.rig:
+        records += rig_cells(settings=settings, noise_levels=(1.0, 4.0) if args.full else (1.0,))
     elapsed = time.perf_counter() - start
     print(table(records))
     print(f"{elapsed:.1f} s")

@@ -4,11 +4,12 @@ The detector's error model needs the per-pixel noise std sigma_n of the frames (
 independent between frames). When the user does not know it, it is estimated here from the
 sequence, by temporal differences along the motion:
 
-- **Motion-compensated 4th temporal difference.** At pixel x of a central frame k, with the
-  integer shift s (px / frame) by which the detector samples frame k+m at ``x + m s``,
-  ``d4 = I_{k-2}(x - 2 s) - 4 I_{k-1}(x - s) + 6 I_k(x) - 4 I_{k+1}(x + s) + I_{k+2}(x + 2 s)``.
+- **Motion-compensated 4th temporal difference.** At pixel x of frame k, with a frame step T
+  and the integer shift s = round(T w) (w the coarse flow, px / frame),
+  ``d4 = I_{k-2T}(x - 2 s) - 4 I_{k-T}(x - s) + 6 I_k(x) - 4 I_{k+T}(x + s) + I_{k+2T}(x + 2 s)``;
+  T (1, 2 or 3) is chosen per pixel to bring T w nearest an integer.
   For independent noise its variance is ``(1 + 16 + 36 + 16 + 1) sigma_n^2 = 70 sigma_n^2``.
-  The texture, moving by the residual r = u - s (at most about 0.5 px / frame after the shift),
+  The texture, moving by the residual r = T u - s per step (at most 0.5 px),
   gives ``I(x - m r)`` along the samples, whose 4th difference is ``r^4 I''''``: at r = 0.5 a
   texture band-limited at 1.5 px contributes about a hundredth of the noise variance at 0.5 grey
   levels. A brightness that changes smoothly in time (exposure drift, a slow gain) is a smooth
@@ -41,16 +42,20 @@ _ITERATIONS = 5
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _d4_kernel(frames, centres, shift, keep, margin, stride, out):
-    # out: the 4th differences at every stride-th pixel (rows and columns) of every central frame
-    # where keep is set and whose five samples lie margin px inside the frame; returns how many
-    # were written.
-    _, height, width = frames.shape
+def _d4_kernel(frames, step, shift, keep, margin, stride, out):
+    # out: the 4th differences over frames k + m T at x + m s (m = -2 .. 2; T = step[y, x] frames,
+    # s = shift[:, y, x] px per T frames) at every stride-th pixel of every stride-th row where
+    # keep is set and whose five samples lie margin px inside the frame, for every k with
+    # 2 T <= k < N - 2 T; returns how many were written.
+    n_frames, height, width = frames.shape
     count = 0
-    for k in centres:
+    for k in range(n_frames):
         for y in range(margin, height - margin, stride):
             for x in range(margin, width - margin, stride):
                 if not keep[y, x]:
+                    continue
+                t = step[y, x]
+                if k < 2 * t or k >= n_frames - 2 * t:
                     continue
                 sx = shift[0, y, x]
                 sy = shift[1, y, x]
@@ -63,11 +68,11 @@ def _d4_kernel(frames, centres, shift, keep, margin, stride, out):
                 if not (margin <= y2 < height - margin and margin <= ym < height - margin):
                     continue
                 v = (
-                    frames[k - 2, ym, xm]
-                    - 4.0 * frames[k - 1, y - sy, x - sx]
+                    frames[k - 2 * t, ym, xm]
+                    - 4.0 * frames[k - t, y - sy, x - sx]
                     + 6.0 * frames[k, y, x]
-                    - 4.0 * frames[k + 1, y + sy, x + sx]
-                    + frames[k + 2, y2, x2]
+                    - 4.0 * frames[k + t, y + sy, x + sx]
+                    + frames[k + 2 * t, y2, x2]
                 )
                 out[count] = v
                 count += 1
@@ -117,7 +122,8 @@ def estimate_noise_sigma(
         raise ValueError(f"noise estimation needs (N >= 5, H, W) frames, got shape {frames.shape}")
     n_frames, height, width = frames.shape
     if flow is None:
-        shift = np.zeros((2, height, width), dtype=np.int32)
+        step = np.ones((height, width), dtype=np.int64)
+        shift = np.zeros((2, height, width), dtype=np.int64)
         keep = np.ones((height, width), dtype=bool)
     else:
         flow = np.asarray(flow, dtype=np.float64)
@@ -125,16 +131,21 @@ def estimate_noise_sigma(
             raise ValueError(
                 f"flow must be finite of shape (2, {height}, {width}), got {flow.shape}"
             )
-        shift = np.rint(flow).astype(np.int32)
-        residual = np.abs(flow - shift).max(axis=0)
+        # The frame step T (1, 2 or 3, as the sequence allows) whose motion T w lies nearest an
+        # integer shift: a flow of 0.4 px / frame leaves 0.4 px per step at T = 1, 0.2 at T = 2.
+        steps = [t for t in (1, 2, 3) if n_frames >= 4 * t + 1]
+        residuals = np.stack([np.abs(t * flow - np.rint(t * flow)).max(axis=0) for t in steps])
+        best = np.argmin(residuals, axis=0)
+        step = np.asarray(steps, dtype=np.int64)[best]
+        shift = np.rint(step[None] * flow).astype(np.int64)
+        residual = np.take_along_axis(residuals, best[None], axis=0)[0]
         # A uniform flow may leave no pixel below the bound: then the quarter of the pixels with
         # the smallest residual.
         keep = residual <= max(max_residual_px, float(np.quantile(residual, 0.25)))
-    centres = np.arange(2, n_frames - 2, dtype=np.int64)
     rows = len(range(margin, height - margin, stride))
     cols = len(range(margin, width - margin, stride))
-    out = np.empty(max(len(centres) * rows * cols, 1), dtype=np.float64)
-    count = _d4_kernel(frames, centres, shift, keep, int(margin), int(stride), out)
+    out = np.empty(max(n_frames * rows * cols, 1), dtype=np.float64)
+    count = _d4_kernel(frames, step, shift, keep, int(margin), int(stride), out)
     if count == 0:
         raise ValueError("noise estimation found no pixel whose shifted samples stay in the frame")
     return robust_sigma(out[:count]) / D4_GAIN
