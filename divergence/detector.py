@@ -559,11 +559,31 @@ def _accumulate(
 
 def _commutator_terms(flow: np.ndarray, sigma_px: float) -> np.ndarray:
     """``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` ``(3, H, W)`` float32 of the flow ``(2, H, W)``: its
-    gradient A by central differences (change 8 of the module docstring)."""
-    du_dy, du_dx = np.gradient(flow[0].astype(np.float64))
-    dv_dy, dv_dx = np.gradient(flow[1].astype(np.float64))
-    s2 = float(sigma_px) ** 2
-    return (s2 * np.stack([du_dx, du_dy + dv_dx, dv_dy])).astype(np.float32)
+    gradient A by central differences, one-sided at the border (change 8 of the module
+    docstring)."""
+    u = np.asarray(flow[0], dtype=np.float32)
+    v = np.asarray(flow[1], dtype=np.float32)
+    s2 = np.float32(float(sigma_px) ** 2)
+    out = np.empty((3, *u.shape), dtype=np.float32)
+
+    def d_dx(a: np.ndarray) -> np.ndarray:
+        d = np.empty_like(a)
+        d[:, 1:-1] = (a[:, 2:] - a[:, :-2]) * np.float32(0.5)
+        d[:, 0] = a[:, 1] - a[:, 0]
+        d[:, -1] = a[:, -1] - a[:, -2]
+        return d
+
+    def d_dy(a: np.ndarray) -> np.ndarray:
+        d = np.empty_like(a)
+        d[1:-1] = (a[2:] - a[:-2]) * np.float32(0.5)
+        d[0] = a[1] - a[0]
+        d[-1] = a[-1] - a[-2]
+        return d
+
+    np.multiply(d_dx(u), s2, out=out[0])
+    np.multiply(d_dy(u) + d_dx(v), s2, out=out[1])
+    np.multiply(d_dy(v), s2, out=out[2])
+    return out
 
 
 def _fit_directions(
