@@ -109,8 +109,8 @@ def estimate_noise_sigma(
     frames: ``(N, H, W)`` float32 (N >= 5). flow: ``(2, H, W)`` px / frame, the smooth flow
     whose rounding ``s`` is the shift (frame k+m sampled at ``x + m s``, the detector's
     coarse-to-fine shift), or None for no shift (then every pixel is used). Only pixels whose
-    residual ``flow - s`` is at most ``max_residual_px`` in each component (or, if that is
-    fewer, the quarter with the smallest residual) are used: the texture's leak into d4 goes as
+    residual ``T flow - s`` is at most ``max_residual_px`` in each component (or, if that leaves
+    fewer than a quarter of them, the quarter with the smallest residual) are used: the texture's leak into d4 goes as
     ``r^4``, 16 times less at 0.25 px than at 0.5 px.
     margin: px kept from the border. stride: every stride-th row and column (speed: at 2 a
     320 x 210 sequence of 24 frames still gives some 10^5 differences, a relative precision of
@@ -126,22 +126,29 @@ def estimate_noise_sigma(
         shift = np.zeros((2, height, width), dtype=np.int64)
         keep = np.ones((height, width), dtype=bool)
     else:
-        flow = np.asarray(flow, dtype=np.float64)
+        flow = np.asarray(flow, dtype=np.float32)
         if flow.shape != (2, height, width) or not np.isfinite(flow).all():
             raise ValueError(
                 f"flow must be finite of shape (2, {height}, {width}), got {flow.shape}"
             )
         # The frame step T (1, 2 or 3, as the sequence allows) whose motion T w lies nearest an
         # integer shift: a flow of 0.4 px / frame leaves 0.4 px per step at T = 1, 0.2 at T = 2.
+        # Only every stride-th pixel is used, so only those are examined.
+        sub = flow[:, ::stride, ::stride]
         steps = [t for t in (1, 2, 3) if n_frames >= 4 * t + 1]
-        residuals = np.stack([np.abs(t * flow - np.rint(t * flow)).max(axis=0) for t in steps])
+        residuals = np.stack([np.abs(t * sub - np.rint(t * sub)).max(axis=0) for t in steps])
         best = np.argmin(residuals, axis=0)
-        step = np.asarray(steps, dtype=np.int64)[best]
-        shift = np.rint(step[None] * flow).astype(np.int64)
         residual = np.take_along_axis(residuals, best[None], axis=0)[0]
-        # A uniform flow may leave no pixel below the bound: then the quarter of the pixels with
-        # the smallest residual.
-        keep = residual <= max(max_residual_px, float(np.quantile(residual, 0.25)))
+        step = np.ones((height, width), dtype=np.int64)
+        step[::stride, ::stride] = np.asarray(steps, dtype=np.int64)[best]
+        shift = np.rint(step[None] * flow).astype(np.int64)
+        # A uniform flow may leave too few pixels below the bound: then the quarter of the pixels
+        # with the smallest residual.
+        bound = max_residual_px
+        if np.mean(residual <= bound) < 0.25:
+            bound = float(np.quantile(residual, 0.25))
+        keep = np.zeros((height, width), dtype=bool)
+        keep[::stride, ::stride] = residual <= bound
     rows = len(range(margin, height - margin, stride))
     cols = len(range(margin, width - margin, stride))
     out = np.empty(max(n_frames * rows * cols, 1), dtype=np.float64)

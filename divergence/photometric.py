@@ -19,9 +19,9 @@ with ``g_m`` and ``S_m`` the means of the gradients and brightnesses of the two 
 trapezoid rule for the sub-pixel residual: its error is third order in r and has zero mean over a
 texture; the texture seen at x + s in frame k+1 is the one at x - r in frame k). So
 ``e = S_{k+1}(x + s) - S_k(x) + g_m . r`` is regressed on ``S_m [1, X, Y]`` over the
-image, by least squares, twice: the second time without the pixels whose residual (about the
-first fit) exceeds 3 times the rms residual about zero gain (motion boundaries, occlusions, a
-wrong coarse flow), on every other pixel of every other row.
+image, by least squares, twice: the second time without the pixels whose residual exceeds 3
+robust standard deviations of the first (motion boundaries, occlusions, a wrong coarse flow),
+on every other pixel of every other row.
 This runs at half resolution (the coarse pass's frames): a gain is smooth, and 16 000 samples
 per frame pair estimate g_0 to about ``sigma_t / (128 sqrt(16000))``, 1e-5 at 1 grey level.
 
@@ -96,63 +96,61 @@ def _solve3(a, b):
 def _gains_kernel(smoothed, gx, gy, shift, flow, margin, gains):
     # Per frame pair k: least squares of e = S_{k+1}(x + s) - S_k(x) + g_m . r on S_m [1, X, Y]
     # over every other pixel of every other row whose shifted sample stays margin px inside;
-    # then again without the samples whose residual exceeds 3 times the first fit's rms.
+    # then again without the samples whose residual about that fit exceeds 3 robust standard
+    # deviations (1.4826 times the median absolute residual).
     n, h, w = smoothed.shape
+    size = ((h - 2 * margin + 1) // 2 + 1) * ((w - 2 * margin + 1) // 2 + 1)
+    e = np.empty(size)
+    d = np.empty((size, 3))
+    resid = np.empty(size)
     a = np.zeros((3, 3))
     b = np.zeros(3)
     for k in range(n - 1):
+        count = 0
+        for y in range(margin, h - margin, 2):
+            cy = (y - (h - 1) / 2.0) / w
+            for x in range(margin, w - margin, 2):
+                sx = shift[0, y, x]
+                sy = shift[1, y, x]
+                xs = x + sx
+                ys = y + sy
+                if not (margin <= xs < w - margin and margin <= ys < h - margin):
+                    continue
+                cx = (x - (w - 1) / 2.0) / w
+                s0 = np.float64(smoothed[k, y, x])
+                s1 = np.float64(smoothed[k + 1, ys, xs])
+                gmx = 0.5 * (np.float64(gx[k, y, x]) + np.float64(gx[k + 1, ys, xs]))
+                gmy = 0.5 * (np.float64(gy[k, y, x]) + np.float64(gy[k + 1, ys, xs]))
+                e[count] = s1 - s0 + gmx * (flow[0, y, x] - sx) + gmy * (flow[1, y, x] - sy)
+                sm = 0.5 * (s0 + s1)
+                d[count, 0] = sm
+                d[count, 1] = sm * cx
+                d[count, 2] = sm * cy
+                count += 1
         coef = np.zeros(3)
-        limit = np.inf
-        for rep in range(2):
-            a[:] = 0.0
-            b[:] = 0.0
-            count = 0
-            sq = 0.0
-            for y in range(margin, h - margin, 2):
-                cy = (y - (h - 1) / 2.0) / w
-                for x in range(margin, w - margin, 2):
-                    sx = shift[0, y, x]
-                    sy = shift[1, y, x]
-                    xs = x + sx
-                    ys = y + sy
-                    if not (margin <= xs < w - margin and margin <= ys < h - margin):
+        if count >= 100:
+            limit = np.inf
+            for rep in range(2):
+                a[:] = 0.0
+                b[:] = 0.0
+                used = 0
+                for i in range(count):
+                    if rep == 1 and abs(resid[i]) > limit:
                         continue
-                    cx = (x - (w - 1) / 2.0) / w
-                    rx = flow[0, y, x] - sx
-                    ry = flow[1, y, x] - sy
-                    s0 = np.float64(smoothed[k, y, x])
-                    s1 = np.float64(smoothed[k + 1, ys, xs])
-                    gmx = 0.5 * (np.float64(gx[k, y, x]) + np.float64(gx[k + 1, ys, xs]))
-                    gmy = 0.5 * (np.float64(gy[k, y, x]) + np.float64(gy[k + 1, ys, xs]))
-                    e = s1 - s0 + gmx * rx + gmy * ry
-                    sm = 0.5 * (s0 + s1)
-                    d0 = sm
-                    d1 = sm * cx
-                    d2 = sm * cy
-                    resid = e - (coef[0] * d0 + coef[1] * d1 + coef[2] * d2)
-                    if rep == 1 and abs(resid) > limit:
-                        continue
-                    a[0, 0] += d0 * d0
-                    a[0, 1] += d0 * d1
-                    a[0, 2] += d0 * d2
-                    a[1, 1] += d1 * d1
-                    a[1, 2] += d1 * d2
-                    a[2, 2] += d2 * d2
-                    b[0] += d0 * e
-                    b[1] += d1 * e
-                    b[2] += d2 * e
-                    sq += resid * resid
-                    count += 1
-            if count < 100:
-                break
-            a[1, 0] = a[0, 1]
-            a[2, 0] = a[0, 2]
-            a[2, 1] = a[1, 2]
-            coef = _solve3(a, b)
-            if rep == 0:
-                # The first pass's residuals are about zero gain: their rms bounds the clipping
-                # from above (outliers and a real gain both widen it).
-                limit = 3.0 * np.sqrt(sq / count)
+                    for p in range(3):
+                        b[p] += d[i, p] * e[i]
+                        for q in range(p, 3):
+                            a[p, q] += d[i, p] * d[i, q]
+                    used += 1
+                if used < 100:
+                    break
+                a[1, 0] = a[0, 1]
+                a[2, 0] = a[0, 2]
+                a[2, 1] = a[1, 2]
+                coef = _solve3(a, b)
+                for i in range(count):
+                    resid[i] = e[i] - (coef[0] * d[i, 0] + coef[1] * d[i, 1] + coef[2] * d[i, 2])
+                limit = 3.0 * 1.4826 * np.median(np.abs(resid[:count]))
         gains[k, 0] = coef[0]
         gains[k, 1] = coef[1]
         gains[k, 2] = coef[2]
