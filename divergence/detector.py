@@ -114,9 +114,10 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   orientation, hence the bin, is noise.
 - Noise unknown (``noise_sigma_grey=None``): sigma_n is estimated from the frames by
   :mod:`divergence.noise` (a motion-compensated 4th temporal difference along the coarse shift,
-  robust spread; within 3 % of the added noise from 0.5 to 8 grey levels on the study's textures,
-  12 % at worst on the portrait zooming at 0.02 / frame), an upper bound (the unshifted
-  difference) serving the coarse pass; the value is reported as ``noise_sigma_grey``.
+  robust spread; -2.1 % to +1.7 % of the added noise on the procedural families in every cell of
+  the calibration study, +12 % at worst on the portrait zooming at 0.015 / frame at 0.5 grey),
+  an upper bound (the unshifted difference) serving the coarse pass; the value is reported as
+  ``noise_sigma_grey``.
 - Residual variance: ``s^2 = max(RSS / (n - p), sigma_t^2)`` (p = 6 parameters in the fine pass,
   4 in the coarse one). The residual carries what the noise
   model cannot know a priori (bin error ``|u - w| tan Delta`` times ``g . e``, linearisation error,
