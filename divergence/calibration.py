@@ -21,8 +21,8 @@ Sampling is area integration, as a camera sensor does: the texture is upsampled 
 with ``cv2.resize(..., INTER_AREA)``. Then a photometric change (optional, see ``PHOTOMETRIC``),
 seeded Gaussian noise of ``noise_grey`` grey levels, and 8-bit quantisation (round, clip to
 0..255) are applied; in the cells with a photometric change the detector runs with
-``photometric_normalisation=True`` (:mod:`divergence.photometric`). The noise the detector is told in a ``given`` cell is the total,
-``sqrt(noise_grey^2 + 1 / 12)`` (quantisation adds a uniform error of variance 1 / 12); in an
+``photometric_normalisation=True`` (:mod:`divergence.photometric`). The noise the detector is
+told in a ``given`` cell is the total, ``sqrt(noise_grey^2 + 1 / 12)`` (quantisation adds a uniform error of variance 1 / 12); in an
 ``estimated`` cell the detector estimates it from the frames (``noise_sigma_grey=None``).
 
 Scores per cell, over the scored pixels (at least ``border_px`` from the frame border, off the
@@ -35,7 +35,11 @@ the informative fraction (informative pixel-directions over scored pixel-directi
 
 ``python -m divergence.calibration --out results/calibration`` runs the default grid (every
 texture and motion, noise 1 grey level, plus every noise level on a subset), ``--full`` every
-cell; it writes ``calibration.json``, ``calibration.png`` and prints the table.
+cell; it writes ``calibration.json``, ``calibration.png`` and prints the table. ``--rig`` adds
+the rendered rig sequences (:func:`rig_cells`; needs the simulator). Besides the keys above each
+cell records ``photometric`` (the light change), ``noise_model`` (given or estimated),
+``noise_used_grey`` (the noise std the detector used) and ``z_tail_99`` (the 99th percentile of
+``|z|``).
 """
 
 from __future__ import annotations
