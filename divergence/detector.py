@@ -114,9 +114,10 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   orientation, hence the bin, is noise.
 - Noise unknown (``noise_sigma_grey=None``): sigma_n is estimated from the frames by
   :mod:`divergence.noise` (a motion-compensated 4th temporal difference along the coarse shift,
-  robust spread; within 3 % of the added noise from 0.5 to 8 grey levels on the study's textures,
-  12 % at worst on the portrait zooming at 0.02 / frame), an upper bound (the unshifted
-  difference) serving the coarse pass; the value is reported as ``noise_sigma_grey``.
+  robust spread; -2.1 % to +1.7 % of the added noise on the procedural families in every cell of
+  the calibration study, +12 % at worst on the portrait zooming at 0.015 / frame at 0.5 grey),
+  an upper bound (the unshifted difference) serving the coarse pass; the value is reported as
+  ``noise_sigma_grey``.
 - Residual variance: ``s^2 = max(RSS / (n - p), sigma_t^2)`` (p = 6 parameters in the fine pass,
   4 in the coarse one). The residual carries what the noise
   model cannot know a priori (bin error ``|u - w| tan Delta`` times ``g . e``, linearisation error,
@@ -595,11 +596,31 @@ def _accumulate_filtered(
 
 def _commutator_terms(flow: np.ndarray, sigma_px: float) -> np.ndarray:
     """``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` ``(3, H, W)`` float32 of the flow ``(2, H, W)``: its
-    gradient A by central differences (change 8 of the module docstring)."""
-    du_dy, du_dx = np.gradient(flow[0].astype(np.float64))
-    dv_dy, dv_dx = np.gradient(flow[1].astype(np.float64))
-    s2 = float(sigma_px) ** 2
-    return (s2 * np.stack([du_dx, du_dy + dv_dx, dv_dy])).astype(np.float32)
+    gradient A by central differences, one-sided at the border (change 8 of the module
+    docstring)."""
+    u = np.asarray(flow[0], dtype=np.float32)
+    v = np.asarray(flow[1], dtype=np.float32)
+    s2 = np.float32(float(sigma_px) ** 2)
+    out = np.empty((3, *u.shape), dtype=np.float32)
+
+    def d_dx(a: np.ndarray) -> np.ndarray:
+        d = np.empty_like(a)
+        d[:, 1:-1] = (a[:, 2:] - a[:, :-2]) * np.float32(0.5)
+        d[:, 0] = a[:, 1] - a[:, 0]
+        d[:, -1] = a[:, -1] - a[:, -2]
+        return d
+
+    def d_dy(a: np.ndarray) -> np.ndarray:
+        d = np.empty_like(a)
+        d[1:-1] = (a[2:] - a[:-2]) * np.float32(0.5)
+        d[0] = a[1] - a[0]
+        d[-1] = a[-1] - a[-2]
+        return d
+
+    np.multiply(d_dx(u), s2, out=out[0])
+    np.multiply(d_dy(u) + d_dx(v), s2, out=out[1])
+    np.multiply(d_dy(v), s2, out=out[2])
+    return out
 
 
 def _fit_directions(
