@@ -80,6 +80,7 @@ def write_results_readme(
             lines += [f"![{name} D_phi]({name}/divergence.png)", ""]
 
     g = _load(results / "gap_run" / "metrics.json")
+    lines += _texture_section(results)
     lines += ["## Figs. 7-9: the gap run", ""]
     if g is not None:
         lines += [
@@ -182,3 +183,61 @@ def _stream_section(results: Path, bench: dict | None) -> list[str]:
             "",
         ]
     return out
+
+
+# The Figs. 3-6 experiments repeated with other obstacle textures (experiments/__main__.py).
+OTHER_TEXTURES = ("wall", "portrait")
+TEXTURE_EXPERIMENTS = ("forward", "parallel", "pan", "tilt", "roll")
+
+
+def texture_results(results: Path, texture: str, experiment: str) -> Path:
+    """Where the run of ``experiment`` with obstacle texture ``texture`` writes its outputs."""
+    return results / "textures" / texture / experiment
+
+
+def _texture_section(results: Path) -> list[str]:
+    """Figs. 3-6 on the man-made wall and on the portrait, beside the bark: the same checks."""
+    runs = {
+        (t, e): _load(texture_results(results, t, e) / "metrics.json")
+        for t in OTHER_TEXTURES
+        for e in TEXTURE_EXPERIMENTS
+    }
+    if not any(runs.values()):
+        return []
+    head = " | ".join(["bark", *OTHER_TEXTURES])
+    lines = [
+        "## Figs. 3-6 on other obstacle textures",
+        "",
+        "The same experiments and checks with the obstacle textured as a man-made brick wall",
+        "(`--texture wall`: flat faces, straight joints) and as the portrait photograph that ships",
+        'with matplotlib (`--texture portrait`, the paper\'s "human faces"); the wall behind is stone',
+        "as for the bark. Detector values; `yes` / `no`: every check of the experiment passed.",
+        "",
+        f"| experiment | check | threshold | {head} |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in range(1 + len(OTHER_TEXTURES))) + " |",
+    ]
+    for name in TEXTURE_EXPERIMENTS:
+        bark = _load(results / name / "metrics.json")
+        ms = [bark] + [runs[(t, name)] for t in OTHER_TEXTURES]
+        reference = next((m for m in ms if m is not None), None)
+        if reference is None:
+            continue
+        for i, check in enumerate(reference["expected"]):
+            cells = []
+            for m in ms:
+                if m is None:
+                    cells.append("(not run)")
+                    continue
+                value = next(c["value"] for c in m["expected"] if c["metric"] == check["metric"])
+                verdict = f" ({_fmt(m['passed'])})" if i == 0 else ""
+                cells.append(_fmt(value) + verdict)
+            lines.append(
+                f"| {name if i == 0 else ''} | {check['metric']} | "
+                f"{check['comparison']} {check['threshold']} | " + " | ".join(cells) + " |"
+            )
+    lines += [""]
+    for t in OTHER_TEXTURES:
+        figure = texture_results(results, t, "forward") / "figure.png"
+        if figure.exists():
+            lines += [f"![forward, {t}]({figure.relative_to(results).as_posix()})", ""]
+    return lines
