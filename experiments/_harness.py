@@ -46,6 +46,7 @@ from divergence.scoring import score_hazard_map
 from robots.camera import Intrinsics
 from robots.scene import Scene, fig2_scene
 from robots.textures import TEXTURE_FAMILIES
+from robots.worker import Worker
 
 CRUISE_SPEED_M_PER_FRAME = 0.003  # [m/frame] the robot's forward speed: the hazard levels' speed
 HFOV_DEG = 30.0  # [deg] the paper's camera: about 30 x 20 degrees
@@ -555,8 +556,18 @@ def _divergence_figure(
 # ------------------------------------------------------------------------------------ the run
 
 
-def run(experiment: Experiment, settings: Settings, out: Path, *, progress: bool = False) -> dict:
-    """Run one experiment end to end and write its outputs into ``out``; returns metrics."""
+def run(
+    experiment: Experiment,
+    settings: Settings,
+    out: Path,
+    *,
+    progress: bool = False,
+    worker: Worker | None = None,
+) -> dict:
+    """Run one experiment end to end and write its outputs into ``out``; returns metrics.
+
+    worker: a warm :class:`robots.worker.Worker` to capture in (same outputs as without one).
+    """
     from robots.capture import capture
 
     check_settings(settings)
@@ -573,7 +584,7 @@ def run(experiment: Experiment, settings: Settings, out: Path, *, progress: bool
     traj = make_trajectory(experiment, settings, start)
     motion_px = check_trajectory(scene, traj, intrinsics, params, settings)
 
-    cap = capture(scene, traj, intrinsics=intrinsics, progress=progress)
+    cap = capture(scene, traj, intrinsics=intrinsics, progress=progress, worker=worker)
 
     rng = np.random.default_rng(settings.seed)
     frames = cap.grey.astype(np.float64) + rng.normal(

@@ -43,6 +43,7 @@ from experiments._harness import (
 )
 from robots.camera import Intrinsics
 from robots.scene import Scene, gap_scene
+from robots.worker import Worker
 
 POLICIES = ("detector", "dis", "straight")
 TURN_STEP_RAD = math.radians(2.0)  # [rad/frame] how fast a turn is carried out (captured as a pan)
@@ -143,8 +144,12 @@ def check_reachable(scene: Scene, start: np.ndarray) -> None:
         ) from error
 
 
-def run(settings: GapSettings, *, progress: bool = False) -> dict:
-    """The closed loop; returns the result (path, headings, maps, verdict)."""
+def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None = None) -> dict:
+    """The closed loop; returns the result (path, headings, maps, verdict).
+
+    worker: a warm :class:`robots.worker.Worker` to run in (its client and arm are reused; the
+    result is bit-identical to a run without one); None opens a client for this run only.
+    """
     from robots.capture import Rig
 
     start = trajectories.default_start_pose()
@@ -177,7 +182,7 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
         from tqdm import tqdm
 
         steps_bar = tqdm(steps_bar, desc=f"gap run ({settings.policy})", unit="step")
-    with Rig(scene, intrinsics=intrinsics) as rig:
+    with Rig(scene, intrinsics=intrinsics, worker=worker) as rig:
         for step in steps_bar:
             try:
                 cap = rig.capture(

@@ -19,3 +19,9 @@ twists). World frame z up, metres; the arm's base at the origin. Poses are 4 x 4
 matrices named ``a_T_b`` (maps b coordinates to a), metres and radians. Quaternions at the
 PyBullet boundary are (x, y, z, w). docs/rig.md and docs/rendering.md explain the choices.
 """
+
+from robots._output import captured as _captured
+
+# PyBullet prints its build time at C level when it is imported: keep it in the log.
+with _captured(stdout=False):
+    import pybullet as _pybullet  # noqa: F401

@@ -60,6 +60,7 @@ from robots.contacts import ContactSettings, check_contacts
 from robots.render import Renderer, connect
 from robots.scene import Scene, build_scene, fig2_scene
 from robots.textures import TEXTURE_FAMILIES
+from robots.worker import Worker, WorkerKey
 
 MOTIONS = ("forward", "parallel", "pan", "tilt", "roll")
 DEFAULT_FRAMES = 24
@@ -199,6 +200,7 @@ class Rig:
         intrinsics: Intrinsics | None = None,
         settings: RigSettings | None = None,
         q_start: np.ndarray | None = None,
+        worker: Worker | None = None,
     ) -> None:
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a robots.scene.Scene, got {type(scene).__name__}")
@@ -208,7 +210,24 @@ class Rig:
         self.scene = scene
         self.intrinsics = intrinsics
         self.settings = RigSettings() if settings is None else settings
-        self.pin_arm = load_pinocchio(self.settings.arm_name, mount=self.settings.mount)
+        if worker is not None:
+            if not isinstance(worker, Worker):
+                raise ValueError(
+                    f"worker must be a robots.worker.Worker, got {type(worker).__name__}"
+                )
+            wanted = WorkerKey(
+                arm_name=self.settings.arm_name,
+                mount=self.settings.mount,
+                backend=self.settings.backend,
+            )
+            if worker.key != wanted:
+                raise ValueError(f"the worker was made for {worker.key}, this rig needs {wanted}")
+        self.worker = worker
+        self.pin_arm = (
+            worker.pin_arm
+            if worker is not None
+            else load_pinocchio(self.settings.arm_name, mount=self.settings.mount)
+        )
         self._pin_data = self.pin_arm.model.createData()
         self._q_seed = None if q_start is None else np.array(q_start, dtype=float)
         self.q: np.ndarray | None = None  # (nq,) [rad] where the arm is; None before a capture
@@ -220,13 +239,17 @@ class Rig:
     def __enter__(self) -> Rig:
         stack = contextlib.ExitStack()
         try:
-            asset_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rig-")))
-            # The renderer is chosen when the client opens: EGL must be loaded before any body.
-            self.client_id = stack.enter_context(connect(renderer=self.settings.backend))
-            self.scene_bodies = build_scene(self.client_id, self.scene, asset_dir=asset_dir)
-            self.bullet_arm = load_pybullet(
-                self.client_id, asset_dir, self.settings.arm_name, mount=self.settings.mount
-            )
+            if self.worker is not None:
+                self.client_id = self.worker.client_id
+                self.scene_bodies, self.bullet_arm = self.worker.load(self.scene)
+            else:
+                asset_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rig-")))
+                # The renderer is chosen when the client opens: EGL must be loaded before any body.
+                self.client_id = stack.enter_context(connect(renderer=self.settings.backend))
+                self.scene_bodies = build_scene(self.client_id, self.scene, asset_dir=asset_dir)
+                self.bullet_arm = load_pybullet(
+                    self.client_id, asset_dir, self.settings.arm_name, mount=self.settings.mount
+                )
             self.renderer = Renderer(
                 self.client_id,
                 self.intrinsics,
@@ -336,7 +359,7 @@ class Rig:
         for k in frames:
             set_configuration(self.bullet_arm, solution.q[k])
             render_started = time.perf_counter()
-            frame = self.renderer.render(poses[k])
+            frame = self.renderer.render(poses[k], others_in_view=bool(links_seen[k]))
             render_seconds += time.perf_counter() - render_started
             grey[k], rgb[k], depth[k], segmentation[k] = (
                 frame.grey,
@@ -394,14 +417,16 @@ def capture(
     q_start: np.ndarray | None = None,
     settings: RigSettings | None = None,
     progress: bool = False,
+    worker: Worker | None = None,
 ) -> Capture:
     """Capture one trajectory in a fresh :class:`Rig` (its own PyBullet client, always closed).
 
     ``intrinsics`` default: ``Intrinsics.default()`` (the paper's 320 x 210, 30 deg camera).
     ``q_start`` (nq,) rad: IK seed for the first pose (default: the arm's elbow-up seed).
+    ``worker``: a :class:`robots.worker.Worker` whose client the rig uses instead of its own.
     """
     trajectory = _check_trajectory(trajectory)
-    rig = Rig(scene, intrinsics=intrinsics, settings=settings, q_start=q_start)
+    rig = Rig(scene, intrinsics=intrinsics, settings=settings, q_start=q_start, worker=worker)
     rig.check_reachable(trajectory)  # IK is cheap: refuse before textures and scene are built
     with rig:
         return rig.capture(trajectory, progress=progress)

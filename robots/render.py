@@ -42,6 +42,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from robots._output import captured
+from robots._render_kernels import block_mean_rgb_grey, slab_hits
 from robots.camera import (
     Intrinsics,
     check_pose,
@@ -52,7 +54,6 @@ from robots.camera import (
 from robots.scene import SceneBodies
 
 BACKENDS: tuple[str, ...] = ("auto", "tiny", "egl")
-_GREY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -102,11 +103,34 @@ def connect(*, renderer: str = "auto") -> Iterator[int]:
         raise RuntimeError("could not open a PyBullet DIRECT client")
     try:
         if use_egl:
-            _EGL_CLIENTS[client_id] = _load_egl(client_id)
+            with captured():
+                _EGL_CLIENTS[client_id] = _load_egl(client_id)
+                _settle(client_id)
         yield client_id
     finally:
         _EGL_CLIENTS.pop(client_id, None)
-        p.disconnect(physicsClientId=client_id)
+        with captured():
+            p.disconnect(physicsClientId=client_id)
+
+
+# Measured: the first two images an EGL client renders differ from every later rendering of the
+# same view (up to 11 grey levels on about 1 % of the pixels, whatever the image size or scene),
+# after which renderings repeat bit for bit. Two throw-away renders at connect time make every
+# image a steady one, so that a frame does not depend on how many images the client made before.
+_SETTLING_RENDERS = 2
+
+
+def _settle(client_id: int) -> None:
+    import pybullet as p
+
+    for _ in range(_SETTLING_RENDERS):
+        p.getCameraImage(
+            8,
+            8,
+            renderer=p.ER_BULLET_HARDWARE_OPENGL,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=client_id,
+        )
 
 
 def client_backend(client_id: int) -> str:
@@ -232,29 +256,29 @@ def _cast_rays(
 
     ``rays_camera`` (3, H*W) from :func:`_pixel_rays`: their camera z component is 1, so the ray
     parameter is the depth Z. Each box is intersected by the slab method; the nearest entry at or
-    beyond the near plane wins.
+    beyond the near plane wins. A ray parallel to a slab (direction 0, inverse inf) gets t = -inf
+    and +inf if it lies inside the slab, or two infinities of one sign (a miss) if not. The
+    per-ray test is compiled (``robots._render_kernels.slab_hits``); the rays are turned into each
+    box's frame here, by numpy's matrix product.
     """
     h, w = intrinsics.height, intrinsics.width
     n = rays_camera.shape[1]
-    depth = np.full(n, intrinsics.far_m)
-    labels = np.full(n, -1, dtype=np.int32)
-    for box in boxes:
+    if not boxes:
+        return np.full((h, w), intrinsics.far_m), np.full((h, w), -1, dtype=np.int32)
+    origins = np.empty((len(boxes), 3))
+    directions = np.empty((len(boxes), 3, n))
+    for k, box in enumerate(boxes):
         box_T_camera = box.box_T_world @ world_T_camera
-        origin = box_T_camera[:3, 3][:, None]
-        direction = box_T_camera[:3, :3] @ rays_camera
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inverse = 1.0 / direction
-            t1 = (-box.half_extents_m[:, None] - origin) * inverse
-            t2 = (box.half_extents_m[:, None] - origin) * inverse
-        # A ray parallel to a slab (direction 0, inverse inf) gets t = -inf and +inf if it lies
-        # inside the slab, or two infinities of one sign (a miss) if not.
-        t_low = np.minimum(t1, t2)
-        t_high = np.maximum(t1, t2)
-        t_enter = t_low.max(axis=0)
-        t_exit = t_high.min(axis=0)
-        hit = (t_enter <= t_exit) & (t_enter >= intrinsics.near_m) & (t_enter < depth)
-        depth = np.where(hit, t_enter, depth)
-        labels = np.where(hit, box.label, labels)
+        origins[k] = box_T_camera[:3, 3]
+        directions[k] = box_T_camera[:3, :3] @ rays_camera
+    depth, labels = slab_hits(
+        origins,
+        directions,
+        np.array([box.half_extents_m for box in boxes]),
+        np.array([box.label for box in boxes], dtype=np.int32),
+        intrinsics.near_m,
+        intrinsics.far_m,
+    )
     return depth.reshape(h, w), labels.reshape(h, w)
 
 
@@ -321,8 +345,14 @@ class Renderer:
         self._is_scene_id = np.zeros(int(self._scene_ids.max()) + 1, dtype=bool)
         self._is_scene_id[self._scene_ids] = True
 
-    def render(self, world_T_camera: np.ndarray) -> Frame:
-        """Render the pose ``world_T_camera`` (4 x 4, metres) into a :class:`Frame`."""
+    def render(self, world_T_camera: np.ndarray, *, others_in_view: bool = True) -> Frame:
+        """Render the pose ``world_T_camera`` (4 x 4, metres) into a :class:`Frame`.
+
+        others_in_view: whether a body that is not part of the scene (the robot, a marker) may be
+        in view. If False, the caller guarantees none is (``robots.capture`` proves it with a
+        frustum test of the arm's bounding boxes), depth and labels come from the ray cast alone,
+        and the renderer skips its segmentation pass (the image is the same; tested).
+        """
         import pybullet as p
 
         pose = check_pose(world_T_camera)
@@ -333,38 +363,41 @@ class Renderer:
             kwargs = dict(
                 shadow=0, lightAmbientCoeff=1.0, lightDiffuseCoeff=0.0, lightSpecularCoeff=0.0
             )
-        _, _, rgba, zbuffer, raw_seg = p.getCameraImage(
-            fine.width,
-            fine.height,
-            viewMatrix=opengl_view_matrix(pose),
-            projectionMatrix=self._projection,
-            renderer=self._renderer_flag,
-            physicsClientId=self.client_id,
-            **kwargs,
-        )
-        rgb_fine = np.asarray(rgba, dtype=np.uint8).reshape(fine.height, fine.width, 4)[..., :3]
-        raw_fine = np.asarray(raw_seg, dtype=np.int64).reshape(fine.height, fine.width)
-        s = self.supersample
-        # float32 sums of s * s uint8 values are exact; grey is formed in float64.
-        rgb_mean = _block_mean(rgb_fine.astype(np.float32), s).astype(np.float64)
-        grey = rgb_mean @ _GREY_WEIGHTS
-        depth, labels = _cast_rays(self._boxes, pose, self.intrinsics, self._rays_camera)
-        # Bodies outside the scene (the robot, markers) are known only to the renderer's buffers:
-        # where a block sees one, depth is the block's mean inverse z-buffer depth, and the label
-        # is -1 if such samples are the majority of the block.
-        known = raw_fine < self._is_scene_id.size
-        other = (raw_fine >= 0) & ~(known & self._is_scene_id[np.where(known, raw_fine, 0)])
-        if other.any():
-            other_fraction = _block_mean(other.astype(np.float32), s)
-            z_fine = depth_from_zbuffer(
-                np.asarray(zbuffer, dtype=np.float64).reshape(fine.height, fine.width), fine
+        if not others_in_view:
+            kwargs["flags"] = p.ER_NO_SEGMENTATION_MASK
+        with captured(stderr=False):
+            _, _, rgba, zbuffer, raw_seg = p.getCameraImage(
+                fine.width,
+                fine.height,
+                viewMatrix=opengl_view_matrix(pose),
+                projectionMatrix=self._projection,
+                renderer=self._renderer_flag,
+                physicsClientId=self.client_id,
+                **kwargs,
             )
-            zbuffer_depth = 1.0 / _block_mean(1.0 / z_fine, s)
-            depth = np.where(other_fraction > 0, zbuffer_depth, depth)
-            labels = np.where(other_fraction > 0.5, -1, labels).astype(np.int32)
+        s = self.supersample
+        rgb, grey = block_mean_rgb_grey(
+            np.asarray(rgba, dtype=np.uint8).reshape(fine.height, fine.width, 4), s
+        )
+        depth, labels = _cast_rays(self._boxes, pose, self.intrinsics, self._rays_camera)
+        if others_in_view:
+            # Bodies outside the scene (the robot, markers) are known only to the renderer's
+            # buffers: where a block sees one, depth is the block's mean inverse z-buffer depth,
+            # and the label is -1 if such samples are the majority of the block.
+            raw_fine = np.asarray(raw_seg, dtype=np.int64).reshape(fine.height, fine.width)
+            known = raw_fine < self._is_scene_id.size
+            other = (raw_fine >= 0) & ~(known & self._is_scene_id[np.where(known, raw_fine, 0)])
+            if other.any():
+                other_fraction = _block_mean(other.astype(np.float32), s)
+                z_fine = depth_from_zbuffer(
+                    np.asarray(zbuffer, dtype=np.float64).reshape(fine.height, fine.width), fine
+                )
+                zbuffer_depth = 1.0 / _block_mean(1.0 / z_fine, s)
+                depth = np.where(other_fraction > 0, zbuffer_depth, depth)
+                labels = np.where(other_fraction > 0.5, -1, labels).astype(np.int32)
         return Frame(
-            rgb=np.round(rgb_mean).astype(np.uint8),
-            grey=grey.astype(np.float32),
+            rgb=rgb,
+            grey=grey,
             depth_m=depth.astype(np.float32),
             segmentation=labels.astype(np.int32),
         )

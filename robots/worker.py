@@ -1,0 +1,171 @@
+"""A warm worker: one PyBullet client and the arm kept across runs, scenes swapped in and out.
+
+Opening a client with the EGL renderer, loading the arm's URDF and meshes, importing and
+compiling the detector's kernels cost about a second and a half per run; a :class:`Worker` pays
+them once per process. Each run asks it for a scene (:meth:`Worker.load`); the worker removes the
+previous scene's bodies and builds the new ones in the same client, and the arm stays.
+
+The rule that keeps a warm run bit-identical to the same run in a fresh process (tested): the
+bodies of the client get the same ids, in the same order, as a fresh :class:`robots.capture.Rig`
+gives them (scene bodies first, then the arm and its camera housing). PyBullet hands out the ids
+of removed bodies again, last removed first, and the EGL plugin's images depend on them
+(measured: rebuilt with other ids, a scene renders with another body's texture or other
+shading). So the worker removes bodies in reverse order of creation; a scene with the same number
+of bodies as the last one takes back its ids and the arm stays; one with another number has the
+arm removed and loaded again after it (0.3 s). Every swap is checked: ids that differ from the
+fresh layout raise RuntimeError rather than render differently.
+
+Usage (one worker per process; only one EGL client can be open in a process)::
+
+    with Worker() as worker:
+        for settings in jobs:
+            result = experiments.gap_run.run(settings, worker=worker)
+
+``Rig(scene, worker=worker)`` and ``capture(..., worker=worker)`` use it directly.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import pybullet as p
+
+from robots.arm import (
+    DEFAULT_ARM,
+    CameraMount,
+    PinocchioArm,
+    PyBulletArm,
+    load_pinocchio,
+    load_pybullet,
+)
+from robots.render import _EGL_CLIENTS, connect
+from robots.scene import Scene, SceneBodies, TextureSettings, build_scene
+
+
+@dataclass(frozen=True)
+class WorkerKey:
+    """What a worker's client is made for: a Rig must ask for the same."""
+
+    arm_name: str  # example-robot-data UR arm
+    mount: CameraMount  # camera on the flange
+    backend: str  # renderer requested at connect: "auto", "tiny" or "egl"
+
+
+class Worker:
+    """One PyBullet client with the arm loaded, reused for scene after scene.
+
+    Use as a context manager (or call :meth:`close`). ``backend``, ``arm_name`` and ``mount`` are
+    fixed for the worker's life; a :class:`robots.capture.Rig` given this worker must ask for the
+    same (ValueError otherwise).
+    """
+
+    def __init__(
+        self,
+        *,
+        backend: str = "auto",
+        arm_name: str = DEFAULT_ARM,
+        mount: CameraMount | None = None,
+    ) -> None:
+        self.key = WorkerKey(
+            arm_name=arm_name, mount=CameraMount() if mount is None else mount, backend=backend
+        )
+        self._connection = connect(renderer=backend)
+        self.client_id: int | None = self._connection.__enter__()
+        self._assets = tempfile.TemporaryDirectory(prefix="worker-")
+        self.asset_dir = Path(self._assets.name)
+        self.pin_arm: PinocchioArm = load_pinocchio(arm_name, mount=self.key.mount)
+        self._scene: Scene | None = None
+        self._scene_bodies: SceneBodies | None = None
+        self._arm: PyBulletArm | None = None
+        self.runs = 0  # scenes loaded so far
+
+    @property
+    def backend(self) -> str:
+        """The renderer of the worker's client, ``"egl"`` or ``"tiny"``."""
+        return "egl" if self.client_id in _EGL_CLIENTS else "tiny"
+
+    def __enter__(self) -> Worker:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Disconnect the client and remove the assets (idempotent)."""
+        if self.client_id is not None:
+            self.client_id = None
+            self._connection.__exit__(None, None, None)
+            self._assets.cleanup()
+
+    def load(
+        self, scene: Scene, *, textures: TextureSettings | None = None
+    ) -> tuple[SceneBodies, PyBulletArm]:
+        """Make ``scene`` the client's scene, with the arm; returns the scene's bodies and the arm.
+
+        The arm's joints are wherever the last run left them: a Rig sets them at every frame.
+        """
+        if self.client_id is None:
+            raise RuntimeError("the worker is closed")
+        if not isinstance(scene, Scene):
+            raise ValueError(f"scene must be a robots.scene.Scene, got {type(scene).__name__}")
+        n_bodies = len(scene.obstacles) + 1
+        keep_arm = self._scene_bodies is not None and self._n_scene_bodies() == n_bodies
+        self._remove(keep_arm=keep_arm)
+        try:
+            bodies = build_scene(
+                self.client_id,
+                scene,
+                asset_dir=self.asset_dir,
+                textures=TextureSettings() if textures is None else textures,
+            )
+            if not keep_arm:
+                self._arm = load_pybullet(
+                    self.client_id, self.asset_dir, self.key.arm_name, mount=self.key.mount
+                )
+        except BaseException:
+            self._remove_everything()
+            raise
+        assert self._arm is not None
+        self._scene, self._scene_bodies = scene, bodies
+        fresh = tuple(range(n_bodies + 2))
+        got = (*bodies.obstacle_body_ids, bodies.background_body_id, *self._arm.body_ids)
+        if got != fresh:
+            raise RuntimeError(
+                f"the worker's bodies got ids {got}, a fresh client gives {fresh}: "
+                "its images would differ from a fresh run's"
+            )
+        self.runs += 1
+        return bodies, self._arm
+
+    def _n_scene_bodies(self) -> int:
+        assert self._scene_bodies is not None
+        return len(self._scene_bodies.obstacle_body_ids) + 1
+
+    def _remove(self, *, keep_arm: bool) -> None:
+        ids = []
+        if self._scene_bodies is not None:
+            ids += [*self._scene_bodies.obstacle_body_ids, self._scene_bodies.background_body_id]
+        if self._arm is not None and not keep_arm:
+            ids += list(self._arm.body_ids)
+            self._arm = None
+        for body in sorted(ids, reverse=True):
+            p.removeBody(body, physicsClientId=self.client_id)
+        self._scene = self._scene_bodies = None
+
+    def _remove_everything(self) -> None:
+        """After a failed build: every body of the client goes, so the next load starts afresh."""
+        ids = [
+            p.getBodyUniqueId(i, physicsClientId=self.client_id)
+            for i in range(p.getNumBodies(physicsClientId=self.client_id))
+        ]
+        for body in sorted(ids, reverse=True):
+            p.removeBody(body, physicsClientId=self.client_id)
+        self._scene = self._scene_bodies = self._arm = None
