@@ -210,7 +210,17 @@ def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
         metavar="WxH",
         help="image size in pixels (default: %(default)s)",
     )
+    add_verbose_flag(ap)
     return ap
+
+
+def add_verbose_flag(ap: argparse.ArgumentParser) -> None:
+    """--verbose: let the simulator's C-level output (GL banner, plugin lines) through."""
+    ap.add_argument(
+        "--verbose",
+        action="store_true",
+        help="show what PyBullet and its EGL plugin print (kept in a log file otherwise)",
+    )
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
@@ -708,12 +718,37 @@ def run(
     return metrics
 
 
-def main(experiment: Experiment, description: str, argv: list[str] | None = None) -> int:
-    """Command line of an experiment script: parse, run, print the verdict."""
+def summary_line(experiment: Experiment, out: Path) -> str:
+    """One line: the verdict and the checked metrics, read back from ``out/metrics.json``."""
+    metrics = json.loads((Path(out) / "metrics.json").read_text())
+    checks = ", ".join(
+        f"{c['metric']} = {c['value'] if c['value'] is None else round(c['value'], 3)} "
+        f"{c['comparison']} {c['threshold']}"
+        for c in metrics["expected"]
+    )
+    verdict = "reproduced" if metrics["passed"] else "NOT reproduced"
+    return f"{experiment.name} ({experiment.figure}): {verdict} ({checks}); wrote {out}"
+
+
+def main(
+    experiment: Experiment,
+    description: str,
+    argv: list[str] | None = None,
+    *,
+    worker: Worker | None = None,
+) -> int:
+    """Command line of an experiment script: parse, run, print the verdict.
+
+    worker: a warm robots.worker.Worker to capture in (``python -m experiments all`` passes one).
+    """
     args = parser(experiment, description).parse_args(argv)
+    if args.verbose:
+        from robots._output import set_verbose
+
+        set_verbose(True)
     try:
         settings = settings_from_args(args)
-        metrics = run(experiment, settings, args.out, progress=sys.stderr.isatty())
+        metrics = run(experiment, settings, args.out, progress=sys.stderr.isatty(), worker=worker)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -36,6 +36,7 @@ from divergence.hazard import HazardLevels, hazard_image
 from experiments._harness import (
     HFOV_DEG,
     add_scene_flags,
+    add_verbose_flag,
     check_scene_values,
     write_figure,
     write_json,
@@ -402,11 +403,17 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--max-steps", type=int, default=d.max_steps, help="step limit (default: %(default)s)"
     )
+    add_verbose_flag(ap)
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, worker: Worker | None = None) -> int:
+    """Command line; ``worker``: a warm robots.worker.Worker to run in (same result)."""
     args = parser().parse_args(argv)
+    if args.verbose:
+        from robots._output import set_verbose
+
+        set_verbose(True)
     try:
         settings = GapSettings(
             seed=args.seed,
@@ -418,7 +425,7 @@ def main(argv: list[str] | None = None) -> int:
             policy=args.policy,
             max_steps=args.max_steps,
         )
-        result = run(settings, progress=sys.stderr.isatty())
+        result = run(settings, progress=sys.stderr.isatty(), worker=worker)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -69,12 +69,23 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+_WORKER = None  # this worker process's warm rig (robots.worker.Worker), made at its first run
+
+
 def _one(job: tuple[dict, str]) -> dict:
+    global _WORKER
     layout, policy = job
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import cv2
 
     cv2.setNumThreads(1)
+    if _WORKER is None:
+        import atexit
+
+        from robots.worker import Worker
+
+        _WORKER = Worker()
+        atexit.register(_WORKER.close)
     settings = GapSettings(
         seed=layout["seed"],
         gap_width_m=layout["gap_width_m"],
@@ -84,7 +95,7 @@ def _one(job: tuple[dict, str]) -> dict:
         policy=policy,
     )
     try:
-        result = run(settings)
+        result = run(settings, worker=_WORKER)
     except ValueError as error:
         return {**layout, "policy": policy, "unreachable": str(error)}
     return {

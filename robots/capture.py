@@ -17,6 +17,7 @@ within the reported IK error (< 0.1 mm, < 0.01 deg) and FK disagreement (< 1e-6 
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import itertools
 import json
@@ -235,21 +236,33 @@ class Rig:
         self.world_T_camera: np.ndarray | None = None
         self.client_id: int | None = None
         self._stack: contextlib.ExitStack | None = None
+        # Seconds per stage of set-up and capture, summed (python -m robots.capture --profile).
+        self.stage_seconds: collections.Counter[str] = collections.Counter()
 
     def __enter__(self) -> Rig:
         stack = contextlib.ExitStack()
+        clock = time.perf_counter
+        stages = self.stage_seconds
         try:
             if self.worker is not None:
+                t0 = clock()
                 self.client_id = self.worker.client_id
                 self.scene_bodies, self.bullet_arm = self.worker.load(self.scene)
+                stages["set-up: scene swap in the warm worker"] += clock() - t0
             else:
+                t0 = clock()
                 asset_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rig-")))
                 # The renderer is chosen when the client opens: EGL must be loaded before any body.
                 self.client_id = stack.enter_context(connect(renderer=self.settings.backend))
+                t1 = clock()
                 self.scene_bodies = build_scene(self.client_id, self.scene, asset_dir=asset_dir)
+                t2 = clock()
                 self.bullet_arm = load_pybullet(
                     self.client_id, asset_dir, self.settings.arm_name, mount=self.settings.mount
                 )
+                stages["set-up: connect (EGL plugin)"] += t1 - t0
+                stages["set-up: scene (textures, meshes, upload)"] += t2 - t1
+                stages["set-up: arm (URDF, meshes)"] += clock() - t2
             self.renderer = Renderer(
                 self.client_id,
                 self.intrinsics,
@@ -325,7 +338,11 @@ class Rig:
         links_seen = np.empty(n_frames, dtype=np.int64)
         contacts = np.empty(n_frames, dtype=np.int64)
         clearance = np.empty(n_frames)
+        clock = time.perf_counter
+        stages = self.stage_seconds
+        stages["inverse kinematics"] += ik_seconds
         for k in range(n_frames):
+            t0 = clock()
             set_configuration(self.bullet_arm, solution.q[k])
             bullet = camera_pose_pybullet(self.bullet_arm)
             pinocchio = camera_pose_pinocchio(self.pin_arm, self._pin_data, solution.q[k])
@@ -335,14 +352,19 @@ class Rig:
                     f"frame {k} of {n_frames}: PyBullet and Pinocchio disagree on the camera "
                     f"position by {fk_disagreement[k]:.3e} m > {self.settings.fk_tolerance_m} m"
                 )
+            t1 = clock()
             report = check_contacts(
                 self.bullet_arm,
                 self.scene_bodies.obstacle_body_ids,
                 settings=self.settings.contacts,
             )
             contacts[k] = report.count
+            t2 = clock()
             links_seen[k] = len(links_in_view(self.bullet_arm, poses[k], self.intrinsics))
             clearance[k] = report.min_clearance_m
+            stages["checks: joints set, FK agreement"] += t1 - t0
+            stages["checks: contacts and clearance"] += t2 - t1
+            stages["checks: arm-in-view frustum test"] += clock() - t2
 
         # 3. Rendering.
         height, width = self.intrinsics.height, self.intrinsics.width
@@ -357,7 +379,9 @@ class Rig:
 
             frames = tqdm(frames, desc=f"rendering {trajectory.kind}", unit="frame")
         for k in frames:
+            t0 = clock()
             set_configuration(self.bullet_arm, solution.q[k])
+            stages["checks: joints set, FK agreement"] += clock() - t0
             render_started = time.perf_counter()
             frame = self.renderer.render(poses[k], others_in_view=bool(links_seen[k]))
             render_seconds += time.perf_counter() - render_started
@@ -490,7 +514,31 @@ def _parser() -> argparse.ArgumentParser:
         default="auto",
         help="renderer (auto: EGL if it starts, else TinyRenderer)",
     )
+    parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="also print where the capture's time went (ms per frame per stage)",
+    )
+    parser.add_argument(
+        "--verbose",
+        action="store_true",
+        help="show what PyBullet and its EGL plugin print (kept in a log file otherwise)",
+    )
     return parser
+
+
+def profile_table(stage_seconds: dict[str, float], n_frames: int, total_s: float) -> str:
+    """Text table of seconds per stage: total, ms per frame and share of ``total_s``."""
+    width = max(len(name) for name in [*stage_seconds, "other (Python glue, bookkeeping)"])
+    lines = [f"{'stage':{width}s}  {'s':>7s}  {'ms/frame':>9s}  {'share':>6s}"]
+    other = total_s - sum(stage_seconds.values())
+    for name, seconds in [*stage_seconds.items(), ("other (Python glue, bookkeeping)", other)]:
+        lines.append(
+            f"{name:{width}s}  {seconds:7.3f}  {1e3 * seconds / n_frames:9.2f}  "
+            f"{100 * seconds / total_s:5.1f}%"
+        )
+    lines.append(f"{'total':{width}s}  {total_s:7.3f}  {1e3 * total_s / n_frames:9.2f}  100.0%")
+    return "\n".join(lines)
 
 
 def _json_value(value: float) -> float | None:
@@ -579,15 +627,21 @@ def main(argv: list[str] | None = None) -> int:
         scene = fig2_scene(camera_start_world_T_camera=start, texture=args.texture, seed=args.seed)
     except ValueError as error:
         parser.error(str(error))
+    if args.verbose:
+        from robots._output import set_verbose
+
+        set_verbose(True)
+    started = time.perf_counter()
+    rig = Rig(scene, settings=RigSettings(backend=args.backend))
     try:
-        result = capture(
-            scene,
-            trajectory,
-            settings=RigSettings(backend=args.backend),
-            progress=sys.stderr.isatty(),
-        )
+        rig.check_reachable(trajectory)  # IK is cheap: refuse before the scene is built
+        with rig:
+            result = rig.capture(trajectory, progress=sys.stderr.isatty() and not args.profile)
+            stages = collections.Counter(rig.stage_seconds)
+            stages.update(rig.renderer.stage_seconds)
     except IKError as error:  # e.g. --frames so many that the camera leaves the arm's reach
         parser.error(str(error))
+    written = time.perf_counter()
     metrics = write_capture(
         result,
         out,
@@ -602,6 +656,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     summary = {key: value for key, value in metrics.items() if key != "settings"}
     print(json.dumps({"out": str(out), **summary}))
+    if args.profile:
+        stages["writing PNGs, capture.npz, capture.json"] = time.perf_counter() - written
+        total = time.perf_counter() - started
+        print(f"profile of {result.n_frames} frames ({args.motion}), {total:.2f} s in all:")
+        print(profile_table(dict(stages), result.n_frames, total))
     return 0
 
 

@@ -31,11 +31,13 @@ See docs/rendering.md for the measured costs, the flicker measure and the choice
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import functools
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -344,6 +346,10 @@ class Renderer:
         # Lookup: raw segmentation id -> is it a scene body? (ids of bodies made later: no)
         self._is_scene_id = np.zeros(int(self._scene_ids.max()) + 1, dtype=bool)
         self._is_scene_id[self._scene_ids] = True
+        # Seconds spent per stage of render(), summed over frames (python -m robots.capture
+        # --profile prints them).
+        self.stage_seconds: collections.Counter[str] = collections.Counter()
+        self.frames_rendered = 0
 
     def render(self, world_T_camera: np.ndarray, *, others_in_view: bool = True) -> Frame:
         """Render the pose ``world_T_camera`` (4 x 4, metres) into a :class:`Frame`.
@@ -365,6 +371,8 @@ class Renderer:
             )
         if not others_in_view:
             kwargs["flags"] = p.ER_NO_SEGMENTATION_MASK
+        clock = time.perf_counter
+        t0 = clock()
         with captured(stderr=False):
             _, _, rgba, zbuffer, raw_seg = p.getCameraImage(
                 fine.width,
@@ -375,11 +383,14 @@ class Renderer:
                 physicsClientId=self.client_id,
                 **kwargs,
             )
+        t1 = clock()
         s = self.supersample
         rgb, grey = block_mean_rgb_grey(
             np.asarray(rgba, dtype=np.uint8).reshape(fine.height, fine.width, 4), s
         )
+        t2 = clock()
         depth, labels = _cast_rays(self._boxes, pose, self.intrinsics, self._rays_camera)
+        t3 = clock()
         if others_in_view:
             # Bodies outside the scene (the robot, markers) are known only to the renderer's
             # buffers: where a block sees one, depth is the block's mean inverse z-buffer depth,
@@ -395,12 +406,20 @@ class Renderer:
                 zbuffer_depth = 1.0 / _block_mean(1.0 / z_fine, s)
                 depth = np.where(other_fraction > 0, zbuffer_depth, depth)
                 labels = np.where(other_fraction > 0.5, -1, labels).astype(np.int32)
-        return Frame(
+        frame = Frame(
             rgb=rgb,
             grey=grey,
             depth_m=depth.astype(np.float32),
             segmentation=labels.astype(np.int32),
         )
+        t4 = clock()
+        stages = self.stage_seconds
+        stages["getCameraImage (EGL draw and readback)"] += t1 - t0
+        stages["block means, rgb and grey"] += t2 - t1
+        stages["ray cast (depth, labels)"] += t3 - t2
+        stages["segmentation of other bodies, output"] += t4 - t3
+        self.frames_rendered += 1
+        return frame
 
 
 def translate_subpixel(image: np.ndarray, shift_px: float, *, pad_px: int = 32) -> np.ndarray:

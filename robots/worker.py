@@ -6,14 +6,16 @@ them once per process. Each run asks it for a scene (:meth:`Worker.load`); the w
 previous scene's bodies and builds the new ones in the same client, and the arm stays.
 
 The rule that keeps a warm run bit-identical to the same run in a fresh process (tested): the
-bodies of the client get the same ids, in the same order, as a fresh :class:`robots.capture.Rig`
-gives them (scene bodies first, then the arm and its camera housing). PyBullet hands out the ids
-of removed bodies again, last removed first, and the EGL plugin's images depend on them
-(measured: rebuilt with other ids, a scene renders with another body's texture or other
-shading). So the worker removes bodies in reverse order of creation; a scene with the same number
-of bodies as the last one takes back its ids and the arm stays; one with another number has the
-arm removed and loaded again after it (0.3 s). Every swap is checked: ids that differ from the
-fresh layout raise RuntimeError rather than render differently.
+bodies get the same ids, in the same order, as a fresh :class:`robots.capture.Rig` gives them
+(scene bodies first, then the arm and its camera housing), and nothing is loaded into a client
+after a body that came before it was removed. Measured: PyBullet hands out the ids of removed
+bodies again, last removed first; a scene rebuilt under other ids renders with another body's
+texture or other shading, and textures loaded after the arm was removed and loaded again come
+out blank. So the worker removes a scene's bodies last-created first, and the next scene, if it
+has as many bodies, takes back their ids while the arm stays; a scene with another number of
+bodies gets a new client (0.5 s; the Pinocchio model, imports and compiled kernels stay warm).
+Every swap is checked: ids that differ from a fresh client's raise RuntimeError rather than
+render differently.
 
 Usage (one worker per process; only one EGL client can be open in a process)::
 
@@ -80,7 +82,9 @@ class Worker:
         self._scene: Scene | None = None
         self._scene_bodies: SceneBodies | None = None
         self._arm: PyBulletArm | None = None
+        self._n_scene_bodies = 0
         self.runs = 0  # scenes loaded so far
+        self.reconnects = 0  # new clients opened for a scene with another number of bodies
 
     @property
     def backend(self) -> str:
@@ -117,8 +121,9 @@ class Worker:
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a robots.scene.Scene, got {type(scene).__name__}")
         n_bodies = len(scene.obstacles) + 1
-        keep_arm = self._scene_bodies is not None and self._n_scene_bodies() == n_bodies
-        self._remove(keep_arm=keep_arm)
+        if self._arm is not None and self._n_scene_bodies != n_bodies:
+            self._reconnect()
+        self._remove_scene()
         try:
             bodies = build_scene(
                 self.client_id,
@@ -126,13 +131,14 @@ class Worker:
                 asset_dir=self.asset_dir,
                 textures=TextureSettings() if textures is None else textures,
             )
-            if not keep_arm:
+            if self._arm is None:
                 self._arm = load_pybullet(
                     self.client_id, self.asset_dir, self.key.arm_name, mount=self.key.mount
                 )
         except BaseException:
-            self._remove_everything()
+            self._reconnect()  # nothing half-built is kept
             raise
+        self._n_scene_bodies = n_bodies
         assert self._arm is not None
         self._scene, self._scene_bodies = scene, bodies
         fresh = tuple(range(n_bodies + 2))
@@ -145,27 +151,19 @@ class Worker:
         self.runs += 1
         return bodies, self._arm
 
-    def _n_scene_bodies(self) -> int:
-        assert self._scene_bodies is not None
-        return len(self._scene_bodies.obstacle_body_ids) + 1
-
-    def _remove(self, *, keep_arm: bool) -> None:
-        ids = []
+    def _remove_scene(self) -> None:
+        """Remove the scene's bodies, last created first, so the next scene gets their ids."""
         if self._scene_bodies is not None:
-            ids += [*self._scene_bodies.obstacle_body_ids, self._scene_bodies.background_body_id]
-        if self._arm is not None and not keep_arm:
-            ids += list(self._arm.body_ids)
-            self._arm = None
-        for body in sorted(ids, reverse=True):
-            p.removeBody(body, physicsClientId=self.client_id)
+            ids = [*self._scene_bodies.obstacle_body_ids, self._scene_bodies.background_body_id]
+            for body in sorted(ids, reverse=True):
+                p.removeBody(body, physicsClientId=self.client_id)
         self._scene = self._scene_bodies = None
 
-    def _remove_everything(self) -> None:
-        """After a failed build: every body of the client goes, so the next load starts afresh."""
-        ids = [
-            p.getBodyUniqueId(i, physicsClientId=self.client_id)
-            for i in range(p.getNumBodies(physicsClientId=self.client_id))
-        ]
-        for body in sorted(ids, reverse=True):
-            p.removeBody(body, physicsClientId=self.client_id)
+    def _reconnect(self) -> None:
+        """A new client in place of the old one (the arm is loaded again with the next scene)."""
+        self._connection.__exit__(None, None, None)
+        self.client_id = None
         self._scene = self._scene_bodies = self._arm = None
+        self._connection = connect(renderer=self.key.backend)
+        self.client_id = self._connection.__enter__()
+        self.reconnects += 1

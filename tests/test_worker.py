@@ -61,14 +61,17 @@ OTHER_FIG2 = fig2_scene(camera_start_world_T_camera=START, seed=7, texture="ston
 @pytest.mark.skipif(not egl_available(), reason="the EGL renderer does not start here")
 def test_warm_worker_gives_the_captures_of_a_fresh_client():
     fresh = _capture(SCENE)
+    # Before: a scene with as many bodies (its bodies go, the arm stays), or one with more (a new
+    # client); either way SCENE's textures are loaded for the first time in the worker.
     with Worker() as worker:
-        # Before: another scene with as many bodies (the arm stays), and one with more (the arm
-        # is loaded again), so that both ways of swapping are exercised.
         _capture(OTHER_FIG2, worker)
         warm_same_count = _capture(SCENE, worker)
+        assert (worker.runs, worker.reconnects) == (2, 0)
+    with Worker() as worker:
         _capture(GAP, worker)
         warm_other_count = _capture(SCENE, worker)
-        assert worker.runs == 4
+        _capture(GAP, worker)
+        assert (worker.runs, worker.reconnects) == (3, 2)
     for warm in (warm_same_count, warm_other_count):
         for a, b in zip(fresh, warm, strict=True):
             _assert_identical(a, b)
