@@ -35,11 +35,13 @@ import collections
 import contextlib
 import dataclasses
 import functools
+import os
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
@@ -155,7 +157,34 @@ print("EGL-OK")
 
 @functools.cache
 def egl_available() -> bool:
-    """Whether the EGL renderer plugin starts here (probed once, in a subprocess)."""
+    """Whether the EGL renderer plugin starts here (probed in a subprocess, remembered).
+
+    The answer is passed to child processes (environment variable ``RIG_EGL``), and a positive
+    one is kept in the user cache (:func:`_probe_record`), keyed by this machine, the Python
+    executable and the files of PyBullet, its EGL plugin and the system's libEGL (path and
+    modification time), so a changed installation is probed again. A negative answer is never
+    kept: the next process probes again.
+    """
+    remembered = os.environ.get(_EGL_ENV)
+    if remembered in ("0", "1"):
+        return remembered == "1"
+    record = _probe_record()
+    if record is not None and record.is_file():
+        ok = True
+    else:
+        ok = _probe_egl()
+        if ok and record is not None:
+            with contextlib.suppress(OSError):
+                record.parent.mkdir(parents=True, exist_ok=True)
+                record.write_text("EGL-OK\n")
+    os.environ[_EGL_ENV] = "1" if ok else "0"
+    return ok
+
+
+_EGL_ENV = "RIG_EGL"
+
+
+def _probe_egl() -> bool:
     try:
         result = subprocess.run(
             [sys.executable, "-c", _EGL_PROBE],
@@ -167,6 +196,35 @@ def egl_available() -> bool:
     except (OSError, subprocess.TimeoutExpired):
         return False
     return result.returncode == 0 and "EGL-OK" in result.stdout
+
+
+def _probe_record() -> Path | None:
+    """Where a positive probe is remembered, or None if the files it depends on are not found."""
+    import ctypes.util
+    import hashlib
+    import importlib.util
+    import platform
+
+    from robots._output import log_path
+
+    parts = [platform.node(), sys.executable]
+    libegl = ctypes.util.find_library("EGL")
+    candidates = [importlib.util.find_spec(name) for name in ("pybullet", "eglRenderer")]
+    files = [spec.origin for spec in candidates if spec is not None and spec.origin]
+    if libegl is None or len(files) != 2:
+        return None
+    for folder in ("/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/usr/lib"):
+        if (Path(folder) / libegl).exists():
+            files.append(str(Path(folder) / libegl))
+            break
+    for name in files:
+        try:
+            stat = os.stat(name)
+        except OSError:
+            return None
+        parts.append(f"{os.path.realpath(name)}:{stat.st_mtime_ns}:{stat.st_size}")
+    key = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:20]
+    return log_path().parent / f"egl-probe-{key}.ok"
 
 
 def _load_egl(client_id: int) -> int:

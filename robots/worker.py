@@ -61,7 +61,9 @@ class Worker:
 
     Use as a context manager (or call :meth:`close`). ``backend``, ``arm_name`` and ``mount`` are
     fixed for the worker's life; a :class:`robots.capture.Rig` given this worker must ask for the
-    same (ValueError otherwise).
+    same (ValueError otherwise). PyBullet keeps every texture a client has loaded (removing a body
+    does not free it; a gap scene's are about 40 MB): once a scene would take the client past
+    ``max_textures`` distinct (texture, seed) pairs, the worker opens a new client for it.
     """
 
     def __init__(
@@ -70,7 +72,10 @@ class Worker:
         backend: str = "auto",
         arm_name: str = DEFAULT_ARM,
         mount: CameraMount | None = None,
+        max_textures: int = 24,
     ) -> None:
+        if isinstance(max_textures, bool) or not isinstance(max_textures, int) or max_textures < 1:
+            raise ValueError(f"max_textures must be a positive integer, got {max_textures!r}")
         self.key = WorkerKey(
             arm_name=arm_name, mount=CameraMount() if mount is None else mount, backend=backend
         )
@@ -83,6 +88,8 @@ class Worker:
         self._scene_bodies: SceneBodies | None = None
         self._arm: PyBulletArm | None = None
         self._n_scene_bodies = 0
+        self._textures: set[tuple[str, int]] = set()  # (texture, seed) loaded in this client
+        self.max_textures = max_textures
         self.runs = 0  # scenes loaded so far
         self.reconnects = 0  # new clients opened for a scene with another number of bodies
 
@@ -121,7 +128,12 @@ class Worker:
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a robots.scene.Scene, got {type(scene).__name__}")
         n_bodies = len(scene.obstacles) + 1
-        if self._arm is not None and self._n_scene_bodies != n_bodies:
+        textures = TextureSettings() if textures is None else textures
+        wanted = {(o.texture, o.seed) for o in scene.obstacles}
+        wanted.add((scene.background.texture, scene.background.seed))
+        if self._arm is not None and (
+            self._n_scene_bodies != n_bodies or len(self._textures | wanted) > self.max_textures
+        ):
             self._reconnect()
         self._remove_scene()
         try:
@@ -129,7 +141,7 @@ class Worker:
                 self.client_id,
                 scene,
                 asset_dir=self.asset_dir,
-                textures=TextureSettings() if textures is None else textures,
+                textures=textures,
             )
             if self._arm is None:
                 self._arm = load_pybullet(
@@ -139,6 +151,7 @@ class Worker:
             self._reconnect()  # nothing half-built is kept
             raise
         self._n_scene_bodies = n_bodies
+        self._textures |= wanted
         assert self._arm is not None
         self._scene, self._scene_bodies = scene, bodies
         fresh = tuple(range(n_bodies + 2))
@@ -164,6 +177,7 @@ class Worker:
         self._connection.__exit__(None, None, None)
         self.client_id = None
         self._scene = self._scene_bodies = self._arm = None
+        self._textures = set()
         self._connection = connect(renderer=self.key.backend)
         self.client_id = self._connection.__enter__()
         self.reconnects += 1

@@ -409,3 +409,43 @@ def test_a_second_egl_client_is_refused_and_the_first_keeps_rendering(client, tm
     with connect(renderer="tiny"):  # Tiny clients alongside are fine
         pass
     np.testing.assert_array_equal(renderer.render(START).grey, first.grey)
+
+
+def test_the_egl_answer_is_passed_on_and_a_positive_probe_remembered(monkeypatch, tmp_path):
+    from robots import render
+
+    monkeypatch.setenv("RIG_LOG", str(tmp_path / "log" / "pybullet.log"))
+    try:
+        # A parent's answer, in the environment, is taken as it is: no probe.
+        monkeypatch.setattr(render, "_probe_egl", lambda: pytest.fail("probed"))
+        monkeypatch.setenv("RIG_EGL", "0")
+        render.egl_available.cache_clear()
+        assert render.egl_available() is False
+        # Without it: probed once, a positive answer kept beside the log, and passed on.
+        monkeypatch.delenv("RIG_EGL")
+        calls = []
+        monkeypatch.setattr(render, "_probe_egl", lambda: calls.append(1) or True)
+        render.egl_available.cache_clear()
+        record = render._probe_record()
+        assert record is None or not record.exists()
+        assert render.egl_available() is True
+        assert calls == [1]
+        import os
+
+        assert os.environ["RIG_EGL"] == "1"
+        if record is not None:
+            assert record.parent == tmp_path / "log" and record.is_file()
+            monkeypatch.delenv("RIG_EGL")
+            render.egl_available.cache_clear()
+            assert render.egl_available() is True
+            assert calls == [1]  # remembered, not probed again
+        # A negative probe is not remembered.
+        if record is not None:
+            record.unlink()
+        monkeypatch.delenv("RIG_EGL", raising=False)
+        monkeypatch.setattr(render, "_probe_egl", lambda: calls.append(0) or False)
+        render.egl_available.cache_clear()
+        assert render.egl_available() is False
+        assert record is None or not record.exists()
+    finally:
+        render.egl_available.cache_clear()

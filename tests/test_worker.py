@@ -58,6 +58,7 @@ GAP = gap_scene(camera_start_world_T_camera=START, seed=2, gap_offset_m=0.03)
 OTHER_FIG2 = fig2_scene(camera_start_world_T_camera=START, seed=7, texture="stone")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not egl_available(), reason="the EGL renderer does not start here")
 def test_warm_worker_gives_the_captures_of_a_fresh_client():
     fresh = _capture(SCENE)
@@ -112,3 +113,23 @@ def test_worker_key_is_what_the_rig_settings_ask_for():
             "mount": dataclasses.asdict(settings.mount),
             "backend": settings.backend,
         }
+
+
+@pytest.mark.skipif(not egl_available(), reason="the EGL renderer does not start here")
+def test_a_worker_full_of_textures_starts_a_new_client_and_renders_the_same():
+    trajectory = _forward(3)
+    with Rig(OTHER_FIG2) as rig:
+        fresh = rig.capture(trajectory)
+    with Worker(max_textures=3) as worker:
+        with Rig(SCENE, worker=worker) as rig:
+            rig.capture(trajectory)
+        with Rig(OTHER_FIG2, worker=worker) as rig:  # 2 + 2 textures > 3: a new client
+            warm = rig.capture(trajectory)
+        assert worker.reconnects == 1
+    _assert_identical(fresh, warm)
+
+
+def test_max_textures_must_be_a_positive_integer():
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="max_textures"):
+            Worker(backend="tiny", max_textures=bad)
