@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     context = multiprocessing.get_context("spawn")
     records: list[dict] = []
     with context.Pool(args.workers) as pool:
-        iterator = pool.imap(_one, jobs)
+        iterator = pool.imap(_one, jobs, chunksize=len(POLICIES))  # a layout per worker
         if sys.stderr.isatty():
             from tqdm import tqdm
 

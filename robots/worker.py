@@ -17,7 +17,8 @@ bodies gets a new client (0.5 s; the Pinocchio model, imports and compiled kerne
 Every swap is checked: ids that differ from a fresh client's raise RuntimeError rather than
 render differently.
 
-Usage (one worker per process; only one EGL client can be open in a process)::
+A scene equal to the one loaded is kept as it is (its bodies are static; a Rig sets the arm at
+every frame). Usage (one worker per process; only one EGL client can be open in a process)::
 
     with Worker() as worker:
         for settings in jobs:
@@ -90,7 +91,9 @@ class Worker:
         self._n_scene_bodies = 0
         self._textures: set[tuple[str, int]] = set()  # (texture, seed) loaded in this client
         self.max_textures = max_textures
-        self.runs = 0  # scenes loaded so far
+        self._texture_settings: TextureSettings | None = None
+        self.runs = 0  # scenes asked for so far
+        self.reuses = 0  # of which the scene already loaded, kept as it was
         self.reconnects = 0  # new clients opened for a scene with another number of bodies
 
     @property
@@ -129,6 +132,16 @@ class Worker:
             raise ValueError(f"scene must be a robots.scene.Scene, got {type(scene).__name__}")
         n_bodies = len(scene.obstacles) + 1
         textures = TextureSettings() if textures is None else textures
+        if (
+            self._scene == scene
+            and self._texture_settings == textures
+            and self._scene_bodies is not None
+            and self._arm is not None
+        ):
+            # The same static scene again (the sweep runs every policy on one layout): keep it.
+            self.runs += 1
+            self.reuses += 1
+            return self._scene_bodies, self._arm
         wanted = {(o.texture, o.seed) for o in scene.obstacles}
         wanted.add((scene.background.texture, scene.background.seed))
         if self._arm is not None and (
@@ -151,6 +164,7 @@ class Worker:
             self._reconnect()  # nothing half-built is kept
             raise
         self._n_scene_bodies = n_bodies
+        self._texture_settings = textures
         self._textures |= wanted
         assert self._arm is not None
         self._scene, self._scene_bodies = scene, bodies

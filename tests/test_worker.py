@@ -116,7 +116,7 @@ def test_worker_key_is_what_the_rig_settings_ask_for():
 
 
 @pytest.mark.skipif(not egl_available(), reason="the EGL renderer does not start here")
-def test_a_worker_full_of_textures_starts_a_new_client_and_renders_the_same():
+def test_a_full_worker_starts_a_new_client_and_the_same_scene_is_kept_both_rendering_the_same():
     trajectory = _forward(3)
     with Rig(OTHER_FIG2) as rig:
         fresh = rig.capture(trajectory)
@@ -125,8 +125,11 @@ def test_a_worker_full_of_textures_starts_a_new_client_and_renders_the_same():
             rig.capture(trajectory)
         with Rig(OTHER_FIG2, worker=worker) as rig:  # 2 + 2 textures > 3: a new client
             warm = rig.capture(trajectory)
-        assert worker.reconnects == 1
+        with Rig(OTHER_FIG2, worker=worker) as rig:  # the same scene again: kept as it is
+            again = rig.capture(trajectory)
+        assert (worker.runs, worker.reconnects, worker.reuses) == (3, 1, 1)
     _assert_identical(fresh, warm)
+    _assert_identical(fresh, again)
 
 
 def test_max_textures_must_be_a_positive_integer():
