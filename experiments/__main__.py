@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 SINGLE = ("forward", "parallel", "pan", "tilt", "roll", "pan_forward")
+SWEEP_FLAGS: tuple[str, ...] = ()  # extra flags of the gap sweep's step (its command line's)
 
 
 @dataclass(frozen=True)
@@ -106,7 +107,9 @@ def _gap_sweep(runs: int) -> Callable[..., str]:
         with contextlib.redirect_stdout(stdout):
             _checked(
                 "gap_sweep",
-                gap_sweep.main(["--runs", str(runs), "--out", str(results / "gap_sweep")]),
+                gap_sweep.main(
+                    ["--runs", str(runs), "--out", str(results / "gap_sweep"), *SWEEP_FLAGS]
+                ),
             )
         return "gap_sweep: " + stdout.getvalue().strip().splitlines()[-1]
 

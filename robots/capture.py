@@ -64,6 +64,10 @@ MOTIONS = ("forward", "parallel", "pan", "tilt", "roll")
 DEFAULT_FRAMES = 24
 DEFAULT_SPEED_M_PER_FRAME = 0.005  # [m/frame] forward and parallel
 DEFAULT_SPEED_DEG_PER_FRAME = 0.2  # [deg/frame] pan, tilt and roll
+# [m] margin on the arm's collision boxes for the test that lets the renderer skip its
+# segmentation pass: the visual meshes need not lie inside the collision boxes (not measured;
+# a safety margin, a frame within it is rendered with the pass, exactly as before)
+VISUAL_MARGIN_M = 0.05
 
 
 class RigError(RuntimeError):
@@ -136,7 +140,11 @@ def count_robot_pixels(segmentation: np.ndarray) -> np.ndarray:
 
 
 def links_in_view(
-    arm: PyBulletArm, world_T_camera: np.ndarray, intrinsics: Intrinsics
+    arm: PyBulletArm,
+    world_T_camera: np.ndarray,
+    intrinsics: Intrinsics,
+    *,
+    margin_m: float = 0.0,
 ) -> tuple[int, ...]:
     """PyBullet link indices of the arm whose bounding box may be inside the camera's view.
 
@@ -145,7 +153,9 @@ def links_in_view(
     (the near plane, or one of the four image-border planes through the optical centre, at the
     outer edges of the border pixels). So an empty result proves the arm is out of view, whatever
     the renderer's segmentation rule; a non-empty one means "look at the pixels". The camera
-    housing has no visual shape and is not checked.
+    housing has no visual shape and is not checked. ``margin_m`` grows every box on all sides,
+    for a test that must also cover the visual meshes, which need not lie inside the collision
+    boxes.
     """
     camera_T_world = np.linalg.inv(np.asarray(world_T_camera, dtype=float))
     x_min = (-0.5 - intrinsics.cx) / intrinsics.fx
@@ -159,7 +169,7 @@ def links_in_view(
             np.array(corner)
             for corner in p.getAABB(arm.body_id, link, physicsClientId=arm.client_id)
         )
-        corners = np.where(signs == 0, low, high)
+        corners = np.where(signs == 0, low - margin_m, high + margin_m)
         x, y, z = (corners @ camera_T_world[:3, :3].T + camera_T_world[:3, 3]).T
         outside = (
             np.all(z < intrinsics.near_m)
@@ -333,6 +343,7 @@ class Rig:
         # 2. PyBullet's arm at the IK angles: camera pose agreement, contacts, clearance.
         fk_disagreement = np.empty(n_frames)
         links_seen = np.empty(n_frames, dtype=np.int64)
+        arm_may_show = np.empty(n_frames, dtype=bool)
         contacts = np.empty(n_frames, dtype=np.int64)
         clearance = np.empty(n_frames)
         clock = time.perf_counter
@@ -358,6 +369,13 @@ class Rig:
             contacts[k] = report.count
             t2 = clock()
             links_seen[k] = len(links_in_view(self.bullet_arm, poses[k], self.intrinsics))
+            # Whether the renderer must look for the arm in its segmentation buffer.
+            arm_may_show[k] = bool(
+                links_seen[k]
+                or links_in_view(
+                    self.bullet_arm, poses[k], self.intrinsics, margin_m=VISUAL_MARGIN_M
+                )
+            )
             clearance[k] = report.min_clearance_m
             stages["checks: joints set, FK agreement"] += t1 - t0
             stages["checks: contacts and clearance"] += t2 - t1
@@ -380,7 +398,7 @@ class Rig:
             set_configuration(self.bullet_arm, solution.q[k])
             stages["checks: joints set, FK agreement"] += clock() - t0
             render_started = time.perf_counter()
-            frame = self.renderer.render(poses[k], others_in_view=bool(links_seen[k]))
+            frame = self.renderer.render(poses[k], others_in_view=bool(arm_may_show[k]))
             render_seconds += time.perf_counter() - render_started
             grey[k], rgb[k], depth[k], segmentation[k] = (
                 frame.grey,
