@@ -2,8 +2,8 @@
 
 The steps are the table :data:`STEPS`, in the order of results/README.md: the theory figure
 (experiments.theory), the single-motion experiments of Figs. 3-6 (forward, parallel, pan, tilt,
-roll, pan while moving forward), the gap run of Figs. 7-9, the detector-vs-DIS speed benchmark
-and the Monte Carlo gap sweep; then results/README.md, a table of every experiment's metrics
+roll, pan while moving forward), the gap run of Figs. 7-9, the detector-vs-DIS speed benchmark,
+the streaming command on a rendered clip (experiments.stream_demo) and the Monte Carlo gap sweep; then results/README.md, a table of every experiment's metrics
 against its expected pattern, with the figures.
 
 Independent steps run side by side in ``--jobs`` worker processes (default: one per core), each
@@ -99,6 +99,14 @@ def _benchmark(results: Path, worker) -> str:
     )
 
 
+def _stream(results: Path, worker) -> str:
+    from experiments import stream_demo
+
+    out = results / "stream"
+    _checked("stream", stream_demo.main(["--out", str(out)]))
+    return f"stream: the streaming command on a rendered clip; wrote {out}"
+
+
 def _gap_sweep(runs: int) -> Callable[..., str]:
     def run(results: Path, worker) -> str:
         from experiments import gap_sweep
@@ -123,6 +131,8 @@ def steps(*, sweep_runs: int = 20) -> tuple[Step, ...]:
         *(Step(name, _single(name), rig=True) for name in SINGLE),
         Step("gap_run", _gap_run, rig=True),
         Step("benchmark", _benchmark, alone=True),
+        # Alone: it opens an EGL client of its own, and a process holds one at a time.
+        Step("stream", _stream, alone=True),
         Step("gap_sweep", _gap_sweep(sweep_runs), alone=True),
     )
 

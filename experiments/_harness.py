@@ -210,6 +210,14 @@ def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
         metavar="WxH",
         help="image size in pixels (default: %(default)s)",
     )
+    ap.add_argument(
+        "--video",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="also write a three-panel mp4 (arm, camera, hazard map) and a GIF beside it",
+    )
+    ap.add_argument("--gui", action="store_true", help="replay the run in PyBullet's GUI")
     add_verbose_flag(ap)
     return ap
 
@@ -573,10 +581,14 @@ def run(
     *,
     progress: bool = False,
     worker: Worker | None = None,
+    video: Path | None = None,
+    gui: bool = False,
 ) -> dict:
     """Run one experiment end to end and write its outputs into ``out``; returns metrics.
 
     worker: a warm :class:`robots.worker.Worker` to capture in (same outputs as without one).
+    ``video``: also write experiments._video's three-panel video there; ``gui``: replay the run
+    in PyBullet's GUI (needs a display).
     """
     from robots.capture import capture
 
@@ -715,6 +727,13 @@ def run(
     write_figure(out / "divergence.png", fig)
     plt.close(fig)
     write_json(out / "metrics.json", metrics)
+    if video is not None or gui:
+        from experiments import _video
+
+        if video is not None:
+            _video.write_video(video, scene, cap, frames, speed, levels)
+        if gui:
+            _video.replay_gui(scene, cap.q)
     return metrics
 
 
@@ -748,7 +767,19 @@ def main(
         set_verbose(True)
     try:
         settings = settings_from_args(args)
-        metrics = run(experiment, settings, args.out, progress=sys.stderr.isatty(), worker=worker)
+        if args.gui:
+            from experiments._video import check_gui
+
+            check_gui()
+        metrics = run(
+            experiment,
+            settings,
+            args.out,
+            progress=sys.stderr.isatty(),
+            video=args.video,
+            gui=args.gui,
+            worker=worker,
+        )
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

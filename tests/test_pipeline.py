@@ -13,10 +13,10 @@ def test_every_experiment_is_a_step_once_in_report_order():
     names = [step.name for step in pipeline.steps()]
     assert len(set(names)) == len(names)
     assert names[: 1 + len(pipeline.SINGLE)] == ["theory", *pipeline.SINGLE]
-    assert names[-3:] == ["gap_run", "benchmark", "gap_sweep"]
+    assert names[-4:] == ["gap_run", "benchmark", "stream", "gap_sweep"]
     # What times itself or spreads over the cores itself runs alone; what renders gets a rig.
     alone = {step.name for step in pipeline.steps() if step.alone}
-    assert alone == {"benchmark", "gap_sweep"}
+    assert alone == {"benchmark", "stream", "gap_sweep"}
     rig = {step.name for step in pipeline.steps() if step.rig}
     assert rig == {*pipeline.SINGLE, "gap_run"}
 
