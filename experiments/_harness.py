@@ -46,6 +46,7 @@ from divergence.scoring import score_hazard_map
 from robots.camera import Intrinsics
 from robots.scene import Scene, fig2_scene
 from robots.textures import NAMED_IMAGES, TEXTURE_FAMILIES, check_texture
+from robots.worker import Worker
 
 CRUISE_SPEED_M_PER_FRAME = 0.003  # [m/frame] the robot's forward speed: the hazard levels' speed
 HFOV_DEG = 30.0  # [deg] the paper's camera: about 30 x 20 degrees
@@ -222,7 +223,17 @@ def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
         help="also write a three-panel mp4 (arm, camera, hazard map) and a GIF beside it",
     )
     ap.add_argument("--gui", action="store_true", help="replay the run in PyBullet's GUI")
+    add_verbose_flag(ap)
     return ap
+
+
+def add_verbose_flag(ap: argparse.ArgumentParser) -> None:
+    """--verbose: let the simulator's C-level output (GL banner, plugin lines) through."""
+    ap.add_argument(
+        "--verbose",
+        action="store_true",
+        help="show what PyBullet and its EGL plugin print (kept in a log file otherwise)",
+    )
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
@@ -577,12 +588,16 @@ def run(
     out: Path,
     *,
     progress: bool = False,
+    worker: Worker | None = None,
     video: Path | None = None,
     gui: bool = False,
 ) -> dict:
     """Run one experiment end to end and write its outputs into ``out``; returns metrics.
+
+    worker: a warm :class:`robots.worker.Worker` to capture in (same outputs as without one).
     ``video``: also write experiments._video's three-panel video there; ``gui``: replay the run
-    in PyBullet's GUI (needs a display)."""
+    in PyBullet's GUI (needs a display).
+    """
     from robots.capture import capture
 
     check_settings(settings)
@@ -600,7 +615,7 @@ def run(
     traj = make_trajectory(experiment, settings, start)
     motion_px = check_trajectory(scene, traj, intrinsics, params, settings)
 
-    cap = capture(scene, traj, intrinsics=intrinsics, progress=progress)
+    cap = capture(scene, traj, intrinsics=intrinsics, progress=progress, worker=worker)
 
     rng = np.random.default_rng(settings.seed)
     frames = cap.grey.astype(np.float64) + rng.normal(
@@ -731,9 +746,34 @@ def run(
     return metrics
 
 
-def main(experiment: Experiment, description: str, argv: list[str] | None = None) -> int:
-    """Command line of an experiment script: parse, run, print the verdict."""
+def summary_line(experiment: Experiment, out: Path) -> str:
+    """One line: the verdict and the checked metrics, read back from ``out/metrics.json``."""
+    metrics = json.loads((Path(out) / "metrics.json").read_text())
+    checks = ", ".join(
+        f"{c['metric']} = {c['value'] if c['value'] is None else round(c['value'], 3)} "
+        f"{c['comparison']} {c['threshold']}"
+        for c in metrics["expected"]
+    )
+    verdict = "reproduced" if metrics["passed"] else "NOT reproduced"
+    return f"{experiment.name} ({experiment.figure}): {verdict} ({checks}); wrote {out}"
+
+
+def main(
+    experiment: Experiment,
+    description: str,
+    argv: list[str] | None = None,
+    *,
+    worker: Worker | None = None,
+) -> int:
+    """Command line of an experiment script: parse, run, print the verdict.
+
+    worker: a warm robots.worker.Worker to capture in (``python -m experiments all`` passes one).
+    """
     args = parser(experiment, description).parse_args(argv)
+    if args.verbose:
+        from robots._output import set_verbose
+
+        set_verbose(True)
     try:
         settings = settings_from_args(args)
         if args.gui:
@@ -747,6 +787,7 @@ def main(experiment: Experiment, description: str, argv: list[str] | None = None
             progress=sys.stderr.isatty(),
             video=args.video,
             gui=args.gui,
+            worker=worker,
         )
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)

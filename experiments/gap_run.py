@@ -36,6 +36,7 @@ from divergence.hazard import HazardLevels, hazard_image
 from experiments._harness import (
     HFOV_DEG,
     add_scene_flags,
+    add_verbose_flag,
     check_scene_values,
     write_figure,
     write_json,
@@ -44,6 +45,7 @@ from experiments._harness import (
 from robots.camera import Intrinsics
 from robots.scene import Scene, gap_scene
 from robots.textures import check_texture
+from robots.worker import Worker
 
 POLICIES = ("detector", "dis", "straight")
 TURN_STEP_RAD = math.radians(2.0)  # [rad/frame] how fast a turn is carried out (captured as a pan)
@@ -148,8 +150,12 @@ def check_reachable(scene: Scene, start: np.ndarray) -> None:
         ) from error
 
 
-def run(settings: GapSettings, *, progress: bool = False) -> dict:
-    """The closed loop; returns the result (path, headings, maps, verdict)."""
+def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None = None) -> dict:
+    """The closed loop; returns the result (path, headings, maps, verdict).
+
+    worker: a warm :class:`robots.worker.Worker` to run in (its client and arm are reused; the
+    result is bit-identical to a run without one); None opens a client for this run only.
+    """
     from robots.capture import Rig
 
     start = trajectories.default_start_pose()
@@ -183,7 +189,7 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
 
         steps_bar = tqdm(steps_bar, desc=f"gap run ({settings.policy})", unit="step")
     captures = []  # [(Capture, "forward" | "turn")], for --video
-    with Rig(scene, intrinsics=intrinsics) as rig:
+    with Rig(scene, intrinsics=intrinsics, worker=worker) as rig:
         for step in steps_bar:
             try:
                 cap = rig.capture(
@@ -414,11 +420,17 @@ def parser() -> argparse.ArgumentParser:
         help="also write a three-panel mp4 (arm, camera, hazard map) and a GIF beside it",
     )
     ap.add_argument("--gui", action="store_true", help="replay the run in PyBullet's GUI")
+    add_verbose_flag(ap)
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, worker: Worker | None = None) -> int:
+    """Command line; ``worker``: a warm robots.worker.Worker to run in (same result)."""
     args = parser().parse_args(argv)
+    if args.verbose:
+        from robots._output import set_verbose
+
+        set_verbose(True)
     try:
         settings = GapSettings(
             seed=args.seed,
@@ -435,7 +447,7 @@ def main(argv: list[str] | None = None) -> int:
             from experiments._video import check_gui
 
             check_gui()
-        result = run(settings, progress=sys.stderr.isatty())
+        result = run(settings, progress=sys.stderr.isatty(), worker=worker)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

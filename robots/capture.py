@@ -17,6 +17,7 @@ within the reported IK error (< 0.1 mm, < 0.01 deg) and FK disagreement (< 1e-6 
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import itertools
 import json
@@ -57,11 +58,16 @@ from robots.contacts import ContactSettings, check_contacts
 from robots.render import Renderer, connect
 from robots.scene import Scene, build_scene, fig2_scene
 from robots.textures import TEXTURE_FAMILIES
+from robots.worker import Worker, WorkerKey
 
 MOTIONS = ("forward", "parallel", "pan", "tilt", "roll")
 DEFAULT_FRAMES = 24
 DEFAULT_SPEED_M_PER_FRAME = 0.005  # [m/frame] forward and parallel
 DEFAULT_SPEED_DEG_PER_FRAME = 0.2  # [deg/frame] pan, tilt and roll
+# [m] margin on the arm's collision boxes for the test that lets the renderer skip its
+# segmentation pass: the visual meshes need not lie inside the collision boxes (not measured;
+# a safety margin, a frame within it is rendered with the pass, exactly as before)
+VISUAL_MARGIN_M = 0.05
 
 
 class RigError(RuntimeError):
@@ -134,7 +140,11 @@ def count_robot_pixels(segmentation: np.ndarray) -> np.ndarray:
 
 
 def links_in_view(
-    arm: PyBulletArm, world_T_camera: np.ndarray, intrinsics: Intrinsics
+    arm: PyBulletArm,
+    world_T_camera: np.ndarray,
+    intrinsics: Intrinsics,
+    *,
+    margin_m: float = 0.0,
 ) -> tuple[int, ...]:
     """PyBullet link indices of the arm whose bounding box may be inside the camera's view.
 
@@ -143,7 +153,9 @@ def links_in_view(
     (the near plane, or one of the four image-border planes through the optical centre, at the
     outer edges of the border pixels). So an empty result proves the arm is out of view, whatever
     the renderer's segmentation rule; a non-empty one means "look at the pixels". The camera
-    housing has no visual shape and is not checked.
+    housing has no visual shape and is not checked. ``margin_m`` grows every box on all sides,
+    for a test that must also cover the visual meshes, which need not lie inside the collision
+    boxes.
     """
     camera_T_world = np.linalg.inv(np.asarray(world_T_camera, dtype=float))
     x_min = (-0.5 - intrinsics.cx) / intrinsics.fx
@@ -157,7 +169,7 @@ def links_in_view(
             np.array(corner)
             for corner in p.getAABB(arm.body_id, link, physicsClientId=arm.client_id)
         )
-        corners = np.where(signs == 0, low, high)
+        corners = np.where(signs == 0, low - margin_m, high + margin_m)
         x, y, z = (corners @ camera_T_world[:3, :3].T + camera_T_world[:3, 3]).T
         outside = (
             np.all(z < intrinsics.near_m)
@@ -196,6 +208,7 @@ class Rig:
         intrinsics: Intrinsics | None = None,
         settings: RigSettings | None = None,
         q_start: np.ndarray | None = None,
+        worker: Worker | None = None,
     ) -> None:
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a robots.scene.Scene, got {type(scene).__name__}")
@@ -205,7 +218,24 @@ class Rig:
         self.scene = scene
         self.intrinsics = intrinsics
         self.settings = RigSettings() if settings is None else settings
-        self.pin_arm = load_pinocchio(self.settings.arm_name, mount=self.settings.mount)
+        if worker is not None:
+            if not isinstance(worker, Worker):
+                raise ValueError(
+                    f"worker must be a robots.worker.Worker, got {type(worker).__name__}"
+                )
+            wanted = WorkerKey(
+                arm_name=self.settings.arm_name,
+                mount=self.settings.mount,
+                backend=self.settings.backend,
+            )
+            if worker.key != wanted:
+                raise ValueError(f"the worker was made for {worker.key}, this rig needs {wanted}")
+        self.worker = worker
+        self.pin_arm = (
+            worker.pin_arm
+            if worker is not None
+            else load_pinocchio(self.settings.arm_name, mount=self.settings.mount)
+        )
         self._pin_data = self.pin_arm.model.createData()
         self._q_seed = None if q_start is None else np.array(q_start, dtype=float)
         self.q: np.ndarray | None = None  # (nq,) [rad] where the arm is; None before a capture
@@ -213,17 +243,33 @@ class Rig:
         self.world_T_camera: np.ndarray | None = None
         self.client_id: int | None = None
         self._stack: contextlib.ExitStack | None = None
+        # Seconds per stage of set-up and capture, summed (python -m robots.capture --profile).
+        self.stage_seconds: collections.Counter[str] = collections.Counter()
 
     def __enter__(self) -> Rig:
         stack = contextlib.ExitStack()
+        clock = time.perf_counter
+        stages = self.stage_seconds
         try:
-            asset_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rig-")))
-            # The renderer is chosen when the client opens: EGL must be loaded before any body.
-            self.client_id = stack.enter_context(connect(renderer=self.settings.backend))
-            self.scene_bodies = build_scene(self.client_id, self.scene, asset_dir=asset_dir)
-            self.bullet_arm = load_pybullet(
-                self.client_id, asset_dir, self.settings.arm_name, mount=self.settings.mount
-            )
+            if self.worker is not None:
+                t0 = clock()
+                self.client_id = self.worker.client_id
+                self.scene_bodies, self.bullet_arm = self.worker.load(self.scene)
+                stages["set-up: scene swap in the warm worker"] += clock() - t0
+            else:
+                t0 = clock()
+                asset_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rig-")))
+                # The renderer is chosen when the client opens: EGL must be loaded before any body.
+                self.client_id = stack.enter_context(connect(renderer=self.settings.backend))
+                t1 = clock()
+                self.scene_bodies = build_scene(self.client_id, self.scene, asset_dir=asset_dir)
+                t2 = clock()
+                self.bullet_arm = load_pybullet(
+                    self.client_id, asset_dir, self.settings.arm_name, mount=self.settings.mount
+                )
+                stages["set-up: connect (EGL plugin)"] += t1 - t0
+                stages["set-up: scene (textures, meshes, upload)"] += t2 - t1
+                stages["set-up: arm (URDF, meshes)"] += clock() - t2
             self.renderer = Renderer(
                 self.client_id,
                 self.intrinsics,
@@ -297,9 +343,14 @@ class Rig:
         # 2. PyBullet's arm at the IK angles: camera pose agreement, contacts, clearance.
         fk_disagreement = np.empty(n_frames)
         links_seen = np.empty(n_frames, dtype=np.int64)
+        arm_may_show = np.empty(n_frames, dtype=bool)
         contacts = np.empty(n_frames, dtype=np.int64)
         clearance = np.empty(n_frames)
+        clock = time.perf_counter
+        stages = self.stage_seconds
+        stages["inverse kinematics"] += ik_seconds
         for k in range(n_frames):
+            t0 = clock()
             set_configuration(self.bullet_arm, solution.q[k])
             bullet = camera_pose_pybullet(self.bullet_arm)
             pinocchio = camera_pose_pinocchio(self.pin_arm, self._pin_data, solution.q[k])
@@ -309,14 +360,26 @@ class Rig:
                     f"frame {k} of {n_frames}: PyBullet and Pinocchio disagree on the camera "
                     f"position by {fk_disagreement[k]:.3e} m > {self.settings.fk_tolerance_m} m"
                 )
+            t1 = clock()
             report = check_contacts(
                 self.bullet_arm,
                 self.scene_bodies.obstacle_body_ids,
                 settings=self.settings.contacts,
             )
             contacts[k] = report.count
+            t2 = clock()
             links_seen[k] = len(links_in_view(self.bullet_arm, poses[k], self.intrinsics))
+            # Whether the renderer must look for the arm in its segmentation buffer.
+            arm_may_show[k] = bool(
+                links_seen[k]
+                or links_in_view(
+                    self.bullet_arm, poses[k], self.intrinsics, margin_m=VISUAL_MARGIN_M
+                )
+            )
             clearance[k] = report.min_clearance_m
+            stages["checks: joints set, FK agreement"] += t1 - t0
+            stages["checks: contacts and clearance"] += t2 - t1
+            stages["checks: arm-in-view frustum test"] += clock() - t2
 
         # 3. Rendering.
         height, width = self.intrinsics.height, self.intrinsics.width
@@ -331,9 +394,11 @@ class Rig:
 
             frames = tqdm(frames, desc=f"rendering {trajectory.kind}", unit="frame")
         for k in frames:
+            t0 = clock()
             set_configuration(self.bullet_arm, solution.q[k])
+            stages["checks: joints set, FK agreement"] += clock() - t0
             render_started = time.perf_counter()
-            frame = self.renderer.render(poses[k])
+            frame = self.renderer.render(poses[k], others_in_view=bool(arm_may_show[k]))
             render_seconds += time.perf_counter() - render_started
             grey[k], rgb[k], depth[k], segmentation[k] = (
                 frame.grey,
@@ -391,14 +456,16 @@ def capture(
     q_start: np.ndarray | None = None,
     settings: RigSettings | None = None,
     progress: bool = False,
+    worker: Worker | None = None,
 ) -> Capture:
     """Capture one trajectory in a fresh :class:`Rig` (its own PyBullet client, always closed).
 
     ``intrinsics`` default: ``Intrinsics.default()`` (the paper's 320 x 210, 30 deg camera).
     ``q_start`` (nq,) rad: IK seed for the first pose (default: the arm's elbow-up seed).
+    ``worker``: a :class:`robots.worker.Worker` whose client the rig uses instead of its own.
     """
     trajectory = _check_trajectory(trajectory)
-    rig = Rig(scene, intrinsics=intrinsics, settings=settings, q_start=q_start)
+    rig = Rig(scene, intrinsics=intrinsics, settings=settings, q_start=q_start, worker=worker)
     rig.check_reachable(trajectory)  # IK is cheap: refuse before textures and scene are built
     with rig:
         return rig.capture(trajectory, progress=progress)
@@ -462,7 +529,31 @@ def _parser() -> argparse.ArgumentParser:
         default="auto",
         help="renderer (auto: EGL if it starts, else TinyRenderer)",
     )
+    parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="also print where the capture's time went (ms per frame per stage)",
+    )
+    parser.add_argument(
+        "--verbose",
+        action="store_true",
+        help="show what PyBullet and its EGL plugin print (kept in a log file otherwise)",
+    )
     return parser
+
+
+def profile_table(stage_seconds: dict[str, float], n_frames: int, total_s: float) -> str:
+    """Text table of seconds per stage: total, ms per frame and share of ``total_s``."""
+    width = max(len(name) for name in [*stage_seconds, "other (Python glue, bookkeeping)"])
+    lines = [f"{'stage':{width}s}  {'s':>7s}  {'ms/frame':>9s}  {'share':>6s}"]
+    other = total_s - sum(stage_seconds.values())
+    for name, seconds in [*stage_seconds.items(), ("other (Python glue, bookkeeping)", other)]:
+        lines.append(
+            f"{name:{width}s}  {seconds:7.3f}  {1e3 * seconds / n_frames:9.2f}  "
+            f"{100 * seconds / total_s:5.1f}%"
+        )
+    lines.append(f"{'total':{width}s}  {total_s:7.3f}  {1e3 * total_s / n_frames:9.2f}  100.0%")
+    return "\n".join(lines)
 
 
 def _json_value(value: float) -> float | None:
@@ -551,15 +642,21 @@ def main(argv: list[str] | None = None) -> int:
         scene = fig2_scene(camera_start_world_T_camera=start, texture=args.texture, seed=args.seed)
     except ValueError as error:
         parser.error(str(error))
+    if args.verbose:
+        from robots._output import set_verbose
+
+        set_verbose(True)
+    started = time.perf_counter()
+    rig = Rig(scene, settings=RigSettings(backend=args.backend))
     try:
-        result = capture(
-            scene,
-            trajectory,
-            settings=RigSettings(backend=args.backend),
-            progress=sys.stderr.isatty(),
-        )
+        rig.check_reachable(trajectory)  # IK is cheap: refuse before the scene is built
+        with rig:
+            result = rig.capture(trajectory, progress=sys.stderr.isatty() and not args.profile)
+            stages = collections.Counter(rig.stage_seconds)
+            stages.update(rig.renderer.stage_seconds)
     except IKError as error:  # e.g. --frames so many that the camera leaves the arm's reach
         parser.error(str(error))
+    written = time.perf_counter()
     metrics = write_capture(
         result,
         out,
@@ -574,6 +671,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     summary = {key: value for key, value in metrics.items() if key != "settings"}
     print(json.dumps({"out": str(out), **summary}))
+    if args.profile:
+        stages["writing PNGs, capture.npz, capture.json"] = time.perf_counter() - written
+        total = time.perf_counter() - started
+        print(f"profile of {result.n_frames} frames ({args.motion}), {total:.2f} s in all:")
+        print(profile_table(dict(stages), result.n_frames, total))
     return 0
 
 
