@@ -2,9 +2,12 @@
 
 The steps are the table :data:`STEPS`, in the order of results/README.md: the theory figure
 (experiments.theory), the single-motion experiments of Figs. 3-6 (forward, parallel, pan, tilt,
-roll, pan while moving forward), the gap run of Figs. 7-9, the detector-vs-DIS speed benchmark,
-the streaming command on a rendered clip (experiments.stream_demo) and the Monte Carlo gap sweep; then results/README.md, a table of every experiment's metrics
-against its expected pattern, with the figures.
+roll, pan while moving forward), Figs. 3-6 again on the `wall` texture and on the portrait
+photograph (results/textures/), the gap run of Figs. 7-9, the error model's calibration study
+(divergence.calibration, default grid), the detector-vs-DIS speed benchmark, the streaming
+command on a rendered clip (experiments.stream_demo) and the Monte Carlo gap sweep; then
+results/README.md, a table of every experiment's metrics against its expected pattern, with the
+figures.
 
 Independent steps run side by side in ``--jobs`` worker processes (default: one per core), each
 keeping one warm rig (robots.worker.Worker) for the steps it is given; every step writes only its
@@ -33,6 +36,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from experiments._report import OTHER_TEXTURES, TEXTURE_EXPERIMENTS
+
 SINGLE = ("forward", "parallel", "pan", "tilt", "roll", "pan_forward")
 SWEEP_FLAGS: tuple[str, ...] = ()  # extra flags of the gap sweep's step (its command line's)
 
@@ -59,19 +64,30 @@ def _theory(results: Path, worker) -> str:
     return f"theory: analytic D_phi maps and bounds; wrote {results / 'theory'}"
 
 
-def _single(name: str) -> Callable[..., str]:
+def _single(name: str, texture: str | None = None) -> Callable[..., str]:
+    """A Figs. 3-6 experiment; with ``texture``, on that obstacle texture (results/textures/)."""
+
     def run(results: Path, worker) -> str:
-        from experiments import _harness
+        from experiments import _harness, _report
 
         module = importlib.import_module(f"experiments.{name}")
-        out = results / name
-        _checked(
-            name,
-            _harness.main(module.EXPERIMENT, module.__doc__, ["--out", str(out)], worker=worker),
-        )
-        return _harness.summary_line(module.EXPERIMENT, out)
+        out = results / name if texture is None else _report.texture_results(results, texture, name)
+        flags = ["--out", str(out)] + ([] if texture is None else ["--texture", texture])
+        _checked(name, _harness.main(module.EXPERIMENT, module.__doc__, flags, worker=worker))
+        line = _harness.summary_line(module.EXPERIMENT, out)
+        return line if texture is None else f"{line} [{texture}]"
 
     return run
+
+
+def _calibration(results: Path, worker) -> str:
+    from divergence import calibration
+
+    out = results / "calibration"
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        _checked("calibration", calibration.main(["--out", str(out)]))
+    return f"calibration: the default grid of the error model's calibration study; wrote {out}"
 
 
 def _gap_run(results: Path, worker) -> str:
@@ -129,7 +145,13 @@ def steps(*, sweep_runs: int = 20) -> tuple[Step, ...]:
     return (
         Step("theory", _theory),
         *(Step(name, _single(name), rig=True) for name in SINGLE),
+        *(
+            Step(f"{name}_{texture}", _single(name, texture), rig=True)
+            for texture in OTHER_TEXTURES
+            for name in TEXTURE_EXPERIMENTS
+        ),
         Step("gap_run", _gap_run, rig=True),
+        Step("calibration", _calibration),
         Step("benchmark", _benchmark, alone=True),
         # Alone: it opens an EGL client of its own, and a process holds one at a time.
         Step("stream", _stream, alone=True),

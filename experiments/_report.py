@@ -81,6 +81,7 @@ def write_results_readme(
 
     g = _load(results / "gap_run" / "metrics.json")
     lines += _texture_section(results)
+    lines += _calibration_section(results)
     lines += ["## Figs. 7-9: the gap run", ""]
     if g is not None:
         lines += [
@@ -240,4 +241,49 @@ def _texture_section(results: Path) -> list[str]:
         figure = texture_results(results, t, "forward") / "figure.png"
         if figure.exists():
             lines += [f"![forward, {t}]({figure.relative_to(results).as_posix()})", ""]
+    return lines
+
+
+def _calibration_section(results: Path) -> list[str]:
+    """The error model's calibration study: how many cells meet the targets, and the worst."""
+    c = _load(results / "calibration" / "calibration.json")
+    if c is None:
+        return []
+    from divergence.calibration import failures
+
+    cells = c["cells"]
+    missing = [r for r in cells if failures(r)]
+    targets = c["settings"]["targets"]
+
+    def worst(key: str, pick) -> str:
+        values = [r[key] for r in cells if r.get(key) is not None]
+        return _fmt(pick(values)) if values else "n/a"
+
+    lines = [
+        "## Calibration of the error model (python -m divergence.calibration)",
+        "",
+        "Sequences whose D_phi is known exactly (texture images under translation, roll, pan, tilt,",
+        "zoom and a two-layer scene; seeded noise, 8-bit rounding); z = (D - D_true) / stderr over",
+        "the informative pixels. Targets per cell: |z| <= 3 for at least "
+        f"{targets['coverage_3']:.0%} and |z| <= 2 for at least {targets['coverage_2']:.0%} of the "
+        f"samples; where D = 0, danger at most {targets['danger_fraction']:.1%} and caution at most "
+        f"{targets['caution_fraction']:.0%} of the pixels (docs/detector.md has the study in full).",
+        "",
+        f"Default grid ({c['settings'].get('command', '')}): {len(cells)} cells, "
+        f"{len(cells) - len(missing)} meet every target; worst coverage within 3 standard errors "
+        f"{worst('coverage_3', min)}, within 2 {worst('coverage_2', min)}; worst danger where "
+        f"D = 0 {worst('danger_fraction', max)}, caution {worst('caution_fraction', max)}.",
+        "",
+    ]
+    if missing:
+        lines += ["| texture | motion | noise (grey) | light | noise model | misses |"]
+        lines += ["| --- | --- | --- | --- | --- | --- |"]
+        for r in missing:
+            lines.append(
+                f"| {r['texture']} | {r['motion']} | {r['noise_grey']} | {r.get('photometric', '')} "
+                f"| {r.get('noise_model', '')} | {', '.join(failures(r))} |"
+            )
+        lines.append("")
+    if (results / "calibration" / "calibration.png").exists():
+        lines += ["![calibration](calibration/calibration.png)", ""]
     return lines

@@ -27,3 +27,31 @@ def test_the_other_textures_table_shows_each_texture_beside_the_bark(tmp_path):
     assert row == "| roll | danger_fraction | <= 0.01 | 0.001 (yes) | 0.250 (no) | (not run) |"
     # Nothing run: no section at all.
     assert _report._texture_section(tmp_path / "empty") == []
+
+
+def test_the_calibration_section_counts_the_cells_that_miss(tmp_path):
+    good = {
+        "texture": "bark",
+        "motion": "roll 0.3",
+        "noise_grey": 1.0,
+        "coverage_3": 0.999,
+        "coverage_2": 0.98,
+        "danger_fraction": 0.0,
+        "caution_fraction": 0.001,
+    }
+    bad = {**good, "texture": "portrait", "coverage_3": 0.95}
+    targets = {
+        "coverage_3": 0.99,
+        "coverage_2": 0.95,
+        "danger_fraction": 0.005,
+        "caution_fraction": 0.02,
+    }
+    (tmp_path / "calibration").mkdir()
+    (tmp_path / "calibration" / "calibration.json").write_text(
+        json.dumps({"cells": [good, bad], "settings": {"targets": targets, "command": "cmd"}})
+    )
+    lines = _report._calibration_section(tmp_path)
+    assert any("2 cells, 1 meet every target" in line for line in lines)
+    assert any(
+        line.startswith("| portrait | roll 0.3 |") and "coverage_3" in line for line in lines
+    )
