@@ -45,6 +45,12 @@ from robots.camera import Intrinsics
 from robots.scene import Scene, gap_scene
 
 POLICIES = ("detector", "dis", "straight")
+
+
+class LayoutUnreachable(ValueError):
+    """The arm cannot carry the camera through this layout (raised before the run starts)."""
+
+
 TURN_STEP_RAD = math.radians(2.0)  # [rad/frame] how fast a turn is carried out (captured as a pan)
 # The wall seen through the gap is "distant" (the paper): beyond the caution distance for the whole
 # run, so what the rule steers by is the slabs, not the wall.
@@ -109,7 +115,7 @@ def layout(scene: Scene) -> dict:
 
 
 def check_reachable(scene: Scene, start: np.ndarray) -> None:
-    """ValueError before the run if the arm cannot carry the camera through this gap.
+    """:class:`LayoutUnreachable` before the run if the arm cannot carry the camera through the gap.
 
     The arm must follow the straight line from the start to the gap's centre beyond the far face,
     and turn there 30 degrees either way (the widest heading the rule allows per step).
@@ -138,7 +144,7 @@ def check_reachable(scene: Scene, start: np.ndarray) -> None:
         q0 = initial_configuration(arm, poses[0])
         solve_trajectory(arm.model, arm.camera_frame_id, np.array(poses), q0)
     except IKError as error:
-        raise ValueError(
+        raise LayoutUnreachable(
             f"the arm cannot carry the camera through this gap layout: {error}"
         ) from error
 

@@ -4,7 +4,9 @@ Draws --runs random layouts (gap offset, gap width, obstacle distance, texture f
 seeded generator and runs the gap run (experiments.gap_run) on each with three policies on the
 same layout: the divergence detector, the DIS dense-flow baseline feeding the same navigation
 rule, and driving straight ahead. Runs in parallel across the local cores (one PyBullet client per
-worker process). A layout the arm cannot reach is reported and left out, not counted as a failure.
+worker process). A layout the arm cannot reach (``LayoutUnreachable``, found before the run) is
+reported and left out for every policy; any other error of a run is recorded with its message and
+counted as a failed run of that policy (``errors`` in the summary).
 
 Writes results/gap_sweep/summary.json ("runs", "success_rate", "success_rate_ci95" (Wilson 95 %
 interval), "baselines" with "straight" and "dis", per-run records) and summary.png.
@@ -25,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments._harness import write_figure, write_json
-from experiments.gap_run import POLICIES, GapSettings, run
+from experiments.gap_run import POLICIES, GapSettings, LayoutUnreachable, run
 from robots.textures import TEXTURE_FAMILIES
 
 
@@ -85,8 +87,16 @@ def _one(job: tuple[dict, str]) -> dict:
     )
     try:
         result = run(settings)
-    except ValueError as error:
+    except LayoutUnreachable as error:
         return {**layout, "policy": policy, "unreachable": str(error)}
+    except Exception as error:  # recorded as a failed run of this policy, never dropped
+        return {
+            **layout,
+            "policy": policy,
+            "success": False,
+            "collided": False,
+            "error": f"{type(error).__name__}: {error}",
+        }
     return {
         **layout,
         "policy": policy,
@@ -100,6 +110,12 @@ def _one(job: tuple[dict, str]) -> dict:
 
 
 def summarise(records: list[dict]) -> dict:
+    """Success, collisions and errors per policy over the reachable layouts.
+
+    A layout with an ``unreachable`` record is left out for every policy; a record with an
+    ``error`` is a failed run of its policy (in ``runs``, not in ``successes``, counted in
+    ``errors``).
+    """
     unreachable = sorted({r["run"] for r in records if "unreachable" in r})
     by_policy = {}
     for policy in POLICIES:
@@ -111,6 +127,7 @@ def summarise(records: list[dict]) -> dict:
             "success_rate": wins / len(done) if done else None,
             "success_rate_ci95": list(wilson_interval(wins, len(done))),
             "collisions": sum(bool(r["collided"]) for r in done),
+            "errors": sum("error" in r for r in done),
         }
     main = by_policy["detector"]
     return {
@@ -118,6 +135,7 @@ def summarise(records: list[dict]) -> dict:
         "success_rate": main["success_rate"],
         "success_rate_ci95": main["success_rate_ci95"],
         "collisions": main["collisions"],
+        "errors": main["errors"],
         "baselines": {"straight": by_policy["straight"], "dis": by_policy["dis"]},
         "unreachable_layouts": unreachable,
     }
