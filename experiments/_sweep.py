@@ -1,0 +1,348 @@
+"""The sweep engine: independent jobs on a Dask cluster, each result appended to ``runs.jsonl``.
+
+A sweep is a list of :class:`Job` (a key, a seed, a policy and JSON-serialisable settings) and a
+job function ``fn(job) -> {"outcome": str, "metrics": dict}`` that must be a pure function of the
+job: the same job gives the same record whatever the worker, the number of workers or the order
+in which jobs finish. :func:`run_jobs` sends the jobs that are not yet in ``OUT/runs.jsonl`` to a
+Dask cluster (``dask.distributed``) and appends each record to that file the moment its job
+finishes (one JSON object per line, flushed and synced), so rerunning the same command resumes: a
+job already recorded is not run again. A job that raises is recorded with ``outcome`` ``"error"``
+and its message, and the sweep goes on.
+
+Where the jobs run (:class:`EngineSettings`, flags from :func:`add_engine_flags`):
+
+- by default a ``LocalCluster`` of ``--workers`` processes (one thread each) on this machine. Its
+  scheduler, nannies and workers listen on 127.0.0.1 only and the dashboards are off, so nothing
+  on the network can reach it (a Dask scheduler runs whatever its clients send it);
+- ``--scheduler tcp://HOST:PORT``: an existing cluster (``dask scheduler`` and ``dask worker``
+  processes with this project installed). Plain TCP is unauthenticated and unencrypted: only on a
+  trusted network;
+- ``--scheduler tls://HOST:PORT`` with ``--tls-ca-file``, ``--tls-cert`` and ``--tls-key``: a
+  cluster that requires TLS (``distributed.security.Security``, encryption required).
+
+Worker processes run one job at a time with one thread for OpenMP, BLAS and OpenCV (set before
+numpy is imported in a worker: Dask's nanny sets ``OMP_NUM_THREADS`` and the like when it spawns
+the worker process, and :func:`_limit_threads` repeats it for workers started otherwise).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+RUNS_FILE = "runs.jsonl"
+_THREAD_VARIABLES = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMBA_NUM_THREADS",
+)
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of a sweep; with the job function, everything its result depends on."""
+
+    key: str  # unique within the sweep, e.g. "gap/0003/detector"
+    seed: int  # [-] the job's random seed
+    policy: str  # what is being evaluated (a sweep's column)
+    settings: dict = field(default_factory=dict)  # JSON-serialisable, logged with the result
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.key, str) or not self.key:
+            raise ValueError(f"Job key must be a non-empty string, got {self.key!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"Job seed must be a non-negative integer, got {self.seed!r}")
+        try:
+            json.dumps(self.settings, allow_nan=False)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"Job {self.key!r} settings must be plain JSON: {error}") from None
+
+
+@dataclass(frozen=True)
+class EngineSettings:
+    """Where a sweep's jobs run."""
+
+    workers: int = os.cpu_count() or 1  # [-] local worker processes (ignored with a scheduler)
+    scheduler: str | None = None  # address of an existing cluster, tcp://... or tls://...
+    tls_ca_file: Path | None = None  # CA certificate the scheduler's certificate is checked with
+    tls_cert: Path | None = None  # this client's certificate
+    tls_key: Path | None = None  # this client's private key
+
+    def __post_init__(self) -> None:
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"--workers must be an integer >= 1, got {self.workers!r}")
+        tls = (self.tls_ca_file, self.tls_cert, self.tls_key)
+        if self.scheduler is None:
+            if any(t is not None for t in tls):
+                raise ValueError(
+                    "--tls-ca-file, --tls-cert and --tls-key need --scheduler tls://..."
+                )
+            return
+        scheme = self.scheduler.split("://", 1)[0] if "://" in self.scheduler else ""
+        if scheme not in ("tcp", "tls"):
+            raise ValueError(
+                f"--scheduler must be tcp://HOST:PORT or tls://HOST:PORT, got {self.scheduler!r}"
+            )
+        if scheme == "tcp" and any(t is not None for t in tls):
+            raise ValueError(f"TLS files given but the scheduler is plain {self.scheduler!r}")
+        if scheme == "tls":
+            names = ("--tls-ca-file", "--tls-cert", "--tls-key")
+            missing = [n for n, t in zip(names, tls, strict=True) if t is None]
+            if missing:
+                raise ValueError(f"a tls:// scheduler needs {', '.join(missing)}")
+            for n, t in zip(names, tls, strict=True):
+                if not Path(t).is_file():
+                    raise ValueError(f"{n}: no such file {t}")
+
+
+def add_engine_flags(ap) -> None:
+    """The engine's flags on an ``argparse.ArgumentParser``."""
+    g = ap.add_argument_group("where the jobs run (Dask)")
+    g.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="local worker processes, on 127.0.0.1 only (default: the number of cores, %(default)s)",
+    )
+    g.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="send the jobs to an existing Dask scheduler instead, tcp://HOST:PORT (trusted "
+        "network only) or tls://HOST:PORT",
+    )
+    g.add_argument("--tls-ca-file", type=Path, metavar="PEM", help="CA certificate (tls://)")
+    g.add_argument("--tls-cert", type=Path, metavar="PEM", help="client certificate (tls://)")
+    g.add_argument("--tls-key", type=Path, metavar="PEM", help="client private key (tls://)")
+
+
+def engine_from_args(args) -> EngineSettings:
+    """:class:`EngineSettings` from parsed flags (ValueError on a bad combination)."""
+    return EngineSettings(
+        workers=args.workers,
+        scheduler=args.scheduler,
+        tls_ca_file=args.tls_ca_file,
+        tls_cert=args.tls_cert,
+        tls_key=args.tls_key,
+    )
+
+
+@contextlib.contextmanager
+def open_client(engine: EngineSettings) -> Iterator:
+    """A ``distributed.Client`` on the engine's cluster (a new local one by default), closed after."""
+    from distributed import Client, LocalCluster
+
+    if engine.scheduler is not None:
+        security = None
+        if engine.scheduler.startswith("tls://"):
+            from distributed.security import Security
+
+            security = Security(
+                tls_ca_file=str(engine.tls_ca_file),
+                tls_client_cert=str(engine.tls_cert),
+                tls_client_key=str(engine.tls_key),
+                require_encryption=True,
+            )
+        with Client(engine.scheduler, security=security) as client:
+            yield client
+        return
+    threads = {name: "1" for name in _THREAD_VARIABLES}
+    with (
+        LocalCluster(
+            n_workers=engine.workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            worker_dashboard_address=None,
+            env=threads,
+            silence_logs=40,  # logging.ERROR
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        yield client
+
+
+def _limit_threads() -> None:
+    for name in _THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+def _plain(value):
+    """JSON-safe copy: tuples to lists, numpy to Python, NaN to None, infinities to "inf"."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):
+        return _plain(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    return value
+
+
+def execute(fn: Callable[[Job], dict], job: Job) -> dict:
+    """Run one job where it is called; its record (an exception becomes an ``error`` record)."""
+    _limit_threads()
+    started = time.perf_counter()
+    error = None
+    try:
+        result = fn(job)
+        outcome, metrics = str(result["outcome"]), _plain(result.get("metrics", {}))
+    except Exception as exc:  # recorded and counted, the sweep goes on
+        outcome, metrics, error = "error", {}, f"{type(exc).__name__}: {exc}"
+    return {
+        "key": job.key,
+        "seed": job.seed,
+        "policy": job.policy,
+        "settings": job.settings,
+        "outcome": outcome,
+        "metrics": metrics,
+        "error": error,
+        "duration_s": time.perf_counter() - started,
+    }
+
+
+def read_runs(path: Path) -> list[dict]:
+    """The records in a ``runs.jsonl`` (missing file: none).
+
+    A last line without its newline is what a kill during the write leaves: it is dropped (and cut
+    from the file, atomically). Any other line that is not a JSON object raises ValueError.
+    """
+    path = Path(path)
+    if not path.exists():
+        return []
+    text = path.read_text()
+    lines = text.split("\n")
+    tail = lines.pop()  # "" when the file ends with a newline
+    records = []
+    for number, line in enumerate(lines, 1):
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            raise ValueError(f"{path}:{number} is not a JSON record: {line[:80]!r}") from None
+        if not isinstance(record, dict) or "key" not in record:
+            raise ValueError(f"{path}:{number} is not a run record (no 'key'): {line[:80]!r}")
+        records.append(record)
+    if tail:
+        from experiments._harness import _replace_atomically
+
+        _replace_atomically(path, "".join(line + "\n" for line in lines).encode())
+    return records
+
+
+def _append(handle, record: dict) -> None:
+    handle.write(json.dumps(record, allow_nan=False, sort_keys=True) + "\n")
+    handle.flush()
+    os.fsync(handle.fileno())
+
+
+def _same_job(record: dict, job: Job) -> bool:
+    plain = json.loads(json.dumps(job.settings))
+    return (record["seed"], record["policy"], record["settings"]) == (job.seed, job.policy, plain)
+
+
+def run_jobs(
+    fn: Callable[[Job], dict],
+    jobs: Sequence[Job],
+    out_dir: Path,
+    *,
+    engine: EngineSettings | None = None,
+    client=None,
+    progress: bool | None = None,
+    desc: str = "sweep",
+) -> list[dict]:
+    """Run every job not yet in ``out_dir/runs.jsonl``; return all the jobs' records in job order.
+
+    Parameters
+    ----------
+    fn : callable
+        ``fn(job) -> {"outcome": str, "metrics": dict}``, importable or picklable by value on the
+        workers; a pure function of the job.
+    jobs : sequence of Job
+        Unique keys. A key already recorded with other seed, policy or settings is a ValueError
+        (the folder belongs to another sweep).
+    out_dir : Path
+        Folder of ``runs.jsonl`` (created if needed).
+    engine : EngineSettings, optional
+        Where to run (default: a local cluster on every core). Ignored if ``client`` is given.
+    client : distributed.Client, optional
+        An open client to use instead of opening one.
+    progress : bool, optional
+        Show a progress bar (rate, time left); default when stderr is a terminal.
+
+    Returns
+    -------
+    list of dict
+        One record per job (key, seed, settings, policy, outcome, metrics, error, duration_s).
+    """
+    keys = [job.key for job in jobs]
+    if len(set(keys)) != len(keys):
+        raise ValueError("job keys must be unique")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / RUNS_FILE
+    by_key = {job.key: job for job in jobs}
+    done: dict[str, dict] = {}
+    for record in read_runs(path):
+        job = by_key.get(record["key"])
+        if job is None:
+            continue
+        if not _same_job(record, job):
+            raise ValueError(
+                f"{path} holds run {record['key']!r} with other settings than this sweep's: "
+                "use another --out, or remove that file to start again"
+            )
+        done.setdefault(record["key"], record)
+    todo = [job for job in jobs if job.key not in done]
+    show = sys.stderr.isatty() if progress is None else progress
+    if todo:
+        with contextlib.ExitStack() as stack:
+            if client is None:
+                client = stack.enter_context(open_client(engine or EngineSettings()))
+            handle = stack.enter_context(path.open("a"))
+            bar = None
+            if show:
+                from tqdm import tqdm
+
+                bar = stack.enter_context(
+                    tqdm(total=len(jobs), initial=len(done), desc=desc, unit="run")
+                )
+            from distributed import as_completed
+
+            futures = [client.submit(execute, fn, job, pure=False) for job in todo]
+            owner = {future.key: job for future, job in zip(futures, todo, strict=True)}
+            for future in as_completed(futures):
+                job = owner[future.key]
+                try:
+                    record = future.result()
+                except Exception as exc:  # the worker itself died (the job's errors are caught)
+                    record = {
+                        **execute(_raise, Job(job.key, job.seed, job.policy, job.settings)),
+                        "error": f"{type(exc).__name__}: {exc}",
+                    }
+                _append(handle, record)
+                done[job.key] = record
+                future.release()
+                if bar is not None:
+                    bar.update(1)
+    return [done[key] for key in keys]
+
+
+def _raise(job: Job) -> dict:
+    raise RuntimeError(f"job {job.key} was lost with its worker")
+
+
+def summary_key(record: dict) -> dict:
+    """A record without its timing: what must be identical between two runs of a sweep."""
+    return {k: v for k, v in record.items() if k != "duration_s"}
