@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 SINGLE = ("forward", "parallel", "pan", "tilt", "roll", "pan_forward")
+SWEEP_FLAGS = ("--policies", "detector,dis,straight", "--restart")  # the gap sweep, from scratch
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     timed(
         "gap_sweep",
         lambda: gap_sweep.main(
-            ["--runs", str(args.sweep_runs), "--out", str(args.results / "gap_sweep")]
+            ["--runs", str(args.sweep_runs), "--out", str(args.results / "gap_sweep"), *SWEEP_FLAGS]
         ),
     )
     _report.write_results_readme(args.results, SINGLE, timings)

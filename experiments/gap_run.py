@@ -32,6 +32,7 @@ from control.ik import IKError
 from control.navigation import NavigationParams, heading_change_rad, yawed
 from divergence.baseline import detect_dis
 from divergence.detector import DetectorParams, detect
+from divergence.ground_truth import accumulated_divergence, ground_truth_labels
 from divergence.hazard import HazardLevels, hazard_image
 from experiments._harness import (
     HFOV_DEG,
@@ -42,9 +43,10 @@ from experiments._harness import (
     write_png,
 )
 from robots.camera import Intrinsics
+from robots.layouts import FAMILIES, draw_layout
 from robots.scene import Scene, gap_scene
 
-POLICIES = ("detector", "dis", "straight")
+POLICIES = ("detector", "dis", "straight", "oracle")  # oracle: the ground-truth hazard map
 
 
 class LayoutUnreachable(ValueError):
@@ -72,6 +74,7 @@ class GapSettings:
     noise_sigma_grey: float = 1.0  # [grey levels] additive Gaussian image noise
     policy: str = "detector"  # what steers: the detector, the DIS baseline, or nothing (straight)
     max_steps: int = 16  # [-] the run stops after this many steps
+    family: str | None = None  # a robots.layouts family drawn from seed (the gap fields unused)
     navigation: NavigationParams = field(default_factory=NavigationParams)
 
     def __post_init__(self) -> None:
@@ -88,6 +91,8 @@ class GapSettings:
             raise ValueError(f"gap offset must be finite, got {self.gap_offset_m!r} m")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, got {self.max_steps!r}")
+        if self.family is not None and self.family not in FAMILIES:
+            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
 
 
 def build_scene(settings: GapSettings, start: np.ndarray) -> Scene:
@@ -114,29 +119,35 @@ def layout(scene: Scene) -> dict:
     }
 
 
-def check_reachable(scene: Scene, start: np.ndarray) -> None:
+def check_reachable(scene: Scene, start: np.ndarray, route_m: tuple | None = None) -> None:
     """:class:`LayoutUnreachable` before the run if the arm cannot carry the camera through the gap.
 
     The arm must follow the straight line from the start to the gap's centre beyond the far face,
-    and turn there 30 degrees either way (the widest heading the rule allows per step).
+    and turn there 30 degrees either way (the widest heading the rule allows per step); with
+    ``route_m`` ((x, y) world points of a drawn layout's passable route) it follows that instead.
     """
     from control.ik import solve_trajectory
     from robots.arm import initial_configuration, load_pinocchio
 
-    geo = layout(scene)
     arm = load_pinocchio()
-    goal = np.array(
-        [
-            geo["far_x_m"] + PAST_MARGIN_M + 0.03,
-            (geo["gap_left_y_m"] + geo["gap_right_y_m"]) / 2,
-            start[2, 3],
-        ]
-    )
-    poses = []
-    for s in np.linspace(0.0, 1.0, 12):
-        pose = start.copy()
-        pose[:3, 3] = start[:3, 3] + s * (goal - start[:3, 3])
-        poses.append(pose)
+    if route_m is not None:
+        poses = [start.copy() for _ in route_m]
+        for pose, (x, y) in zip(poses, route_m, strict=True):
+            pose[:2, 3] = (x, y)
+    else:
+        geo = layout(scene)
+        goal = np.array(
+            [
+                geo["far_x_m"] + PAST_MARGIN_M + 0.03,
+                (geo["gap_left_y_m"] + geo["gap_right_y_m"]) / 2,
+                start[2, 3],
+            ]
+        )
+        poses = []
+        for s in np.linspace(0.0, 1.0, 12):
+            pose = start.copy()
+            pose[:3, 3] = start[:3, 3] + s * (goal - start[:3, 3])
+            poses.append(pose)
     at_goal = poses[-1]
     sweep = np.r_[np.linspace(0.0, 30.0, 7)[1:], np.linspace(30.0, -30.0, 13)[1:]]
     poses.extend(yawed(at_goal, math.radians(a)) for a in sweep)
@@ -154,9 +165,14 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
     from robots.capture import Rig
 
     start = trajectories.default_start_pose()
-    scene = build_scene(settings, start)
-    check_reachable(scene, start)
-    geo = layout(scene)
+    if settings.family is None:
+        scene = build_scene(settings, start)
+        check_reachable(scene, start)
+        geo = layout(scene)
+    else:
+        drawn = draw_layout(settings.family, settings.seed, camera_start_world_T_camera=start)
+        scene, geo = drawn.scene, drawn.geometry()
+        check_reachable(scene, start, drawn.route_m)
     nav = settings.navigation
     intrinsics = Intrinsics.from_fov(320, 210, HFOV_DEG)
     # Near the slabs the image moves faster than 2 px/frame at the sides: two coarse levels
@@ -218,9 +234,15 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
                     det = detect(
                         frames, intrinsics.K, speed_m_per_frame=speed, params=params, levels=levels
                     )
-                else:
+                    labels = det.labels
+                elif settings.policy == "dis":
                     det = detect_dis(frames, intrinsics.K, speed_m_per_frame=speed, levels=levels)
-                labels = det.labels
+                    labels = det.labels
+                else:  # oracle: the analytic divergence of the rendered depth and exact motion
+                    truth = accumulated_divergence(
+                        cap.depth_m, intrinsics.K, cap.twists, params.phis
+                    )
+                    labels = ground_truth_labels(truth, speed_m_per_frame=speed, levels=levels)
                 yaw, section, indices = heading_change_rad(labels, intrinsics.K, nav)
             record.update(
                 {
@@ -252,7 +274,9 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
 
     end = np.asarray(path[-1])
     past = bool(end[0] >= geo["far_x_m"] + PAST_MARGIN_M)
-    inside_gap = bool(geo["gap_right_y_m"] < end[1] < geo["gap_left_y_m"])
+    inside_gap = geo["gap_left_y_m"] is None or bool(
+        geo["gap_right_y_m"] < end[1] < geo["gap_left_y_m"]
+    )
     success = (not collided) and left_workspace is None and past and inside_gap
     return {
         "experiment": "gap_run",
@@ -398,7 +422,14 @@ def parser() -> argparse.ArgumentParser:
         "--policy",
         choices=POLICIES,
         default=d.policy,
-        help="what steers: the divergence detector, the DIS baseline, or none (default: %(default)s)",
+        help="what steers: the divergence detector, the DIS baseline, none, or the ground-truth "
+        "hazard map (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--family",
+        choices=FAMILIES,
+        help="draw the layout of this family from --seed (robots.layouts) instead of the two "
+        "slabs of --gap-width and --gap-offset",
     )
     ap.add_argument(
         "--max-steps", type=int, default=d.max_steps, help="step limit (default: %(default)s)"
@@ -418,6 +449,7 @@ def main(argv: list[str] | None = None) -> int:
             noise_sigma_grey=args.noise,
             policy=args.policy,
             max_steps=args.max_steps,
+            family=args.family,
         )
         result = run(settings, progress=sys.stderr.isatty())
     except ValueError as error:

@@ -1,39 +1,60 @@
-"""Monte Carlo over gap layouts: how reliably does divergence alone find the gap?
+"""Monte Carlo over gap layouts: how reliably does divergence alone find the way through?
 
-Draws --runs random layouts (gap offset, gap width, obstacle distance, texture family) from a
-seeded generator and runs the gap run (experiments.gap_run) on each with three policies on the
-same layout: the divergence detector, the DIS dense-flow baseline feeding the same navigation
-rule, and driving straight ahead. Runs in parallel across the local cores (one PyBullet client per
-worker process). A layout the arm cannot reach (``LayoutUnreachable``, found before the run) is
-reported and left out for every policy; any other error of a run is recorded with its message and
-counted as a failed run of that policy (``errors`` in the summary).
+Draws --runs seeded layouts of each layout family (robots.layouts: gap, narrow, offset, staggered,
+second-obstacle, clutter) and runs the closed loop of experiments.gap_run on each with every
+policy on the same layout: the divergence detector, the DIS dense-flow baseline feeding the same
+navigation rule, driving straight ahead, and an oracle steering by the analytic ground-truth
+hazard map. The ``gap`` family's layouts are drawn in sequence from --seed by
+:func:`draw_layouts` (gap offset, width, obstacle distance, texture among bark, brick and stone),
+as the sweep has always drawn them; every other family's layout i is ``robots.layouts`` drawn
+from its own seed, which ``python -m experiments.gap_run --family F --seed N`` reproduces.
 
-Writes results/gap_sweep/summary.json ("runs", "success_rate", "success_rate_ci95" (Wilson 95 %
-interval), "baselines" with "straight" and "dis", per-run records) and summary.png.
+The jobs run on the sweep engine (experiments._sweep: a local Dask cluster on 127.0.0.1, or an
+existing one with --scheduler); each finished run is appended to OUT/runs.jsonl at once and a
+rerun of the same command resumes from it (--restart starts again). A layout the arm cannot reach
+(``LayoutUnreachable``, found before the run) is reported and left out for every policy; any
+other error of a run is recorded with its message and counted as a failed run of that policy.
 
-Run: `python -m experiments.gap_sweep [--runs N] [--seed N] [--workers N] [--out DIR]`.
+Outcomes: ``success`` (no contact, past the finish line, inside the gap where there is one),
+``collision`` (with the obstacle nearest the camera when the contact was found),
+``left_workspace`` (the arm could not follow), ``stuck`` (the step limit came first),
+``missed_gap`` (past the slabs but not between them), ``error``, ``unreachable``.
+
+Writes OUT/summary.json (per family and policy: runs, successes, success rate with its Wilson 95 %
+interval, collisions, errors, minimum clearance, steps, failure taxonomy, failing seeds with the
+command that reproduces each; for the gap family also the top-level "runs", "success_rate",
+"success_rate_ci95" and "baselines" of earlier versions) and OUT/summary.png.
+
+Run: `python -m experiments.gap_sweep [--runs N] [--family F|all] [--policies P,...|all]
+[--seed N] [--workers N | --scheduler ADDRESS] [--out DIR] [--restart]`.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import multiprocessing
-import os
 import sys
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from experiments._harness import write_figure, write_json
+from experiments._sweep import RUNS_FILE, Job, add_engine_flags, engine_from_args, run_jobs
 from experiments.gap_run import POLICIES, GapSettings, LayoutUnreachable, run
+from robots.layouts import FAMILIES
 from robots.textures import TEXTURE_FAMILIES
+
+# The gap family's textures: the three families it has always drawn from, so its layouts stay
+# the same when robots.textures gains families (the other families draw from all of them).
+GAP_TEXTURES = ("bark", "brick", "stone")
+OUTCOMES = ("success", "collision", "left_workspace", "stuck", "missed_gap", "error")
 
 
 @dataclass(frozen=True)
 class LayoutRanges:
-    """Where random layouts are drawn from (uniform), inside the arm's workspace."""
+    """Where the gap family's layouts are drawn from (uniform), inside the arm's workspace."""
 
     gap_offset_m: tuple[float, float] = (-0.08, 0.08)  # [m] gap centre, positive left
     gap_width_m: tuple[float, float] = (0.10, 0.16)  # [m]
@@ -41,7 +62,10 @@ class LayoutRanges:
 
 
 def draw_layouts(n: int, seed: int, ranges: LayoutRanges = LayoutRanges()) -> list[dict]:
-    """``n`` layouts from ``default_rng(seed)``: the same seed gives the same layouts."""
+    """``n`` gap-family layouts from ``default_rng(seed)``: the same seed gives the same layouts.
+
+    Layouts are drawn one after the other, so the first k of ``n`` are the layouts of ``k``.
+    """
     if n < 1:
         raise ValueError(f"--runs must be at least 1, got {n}")
     rng = np.random.default_rng(seed)
@@ -54,10 +78,16 @@ def draw_layouts(n: int, seed: int, ranges: LayoutRanges = LayoutRanges()) -> li
                 "gap_offset_m": float(rng.uniform(*ranges.gap_offset_m)),
                 "gap_width_m": float(rng.uniform(*ranges.gap_width_m)),
                 "obstacle_distance_m": float(rng.uniform(*ranges.obstacle_distance_m)),
-                "texture": str(TEXTURE_FAMILIES[int(rng.integers(0, len(TEXTURE_FAMILIES)))]),
+                "texture": str(GAP_TEXTURES[int(rng.integers(0, len(GAP_TEXTURES)))]),
             }
         )
     return layouts
+
+
+def family_seed(seed: int, family: str, run_index: int) -> int:
+    """The layout seed of run ``run_index`` of a drawn family (independent of --runs)."""
+    state = np.random.SeedSequence([int(seed), FAMILIES.index(family), int(run_index)])
+    return int(state.generate_state(1)[0] >> 1)
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -71,169 +101,362 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def _one(job: tuple[dict, str]) -> dict:
-    layout, policy = job
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import cv2
+def sweep_jobs(
+    families: tuple[str, ...],
+    runs: int,
+    seed: int,
+    policies: tuple[str, ...],
+    *,
+    max_steps: int = GapSettings().max_steps,
+    noise_sigma_grey: float = GapSettings().noise_sigma_grey,
+) -> list[Job]:
+    """Every (family, layout, policy) run of a sweep, as engine jobs (keys ``family/run/policy``)."""
+    if runs < 1:
+        raise ValueError(f"--runs must be at least 1, got {runs}")
+    common = {"max_steps": max_steps, "noise_sigma_grey": noise_sigma_grey}
+    jobs = []
+    for family in families:
+        if family == "gap":
+            layouts = [
+                ({**{k: v for k, v in lay.items() if k != "seed"}, "family": "gap"}, lay["seed"])
+                for lay in draw_layouts(runs, seed)
+            ]
+        else:
+            layouts = [
+                ({"run": i, "family": family, "textures": list(TEXTURE_FAMILIES)}, s)
+                for i, s in ((i, family_seed(seed, family, i)) for i in range(runs))
+            ]
+        for lay, lay_seed in layouts:
+            for policy in policies:
+                key = f"{family}/{lay['run']:04d}/{policy}"
+                jobs.append(Job(key=key, seed=lay_seed, policy=policy, settings={**lay, **common}))
+    return jobs
 
-    cv2.setNumThreads(1)
-    settings = GapSettings(
-        seed=layout["seed"],
-        gap_width_m=layout["gap_width_m"],
-        gap_offset_m=layout["gap_offset_m"],
-        obstacle_distance_m=layout["obstacle_distance_m"],
-        texture=layout["texture"],
-        policy=policy,
-    )
+
+def _settings(job: Job) -> GapSettings:
+    s = job.settings
+    common = {
+        "seed": job.seed,
+        "policy": job.policy,
+        "max_steps": s["max_steps"],
+        "noise_sigma_grey": s["noise_sigma_grey"],
+    }
+    if s["family"] == "gap":
+        return GapSettings(
+            gap_width_m=s["gap_width_m"],
+            gap_offset_m=s["gap_offset_m"],
+            obstacle_distance_m=s["obstacle_distance_m"],
+            texture=s["texture"],
+            **common,
+        )
+    return GapSettings(family=s["family"], **common)
+
+
+def reproduce_command(job: Job) -> str:
+    """The command that runs this job alone (experiments.gap_run)."""
+    s = job.settings
+    parts = ["python -m experiments.gap_run", f"--seed {job.seed}"]
+    if s["family"] == "gap":
+        parts += [
+            f"--gap-width {s['gap_width_m']!r}",
+            f"--gap-offset {s['gap_offset_m']!r}",
+            f"--obstacle-distance {s['obstacle_distance_m']!r}",
+            f"--texture {s['texture']}",
+        ]
+    else:
+        parts.append(f"--family {s['family']}")
+    parts += [
+        f"--policy {job.policy}",
+        f"--max-steps {s['max_steps']}",
+        f"--noise {s['noise_sigma_grey']!r}",
+    ]
+    return " ".join(parts)
+
+
+def _footprint_distance_m(obstacle, xy: np.ndarray) -> float:
+    """[m] horizontal distance from a point to an obstacle's footprint (0 inside)."""
+    c, s = math.cos(obstacle.yaw_rad), math.sin(obstacle.yaw_rad)
+    d = xy - np.asarray(obstacle.center_m[:2])
+    local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])  # (thickness, width) axes
+    half = np.array([obstacle.size_m[2] / 2, obstacle.size_m[0] / 2])
+    return float(np.linalg.norm(np.maximum(np.abs(local) - half, 0.0)))
+
+
+def outcome_of(result: dict) -> str:
+    """The failure taxonomy of one gap run's result (``success`` if it succeeded)."""
+    if result["success"]:
+        return "success"
+    if result["collided"]:
+        return "collision"
+    if result["left_workspace"] is not None:
+        return "left_workspace"
+    if not result["past_obstacles"]:
+        return "stuck"
+    return "missed_gap"
+
+
+def gap_job(job: Job) -> dict:
+    """One gap run of the sweep: its outcome and metrics (a pure function of the job)."""
     try:
-        result = run(settings)
+        result = run(_settings(job))
     except LayoutUnreachable as error:
-        return {**layout, "policy": policy, "unreachable": str(error)}
-    except Exception as error:  # recorded as a failed run of this policy, never dropped
-        return {
-            **layout,
-            "policy": policy,
-            "success": False,
-            "collided": False,
-            "error": f"{type(error).__name__}: {error}",
-        }
+        return {"outcome": "unreachable", "metrics": {"reason": str(error)}}
+    end = np.asarray(result["path"][-1])
+    hit = None
+    if result["collided"]:
+        obstacles = result["_scene"].obstacles
+        hit = min(obstacles, key=lambda o: _footprint_distance_m(o, end[:2])).name
     return {
-        **layout,
-        "policy": policy,
-        "success": result["success"],
-        "collided": result["collided"],
-        "steps": result["steps"],
-        "min_clearance_m": result["min_clearance_m"],
-        "final_position_m": result["path"][-1],
-        "headings_deg": result["headings_deg"],
+        "outcome": outcome_of(result),
+        "metrics": {
+            "success": result["success"],
+            "collided": result["collided"],
+            "collided_with": hit,
+            "left_workspace": result["left_workspace"],
+            "past_obstacles": result["past_obstacles"],
+            "inside_gap": result["inside_gap"],
+            "steps": result["steps"],
+            "min_clearance_m": result["min_clearance_m"],
+            "final_position_m": result["path"][-1],
+            "headings_deg": result["headings_deg"],
+        },
     }
 
 
-def summarise(records: list[dict]) -> dict:
-    """Success, collisions and errors per policy over the reachable layouts.
+def _clearance(record: dict) -> float | None:
+    value = record["metrics"].get("min_clearance_m")
+    return None if value is None or isinstance(value, str) else float(value)
 
-    A layout with an ``unreachable`` record is left out for every policy; a record with an
-    ``error`` is a failed run of its policy (in ``runs``, not in ``successes``, counted in
-    ``errors``).
+
+def summarise_records(records: list[dict], jobs: list[Job]) -> dict:
+    """Per family and policy: success with its Wilson interval, collisions, clearance, taxonomy.
+
+    A layout with an ``unreachable`` record (the reachability check is the same for every
+    policy) is left out of every policy; a record with outcome ``error`` is a failed run of its
+    policy, counted in ``runs`` and ``errors``.
     """
-    unreachable = sorted({r["run"] for r in records if "unreachable" in r})
-    by_policy = {}
-    for policy in POLICIES:
-        done = [r for r in records if r["policy"] == policy and r["run"] not in unreachable]
-        wins = sum(bool(r["success"]) for r in done)
-        by_policy[policy] = {
-            "runs": len(done),
-            "successes": wins,
-            "success_rate": wins / len(done) if done else None,
-            "success_rate_ci95": list(wilson_interval(wins, len(done))),
-            "collisions": sum(bool(r["collided"]) for r in done),
-            "errors": sum("error" in r for r in done),
-        }
-    main = by_policy["detector"]
-    return {
-        "runs": main["runs"],
-        "success_rate": main["success_rate"],
-        "success_rate_ci95": main["success_rate_ci95"],
-        "collisions": main["collisions"],
-        "errors": main["errors"],
-        "baselines": {"straight": by_policy["straight"], "dis": by_policy["dis"]},
-        "unreachable_layouts": unreachable,
-    }
+    job_of = {job.key: job for job in jobs}
+    families: dict[str, dict] = {}
+    for family in dict.fromkeys(r["settings"]["family"] for r in records):
+        mine = [r for r in records if r["settings"]["family"] == family]
+        out = sorted({r["settings"]["run"] for r in mine if r["outcome"] == "unreachable"})
+        by_policy = {}
+        for policy in dict.fromkeys(r["policy"] for r in mine):
+            done = [r for r in mine if r["policy"] == policy and r["settings"]["run"] not in out]
+            wins = sum(r["outcome"] == "success" for r in done)
+            clear = [c for c in map(_clearance, done) if c is not None]
+            steps = [r["metrics"]["steps"] for r in done if "steps" in r["metrics"]]
+            hits: dict[str, int] = {}
+            for r in done:
+                if r["outcome"] == "collision":
+                    name = r["metrics"]["collided_with"]
+                    hits[name] = hits.get(name, 0) + 1
+            by_policy[policy] = {
+                "runs": len(done),
+                "successes": wins,
+                "success_rate": wins / len(done) if done else None,
+                "success_rate_ci95": list(wilson_interval(wins, len(done))),
+                "collisions": sum(r["outcome"] == "collision" for r in done),
+                "errors": sum(r["outcome"] == "error" for r in done),
+                "outcomes": {o: sum(r["outcome"] == o for r in done) for o in OUTCOMES},
+                "collided_with": dict(sorted(hits.items())),
+                "min_clearance_m": {
+                    "smallest": min(clear) if clear else None,
+                    "median": float(np.median(clear)) if clear else None,
+                },
+                "steps": {
+                    "mean": float(np.mean(steps)) if steps else None,
+                    "max": max(steps) if steps else None,
+                },
+                "failing": [
+                    {
+                        "run": r["settings"]["run"],
+                        "seed": r["seed"],
+                        "outcome": r["outcome"],
+                        "error": r["error"],
+                        "command": reproduce_command(job_of[r["key"]]),
+                    }
+                    for r in done
+                    if r["outcome"] != "success"
+                ],
+            }
+        families[family] = {"unreachable_layouts": out, "policies": by_policy}
+    summary: dict = {"families": families}
+    gap = families.get("gap", {}).get("policies", {})
+    if "detector" in gap:
+        main = gap["detector"]
+        summary.update(
+            {
+                "runs": main["runs"],
+                "success_rate": main["success_rate"],
+                "success_rate_ci95": main["success_rate_ci95"],
+                "collisions": main["collisions"],
+                "errors": main["errors"],
+                "baselines": {p: gap[p] for p in gap if p != "detector"},
+                "unreachable_layouts": families["gap"]["unreachable_layouts"],
+            }
+        )
+    return summary
 
 
-def _figure(summary: dict, records: list[dict]):
+_NAMES = {"detector": "detector", "dis": "DIS", "straight": "straight", "oracle": "oracle"}
+_COLOURS = {
+    "detector": "tab:green",
+    "dis": "tab:orange",
+    "straight": "tab:grey",
+    "oracle": "tab:blue",
+}
+
+
+def _figure(summary: dict):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
-    names = {"detector": "divergence detector", "dis": "DIS baseline", "straight": "straight ahead"}
-    stats = {"detector": summary, **summary["baselines"]}
-    for i, policy in enumerate(POLICIES):
-        s = stats[policy]
-        rate = s["success_rate"] or 0.0
-        lo, hi = s["success_rate_ci95"]
-        ax1.bar(i, rate, color=("tab:green", "tab:orange", "tab:grey")[i])
-        ax1.errorbar(i, rate, yerr=[[rate - lo], [hi - rate]], color="k", capsize=6)
-    ax1.set_xticks(range(len(POLICIES)), [names[p] for p in POLICIES])
+    families = list(summary["families"])
+    policies = list(dict.fromkeys(p for f in families for p in summary["families"][f]["policies"]))
+    fig, (ax1, ax2) = plt.subplots(
+        2, 1, figsize=(max(7, 1.8 * len(families) * max(1, len(policies)) / 2), 8)
+    )
+    width = 0.8 / max(1, len(policies))
+    for j, policy in enumerate(policies):
+        for i, family in enumerate(families):
+            s = summary["families"][family]["policies"].get(policy)
+            if s is None or not s["runs"]:
+                continue
+            x = i + (j - (len(policies) - 1) / 2) * width
+            rate = s["success_rate"]
+            lo, hi = s["success_rate_ci95"]
+            ax1.bar(
+                x,
+                rate,
+                width,
+                color=_COLOURS.get(policy, "k"),
+                label=_NAMES.get(policy) if i == 0 else None,
+            )
+            ax1.errorbar(x, rate, yerr=[[rate - lo], [hi - rate]], color="k", capsize=3, lw=1)
+            bottom = 0.0
+            for k, outcome in enumerate(OUTCOMES[1:]):
+                share = s["outcomes"][outcome] / s["runs"]
+                ax2.bar(x, share, width, bottom=bottom, color=plt.cm.tab10(k + 3),
+                        label=outcome if (i == 0 and j == 0) else None)  # fmt: skip
+                bottom += share
+    labels = [
+        f"{f}\n({summary['families'][f]['policies'][policies[0]]['runs']} layouts)"
+        for f in families
+    ]
+    for ax in (ax1, ax2):
+        ax.set_xticks(range(len(families)), labels)
+        ax.grid(axis="y", alpha=0.3)
     ax1.set_ylim(0, 1.05)
-    ax1.set_ylabel("success rate (95 % Wilson interval)")
-    ax1.set_title(f"{summary['runs']} random layouts")
-    for i, policy in enumerate(POLICIES):
-        rs = [r for r in records if r["policy"] == policy and "success" in r]
-        x = [r["gap_offset_m"] for r in rs]
-        y = [i + (0.15 if r["success"] else -0.15) for r in rs]
-        ax2.scatter(x, y, c=["tab:green" if r["success"] else "tab:red" for r in rs], s=14)
-    ax2.set_yticks(range(len(POLICIES)), [names[p] for p in POLICIES])
-    ax2.set_xlabel("gap offset [m] (positive: left of the start heading)")
-    ax2.set_title("each run: green success (above), red failure (below)")
+    ax1.set_ylabel("success rate (Wilson 95 % interval)")
+    ax1.legend(ncol=len(policies), fontsize=8, loc="lower left")
+    ax1.set_title("gap sweep: success per layout family and policy")
+    ax2.set_ylabel("share of runs that failed, by cause")
+    ax2.set_title(f"failures (bars in the order {', '.join(_NAMES.get(p, p) for p in policies)})")
+    ax2.legend(fontsize=8, ncol=3)
     fig.tight_layout()
     return fig
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parse_list(text: str, allowed: tuple[str, ...], what: str) -> tuple[str, ...]:
+    if text == "all":
+        return allowed
+    items = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [t for t in items if t not in allowed]
+    if not items or bad:
+        raise ValueError(
+            f"{what} must be 'all' or a comma list of {', '.join(allowed)}, got {text!r}"
+        )
+    return tuple(dict.fromkeys(items))
+
+
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m experiments.gap_sweep",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ap.add_argument(
-        "--runs", type=int, default=20, help="number of random layouts (default: %(default)s)"
+        "--runs", type=int, default=20, help="layouts per family (default: %(default)s)"
     )
     ap.add_argument(
-        "--seed", type=int, default=0, help="seed of the layout generator (default: %(default)s)"
+        "--seed", type=int, default=0, help="seed of the layouts (default: %(default)s)"
     )
     ap.add_argument(
-        "--workers",
+        "--family",
+        default="gap",
+        help=f"layout families, 'all' or a comma list of {', '.join(FAMILIES)} (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--policies",
+        default="all",
+        help=f"'all' or a comma list of {', '.join(POLICIES)} (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--max-steps",
         type=int,
-        default=os.cpu_count() or 1,
-        help="parallel worker processes (default: the number of cores, %(default)s)",
+        default=GapSettings().max_steps,
+        help="step limit per run (default: %(default)s)",
     )
     ap.add_argument(
         "--out",
         type=Path,
-        default=Path("results/gap_sweep"),
-        help="output folder (default: %(default)s)",
+        help="output folder (default: results/gap_sweep for --family gap, else results/gap_sweep_full)",
     )
-    args = ap.parse_args(argv)
+    ap.add_argument(
+        "--restart", action="store_true", help=f"discard OUT/{RUNS_FILE} and run every job again"
+    )
+    add_engine_flags(ap)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
     try:
-        layouts = draw_layouts(args.runs, args.seed)
-        if args.workers < 1:
-            raise ValueError(f"--workers must be at least 1, got {args.workers}")
+        families = _parse_list(args.family, FAMILIES, "--family")
+        policies = _parse_list(args.policies, POLICIES, "--policies")
+        engine = engine_from_args(args)
+        jobs = sweep_jobs(families, args.runs, args.seed, policies, max_steps=args.max_steps)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    jobs = [(layout, policy) for layout in layouts for policy in POLICIES]
-    context = multiprocessing.get_context("spawn")
-    records: list[dict] = []
-    with context.Pool(args.workers) as pool:
-        iterator = pool.imap(_one, jobs)
-        if sys.stderr.isatty():
-            from tqdm import tqdm
-
-            iterator = tqdm(iterator, total=len(jobs), desc="gap sweep", unit="run")
-        records.extend(iterator)
-    summary = summarise(records)
+    out = args.out or Path(
+        "results/gap_sweep" if families == ("gap",) else "results/gap_sweep_full"
+    )
+    if args.restart:
+        (out / RUNS_FILE).unlink(missing_ok=True)
+    started = time.perf_counter()
+    try:
+        records = run_jobs(gap_job, jobs, out, engine=engine, desc="gap sweep")
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    summary = summarise_records(records, jobs)
     summary["settings"] = {
         "runs": args.runs,
         "seed": args.seed,
-        "workers": args.workers,
-        "ranges": asdict(LayoutRanges()),
-        "policies": list(POLICIES),
+        "families": list(families),
+        "policies": list(policies),
+        "max_steps": args.max_steps,
+        "engine": {k: (str(v) if v is not None else None) for k, v in asdict(engine).items()},
+        "gap_ranges": asdict(LayoutRanges()),
     }
-    summary["records"] = records
+    summary["sweep_seconds"] = time.perf_counter() - started
+    summary["job_seconds"] = sum(r["duration_s"] for r in records)
     import matplotlib.pyplot as plt
 
-    fig = _figure(summary, records)
-    write_figure(args.out / "summary.png", fig)
+    fig = _figure(summary)
+    write_figure(out / "summary.png", fig)
     plt.close(fig)
-    write_json(args.out / "summary.json", summary)
-    ci = summary["success_rate_ci95"]
-    print(
-        f"detector: {summary['success_rate']} success over {summary['runs']} layouts (95 % CI {ci[0]:.2f}-{ci[1]:.2f}); "
-        f"straight {summary['baselines']['straight']['success_rate']}, DIS {summary['baselines']['dis']['success_rate']}"
-    )
+    write_json(out / "summary.json", summary)
+    for family, f in summary["families"].items():
+        cells = []
+        for policy, s in f["policies"].items():
+            lo, hi = s["success_rate_ci95"]
+            cells.append(f"{policy} {s['successes']}/{s['runs']} ({lo:.2f}-{hi:.2f})")
+        print(f"{family}: " + ", ".join(cells) + f"; unreachable {len(f['unreachable_layouts'])}")
     return 0
 
 

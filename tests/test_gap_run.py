@@ -3,13 +3,10 @@
 from __future__ import annotations
 
 import json
-import math
 
-import numpy as np
 import pytest
 
 from experiments.gap_run import GapSettings, run, write_outputs
-from experiments.gap_sweep import draw_layouts, summarise, wilson_interval
 
 
 def _net_turn_deg(result: dict) -> float:
@@ -72,33 +69,3 @@ def test_bad_layouts_are_rejected_before_the_run():
         GapSettings(texture="tartan")
     with pytest.raises(ValueError, match="cannot carry the camera"):
         run(GapSettings(obstacle_distance_m=1.2))
-
-
-def test_sweep_layouts_are_seeded_and_in_range():
-    a, b = draw_layouts(10, seed=4), draw_layouts(10, seed=4)
-    assert a == b
-    assert a != draw_layouts(10, seed=5)
-    assert all(-0.08 <= x["gap_offset_m"] <= 0.08 for x in a)
-
-
-def test_wilson_interval_matches_the_closed_form():
-    # 8 of 10: the Wilson 95 % interval is (0.4902, 0.9433) (standard tables).
-    lo, hi = wilson_interval(8, 10)
-    assert lo == pytest.approx(0.4902, abs=1e-4)
-    assert hi == pytest.approx(0.9433, abs=1e-4)
-    assert wilson_interval(0, 5)[0] == 0.0
-    assert wilson_interval(5, 5)[1] == 1.0
-
-
-def test_summary_leaves_out_unreachable_layouts():
-    records = [
-        {"run": 0, "policy": p, "success": p != "straight", "collided": p == "straight"}
-        for p in ("detector", "dis", "straight")
-    ] + [{"run": 1, "policy": p, "unreachable": "no"} for p in ("detector", "dis", "straight")]
-    s = summarise(records)
-    assert s["runs"] == 1 and s["success_rate"] == 1.0
-    assert s["baselines"]["straight"]["success_rate"] == 0.0
-    assert s["baselines"]["straight"]["collisions"] == 1
-    assert s["unreachable_layouts"] == [1]
-    assert math.isclose(s["success_rate_ci95"][1], 1.0)
-    assert np.isfinite(s["success_rate_ci95"][0])

@@ -1,23 +1,25 @@
-"""The gap sweep's failure accounting: unreachable layouts are left out, every other error counts."""
+"""The gap sweep: its layouts, failure accounting, taxonomy and summary, and one real slice."""
 
 from __future__ import annotations
 
+import json
+import math
+
+import numpy as np
 import pytest
 
-from experiments import gap_sweep
+from experiments import _sweep, gap_sweep
 from experiments.gap_run import GapSettings, LayoutUnreachable, check_reachable
-from experiments.gap_sweep import summarise
+from experiments.gap_sweep import (
+    draw_layouts,
+    outcome_of,
+    summarise_records,
+    sweep_jobs,
+    wilson_interval,
+)
+from robots.scene import Obstacle
 
-
-def _layout(run: int) -> dict:
-    return {
-        "run": run,
-        "seed": 7,
-        "gap_offset_m": 0.0,
-        "gap_width_m": 0.12,
-        "obstacle_distance_m": 0.4,
-        "texture": "bark",
-    }
+POLICIES = ("detector", "dis", "straight")
 
 
 def test_reachability_check_raises_its_own_exception():
@@ -32,34 +34,48 @@ def test_reachability_check_raises_its_own_exception():
     check_reachable(build_scene(GapSettings(), start), start)
 
 
+def _fake_result(success: bool) -> dict:
+    return {
+        "success": success,
+        "collided": False,
+        "left_workspace": None,
+        "past_obstacles": success,
+        "inside_gap": success,
+        "steps": 3,
+        "min_clearance_m": 0.02,
+        "path": [[0.0, 0.0, 0.45]],
+        "headings_deg": [0.0],
+    }
+
+
 def test_unreachable_layout_is_left_out_and_any_other_error_is_a_failed_run(monkeypatch):
+    jobs = sweep_jobs(("gap",), 2, 0, POLICIES)
+    unreachable_seed = jobs[3].seed  # layout 1
+
     def fake_run(settings):
-        if settings.seed == 1:
+        if settings.seed == unreachable_seed:
             raise LayoutUnreachable("the arm cannot carry the camera through this gap layout")
         if settings.policy == "detector":
             raise ValueError("image motion too fast")
-        return {
-            "success": True,
-            "collided": False,
-            "steps": 3,
-            "min_clearance_m": 0.02,
-            "path": [[0.0, 0.0, 0.45]],
-            "headings_deg": [0.0],
-        }
+        return _fake_result(True)
 
     monkeypatch.setattr(gap_sweep, "run", fake_run)
-    layouts = [{**_layout(0), "seed": 0}, {**_layout(1), "seed": 1}]
-    records = [gap_sweep._one((lay, p)) for lay in layouts for p in ("detector", "dis", "straight")]
-    by = {(r["run"], r["policy"]): r for r in records}
-    assert "unreachable" in by[(1, "detector")] and "unreachable" in by[(1, "dis")]
-    assert by[(0, "detector")]["error"] == "ValueError: image motion too fast"
-    assert by[(0, "detector")]["success"] is False
-    s = summarise(records)
+    records = [_sweep.execute(gap_sweep.gap_job, job) for job in jobs]
+    by = {r["key"]: r for r in records}
+    assert by["gap/0001/dis"]["outcome"] == "unreachable"
+    assert by["gap/0000/detector"]["outcome"] == "error"
+    assert by["gap/0000/detector"]["error"] == "ValueError: image motion too fast"
+    s = summarise_records(records, jobs)
+    gap = s["families"]["gap"]
     # Layout 1 is out for every policy; the detector's error on layout 0 is a counted failure.
-    assert s["unreachable_layouts"] == [1]
+    assert gap["unreachable_layouts"] == [1]
     assert s["runs"] == 1 and s["success_rate"] == 0.0 and s["errors"] == 1
+    assert gap["policies"]["detector"]["outcomes"]["error"] == 1
     assert s["baselines"]["dis"]["runs"] == 1 and s["baselines"]["dis"]["success_rate"] == 1.0
     assert s["baselines"]["dis"]["errors"] == 0
+    failing = gap["policies"]["detector"]["failing"]
+    assert [f["run"] for f in failing] == [0]
+    assert failing[0]["command"].startswith(f"python -m experiments.gap_run --seed {jobs[0].seed} ")
 
 
 def test_a_bug_is_a_failed_run_not_an_unreachable_layout(monkeypatch):
@@ -67,10 +83,93 @@ def test_a_bug_is_a_failed_run_not_an_unreachable_layout(monkeypatch):
         raise KeyError("oops")
 
     monkeypatch.setattr(gap_sweep, "run", broken)
-    records = [gap_sweep._one((_layout(0), p)) for p in ("detector", "dis", "straight")]
-    s = summarise(records)
+    jobs = sweep_jobs(("gap",), 1, 0, POLICIES)
+    s = summarise_records([_sweep.execute(gap_sweep.gap_job, j) for j in jobs], jobs)
     assert s["unreachable_layouts"] == []
     assert s["runs"] == 1 and s["success_rate"] == 0.0 and s["errors"] == 1
     for policy in ("dis", "straight"):
         assert s["baselines"][policy]["errors"] == 1
         assert s["baselines"][policy]["success_rate"] == 0.0
+
+
+def test_gap_layouts_are_seeded_in_range_and_the_ones_drawn_before():
+    a, b = draw_layouts(10, seed=4), draw_layouts(10, seed=4)
+    assert a == b
+    assert a != draw_layouts(10, seed=5)
+    assert all(-0.08 <= x["gap_offset_m"] <= 0.08 for x in a)
+    assert all(0.10 <= x["gap_width_m"] <= 0.16 for x in a)
+    # The first layout of seed 0, as the committed 20-layout sweep drew it.
+    first = draw_layouts(20, seed=0)[0]
+    assert first == {
+        "run": 0,
+        "seed": 1826701614,
+        "gap_offset_m": -0.03683412579778075,
+        "gap_width_m": 0.10245841143617168,
+        "obstacle_distance_m": 0.3516527635528529,
+        "texture": "brick",
+    }
+    # Drawn in sequence: more runs keep the first ones.
+    assert draw_layouts(30, seed=0)[:20] == draw_layouts(20, seed=0)
+
+
+def test_jobs_of_drawn_families_keep_their_seeds_when_the_sweep_grows():
+    small = sweep_jobs(("clutter", "narrow"), 3, 0, ("oracle",))
+    big = sweep_jobs(("clutter", "narrow"), 5, 0, ("oracle",))
+    assert small == [j for j in big if int(j.key.split("/")[1]) < 3]
+    assert len({j.seed for j in big}) == len(big)
+    assert small[0].key == "clutter/0000/oracle"
+    with pytest.raises(ValueError, match="--runs"):
+        sweep_jobs(("gap",), 0, 0, POLICIES)
+
+
+def test_wilson_interval_matches_the_closed_form():
+    # 8 of 10: the Wilson 95 % interval is (0.4902, 0.9433) (standard tables).
+    lo, hi = wilson_interval(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-4)
+    assert hi == pytest.approx(0.9433, abs=1e-4)
+    assert wilson_interval(0, 5)[0] == 0.0
+    assert wilson_interval(5, 5)[1] == 1.0
+
+
+def test_failure_taxonomy():
+    ok = _fake_result(True)
+    assert outcome_of(ok) == "success"
+    assert outcome_of({**ok, "success": False, "collided": True}) == "collision"
+    assert outcome_of({**ok, "success": False, "left_workspace": "IK"}) == "left_workspace"
+    assert outcome_of({**ok, "success": False, "past_obstacles": False}) == "stuck"
+    assert outcome_of({**ok, "success": False, "inside_gap": False}) == "missed_gap"
+
+
+def test_footprint_distance_is_the_distance_to_the_box():
+    box = Obstacle("b", center_m=(1.0, 0.0, 0.4), size_m=(0.2, 0.4, 0.04))  # 4 cm deep, 20 wide
+    d = gap_sweep._footprint_distance_m
+    assert d(box, np.array([0.5, 0.0])) == pytest.approx(0.48)  # in front of the face
+    assert d(box, np.array([1.0, 0.3])) == pytest.approx(0.2)  # beside it
+    assert d(box, np.array([1.0, 0.05])) == 0.0  # inside
+    turned = Obstacle("t", center_m=(1.0, 0.0, 0.4), size_m=(0.2, 0.4, 0.04), yaw_rad=math.pi / 2)
+    assert d(turned, np.array([1.0, 0.5])) == pytest.approx(0.48)
+    assert d(turned, np.array([1.0 + 0.12, 0.0])) == pytest.approx(0.02)
+
+
+@pytest.mark.slow
+def test_a_real_slice_is_identical_on_one_and_two_workers_and_resumes(tmp_path):
+    flags = ["--runs", "1", "--family", "second-obstacle", "--policies", "straight,oracle"]
+    flags += ["--max-steps", "3"]
+    assert gap_sweep.main([*flags, "--workers", "1", "--out", str(tmp_path / "one")]) == 0
+    assert gap_sweep.main([*flags, "--workers", "2", "--out", str(tmp_path / "two")]) == 0
+
+    def runs(folder):
+        lines = (folder / "runs.jsonl").read_text().splitlines()
+        return sorted((json.loads(x)["key"], json.dumps(_sweep.summary_key(json.loads(x)), sort_keys=True)) for x in lines)  # fmt: skip
+
+    one, two = runs(tmp_path / "one"), runs(tmp_path / "two")
+    assert one == two and len(one) == 2
+    records = [json.loads(v) for _, v in one]
+    assert {r["outcome"] for r in records} <= {*gap_sweep.OUTCOMES, "unreachable"}
+    summary = json.loads((tmp_path / "two" / "summary.json").read_text())
+    family = summary["families"]["second-obstacle"]
+    assert set(family["policies"]) == {"straight", "oracle"}
+    # Run again: everything is read back, nothing is run or appended.
+    assert gap_sweep.main([*flags, "--workers", "1", "--out", str(tmp_path / "one")]) == 0
+    assert runs(tmp_path / "one") == one
+    assert (tmp_path / "one" / "summary.png").stat().st_size > 0
