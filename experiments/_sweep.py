@@ -12,8 +12,9 @@ and its message, and the sweep goes on.
 Where the jobs run (:class:`EngineSettings`, flags from :func:`add_engine_flags`):
 
 - by default a ``LocalCluster`` of ``--workers`` processes (one thread each) on this machine. Its
-  scheduler, nannies and workers listen on 127.0.0.1 only and the dashboards are off, so nothing
-  on the network can reach it (a Dask scheduler runs whatever its clients send it);
+  scheduler, nannies and workers listen on 127.0.0.1 only, the dashboards are off and HTTP serves
+  a health check only, so nothing on the network can reach it (a Dask scheduler runs whatever its
+  clients send it);
 - ``--scheduler tcp://HOST:PORT``: an existing cluster (``dask scheduler`` and ``dask worker``
   processes with this project installed). Plain TCP is unauthenticated and unencrypted: only on a
   trusted network;
@@ -153,8 +154,15 @@ def open_client(engine: EngineSettings) -> Iterator:
         with Client(engine.scheduler, security=security) as client:
             yield client
         return
+    import dask
+
     threads = {name: "1" for name in _THREAD_VARIABLES}
+    health_only = {  # no dashboard, no cluster info pages: a health check is all HTTP serves
+        "distributed.scheduler.http.routes": ["distributed.http.health"],
+        "distributed.worker.http.routes": ["distributed.http.health"],
+    }
     with (
+        dask.config.set(health_only),
         LocalCluster(
             n_workers=engine.workers,
             threads_per_worker=1,
@@ -162,6 +170,8 @@ def open_client(engine: EngineSettings) -> Iterator:
             host="127.0.0.1",
             dashboard_address=None,
             worker_dashboard_address=None,
+            # No dashboard; the scheduler's health route on loopback, any free port.
+            scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
             env=threads,
             silence_logs=40,  # logging.ERROR
         ) as cluster,

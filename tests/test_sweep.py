@@ -13,6 +13,8 @@ import subprocess
 import sys
 import textwrap
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +63,14 @@ def test_local_cluster_listens_on_loopback_only_and_runs_jobs(tmp_path):
         me = psutil.Process()
         tree = [me.pid] + [p.pid for p in me.children(recursive=True)]
         sockets = _listening(tree)
-        assert len(client.scheduler_info()["workers"]) == 2
+        info = client.scheduler_info()
+        assert len(info["workers"]) == 2
+        # HTTP on the scheduler: a health check, no dashboard, no cluster pages.
+        http = f"http://127.0.0.1:{info['services']['dashboard']}"
+        assert urllib.request.urlopen(f"{http}/health").status == 200
+        for page in ("/status", "/info/main/workers.html", "/json/counts.json"):
+            with pytest.raises(urllib.error.HTTPError, match="404"):
+                urllib.request.urlopen(http + page)
         records = run_jobs(noisy_job, jobs, tmp_path, client=client, progress=False)
         sockets += _listening([me.pid] + [p.pid for p in me.children(recursive=True)])
     # The scheduler and the workers listen (so the check sees something), on loopback only.
