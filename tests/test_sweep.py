@@ -251,6 +251,7 @@ def test_a_sweep_runs_through_a_real_scheduler_and_two_workers_on_localhost(tmp_
 
 def _certificates(folder: Path) -> dict[str, Path]:
     """A throw-away CA and one certificate it signs for 127.0.0.1 (openssl)."""
+    folder.mkdir(parents=True, exist_ok=True)
     ca_key, ca, key, csr, cert = (
         folder / n for n in ("ca.key", "ca.pem", "k.pem", "c.csr", "c.pem")
     )
@@ -274,7 +275,8 @@ def test_a_sweep_runs_through_a_tls_scheduler(tmp_path):
     from distributed import Client
     from distributed.security import Security
 
-    c = _certificates(tmp_path)
+    c = _certificates(tmp_path / "cluster")
+    stranger = _certificates(tmp_path / "stranger")  # signed by another CA
     tls = ["--tls-ca-file", str(c["ca"]), "--tls-cert", str(c["cert"]), "--tls-key", str(c["key"])]
     address, procs = _cluster_through(tmp_path, ["--protocol", "tls", *tls])
     try:
@@ -289,10 +291,18 @@ def test_a_sweep_runs_through_a_tls_scheduler(tmp_path):
         )
         jobs = _jobs(4)
         records = run_jobs(noisy_job, jobs, tmp_path / "out", engine=engine)
-        # Without the certificates the same address does not let the client in.
+        # Without the certificates the same address does not let the client in, nor with a
+        # certificate the cluster's CA did not sign.
         plain = address.replace("tls://", "tcp://")
         with pytest.raises(OSError):
             Client(plain, timeout="3s")
+        foreign = Security(
+            tls_ca_file=str(c["ca"]),
+            tls_client_cert=str(stranger["cert"]),
+            tls_client_key=str(stranger["key"]),
+        )
+        with pytest.raises(OSError):
+            Client(address, security=foreign, timeout="3s")
     finally:
         _stop(procs)
     assert [summary_key(r) for r in records] == _expected(jobs)
