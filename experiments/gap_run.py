@@ -13,8 +13,10 @@ beyond the obstacles' far face, inside the gap. Writes into --out: path.png (see
 chosen section) and metrics.json. A layout the arm cannot reach is a clear error before the run.
 
 Run: `python -m experiments.gap_run [--seed N] [--gap-width M] [--gap-offset M]
-[--obstacle-distance M] [--texture NAME] [--noise SIGMA] [--policy {detector,dis,straight}]
-[--out DIR]`.
+[--obstacle-distance M] [--texture NAME] [--noise SIGMA] [--policy {detector,dis,straight,oracle}]
+[--family F] [--out DIR]`. With --family, the layout is robots.layouts' draw of that family from
+--seed (the gap flags are unused) and success means past its farthest obstacle without contact,
+between the slabs where the family has one gap; the oracle steers by the ground-truth hazard map.
 """
 
 from __future__ import annotations

@@ -36,6 +36,17 @@ def noisy_job(job: Job) -> dict:
     return {"outcome": "success" if values[0] > 0 else "failure", "metrics": {"x": values}}
 
 
+def env_job(job: Job) -> dict:
+    """The thread limits the worker process was started with, and the first import's view."""
+    import cv2
+
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+    return {
+        "outcome": "done",
+        "metrics": {"env": {k: os.environ.get(k) for k in names}, "cv2": cv2.getNumThreads()},
+    }
+
+
 def _jobs(n: int) -> list[Job]:
     return [Job(key=f"j/{i:03d}", seed=i, policy="p", settings={"i": i}) for i in range(n)]
 
@@ -72,11 +83,15 @@ def test_local_cluster_listens_on_loopback_only_and_runs_jobs(tmp_path):
             with pytest.raises(urllib.error.HTTPError, match="404"):
                 urllib.request.urlopen(http + page)
         records = run_jobs(noisy_job, jobs, tmp_path, client=client, progress=False)
+        limits = run_jobs(env_job, [Job("env", 0, "p")], tmp_path / "env", client=client)
         sockets += _listening([me.pid] + [p.pid for p in me.children(recursive=True)])
     # The scheduler and the workers listen (so the check sees something), on loopback only.
     assert len({port for _, port in sockets}) >= 3
     assert {ip for ip, _ in sockets} <= {"127.0.0.1", "::1"}, sockets
     assert [summary_key(r) for r in records] == _expected(jobs)
+    # One thread per worker process for OpenMP, BLAS, numba and OpenCV.
+    assert set(limits[0]["metrics"]["env"].values()) == {"1"}
+    assert limits[0]["metrics"]["cv2"] == 1
 
 
 def test_results_are_identical_on_one_and_two_workers_and_a_failing_job_is_recorded(tmp_path):
