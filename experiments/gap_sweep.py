@@ -228,6 +228,24 @@ def _clearance(record: dict) -> float | None:
     return None if value is None or isinstance(value, str) else float(value)
 
 
+def _targets(by_policy: dict) -> dict:
+    """The detector's targets on one family: >= 95 % success, its interval's lower end above the
+    DIS baseline's rate, within 3 points of the oracle (None where a policy is missing)."""
+    det = by_policy.get("detector")
+    if det is None or det["success_rate"] is None:
+        return {}
+    dis, oracle = by_policy.get("dis"), by_policy.get("oracle")
+    return {
+        "success_at_least_0.95": det["success_rate"] >= 0.95,
+        "ci_low_above_dis": None
+        if dis is None or dis["success_rate"] is None
+        else det["success_rate_ci95"][0] > dis["success_rate"],
+        "within_0.03_of_oracle": None
+        if oracle is None or oracle["success_rate"] is None
+        else oracle["success_rate"] - det["success_rate"] <= 0.03,
+    }
+
+
 def summarise_records(records: list[dict], jobs: list[Job]) -> dict:
     """Per family and policy: success with its Wilson interval, collisions, clearance, taxonomy.
 
@@ -280,7 +298,11 @@ def summarise_records(records: list[dict], jobs: list[Job]) -> dict:
                     if r["outcome"] != "success"
                 ],
             }
-        families[family] = {"unreachable_layouts": out, "policies": by_policy}
+        families[family] = {
+            "unreachable_layouts": out,
+            "policies": by_policy,
+            "targets": _targets(by_policy),
+        }
     summary: dict = {"families": families}
     gap = families.get("gap", {}).get("policies", {})
     if "detector" in gap:

@@ -73,6 +73,11 @@ def test_unreachable_layout_is_left_out_and_any_other_error_is_a_failed_run(monk
     assert gap["policies"]["detector"]["outcomes"]["error"] == 1
     assert s["baselines"]["dis"]["runs"] == 1 and s["baselines"]["dis"]["success_rate"] == 1.0
     assert s["baselines"]["dis"]["errors"] == 0
+    assert gap["targets"] == {
+        "success_at_least_0.95": False,
+        "ci_low_above_dis": False,
+        "within_0.03_of_oracle": None,
+    }
     failing = gap["policies"]["detector"]["failing"]
     assert [f["run"] for f in failing] == [0]
     assert failing[0]["command"].startswith(f"python -m experiments.gap_run --seed {jobs[0].seed} ")
@@ -173,3 +178,13 @@ def test_a_real_slice_is_identical_on_one_and_two_workers_and_resumes(tmp_path):
     assert gap_sweep.main([*flags, "--workers", "1", "--out", str(tmp_path / "one")]) == 0
     assert runs(tmp_path / "one") == one
     assert (tmp_path / "one" / "summary.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_the_oracle_finds_a_gap_to_the_left_by_turning_left():
+    from experiments.gap_run import run
+
+    result = run(GapSettings(policy="oracle", gap_offset_m=0.07, seed=3))
+    assert result["success"] and not result["collided"]
+    assert result["headings_deg"][1] > 0  # the first decision turns left, towards the gap
+    assert result["path"][-1][1] > 0
