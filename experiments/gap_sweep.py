@@ -32,6 +32,7 @@ Run: `python -m experiments.gap_sweep [--runs N] [--family F|all] [--policies P,
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -40,8 +41,15 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments._harness import write_figure, write_json
-from experiments._sweep import RUNS_FILE, Job, add_engine_flags, engine_from_args, run_jobs
+from experiments._harness import _replace_atomically, write_figure, write_json
+from experiments._sweep import (
+    RUNS_FILE,
+    Job,
+    add_engine_flags,
+    engine_from_args,
+    read_runs,
+    run_jobs,
+)
 from experiments.gap_run import POLICIES, GapSettings, LayoutUnreachable, run
 from robots.layouts import FAMILIES
 from robots.textures import TEXTURE_FAMILIES
@@ -49,6 +57,7 @@ from robots.textures import TEXTURE_FAMILIES
 # The gap family's textures: the three families it has always drawn from, so its layouts stay
 # the same when robots.textures gains families (the other families draw from all of them).
 GAP_TEXTURES = ("bark", "brick", "stone")
+PARTS_FILE = "parts.jsonl"  # one line per invocation: command, start, wall time, new runs
 OUTCOMES = ("success", "collision", "left_workspace", "stuck", "missed_gap", "error")
 
 
@@ -382,6 +391,57 @@ def _figure(summary: dict):
     return fig
 
 
+def readme(summary: dict, out: Path) -> str:
+    """OUT/README.md: the commands and time of every part, the table per family and policy."""
+    parts_path = out / PARTS_FILE
+    parts = (
+        [json.loads(x) for x in parts_path.read_text().splitlines()] if parts_path.exists() else []
+    )
+    wall = sum(p["wall_s"] for p in parts)
+    lines = [
+        "# Gap sweep: " + ", ".join(summary["families"]),
+        "",
+        f"Made in {len(parts)} part(s), {wall / 60:.1f} min wall time in all "
+        f"({summary['job_seconds'] / 3600:.2f} h of run time summed over jobs):",
+        "",
+    ]
+    for p in parts:
+        where = p["scheduler"] or f"{p['workers']} local workers"
+        lines.append(
+            f"- `{p['command']}`: {p['started_utc']}, {p['wall_s'] / 60:.1f} min, "
+            f"{p['new_runs']} new runs, {where}"
+        )
+    lines += [
+        "",
+        "| family | policy | runs | success | 95 % interval | collision | stuck | left workspace "
+        "| missed gap | error | min clearance median [m] | mean steps |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for family, f in summary["families"].items():
+        for policy, s in f["policies"].items():
+            lo, hi = s["success_rate_ci95"]
+            o = s["outcomes"]
+            clear = s["min_clearance_m"]["median"]
+            steps = s["steps"]["mean"]
+            lines.append(
+                f"| {family} | {policy} | {s['runs']} | {s['successes']} | {lo:.2f}-{hi:.2f} | "
+                f"{o['collision']} | {o['stuck']} | {o['left_workspace']} | {o['missed_gap']} | "
+                f"{o['error']} | {'-' if clear is None else f'{clear:.3f}'} | "
+                f"{'-' if steps is None else f'{steps:.1f}'} |"
+            )
+    lines += ["", "Layouts the arm cannot reach (left out for every policy):", ""]
+    lines += [f"- {k}: {len(f['unreachable_layouts'])}" for k, f in summary["families"].items()]
+    lines += [
+        "",
+        "Every failing run, with the command that reproduces it, is in summary.json "
+        '("failing" per family and policy); every run is in runs.jsonl.',
+        "",
+        "![summary](summary.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
 def _parse_list(text: str, allowed: tuple[str, ...], what: str) -> tuple[str, ...]:
     if text == "all":
         return allowed
@@ -449,12 +509,27 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.restart:
         (out / RUNS_FILE).unlink(missing_ok=True)
+        (out / PARTS_FILE).unlink(missing_ok=True)
     started = time.perf_counter()
+    started_utc = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     try:
+        before = len({r["key"] for r in read_runs(out / RUNS_FILE)} & {j.key for j in jobs})
         records = run_jobs(gap_job, jobs, out, engine=engine, desc="gap sweep")
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    part = {
+        "command": " ".join(
+            ["python -m experiments.gap_sweep", *(argv if argv is not None else sys.argv[1:])]
+        ),
+        "started_utc": started_utc,
+        "wall_s": time.perf_counter() - started,
+        "new_runs": len(jobs) - before,
+        "workers": None if engine.scheduler else engine.workers,
+        "scheduler": engine.scheduler,
+    }
+    with (out / PARTS_FILE).open("a") as handle:
+        handle.write(json.dumps(part) + "\n")
     summary = summarise_records(records, jobs)
     summary["settings"] = {
         "runs": args.runs,
@@ -473,6 +548,7 @@ def main(argv: list[str] | None = None) -> int:
     write_figure(out / "summary.png", fig)
     plt.close(fig)
     write_json(out / "summary.json", summary)
+    _replace_atomically(out / "README.md", readme(summary, out).encode())
     for family, f in summary["families"].items():
         cells = []
         for policy, s in f["policies"].items():

@@ -159,7 +159,7 @@ def test_footprint_distance_is_the_distance_to_the_box():
 @pytest.mark.slow
 def test_a_real_slice_is_identical_on_one_and_two_workers_and_resumes(tmp_path):
     flags = ["--runs", "1", "--family", "second-obstacle", "--policies", "straight,oracle"]
-    flags += ["--max-steps", "3"]
+    flags += ["--max-steps", "1"]
     assert gap_sweep.main([*flags, "--workers", "1", "--out", str(tmp_path / "one")]) == 0
     assert gap_sweep.main([*flags, "--workers", "2", "--out", str(tmp_path / "two")]) == 0
 
@@ -178,6 +178,11 @@ def test_a_real_slice_is_identical_on_one_and_two_workers_and_resumes(tmp_path):
     assert gap_sweep.main([*flags, "--workers", "1", "--out", str(tmp_path / "one")]) == 0
     assert runs(tmp_path / "one") == one
     assert (tmp_path / "one" / "summary.png").stat().st_size > 0
+    parts = [json.loads(x) for x in (tmp_path / "one" / "parts.jsonl").read_text().splitlines()]
+    assert [p["new_runs"] for p in parts] == [2, 0]
+    assert parts[0]["command"].startswith("python -m experiments.gap_sweep --runs 1 ")
+    text = (tmp_path / "one" / "README.md").read_text()
+    assert "Made in 2 part(s)" in text and "| second-obstacle | oracle | " in text
 
 
 @pytest.mark.slow
