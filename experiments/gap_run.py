@@ -162,6 +162,21 @@ def check_reachable(scene: Scene, start: np.ndarray, route_m: tuple | None = Non
         ) from error
 
 
+def contacts_at_first_contact(rig, cap) -> list[str]:
+    """ "robot link:obstacle name" pairs in contact at the first frame of ``cap`` with a contact."""
+    from robots.arm import set_configuration
+    from robots.contacts import check_contacts
+
+    k = int(np.flatnonzero(cap.contacts)[0])
+    set_configuration(rig.bullet_arm, cap.q[k])
+    report = check_contacts(
+        rig.bullet_arm, rig.scene_bodies.obstacle_body_ids, settings=rig.settings.contacts
+    )
+    ids, obstacles = rig.scene_bodies.obstacle_body_ids, rig.scene.obstacles
+    names = {body: o.name for body, o in zip(ids, obstacles, strict=True)}
+    return sorted({f"{link}:{names[body]}" for link, body in report.pairs})
+
+
 def run(settings: GapSettings, *, progress: bool = False) -> dict:
     """The closed loop; returns the result (path, headings, maps, verdict)."""
     from robots.capture import Rig
@@ -192,6 +207,7 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
     headings_deg = [0.0]
     steps = []
     collided = False
+    contact_pairs: list[str] = []  # "robot link:obstacle" in contact at the first contact frame
     left_workspace = None
     min_clearance = math.inf
     pose = start
@@ -222,6 +238,7 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
             }
             if cap.contacts.any():
                 collided = True
+                contact_pairs = contacts_at_first_contact(rig, cap)
                 steps.append(record)
                 break
             if pose[0, 3] >= geo["far_x_m"] + PAST_MARGIN_M:
@@ -269,6 +286,7 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
                 min_clearance = min(min_clearance, float(cap.min_clearance_m.min()))
                 if cap.contacts.any():
                     collided = True
+                    contact_pairs = contacts_at_first_contact(rig, cap)
                     break
                 pose = cap.world_T_camera[-1]
                 heading += yaw
@@ -284,6 +302,7 @@ def run(settings: GapSettings, *, progress: bool = False) -> dict:
         "experiment": "gap_run",
         "success": success,
         "collided": collided,
+        "contact_pairs": contact_pairs,
         "left_workspace": left_workspace,
         "past_obstacles": past,
         "inside_gap": inside_gap,

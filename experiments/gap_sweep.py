@@ -16,7 +16,7 @@ rerun of the same command resumes from it (--restart starts again). A layout the
 other error of a run is recorded with its message and counted as a failed run of that policy.
 
 Outcomes: ``success`` (no contact, past the finish line, inside the gap where there is one),
-``collision`` (with the obstacle nearest the camera when the contact was found),
+``collision`` (with which obstacles, and by which robot link, at the first contact),
 ``left_workspace`` (the arm could not follow), ``stuck`` (the step limit came first),
 ``missed_gap`` (past the slabs but not between them), ``error``, ``unreachable``.
 
@@ -182,15 +182,6 @@ def reproduce_command(job: Job) -> str:
     return " ".join(parts)
 
 
-def _footprint_distance_m(obstacle, xy: np.ndarray) -> float:
-    """[m] horizontal distance from a point to an obstacle's footprint (0 inside)."""
-    c, s = math.cos(obstacle.yaw_rad), math.sin(obstacle.yaw_rad)
-    d = xy - np.asarray(obstacle.center_m[:2])
-    local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])  # (thickness, width) axes
-    half = np.array([obstacle.size_m[2] / 2, obstacle.size_m[0] / 2])
-    return float(np.linalg.norm(np.maximum(np.abs(local) - half, 0.0)))
-
-
 def outcome_of(result: dict) -> str:
     """The failure taxonomy of one gap run's result (``success`` if it succeeded)."""
     if result["success"]:
@@ -210,17 +201,14 @@ def gap_job(job: Job) -> dict:
         result = run(_settings(job))
     except LayoutUnreachable as error:
         return {"outcome": "unreachable", "metrics": {"reason": str(error)}}
-    end = np.asarray(result["path"][-1])
-    hit = None
-    if result["collided"]:
-        obstacles = result["_scene"].obstacles
-        hit = min(obstacles, key=lambda o: _footprint_distance_m(o, end[:2])).name
+    pairs = result["contact_pairs"]
     return {
         "outcome": outcome_of(result),
         "metrics": {
             "success": result["success"],
             "collided": result["collided"],
-            "collided_with": hit,
+            "collided_with": sorted({p.split(":", 1)[1] for p in pairs}),
+            "contact_pairs": pairs,
             "left_workspace": result["left_workspace"],
             "past_obstacles": result["past_obstacles"],
             "inside_gap": result["inside_gap"],
@@ -276,8 +264,8 @@ def summarise_records(records: list[dict], jobs: list[Job]) -> dict:
             hits: dict[str, int] = {}
             for r in done:
                 if r["outcome"] == "collision":
-                    name = r["metrics"]["collided_with"]
-                    hits[name] = hits.get(name, 0) + 1
+                    for name in r["metrics"]["collided_with"]:
+                        hits[name] = hits.get(name, 0) + 1
             by_policy[policy] = {
                 "runs": len(done),
                 "successes": wins,

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import json
-import math
 
-import numpy as np
 import pytest
 
 from experiments import _sweep, gap_sweep
@@ -17,7 +15,6 @@ from experiments.gap_sweep import (
     sweep_jobs,
     wilson_interval,
 )
-from robots.scene import Obstacle
 
 POLICIES = ("detector", "dis", "straight")
 
@@ -43,6 +40,7 @@ def _fake_result(success: bool) -> dict:
         "inside_gap": success,
         "steps": 3,
         "min_clearance_m": 0.02,
+        "contact_pairs": [],
         "path": [[0.0, 0.0, 0.45]],
         "headings_deg": [0.0],
     }
@@ -145,15 +143,29 @@ def test_failure_taxonomy():
     assert outcome_of({**ok, "success": False, "inside_gap": False}) == "missed_gap"
 
 
-def test_footprint_distance_is_the_distance_to_the_box():
-    box = Obstacle("b", center_m=(1.0, 0.0, 0.4), size_m=(0.2, 0.4, 0.04))  # 4 cm deep, 20 wide
-    d = gap_sweep._footprint_distance_m
-    assert d(box, np.array([0.5, 0.0])) == pytest.approx(0.48)  # in front of the face
-    assert d(box, np.array([1.0, 0.3])) == pytest.approx(0.2)  # beside it
-    assert d(box, np.array([1.0, 0.05])) == 0.0  # inside
-    turned = Obstacle("t", center_m=(1.0, 0.0, 0.4), size_m=(0.2, 0.4, 0.04), yaw_rad=math.pi / 2)
-    assert d(turned, np.array([1.0, 0.5])) == pytest.approx(0.48)
-    assert d(turned, np.array([1.0 + 0.12, 0.0])) == pytest.approx(0.02)
+@pytest.mark.slow
+def test_a_collision_names_the_obstacle_hit():
+    # The gap far to the left: driving straight ahead hits the right slab's face.
+    job = _sweep.Job(
+        key="gap/0000/straight",
+        seed=0,
+        policy="straight",
+        settings={
+            "run": 0,
+            "family": "gap",
+            "gap_offset_m": 0.12,
+            "gap_width_m": 0.12,
+            "obstacle_distance_m": 0.40,
+            "texture": "bark",
+            "max_steps": 16,
+            "noise_sigma_grey": 1.0,
+        },
+    )
+    record = _sweep.execute(gap_sweep.gap_job, job)
+    assert record["outcome"] == "collision"
+    assert record["metrics"]["collided_with"] == ["right_slab"]
+    assert record["metrics"]["contact_pairs"]
+    assert all(p.endswith(":right_slab") for p in record["metrics"]["contact_pairs"])
 
 
 @pytest.mark.slow
