@@ -163,7 +163,7 @@ def check_reachable(scene: Scene, start: np.ndarray, route_m: tuple | None = Non
 
 
 def contacts_at_first_contact(rig, cap) -> list[str]:
-    """ "robot link:obstacle name" pairs in contact at the first frame of ``cap`` with a contact."""
+    """The pairs in contact, as "robot link:obstacle name", at the first contact frame of ``cap``."""
     from robots.arm import set_configuration
     from robots.contacts import check_contacts
 
