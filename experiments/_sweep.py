@@ -29,6 +29,8 @@ the worker process, and :func:`_limit_threads` repeats it for workers started ot
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import json
 import math
 import os
@@ -201,6 +203,22 @@ def _plain(value):
     return value
 
 
+def source_hash(root: Path) -> str:
+    """12 hex digits of the SHA-256 of the Python sources of robots, control, divergence and
+    experiments under ``root`` (file names and contents)."""
+    digest = hashlib.sha256()
+    for package in ("robots", "control", "divergence", "experiments"):
+        for path in sorted((Path(root) / package).rglob("*.py")):
+            digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:12]
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """:func:`source_hash` of the code this process runs: records made by different code differ."""
+    return source_hash(Path(__file__).resolve().parents[1])
+
+
 def execute(fn: Callable[[Job], dict], job: Job) -> dict:
     """Run one job where it is called; its record (an exception becomes an ``error`` record)."""
     _limit_threads()
@@ -220,6 +238,7 @@ def execute(fn: Callable[[Job], dict], job: Job) -> dict:
         "metrics": metrics,
         "error": error,
         "duration_s": time.perf_counter() - started,
+        "code_version": code_version(),
     }
 
 
@@ -294,7 +313,8 @@ def run_jobs(
     Returns
     -------
     list of dict
-        One record per job (key, seed, settings, policy, outcome, metrics, error, duration_s).
+        One record per job (key, seed, settings, policy, outcome, metrics, error, duration_s,
+        code_version).
     """
     keys = [job.key for job in jobs]
     if len(set(keys)) != len(keys):

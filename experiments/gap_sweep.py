@@ -300,7 +300,10 @@ def summarise_records(records: list[dict], jobs: list[Job]) -> dict:
             "policies": by_policy,
             "targets": _targets(by_policy),
         }
-    summary: dict = {"families": families}
+    versions: dict[str, int] = {}
+    for r in records:
+        versions[r.get("code_version")] = versions.get(r.get("code_version"), 0) + 1
+    summary: dict = {"families": families, "code_versions": versions}
     gap = families.get("gap", {}).get("policies", {})
     if "detector" in gap:
         main = gap["detector"]
@@ -417,6 +420,12 @@ def readme(summary: dict, out: Path) -> str:
                 f"{o['error']} | {'-' if clear is None else f'{clear:.3f}'} | "
                 f"{'-' if steps is None else f'{steps:.1f}'} |"
             )
+    versions = summary["code_versions"]
+    lines += [
+        "",
+        f"Runs by code version (SHA-256 of the sources, experiments._sweep.code_version): {versions}"
+        + ("" if len(versions) == 1 else " (more than one: parts made by different code)"),
+    ]
     lines += ["", "Layouts the arm cannot reach (left out for every policy):", ""]
     lines += [f"- {k}: {len(f['unreachable_layouts'])}" for k, f in summary["families"].items()]
     lines += [

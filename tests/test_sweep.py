@@ -345,3 +345,19 @@ def test_engine_settings_refuse_bad_combinations(tmp_path):
         run_jobs(noisy_job, [Job("a", 0, "p"), Job("a", 1, "p")], tmp_path)
     with pytest.raises(ValueError, match="plain JSON"):
         Job("a", 0, "p", settings={"x": object()})
+
+
+def test_records_name_the_code_that_made_them(tmp_path):
+    import shutil
+
+    record = _sweep.execute(noisy_job, Job("a", 0, "p"))
+    for package in ("robots", "control", "divergence", "experiments"):
+        shutil.copytree(
+            REPO / package, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__")
+        )
+    assert record["code_version"] == _sweep.source_hash(tmp_path) == _sweep.code_version()
+    (tmp_path / "robots" / "notes.txt").write_text("not code")
+    assert _sweep.source_hash(tmp_path) == record["code_version"]
+    layouts = tmp_path / "robots" / "layouts.py"
+    layouts.write_text(layouts.read_text().replace("0.40", "0.41", 1))
+    assert _sweep.source_hash(tmp_path) != record["code_version"]
