@@ -7,7 +7,9 @@ in which jobs finish. :func:`run_jobs` sends the jobs that are not yet in ``OUT/
 Dask cluster (``dask.distributed``) and appends each record to that file the moment its job
 finishes (one JSON object per line, flushed and synced), so rerunning the same command resumes: a
 job already recorded is not run again. A job that raises is recorded with ``outcome`` ``"error"``
-and its message, and the sweep goes on.
+and its message, and the sweep goes on. A job lost with its worker (the process died, or the
+cluster could not run the function) is recorded as an error too, with ``lost`` true, and is run
+again by the next rerun.
 
 Where the jobs run (:class:`EngineSettings`, flags from :func:`add_engine_flags`):
 
@@ -239,6 +241,7 @@ def execute(fn: Callable[[Job], dict], job: Job) -> dict:
         "error": error,
         "duration_s": time.perf_counter() - started,
         "code_version": code_version(),
+        "lost": False,
     }
 
 
@@ -333,7 +336,8 @@ def run_jobs(
                 f"{path} holds run {record['key']!r} with other settings than this sweep's: "
                 "use another --out, or remove that file to start again"
             )
-        done.setdefault(record["key"], record)
+        if not record.get("lost"):
+            done.setdefault(record["key"], record)
     todo = [job for job in jobs if job.key not in done]
     show = sys.stderr.isatty() if progress is None else progress
     if todo:
@@ -356,10 +360,11 @@ def run_jobs(
                 job = owner[future.key]
                 try:
                     record = future.result()
-                except Exception as exc:  # the worker itself died (the job's errors are caught)
+                except Exception as exc:  # the job never ran to its end on a worker
                     record = {
                         **execute(_raise, Job(job.key, job.seed, job.policy, job.settings)),
                         "error": f"{type(exc).__name__}: {exc}",
+                        "lost": True,
                     }
                 _append(handle, record)
                 done[job.key] = record

@@ -361,3 +361,32 @@ def test_records_name_the_code_that_made_them(tmp_path):
     layouts = tmp_path / "robots" / "layouts.py"
     layouts.write_text(layouts.read_text().replace("0.40", "0.41", 1))
     assert _sweep.source_hash(tmp_path) != record["code_version"]
+
+
+def crash_job(job: Job) -> dict:
+    """Kills its worker process for seed 1 (a crash in native code looks like this)."""
+    if job.seed == 1:
+        os._exit(3)
+    return noisy_job(job)
+
+
+def test_a_job_lost_with_its_worker_is_recorded_and_run_again_on_resume(tmp_path):
+    import dask
+
+    jobs = _jobs(3)
+    dask.config.set({"distributed.scheduler.allowed-failures": 0})  # no retry on a new worker
+    try:
+        first = run_jobs(crash_job, jobs, tmp_path, engine=EngineSettings(workers=1))
+    finally:
+        dask.config.refresh()
+    # The crashing job is lost, and so may be a job queued on the same worker when it died.
+    assert first[1]["lost"] and first[1]["outcome"] == "error"
+    lost = [r for r in first if r["lost"]]
+    assert all("KilledWorker" in r["error"] for r in lost)
+    kept = [r for r in first if not r["lost"]]
+    assert kept and all(summary_key(r) in _expected(jobs) for r in kept)
+    # The rerun runs only the lost jobs (here they no longer crash), and nothing else again.
+    again = run_jobs(noisy_job, jobs, tmp_path, engine=EngineSettings(workers=1))
+    assert [summary_key(r) for r in again] == _expected(jobs)
+    assert all(r in again for r in kept)
+    assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 3 + len(lost)
