@@ -245,6 +245,11 @@ def execute(fn: Callable[[Job], dict], job: Job) -> dict:
     }
 
 
+def execute_group(fn: Callable[[Job], dict], jobs: list[Job]) -> list[dict]:
+    """:func:`execute` each job in turn, in one task."""
+    return [execute(fn, job) for job in jobs]
+
+
 def read_runs(path: Path) -> list[dict]:
     """The records in a ``runs.jsonl`` (missing file: none).
 
@@ -293,6 +298,7 @@ def run_jobs(
     client=None,
     progress: bool | None = None,
     desc: str = "sweep",
+    group: Callable[[Job], str] | None = None,
 ) -> list[dict]:
     """Run every job not yet in ``out_dir/runs.jsonl``; return all the jobs' records in job order.
 
@@ -312,6 +318,10 @@ def run_jobs(
         An open client to use instead of opening one.
     progress : bool, optional
         Show a progress bar (rate, time left); default when stderr is a terminal.
+    group : callable, optional
+        ``group(job) -> str``: jobs with the same group run one after the other in one task on
+        one worker (for example every policy of one layout, so a warm rig keeps its scene); their
+        records are appended when the group's task ends. Default: every job its own task.
 
     Returns
     -------
@@ -354,23 +364,30 @@ def run_jobs(
                 )
             from distributed import as_completed
 
-            futures = [client.submit(execute, fn, job, pure=False) for job in todo]
-            owner = {future.key: job for future, job in zip(futures, todo, strict=True)}
+            groups: dict[str, list[Job]] = {}
+            for job in todo:
+                groups.setdefault(job.key if group is None else str(group(job)), []).append(job)
+            futures = [client.submit(execute_group, fn, g, pure=False) for g in groups.values()]
+            owner = {f.key: g for f, g in zip(futures, groups.values(), strict=True)}
             for future in as_completed(futures):
-                job = owner[future.key]
+                members = owner[future.key]
                 try:
-                    record = future.result()
-                except Exception as exc:  # the job never ran to its end on a worker
-                    record = {
-                        **execute(_raise, Job(job.key, job.seed, job.policy, job.settings)),
-                        "error": f"{type(exc).__name__}: {exc}",
-                        "lost": True,
-                    }
-                _append(handle, record)
-                done[job.key] = record
+                    records = future.result()
+                except Exception as exc:  # the jobs never ran to their end on a worker
+                    records = [
+                        {
+                            **execute(_raise, job),
+                            "error": f"{type(exc).__name__}: {exc}",
+                            "lost": True,
+                        }
+                        for job in members
+                    ]
+                for record in records:
+                    _append(handle, record)
+                    done[record["key"]] = record
                 future.release()
                 if bar is not None:
-                    bar.update(1)
+                    bar.update(len(records))
     return [done[key] for key in keys]
 
 

@@ -195,6 +195,11 @@ def outcome_of(result: dict) -> str:
     return "missed_gap"
 
 
+def layout_of(job: Job) -> str:
+    """The layout a job runs on ("family/run"): a layout's policies run on one worker in turn."""
+    return job.key.rsplit("/", 1)[0]
+
+
 def gap_job(job: Job) -> dict:
     """One gap run of the sweep: its outcome and metrics (a pure function of the job)."""
     try:
@@ -511,7 +516,7 @@ def main(argv: list[str] | None = None) -> int:
     started_utc = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     try:
         before = len({r["key"] for r in read_runs(out / RUNS_FILE)} & {j.key for j in jobs})
-        records = run_jobs(gap_job, jobs, out, engine=engine, desc="gap sweep")
+        records = run_jobs(gap_job, jobs, out, engine=engine, desc="gap sweep", group=layout_of)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

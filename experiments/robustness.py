@@ -158,6 +158,13 @@ def _figures(scores: dict, truth: bool = False) -> dict:
     return out
 
 
+def scene_of(job: Job) -> str:
+    """Jobs of one motion, axis and seed share their scene (but on the distance and texture axes)
+    and run on one worker in turn."""
+    s = job.settings
+    return f"{s['motion']}/{s['axis']}/{job.seed}"
+
+
 def robustness_job(job: Job) -> dict:
     """One experiment run; the scored figures of the detector, the DIS baseline and the truth."""
     s = job.settings
@@ -346,7 +353,9 @@ def main(argv: list[str] | None = None) -> int:
         (args.out / RUNS_FILE).unlink(missing_ok=True)
     started = time.perf_counter()
     try:
-        records = run_jobs(robustness_job, jobs, args.out, engine=engine, desc="robustness")
+        records = run_jobs(
+            robustness_job, jobs, args.out, engine=engine, desc="robustness", group=scene_of
+        )
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -390,3 +390,23 @@ def test_a_job_lost_with_its_worker_is_recorded_and_run_again_on_resume(tmp_path
     assert [summary_key(r) for r in again] == _expected(jobs)
     assert all(r in again for r in kept)
     assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 3 + len(lost)
+
+
+def pid_job(job: Job) -> dict:
+    return {"outcome": "done", "metrics": {"pid": os.getpid()}}
+
+
+def test_a_group_runs_in_one_task_on_one_worker_and_keeps_the_records(tmp_path):
+    jobs = _jobs(12)
+    with _sweep.open_client(EngineSettings(workers=2)) as client:
+        grouped = run_jobs(
+            noisy_job, jobs, tmp_path / "a", client=client, group=lambda j: str(j.seed // 4)
+        )
+        pids = run_jobs(
+            pid_job, jobs, tmp_path / "b", client=client, group=lambda j: str(j.seed // 4)
+        )
+    assert [summary_key(r) for r in grouped] == _expected(jobs)
+    by_group = {}
+    for r in pids:
+        by_group.setdefault(r["seed"] // 4, set()).add(r["metrics"]["pid"])
+    assert all(len(p) == 1 for p in by_group.values())
