@@ -50,7 +50,7 @@ def test_unreachable_layout_is_left_out_and_any_other_error_is_a_failed_run(monk
     jobs = sweep_jobs(("gap",), 2, 0, POLICIES)
     unreachable_seed = jobs[3].seed  # layout 1
 
-    def fake_run(settings):
+    def fake_run(settings, **_):
         if settings.seed == unreachable_seed:
             raise LayoutUnreachable("the arm cannot carry the camera through this gap layout")
         if settings.policy == "detector":
@@ -82,7 +82,7 @@ def test_unreachable_layout_is_left_out_and_any_other_error_is_a_failed_run(monk
 
 
 def test_a_bug_is_a_failed_run_not_an_unreachable_layout(monkeypatch):
-    def broken(settings):
+    def broken(settings, **_):
         raise KeyError("oops")
 
     monkeypatch.setattr(gap_sweep, "run", broken)
