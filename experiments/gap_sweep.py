@@ -119,11 +119,15 @@ def sweep_jobs(
     max_steps: int = GapSettings().max_steps,
     noise_sigma_grey: float = GapSettings().noise_sigma_grey,
 ) -> list[Job]:
-    """Every (family, layout, policy) run of a sweep, as engine jobs (keys ``family/run/policy``)."""
+    """Every (family, layout, policy) run of a sweep, as engine jobs (keys ``family/run/policy``).
+
+    Ordered layout index first (layout 0 of every family, then layout 1, ...), so a sweep stopped
+    part-way has covered every family alike.
+    """
     if runs < 1:
         raise ValueError(f"--runs must be at least 1, got {runs}")
     common = {"max_steps": max_steps, "noise_sigma_grey": noise_sigma_grey}
-    jobs = []
+    per_family = []
     for family in families:
         if family == "gap":
             layouts = [
@@ -135,7 +139,11 @@ def sweep_jobs(
                 ({"run": i, "family": family, "textures": list(TEXTURE_FAMILIES)}, s)
                 for i, s in ((i, family_seed(seed, family, i)) for i in range(runs))
             ]
-        for lay, lay_seed in layouts:
+        per_family.append((family, layouts))
+    jobs = []
+    for i in range(runs):
+        for family, layouts in per_family:
+            lay, lay_seed = layouts[i]
             for policy in policies:
                 key = f"{family}/{lay['run']:04d}/{policy}"
                 jobs.append(Job(key=key, seed=lay_seed, policy=policy, settings={**lay, **common}))

@@ -120,7 +120,11 @@ def test_jobs_of_drawn_families_keep_their_seeds_when_the_sweep_grows():
     big = sweep_jobs(("clutter", "narrow"), 5, 0, ("oracle",))
     assert small == [j for j in big if int(j.key.split("/")[1]) < 3]
     assert len({j.seed for j in big}) == len(big)
-    assert small[0].key == "clutter/0000/oracle"
+    assert [j.key for j in small[:3]] == [
+        "clutter/0000/oracle",
+        "narrow/0000/oracle",
+        "clutter/0001/oracle",
+    ]
     with pytest.raises(ValueError, match="--runs"):
         sweep_jobs(("gap",), 0, 0, POLICIES)
 
