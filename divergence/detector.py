@@ -37,7 +37,8 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    D errors of 7.7e-4 / frame with it and 1e-5 without. (The normal flow ``sign(n . e) u_n`` of
    design.md has the error ``f (cos Delta - 1) + c sin Delta``, a bias of up to ``|flow| sin(delta)``.)
 4. Estimate: least squares of ``y = g_e (a + b_x (x - x_p) + b_y (y - y_p)) + g_p c`` over a
-   ``window_px`` square about each pixel p and over all central frames (in flow units this is the
+   ``window_px`` square about each pixel p and over all central frames (change 5: in the fine
+   pass the across-flow is affine too, ``c = c_0 + c_x (x - x_p) + c_y (y - y_p)``, see below) (in flow units this is the
    fit of ``f`` with weights ``g_e^2``, and the residual is in grey levels, homoscedastic for the
    noise). ``D_phi = b_x cos phi + b_y sin phi``, the slope of the projected flow along phi, the
    paper's ``D_phi f = d f_phi / d r_phi``; a, the slope across phi and c are nuisance parameters.
@@ -45,13 +46,59 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    ``g_e^2, g_e g_p, g_p^2, g_e y, g_p y, y^2`` and the count are kept (change 4 relative to a
    per-frame fit: the moment images are box-filtered once, after the accumulation; the paper's
    "accumulating this sparse, approximate data over time"). For speed the sums are added over
-   2 x 2 pixel blocks first (each sample is then placed at its block's centre, at most 0.7 px
-   away, against a window spread of 6 px), the fit runs on the block grid and its results are
-   interpolated back to the pixels. ``pyramid_level`` > 0 runs everything on a pyrDown copy
+   2 x 2 pixel blocks first, the fit runs on the block grid and its results are interpolated
+   back to the pixels. Each block also keeps the moments of its samples' offsets (dx, dy =
+   +-0.5 px) from its centre, ``sum A dx``, ``sum A dy`` (and ``sum A dx dy`` for the weights),
+   so that the window sums of ``A x^i y^j`` are those of every sample at its own position
+   (change 9; placing the samples at the block centre made an error ``b . delta`` per sample,
+   b the slope, that is the same in every frame where the texture moves slowly: brick zooming
+   at 0.005 / frame, rms z 0.91 -> 0.65, at 0.015 / frame 1.51 -> 1.04). ``pyramid_level`` > 0 runs everything on a pyrDown copy
    (faster, coarser; not the default, see docs/detector.md). The filtering
    (:mod:`divergence._filters`), the accumulation and the fit (:mod:`divergence._moments`) run
    in compiled kernels, each tested against a numpy statement of its definition (speed:
    docs/detector.md).
+5. Affine across-flow (fine pass). The term ``g_p (e_perp . (s - w))`` of y assumes the across-flow
+   is the coarse flow w; what w misses is the across residual ``delta(x)``, and a constant c
+   removes only its mean over the window. Its variation across the window, tied to the texture
+   through the coarse fit, enters every frame alike, ``g_p (delta(x) - c)``, and leaks into the
+   slope wherever ``sum g_e g_p (x - x_p)^2`` is not zero (edges not aligned with a bin centre).
+   Measured in the calibration study (:mod:`divergence.calibration`, 1 grey level): with w
+   replaced by the exact flow the tails vanished (portrait, roll 0.3 deg / frame: rms z 1.36 ->
+   0.60); with ``c`` affine (two more nuisance parameters, 6 in all; dof ``n - 6``) the coarse w
+   gives the same (0.65). The fit needs no new accumulated sums: the window sums of the block
+   sums ``g_e g_p``, ``g_p^2``, ``g_p y`` times 1, x, y, x^2, x y, y^2 (26 moment images instead of
+   16); the across block is eliminated by its Schur complement. The coarse pass, which only
+   places the shift, keeps the constant c.
+6. Errors in variables. The regressors are the noisy gradient ``g + nu`` (nu: noise, std sigma_g
+   per component), and y holds the shift term ``(g + nu) . s`` while the shifted stencil sees the
+   true ``g . (u - s)``: so ``y = (g + nu)_e f + (g + nu)_p c - nu . r - tau`` exactly (to first
+   order), r = u - s the residual motion, tau the temporal noise. The term ``-nu . r`` correlates
+   with the regressors: ``E[sum g_e y]`` falls short by ``sigma_g^2 sum r_e`` (and the across sum
+   by ``sigma_g^2 sum r_p``), a bias of ``-r sigma_g^2 / g_e^2`` in the flow that varies with the
+   local gradient strength, so it reaches the slope. The accumulation adds ``sigma_g^2 r`` per
+   sample, with r = w - s from the coarse flow. Measured (calibration study, 4 grey levels, D = 0):
+   danger 1.2 -> 0.3 % (brick, translating), 1.9 -> 0.6 % and 2.8 -> 1.2 % (portrait, translating
+   and rolling). What is left comes from the gradient floor: a sample is kept when
+   ``|g + nu| >= g_min``, which favours noise along g, so near the floor ``E[g_e nu_e]`` exceeds
+   sigma_g^2 (not modelled).
+7. Light that changes (``photometric_normalisation=True``, off by default: it about doubles the
+   detector's time). A gain ``G_k(x)``, affine over the image per frame pair, is measured
+   after the coarse pass from the motion-compensated frame differences and divided out before
+   the fine pass (:mod:`divergence.photometric`, derivation there), three times over (the coarse
+   flow absorbs about 16 % of a brightness change, so each pass leaves a sixth of what it
+   found); a given noise std is scaled by ``max 1 / G``. Measured on the study's D = 0 cells at
+   1 grey level (stone, portrait; +1 %/frame gain, +-2 % flicker at a period of 6 frames, a ramp
+   growing by 1 % of the width per frame): danger 0.1-72 % and caution 0.4-37 % without it,
+   at most 0.01 % and 0.05 % with it, coverage at 3 standard errors 0.996-1.0.
+8. Smoothing and motion do not commute. For a flow with gradient A (locally affine),
+   ``h * (u . grad I) = u . grad S + sigma^2 A : Hess S`` (the Gaussian's ``x h = -sigma^2 grad h``),
+   so the smoothed frames obey ``S_t + u . grad S = -sigma^2 A : Hess S``, a term tied to the
+   texture and the same at every frame. The fine pass adds ``sigma^2 A : Hess S`` back to S_t,
+   with A the central differences of the coarse flow and the Hessian the central differences
+   of the smoothed gradients. Measured (1 grey level): brick zooming at 0.005 / frame, coverage
+   at 3 stderr 0.944 -> 0.986, at 0.015 / frame 0.878 -> 0.946; bark 0.995 -> 0.999. The camera's
+   own blur (pixel area, optics) adds its second moment to sigma^2; the detector does not know
+   it, so that part stays (about 1 / 12 px^2 for area sampling against sigma^2 = 1).
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -65,7 +112,13 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
 - Gradient floor: ``g_min = gradient_floor_k * sigma_g``. Pure-noise gradient magnitudes are Rayleigh
   with scale sigma_g, so ``P(|g| > g_min) = exp(-k^2 / 2)`` (1.1 % for k = 3): below the floor the
   orientation, hence the bin, is noise.
-- Residual variance: ``s^2 = max(RSS / (n - 4), sigma_t^2)``. The residual carries what the noise
+- Noise unknown (``noise_sigma_grey=None``): sigma_n is estimated from the frames by
+  :mod:`divergence.noise` (a motion-compensated 4th temporal difference along the coarse shift,
+  robust spread; within 3 % of the added noise from 0.5 to 8 grey levels on the study's textures,
+  12 % at worst on the portrait zooming at 0.02 / frame), an upper bound (the unshifted
+  difference) serving the coarse pass; the value is reported as ``noise_sigma_grey``.
+- Residual variance: ``s^2 = max(RSS / (n - p), sigma_t^2)`` (p = 6 parameters in the fine pass,
+  4 in the coarse one). The residual carries what the noise
   model cannot know a priori (bin error ``|u - w| tan Delta`` times ``g . e``, linearisation error,
   rendering artefacts); the a-priori noise is a floor, so the detector never claims more precision
   than the noise allows.
@@ -86,7 +139,16 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   moves slowly; they enter s^2 but are divided by the number of frames, so for them the
   standard error is optimistic: on the synthetic approach sequences the rms error was about 5
   times the reported standard error. The information test below relies on it only at the
-  caution level, where both are small.
+  caution level, where both are small. The calibration study (``python -m
+  divergence.calibration``) measures it on sequences with exact D: repeated noise seeds on one
+  texture split the error into a part that changes with the noise (0.4 to 0.46 of the stderr:
+  the noise model is conservative) and a part tied to the texture (rms 0.7 to 1.7 stderr, tails
+  to 5-8 before change 5). What remains after change 5 (docs/detector.md, calibration): on
+  zooms the texture-tied part grows with the divergence and with the smoothing scale (brick,
+  zoom 0.005 / frame: rms z 1.18, 1.30, 1.76 at sigma 0.7, 1, 1.5 px; 0.02 / frame: 2.07, 2.48,
+  2.58), as the smoothing does not commute with a non-translational motion
+  (``d/dk (h * I) = -u . grad S - sigma^2 A : Hess S`` for an affine flow with gradient A), and
+  with the 2 x 2 pooling (pool 1: 1.30 -> 1.02); neither is modelled yet.
 - Data sufficiency: a window and direction is information only with at least
   ``n_min = min_independent_samples * C`` samples (``min_independent_samples`` independent ones),
   and only if the window is not one-sided: the centroid of the part of the window where samples
@@ -135,7 +197,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from divergence import _filters, _moments
+from divergence import _filters, _moments, noise, photometric
 from divergence.hazard import HazardLevels, label_hazard
 
 __all__ = ["Detection", "DetectorParams", "detect"]
@@ -144,6 +206,11 @@ _DEFAULT_LEVELS = HazardLevels()
 # Per-pixel noise std after one cv2.pyrDown: the 5-tap binomial [1 4 6 4 1] / 16 in 2-D has
 # sum k^2 = (70 / 256)^2, so the std shrinks by 70 / 256 (neighbours stay slightly correlated).
 _PYRDOWN_NOISE_GAIN = 70.0 / 256.0
+# Photometric normalisation passes: each measures what the last left. The coarse flow absorbs
+# part of a brightness change (measured: about 16 %), so the gain left falls by about 6 times
+# per pass: 1 %/frame -> 0.16 -> 0.025 %/frame after three.
+_PHOTOMETRIC_ITERATIONS = 3
+_COMMUTATOR = True
 
 
 @dataclass(frozen=True)
@@ -154,7 +221,9 @@ class DetectorParams:
     bin_tolerance_deg: float = 22.5  # [deg] max angle between gradient and e_phi (22.5: bins tile)
     smoothing_sigma_px: float = 1.0  # [px] Gaussian pre-smoothing of every frame
     window_px: int = 21  # [px] side of the square least-squares window (odd)
-    noise_sigma_grey: float = 1.0  # [grey level] per-pixel image noise std the error model assumes
+    # [grey level] per-pixel image noise std the error model assumes; None: estimated from the
+    # frames (divergence.noise, reported in Detection.thresholds)
+    noise_sigma_grey: float | None = 1.0
     gradient_floor_k: float = 3.0  # [noise gradient std] gradient floor g_min = k sigma_g
     significance: float = 3.0  # [standard errors] z of the information test
     min_independent_samples: float = 30.0  # [-] independent samples per window and direction
@@ -162,14 +231,23 @@ class DetectorParams:
     coarse_to_fine: bool = True  # [-] shift by a coarse flow before the fine pass
     coarse_levels: int = 1  # [-] pyrDown levels of coarse flow; handles about 2^levels px / frame
     pyramid_level: int = 0  # [-] pyrDown steps before measuring (0: full resolution)
+    # [-] divide out a measured brightness gain per frame, affine over the image
+    # (divergence.photometric: exposure changes, flicker, drifting light)
+    photometric_normalisation: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_directions, int | np.integer) or self.n_directions < 2:
             raise ValueError(f"n_directions must be an integer >= 2, got {self.n_directions!r}")
+        if self.noise_sigma_grey is not None and (
+            not np.isfinite(self.noise_sigma_grey) or self.noise_sigma_grey <= 0
+        ):
+            raise ValueError(
+                f"noise_sigma_grey must be positive and finite, or None (estimated from the "
+                f"frames), got {self.noise_sigma_grey!r}"
+            )
         positive = (
             "bin_tolerance_deg",
             "smoothing_sigma_px",
-            "noise_sigma_grey",
             "gradient_floor_k",
             "significance",
             "min_independent_samples",
@@ -321,6 +399,8 @@ class _ErrorModel:
 def error_model(params: DetectorParams, n_frames: int) -> _ErrorModel:
     """The a-priori quantities of the module docstring, computed from the filter kernels
     (cached: the result is immutable and depends on the parameters and frame count only)."""
+    if params.noise_sigma_grey is None:
+        raise ValueError("the error model needs a noise std: estimate it first (divergence.noise)")
     h = _moments.smoothing_kernel_2d(params.smoothing_sigma_px)
     d = _moments.gradient_kernel_2d(params.smoothing_sigma_px)
     stencil = STENCILS[temporal_stencil(n_frames)]
@@ -430,6 +510,8 @@ def _accumulate(
     margin: int,
     frame_step: int = 1,
     pool: int = 2,
+    noise_gradient_sigma: float = 0.0,
+    commutator: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
@@ -444,7 +526,6 @@ def _accumulate(
     inside the frame).
     """
     n_frames, height, width = raw.shape
-    phis = params.phis
     half = temporal_stencil(n_frames) // 2
     if shift is None:
         shift = np.zeros((2, height, width), dtype=np.int32)
@@ -455,7 +536,7 @@ def _accumulate(
     smoothed, gx, gy = _filters.smooth_and_gradients(
         raw, params.smoothing_sigma_px, frames, rows_first=True
     )
-    blocks = _moments.accumulate_blocks(
+    blocks = _accumulate_filtered(
         smoothed,
         gx,
         gy,
@@ -464,13 +545,61 @@ def _accumulate(
         shift,
         flow,
         region,
-        phis,
+        params,
+        gradient_floor,
+        pool,
+        noise_gradient_sigma=noise_gradient_sigma,
+        commutator=_commutator_terms(flow, params.smoothing_sigma_px) if commutator else None,
+    )
+    return blocks, region
+
+
+def _accumulate_filtered(
+    smoothed: np.ndarray,
+    gx: np.ndarray,
+    gy: np.ndarray,
+    frames: np.ndarray,
+    half: int,
+    shift: np.ndarray,
+    flow: np.ndarray,
+    region: np.ndarray,
+    params: DetectorParams,
+    gradient_floor: float,
+    pool: int,
+    *,
+    noise_gradient_sigma: float = 0.0,
+    commutator: np.ndarray | None = None,
+) -> np.ndarray:
+    """:func:`_accumulate`'s sums from frames already filtered (rows-first ``(H, N, W)`` smoothed,
+    ``(H, F, W)`` gradients at the central frames ``frames``): the per-frame step that
+    :mod:`divergence.stream` also calls, one frame at a time, for its running sums.
+    ``commutator``: the ``(3, H, W)`` terms of :func:`_commutator_terms`, or None."""
+    return _moments.accumulate_blocks(
+        smoothed,
+        gx,
+        gy,
+        frames,
+        half,
+        shift,
+        flow,
+        region,
+        params.phis,
         gradient_floor,
         float(np.deg2rad(params.bin_tolerance_deg)),
         pool,
         rows_first=True,
+        noise_gradient_sigma=noise_gradient_sigma,
+        commutator=commutator,
     )
-    return blocks, region
+
+
+def _commutator_terms(flow: np.ndarray, sigma_px: float) -> np.ndarray:
+    """``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` ``(3, H, W)`` float32 of the flow ``(2, H, W)``: its
+    gradient A by central differences (change 8 of the module docstring)."""
+    du_dy, du_dx = np.gradient(flow[0].astype(np.float64))
+    dv_dy, dv_dx = np.gradient(flow[1].astype(np.float64))
+    s2 = float(sigma_px) ** 2
+    return (s2 * np.stack([du_dx, du_dy + dv_dx, dv_dy])).astype(np.float32)
 
 
 def _fit_directions(
@@ -481,6 +610,7 @@ def _fit_directions(
     window_px: int,
     pool: int = 2,
     outputs: tuple[str, ...] = ("d", "d_se", "a", "a_se", "n"),
+    affine_across: bool = True,
 ) -> dict[str, np.ndarray]:
     """Windowed fits for every direction: D, its stderr, the offset a and its stderr, counts.
 
@@ -499,7 +629,15 @@ def _fit_directions(
     y = np.arange(grid_h) * float(pool) + (pool - 1) / 2.0 - (height - 1) / 2.0
     pooled_window = max(5, round(window_px / pool) | 1)
     fits = _moments.directional_fits(
-        blocks, x, y, pooled_window, params.phis, model.correlation, model.sigma_t
+        blocks,
+        x,
+        y,
+        pooled_window,
+        params.phis,
+        model.correlation,
+        model.sigma_t,
+        affine_across=affine_across,
+        offset_variance=_moments.POOL2_OFFSET_VARIANCE if pool == 2 else 0.0,
     )
     out = dict(zip(_moments.DIRECTIONAL_FIT, fits, strict=True))
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
@@ -604,9 +742,19 @@ def _coarse_flow(
     # other central frame is enough for it.
     margin = _border_margin(params)
     blocks, region = _accumulate(
-        coarse, params, model.gradient_floor, shift, flow, margin, frame_step=2
+        coarse,
+        params,
+        model.gradient_floor,
+        shift,
+        flow,
+        margin,
+        frame_step=2,
+        noise_gradient_sigma=model.sigma_grad,
     )
-    fit = _fit_directions(blocks, region, params, model, coarse_window, outputs=("a", "a_se"))
+    # The coarse pass needs only the offsets a: the constant across-flow fit suffices there.
+    fit = _fit_directions(
+        blocks, region, params, model, coarse_window, outputs=("a", "a_se"), affine_across=False
+    )
     flow = _moments.flow_from_offsets(
         fit["a"], fit["a_se"], fit["enough"], params.phis, 3 * coarse_window
     )
@@ -624,10 +772,18 @@ def _pyr_down(stack: np.ndarray) -> np.ndarray:
 
 
 def _measure(
-    stack: np.ndarray, params: DetectorParams, n_frames: int, half_res: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Coarse passes, shift, fine pass at the working level: (D, stderr, enough, too_fast).
-    ``half_res``: ``stack`` reduced once by ``cv2.pyrDown``, if already made."""
+    stack: np.ndarray,
+    params: DetectorParams,
+    n_frames: int,
+    half_res: np.ndarray | None = None,
+    estimate_noise: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """Coarse passes, shift, fine pass at the working level: (D, stderr, enough, too_fast, the
+    noise std used by the fine pass, the largest measured gain rate |g_0| in 1 / frame, 0 without
+    photometric normalisation). ``half_res``: ``stack`` reduced once by ``cv2.pyrDown``,
+    if already made. ``estimate_noise``: ``params.noise_sigma_grey`` is a provisional upper
+    bound (:func:`divergence.noise.provisional_noise_sigma`) for the coarse pass; the fine pass
+    uses the motion-compensated estimate along the coarse flow."""
     _, height, width = stack.shape
     model = error_model(params, n_frames)
     margin = _border_margin(params)
@@ -638,13 +794,60 @@ def _measure(
         flow = _coarse_flow(stack, params, model, params.coarse_levels, half_res)
         shift = _moments.rounded_shift(flow)
         too_fast = _moments.faster_than(flow, params.max_image_motion_px)
+    gain_rate = 0.0
+    if params.photometric_normalisation:
+        if half_res is None:
+            half_res = _pyr_down(stack)
+        if flow is None:
+            flow = np.zeros((2, height, width), dtype=np.float32)
+        stack, gains, noise_scale = photometric.normalise(
+            stack, half_res, flow, params.smoothing_sigma_px, margin
+        )
+        for _ in range(_PHOTOMETRIC_ITERATIONS - 1):
+            # The coarse flow absorbed part of the brightness change: measure it again on the
+            # normalised frames, and what gain is left.
+            half_res = _pyr_down(stack)
+            if params.coarse_to_fine:
+                flow = _coarse_flow(stack, params, model, params.coarse_levels, half_res)
+                shift = _moments.rounded_shift(flow)
+                too_fast = _moments.faster_than(flow, params.max_image_motion_px)
+            stack, more, scale = photometric.normalise(
+                stack, half_res, flow, params.smoothing_sigma_px, margin
+            )
+            gains = gains + more
+            noise_scale *= scale
+        gain_rate = float(np.abs(gains[:, 0]).max(initial=0.0))
+        if not estimate_noise:
+            # Frame k's noise is sigma / G_k: the given value scaled by max 1 / G, an upper bound.
+            params = replace(params, noise_sigma_grey=params.noise_sigma_grey * noise_scale)
+            model = error_model(params, n_frames)
+    if estimate_noise:
+        # A floor against a degenerate estimate (noise-free synthetic frames): 1e-3 grey.
+        sigma = max(noise.estimate_noise_sigma(stack, flow, margin=margin), 1e-3)
+        params = replace(params, noise_sigma_grey=sigma)
+        model = error_model(params, n_frames)
     blocks, region = _accumulate(
-        stack, params, model.gradient_floor, shift, flow, margin, pool=fine_pool
+        stack,
+        params,
+        model.gradient_floor,
+        shift,
+        flow,
+        margin,
+        pool=fine_pool,
+        noise_gradient_sigma=model.sigma_grad,
+        commutator=_COMMUTATOR and flow is not None,
     )
     fit = _fit_directions(
         blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")
     )
-    return fit["d"], fit["d_se"], fit["enough"], too_fast
+    return (
+        fit["d"],
+        fit["d_se"],
+        fit["enough"],
+        too_fast,
+        float(params.noise_sigma_grey),
+        gain_rate,
+    )
 
 
 def detect(
@@ -691,9 +894,38 @@ def detect(
         level_params = replace(
             params,
             window_px=max(5, round(params.window_px / scale) | 1),
-            noise_sigma_grey=params.noise_sigma_grey * _PYRDOWN_NOISE_GAIN**params.pyramid_level,
             max_image_motion_px=params.max_image_motion_px / scale,
         )
+        if params.noise_sigma_grey is not None:
+            level_params = replace(
+                level_params,
+                noise_sigma_grey=params.noise_sigma_grey
+                * _PYRDOWN_NOISE_GAIN**params.pyramid_level,
+            )
+    estimate = params.noise_sigma_grey is None
+    if estimate:
+        if n_frames < 5:
+            raise ValueError(
+                f"noise_sigma_grey=None (estimated from the frames) needs at least 5 frames, got "
+                f"{n_frames}"
+            )
+        # Working-level noise, measured there: an upper bound for the coarse pass first.
+        provisional = noise.provisional_noise_sigma(work, margin=_border_margin(level_params))
+        level_params = replace(level_params, noise_sigma_grey=max(provisional, 1e-3))
+
+    # The coarse pass's half-resolution frames, made once (the motion check uses three triplets).
+    half_res = _pyr_down(work) if params.coarse_to_fine else None
+    motion = scale * _global_motion_px(work, level_params, half_res)
+    if motion > params.max_image_motion_px:
+        raise ValueError(
+            f"image motion too fast: about {motion:.2f} px / frame RMS, the detector handles up "
+            f"to max_image_motion_px = {params.max_image_motion_px} px / frame (take frames closer "
+            "in time or move slower)"
+        )
+    divergence, stderr, enough, too_fast, sigma, gain_rate = _measure(
+        work, level_params, n_frames, half_res, estimate_noise=estimate
+    )
+    level_params = replace(level_params, noise_sigma_grey=sigma)
     thresholds = derived_thresholds(
         level_params,
         speed_m_per_frame=speed_m_per_frame,
@@ -701,18 +933,12 @@ def detect(
         n_frames=n_frames,
     )
     thresholds["working_scale"] = (float(scale), "full-resolution px per working px")
-
-    # The coarse pass's half-resolution frames, made once (the motion check uses three triplets).
-    half_res = _pyr_down(work) if params.coarse_to_fine else None
-    motion = scale * _global_motion_px(work, level_params, half_res)
     thresholds["measured_rms_motion"] = (motion, "px / frame")
-    if motion > params.max_image_motion_px:
-        raise ValueError(
-            f"image motion too fast: about {motion:.2f} px / frame RMS, the detector handles up "
-            f"to max_image_motion_px = {params.max_image_motion_px} px / frame (take frames closer "
-            "in time or move slower)"
-        )
-    divergence, stderr, enough, too_fast = _measure(work, level_params, n_frames, half_res)
+    thresholds["noise_sigma_estimated"] = (float(estimate), "1 if estimated from the frames")
+    if estimate:
+        thresholds["noise_sigma_provisional"] = (provisional, "grey level")
+    if params.photometric_normalisation:
+        thresholds["photometric_gain_rate_max"] = (gain_rate, "1 / frame")
     if params.pyramid_level:
         divergence, stderr = (
             np.stack(

@@ -1,0 +1,215 @@
+r"""Photometric normalisation: brightness that changes over the sequence (exposure, flicker, light).
+
+Brightness constancy is the detector's premise. A camera that changes its exposure, a light that
+flickers, or an illumination that drifts across the scene multiplies the brightness by a gain
+``G_k(x)`` that changes from frame to frame; the temporal derivative then carries ``S d(ln G)/dk``,
+about 1.3 grey levels per frame for a 1 %/frame gain at mid-grey, far above the noise's 0.28 at
+1 grey level, and the same at every frame: it does not average. This module measures the gain and
+divides it out before the detector's fine pass.
+
+Model. Between frames k and k+1 the gain changes by a factor ``rho_k(x) = 1 + gamma_k(x)`` that is
+smooth in space, taken affine over the image: ``gamma_k(x) = g_0 + g_x X + g_y Y`` (X, Y the pixel
+coordinates about the image centre over the image width), which holds a global gain, a flicker
+(any sequence of per-frame gains) and a slowly changing illumination ramp. With the local flow
+w (the detector's coarse flow), s = round(w) and r = w - s, the smoothed frames obey
+
+``S_{k+1}(x + s) - S_k(x) = -g_m . r + gamma_k(x) S_m + O(r^3, gamma r)``,
+
+with ``g_m`` and ``S_m`` the means of the gradients and brightnesses of the two samples (the
+trapezoid rule for the sub-pixel residual: its error is third order in r and has zero mean over a
+texture; the texture seen at x + s in frame k+1 is the one at x - r in frame k). So
+``e = S_{k+1}(x + s) - S_k(x) + g_m . r`` is regressed on ``S_m [1, X, Y]`` over the
+image, by least squares, twice: the second time without the pixels whose residual (about the
+first fit) exceeds 3 times the rms residual about zero gain (motion boundaries, occlusions, a
+wrong coarse flow), on every other pixel of every other row.
+This runs at half resolution (the coarse pass's frames): a gain is smooth, and 16 000 samples
+per frame pair estimate g_0 to about ``sigma_t / (128 sqrt(16000))``, 1e-5 at 1 grey level.
+
+Normalisation. ``G_k = prod_{j < k} (1 + gamma_j)``, referred to the middle frame (G = 1
+there), and every frame is divided by ``G_k(x)``. The noise of frame k becomes ``sigma_n / G_k``:
+a given noise std is therefore scaled by ``max 1 / G`` (the error model's floor stays an upper
+bound), an estimated one is measured on the normalised frames. Where the brightness does not
+change, the estimated gains are of the order of their errors (1e-5 per frame) and the
+normalisation changes the frames by far less than the noise.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numba
+import numpy as np
+
+from divergence import _filters
+
+__all__ = ["estimate_gains", "normalise"]
+
+
+def estimate_gains(
+    half_res: np.ndarray, flow_half: np.ndarray, sigma_px: float, margin: int
+) -> np.ndarray:
+    """Per-pair affine gain rates ``(N - 1, 3)``: ``gamma_k = g_0 + g_x X + g_y Y`` between frames k
+    and k+1 (module docstring), X, Y about the image centre in units of the image width.
+
+    half_res: ``(N, h, w)`` float32 frames (any resolution; the detector passes its half-resolution
+    frames). flow_half: ``(2, h, w)`` px / frame at that resolution. margin: px left out at the
+    border (and the shifted samples must stay inside it).
+    """
+    n = half_res.shape[0]
+    frames = np.arange(n, dtype=np.int64)
+    smoothed, gx, gy = _filters.smooth_and_gradients(
+        np.ascontiguousarray(half_res, dtype=np.float32), sigma_px, frames
+    )
+    shift = np.rint(flow_half).astype(np.int64)
+    gains = np.zeros((n - 1, 3))
+    _gains_kernel(
+        smoothed,
+        gx,
+        gy,
+        shift,
+        np.ascontiguousarray(flow_half, dtype=np.float64),
+        int(margin),
+        gains,
+    )
+    return gains
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _solve3(a, b):
+    # Symmetric 3 x 3 system by cofactors; zeros where singular.
+    k00 = a[1, 1] * a[2, 2] - a[1, 2] * a[1, 2]
+    k01 = -(a[0, 1] * a[2, 2] - a[1, 2] * a[0, 2])
+    k02 = a[0, 1] * a[1, 2] - a[1, 1] * a[0, 2]
+    k11 = a[0, 0] * a[2, 2] - a[0, 2] * a[0, 2]
+    k12 = -(a[0, 0] * a[1, 2] - a[0, 1] * a[0, 2])
+    k22 = a[0, 0] * a[1, 1] - a[0, 1] * a[0, 1]
+    det = a[0, 0] * k00 + a[0, 1] * k01 + a[0, 2] * k02
+    out = np.zeros(3)
+    if not det > 1e-12 * abs(a[0, 0] * a[1, 1] * a[2, 2]) or det == 0.0:
+        return out
+    out[0] = (k00 * b[0] + k01 * b[1] + k02 * b[2]) / det
+    out[1] = (k01 * b[0] + k11 * b[1] + k12 * b[2]) / det
+    out[2] = (k02 * b[0] + k12 * b[1] + k22 * b[2]) / det
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _gains_kernel(smoothed, gx, gy, shift, flow, margin, gains):
+    # Per frame pair k: least squares of e = S_{k+1}(x + s) - S_k(x) + g_m . r on S_m [1, X, Y]
+    # over every other pixel of every other row whose shifted sample stays margin px inside;
+    # then again without the samples whose residual exceeds 3 times the first fit's rms.
+    n, h, w = smoothed.shape
+    a = np.zeros((3, 3))
+    b = np.zeros(3)
+    for k in range(n - 1):
+        coef = np.zeros(3)
+        limit = np.inf
+        for rep in range(2):
+            a[:] = 0.0
+            b[:] = 0.0
+            count = 0
+            sq = 0.0
+            for y in range(margin, h - margin, 2):
+                cy = (y - (h - 1) / 2.0) / w
+                for x in range(margin, w - margin, 2):
+                    sx = shift[0, y, x]
+                    sy = shift[1, y, x]
+                    xs = x + sx
+                    ys = y + sy
+                    if not (margin <= xs < w - margin and margin <= ys < h - margin):
+                        continue
+                    cx = (x - (w - 1) / 2.0) / w
+                    rx = flow[0, y, x] - sx
+                    ry = flow[1, y, x] - sy
+                    s0 = np.float64(smoothed[k, y, x])
+                    s1 = np.float64(smoothed[k + 1, ys, xs])
+                    gmx = 0.5 * (np.float64(gx[k, y, x]) + np.float64(gx[k + 1, ys, xs]))
+                    gmy = 0.5 * (np.float64(gy[k, y, x]) + np.float64(gy[k + 1, ys, xs]))
+                    e = s1 - s0 + gmx * rx + gmy * ry
+                    sm = 0.5 * (s0 + s1)
+                    d0 = sm
+                    d1 = sm * cx
+                    d2 = sm * cy
+                    resid = e - (coef[0] * d0 + coef[1] * d1 + coef[2] * d2)
+                    if rep == 1 and abs(resid) > limit:
+                        continue
+                    a[0, 0] += d0 * d0
+                    a[0, 1] += d0 * d1
+                    a[0, 2] += d0 * d2
+                    a[1, 1] += d1 * d1
+                    a[1, 2] += d1 * d2
+                    a[2, 2] += d2 * d2
+                    b[0] += d0 * e
+                    b[1] += d1 * e
+                    b[2] += d2 * e
+                    sq += resid * resid
+                    count += 1
+            if count < 100:
+                break
+            a[1, 0] = a[0, 1]
+            a[2, 0] = a[0, 2]
+            a[2, 1] = a[1, 2]
+            coef = _solve3(a, b)
+            if rep == 0:
+                # The first pass's residuals are about zero gain: their rms bounds the clipping
+                # from above (outliers and a real gain both widen it).
+                limit = 3.0 * np.sqrt(sq / count)
+        gains[k, 0] = coef[0]
+        gains[k, 1] = coef[1]
+        gains[k, 2] = coef[2]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _divide_kernel(frames, gains, mid, out):
+    # out[k] = frames[k] / G_k, G_{k+1} = G_k (1 + gamma_k), G_mid = 1, gamma_k affine in
+    # (X, Y); returns max 1 / G. One pass per pixel over the frames (products, no logarithms).
+    n, height, width = frames.shape
+    worst = 1.0
+    g = np.empty(n)
+    for y in range(height):
+        cy = (y - (height - 1) / 2.0) / width
+        for x in range(width):
+            cx = (x - (width - 1) / 2.0) / width
+            g[0] = 1.0
+            for k in range(n - 1):
+                gamma = gains[k, 0] + gains[k, 1] * cx + gains[k, 2] * cy
+                g[k + 1] = g[k] * max(1.0 + gamma, 0.5)
+            ref = g[mid]
+            for k in range(n):
+                inv = ref / g[k]
+                worst = max(worst, inv)
+                out[k, y, x] = np.float32(frames[k, y, x] * inv)
+    return worst
+
+
+def gain_fields(gains: np.ndarray, height: int, width: int) -> np.ndarray:
+    """``G_k(x)`` ``(N, H, W)`` float32 from the per-pair rates, 1 at the middle frame
+    ``(N - 1) // 2`` (module docstring), on an ``H x W`` grid (X, Y as in :func:`estimate_gains`)."""
+    n = gains.shape[0] + 1
+    inverse = np.empty((n, height, width), dtype=np.float32)
+    _divide_kernel(np.ones((n, height, width), np.float32), gains, (n - 1) // 2, inverse)
+    return (1.0 / inverse).astype(np.float32)
+
+
+def normalise(
+    frames: np.ndarray, half_res: np.ndarray, flow: np.ndarray, sigma_px: float, margin: int
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Frames divided by their measured gain (module docstring).
+
+    frames: ``(N, H, W)`` float32; half_res: the frames reduced once by ``cv2.pyrDown``; flow:
+    ``(2, H, W)`` px / frame at full resolution (the coarse flow). Returns the normalised frames
+    ``(N, H, W)`` float32, the per-pair gain rates ``(N - 1, 3)`` and ``max 1 / G`` (the factor a
+    given noise std must be scaled by).
+    """
+    _, height, width = frames.shape
+    _, h, w = half_res.shape
+    flow_half = np.stack(
+        [cv2.resize(f.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) for f in flow]
+    )
+    flow_half[0] *= w / width
+    flow_half[1] *= h / height
+    gains = estimate_gains(half_res, flow_half, sigma_px, margin)
+    out = np.empty_like(frames, dtype=np.float32)
+    worst = _divide_kernel(
+        np.ascontiguousarray(frames, dtype=np.float32), gains, (frames.shape[0] - 1) // 2, out
+    )
+    return out, gains, float(worst)
