@@ -383,6 +383,7 @@ def run_jobs(
                         for job in members
                     ]
                 for record in records:
+                    record["appended_utc"] = time.time()  # [s] since the epoch, when written
                     _append(handle, record)
                     done[record["key"]] = record
                 future.release()
@@ -397,4 +398,4 @@ def _raise(job: Job) -> dict:
 
 def summary_key(record: dict) -> dict:
     """A record without its timing: what must be identical between two runs of a sweep."""
-    return {k: v for k, v in record.items() if k != "duration_s"}
+    return {k: v for k, v in record.items() if k not in ("duration_s", "appended_utc")}

@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -57,7 +58,7 @@ from robots.textures import TEXTURE_FAMILIES
 # The gap family's textures: the three families it has always drawn from, so its layouts stay
 # the same when robots.textures gains families (the other families draw from all of them).
 GAP_TEXTURES = ("bark", "brick", "stone")
-PARTS_FILE = "parts.jsonl"  # one line per invocation: command, start, wall time, new runs
+PARTS_FILE = "parts.jsonl"  # an invocation's start (command, where) and end events
 OUTCOMES = ("success", "collision", "left_workspace", "stuck", "missed_gap", "error")
 
 
@@ -395,12 +396,45 @@ def _figure(summary: dict):
     return fig
 
 
+def _log_part(out: Path, **event) -> None:
+    with (out / PARTS_FILE).open("a") as handle:
+        handle.write(json.dumps(event) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def sweep_parts(out: Path) -> list[dict]:
+    """Every invocation that wrote to OUT: command, start, wall time, runs it added, whether it
+    ended or was stopped part-way (then its time runs to its last recorded run)."""
+    path = out / PARTS_FILE
+    events = [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
+    stamps = sorted(r.get("appended_utc") or 0.0 for r in read_runs(out / RUNS_FILE))
+    starts = [e for e in events if e["event"] == "start"]
+    parts = []
+    for i, e in enumerate(events):
+        if e["event"] != "start":
+            continue
+        k = starts.index(e)
+        until = starts[k + 1]["at"] if k + 1 < len(starts) else math.inf
+        end = events[i + 1] if i + 1 < len(events) and events[i + 1]["event"] == "end" else None
+        mine = [t for t in stamps if e["at"] <= t < until]
+        last = end["at"] if end else (max(mine) if mine else e["at"])
+        parts.append(
+            {
+                "command": e["command"],
+                "started_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(e["at"])),
+                "wall_s": last - e["at"],
+                "new_runs": len(mine),
+                "ended": end is not None,
+                "where": e["scheduler"] or f"{e['workers']} local workers",
+            }
+        )
+    return parts
+
+
 def readme(summary: dict, out: Path) -> str:
     """OUT/README.md: the commands and time of every part, the table per family and policy."""
-    parts_path = out / PARTS_FILE
-    parts = (
-        [json.loads(x) for x in parts_path.read_text().splitlines()] if parts_path.exists() else []
-    )
+    parts = sweep_parts(out)
     wall = sum(p["wall_s"] for p in parts)
     lines = [
         "# Gap sweep: " + ", ".join(summary["families"]),
@@ -410,10 +444,10 @@ def readme(summary: dict, out: Path) -> str:
         "",
     ]
     for p in parts:
-        where = p["scheduler"] or f"{p['workers']} local workers"
         lines.append(
             f"- `{p['command']}`: {p['started_utc']}, {p['wall_s'] / 60:.1f} min, "
-            f"{p['new_runs']} new runs, {where}"
+            f"{p['new_runs']} new runs, {p['where']}"
+            + ("" if p["ended"] else " (stopped part-way)")
         )
     lines += [
         "",
@@ -521,25 +555,22 @@ def main(argv: list[str] | None = None) -> int:
         (out / RUNS_FILE).unlink(missing_ok=True)
         (out / PARTS_FILE).unlink(missing_ok=True)
     started = time.perf_counter()
-    started_utc = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    out.mkdir(parents=True, exist_ok=True)
+    command = ["python -m experiments.gap_sweep", *(argv if argv is not None else sys.argv[1:])]
+    _log_part(
+        out,
+        event="start",
+        command=" ".join(command),
+        at=time.time(),
+        workers=None if engine.scheduler else engine.workers,
+        scheduler=engine.scheduler,
+    )
     try:
-        before = len({r["key"] for r in read_runs(out / RUNS_FILE)} & {j.key for j in jobs})
         records = run_jobs(gap_job, jobs, out, engine=engine, desc="gap sweep", group=layout_of)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    part = {
-        "command": " ".join(
-            ["python -m experiments.gap_sweep", *(argv if argv is not None else sys.argv[1:])]
-        ),
-        "started_utc": started_utc,
-        "wall_s": time.perf_counter() - started,
-        "new_runs": len(jobs) - before,
-        "workers": None if engine.scheduler else engine.workers,
-        "scheduler": engine.scheduler,
-    }
-    with (out / PARTS_FILE).open("a") as handle:
-        handle.write(json.dumps(part) + "\n")
+    _log_part(out, event="end", at=time.time(), wall_s=time.perf_counter() - started)
     summary = summarise_records(records, jobs)
     summary["settings"] = {
         "runs": args.runs,

@@ -194,9 +194,10 @@ def test_a_real_slice_is_identical_on_one_and_two_workers_and_resumes(tmp_path):
     assert gap_sweep.main([*flags, "--workers", "1", "--out", str(tmp_path / "one")]) == 0
     assert runs(tmp_path / "one") == one
     assert (tmp_path / "one" / "summary.png").stat().st_size > 0
-    parts = [json.loads(x) for x in (tmp_path / "one" / "parts.jsonl").read_text().splitlines()]
-    assert [p["new_runs"] for p in parts] == [2, 0]
+    parts = gap_sweep.sweep_parts(tmp_path / "one")
+    assert [(p["new_runs"], p["ended"]) for p in parts] == [(2, True), (0, True)]
     assert parts[0]["command"].startswith("python -m experiments.gap_sweep --runs 1 ")
+    assert parts[0]["wall_s"] > 0
     text = (tmp_path / "one" / "README.md").read_text()
     assert "Made in 2 part(s)" in text and "| second-obstacle | oracle | " in text
 
@@ -209,3 +210,20 @@ def test_the_oracle_finds_a_gap_to_the_left_by_turning_left():
     assert result["success"] and not result["collided"]
     assert result["headings_deg"][1] > 0  # the first decision turns left, towards the gap
     assert result["path"][-1][1] > 0
+
+
+def test_parts_stopped_part_way_are_timed_to_their_last_run(tmp_path):
+    events = [
+        {"event": "start", "command": "a", "at": 100.0, "workers": 2, "scheduler": None},
+        {"event": "start", "command": "b", "at": 200.0, "workers": None, "scheduler": "tcp://h:1"},
+        {"event": "end", "at": 215.0, "wall_s": 15.0},
+    ]
+    (tmp_path / "parts.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    stamps = (110.0, 120.0, 130.0, 210.0)
+    runs = [{"key": f"k{i}", "appended_utc": t} for i, t in enumerate(stamps)]
+    (tmp_path / "runs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in runs))
+    first, second = gap_sweep.sweep_parts(tmp_path)
+    assert (first["wall_s"], first["new_runs"], first["ended"]) == (30.0, 3, False)
+    assert first["where"] == "2 local workers"
+    assert (second["wall_s"], second["new_runs"], second["ended"]) == (15.0, 1, True)
+    assert second["where"] == "tcp://h:1"
