@@ -39,7 +39,7 @@ from pathlib import Path
 from experiments._report import OTHER_TEXTURES, TEXTURE_EXPERIMENTS
 
 SINGLE = ("forward", "parallel", "pan", "tilt", "roll", "pan_forward")
-SWEEP_FLAGS: tuple[str, ...] = ()  # extra flags of the gap sweep's step (its command line's)
+SWEEP_FLAGS = ("--policies", "detector,dis,straight", "--restart")  # the gap sweep, from scratch
 
 
 @dataclass(frozen=True)

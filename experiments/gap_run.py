@@ -13,8 +13,10 @@ beyond the obstacles' far face, inside the gap. Writes into --out: path.png (see
 chosen section) and metrics.json. A layout the arm cannot reach is a clear error before the run.
 
 Run: `python -m experiments.gap_run [--seed N] [--gap-width M] [--gap-offset M]
-[--obstacle-distance M] [--texture NAME] [--noise SIGMA] [--policy {detector,dis,straight}]
-[--out DIR]`.
+[--obstacle-distance M] [--texture NAME] [--noise SIGMA] [--policy {detector,dis,straight,oracle}]
+[--family F] [--out DIR]`. With --family, the layout is robots.layouts' draw of that family from
+--seed (the gap flags are unused) and success means past its farthest obstacle without contact,
+between the slabs where the family has one gap; the oracle steers by the ground-truth hazard map.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from control.ik import IKError
 from control.navigation import NavigationParams, heading_change_rad, yawed
 from divergence.baseline import detect_dis
 from divergence.detector import DetectorParams, detect
+from divergence.ground_truth import accumulated_divergence, ground_truth_labels
 from divergence.hazard import HazardLevels, hazard_image
 from experiments._harness import (
     HFOV_DEG,
@@ -43,11 +46,18 @@ from experiments._harness import (
     write_png,
 )
 from robots.camera import Intrinsics
+from robots.layouts import FAMILIES, draw_layout
 from robots.scene import Scene, gap_scene
 from robots.textures import check_texture
 from robots.worker import Worker
 
-POLICIES = ("detector", "dis", "straight")
+POLICIES = ("detector", "dis", "straight", "oracle")  # oracle: the ground-truth hazard map
+
+
+class LayoutUnreachable(ValueError):
+    """The arm cannot carry the camera through this layout (raised before the run starts)."""
+
+
 TURN_STEP_RAD = math.radians(2.0)  # [rad/frame] how fast a turn is carried out (captured as a pan)
 # The wall seen through the gap is "distant" (the paper): beyond the caution distance for the whole
 # run, so what the rule steers by is the slabs, not the wall.
@@ -70,6 +80,7 @@ class GapSettings:
     noise_sigma_grey: float = 1.0  # [grey levels] additive Gaussian image noise
     policy: str = "detector"  # what steers: the detector, the DIS baseline, or nothing (straight)
     max_steps: int = 16  # [-] the run stops after this many steps
+    family: str | None = None  # a robots.layouts family drawn from seed (the gap fields unused)
     navigation: NavigationParams = field(default_factory=NavigationParams)
 
     def __post_init__(self) -> None:
@@ -88,6 +99,8 @@ class GapSettings:
             raise ValueError(f"gap offset must be finite, got {self.gap_offset_m!r} m")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, got {self.max_steps!r}")
+        if self.family is not None and self.family not in FAMILIES:
+            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
 
 
 def build_scene(settings: GapSettings, start: np.ndarray) -> Scene:
@@ -115,29 +128,35 @@ def layout(scene: Scene) -> dict:
     }
 
 
-def check_reachable(scene: Scene, start: np.ndarray) -> None:
-    """ValueError before the run if the arm cannot carry the camera through this gap.
+def check_reachable(scene: Scene, start: np.ndarray, route_m: tuple | None = None) -> None:
+    """:class:`LayoutUnreachable` before the run if the arm cannot carry the camera through the gap.
 
     The arm must follow the straight line from the start to the gap's centre beyond the far face,
-    and turn there 30 degrees either way (the widest heading the rule allows per step).
+    and turn there 30 degrees either way (the widest heading the rule allows per step); with
+    ``route_m`` ((x, y) world points of a drawn layout's passable route) it follows that instead.
     """
     from control.ik import solve_trajectory
     from robots.arm import initial_configuration, load_pinocchio
 
-    geo = layout(scene)
     arm = load_pinocchio()
-    goal = np.array(
-        [
-            geo["far_x_m"] + PAST_MARGIN_M + 0.03,
-            (geo["gap_left_y_m"] + geo["gap_right_y_m"]) / 2,
-            start[2, 3],
-        ]
-    )
-    poses = []
-    for s in np.linspace(0.0, 1.0, 12):
-        pose = start.copy()
-        pose[:3, 3] = start[:3, 3] + s * (goal - start[:3, 3])
-        poses.append(pose)
+    if route_m is not None:
+        poses = [start.copy() for _ in route_m]
+        for pose, (x, y) in zip(poses, route_m, strict=True):
+            pose[:2, 3] = (x, y)
+    else:
+        geo = layout(scene)
+        goal = np.array(
+            [
+                geo["far_x_m"] + PAST_MARGIN_M + 0.03,
+                (geo["gap_left_y_m"] + geo["gap_right_y_m"]) / 2,
+                start[2, 3],
+            ]
+        )
+        poses = []
+        for s in np.linspace(0.0, 1.0, 12):
+            pose = start.copy()
+            pose[:3, 3] = start[:3, 3] + s * (goal - start[:3, 3])
+            poses.append(pose)
     at_goal = poses[-1]
     sweep = np.r_[np.linspace(0.0, 30.0, 7)[1:], np.linspace(30.0, -30.0, 13)[1:]]
     poses.extend(yawed(at_goal, math.radians(a)) for a in sweep)
@@ -145,9 +164,24 @@ def check_reachable(scene: Scene, start: np.ndarray) -> None:
         q0 = initial_configuration(arm, poses[0])
         solve_trajectory(arm.model, arm.camera_frame_id, np.array(poses), q0)
     except IKError as error:
-        raise ValueError(
+        raise LayoutUnreachable(
             f"the arm cannot carry the camera through this gap layout: {error}"
         ) from error
+
+
+def contacts_at_first_contact(rig, cap) -> list[str]:
+    """The pairs in contact, as "robot link:obstacle name", at the first contact frame of ``cap``."""
+    from robots.arm import set_configuration
+    from robots.contacts import check_contacts
+
+    k = int(np.flatnonzero(cap.contacts)[0])
+    set_configuration(rig.bullet_arm, cap.q[k])
+    report = check_contacts(
+        rig.bullet_arm, rig.scene_bodies.obstacle_body_ids, settings=rig.settings.contacts
+    )
+    ids, obstacles = rig.scene_bodies.obstacle_body_ids, rig.scene.obstacles
+    names = {body: o.name for body, o in zip(ids, obstacles, strict=True)}
+    return sorted({f"{link}:{names[body]}" for link, body in report.pairs})
 
 
 def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None = None) -> dict:
@@ -159,9 +193,14 @@ def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None 
     from robots.capture import Rig
 
     start = trajectories.default_start_pose()
-    scene = build_scene(settings, start)
-    check_reachable(scene, start)
-    geo = layout(scene)
+    if settings.family is None:
+        scene = build_scene(settings, start)
+        check_reachable(scene, start)
+        geo = layout(scene)
+    else:
+        drawn = draw_layout(settings.family, settings.seed, camera_start_world_T_camera=start)
+        scene, geo = drawn.scene, drawn.geometry()
+        check_reachable(scene, start, drawn.route_m)
     nav = settings.navigation
     intrinsics = Intrinsics.from_fov(320, 210, HFOV_DEG)
     # Near the slabs the image moves faster than 2 px/frame at the sides: two coarse levels
@@ -179,6 +218,7 @@ def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None 
     headings_deg = [0.0]
     steps = []
     collided = False
+    contact_pairs: list[str] = []  # "robot link:obstacle" in contact at the first contact frame
     left_workspace = None
     min_clearance = math.inf
     pose = start
@@ -211,6 +251,7 @@ def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None 
             }
             if cap.contacts.any():
                 collided = True
+                contact_pairs = contacts_at_first_contact(rig, cap)
                 steps.append(record)
                 break
             if pose[0, 3] >= geo["far_x_m"] + PAST_MARGIN_M:
@@ -225,9 +266,15 @@ def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None 
                     det = detect(
                         frames, intrinsics.K, speed_m_per_frame=speed, params=params, levels=levels
                     )
-                else:
+                    labels = det.labels
+                elif settings.policy == "dis":
                     det = detect_dis(frames, intrinsics.K, speed_m_per_frame=speed, levels=levels)
-                labels = det.labels
+                    labels = det.labels
+                else:  # oracle: the analytic divergence of the rendered depth and exact motion
+                    truth = accumulated_divergence(
+                        cap.depth_m, intrinsics.K, cap.twists, params.phis
+                    )
+                    labels = ground_truth_labels(truth, speed_m_per_frame=speed, levels=levels)
                 yaw, section, indices = heading_change_rad(labels, intrinsics.K, nav)
             record.update(
                 {
@@ -253,6 +300,7 @@ def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None 
                 min_clearance = min(min_clearance, float(cap.min_clearance_m.min()))
                 if cap.contacts.any():
                     collided = True
+                    contact_pairs = contacts_at_first_contact(rig, cap)
                     break
                 pose = cap.world_T_camera[-1]
                 heading += yaw
@@ -260,12 +308,15 @@ def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None 
 
     end = np.asarray(path[-1])
     past = bool(end[0] >= geo["far_x_m"] + PAST_MARGIN_M)
-    inside_gap = bool(geo["gap_right_y_m"] < end[1] < geo["gap_left_y_m"])
+    inside_gap = geo["gap_left_y_m"] is None or bool(
+        geo["gap_right_y_m"] < end[1] < geo["gap_left_y_m"]
+    )
     success = (not collided) and left_workspace is None and past and inside_gap
     return {
         "experiment": "gap_run",
         "success": success,
         "collided": collided,
+        "contact_pairs": contact_pairs,
         "left_workspace": left_workspace,
         "past_obstacles": past,
         "inside_gap": inside_gap,
@@ -407,7 +458,14 @@ def parser() -> argparse.ArgumentParser:
         "--policy",
         choices=POLICIES,
         default=d.policy,
-        help="what steers: the divergence detector, the DIS baseline, or none (default: %(default)s)",
+        help="what steers: the divergence detector, the DIS baseline, none, or the ground-truth "
+        "hazard map (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--family",
+        choices=FAMILIES,
+        help="draw the layout of this family from --seed (robots.layouts) instead of the two "
+        "slabs of --gap-width and --gap-offset",
     )
     ap.add_argument(
         "--max-steps", type=int, default=d.max_steps, help="step limit (default: %(default)s)"
@@ -442,6 +500,7 @@ def main(argv: list[str] | None = None, *, worker: Worker | None = None) -> int:
             noise_sigma_grey=args.noise,
             policy=args.policy,
             max_steps=args.max_steps,
+            family=args.family,
         )
         if args.gui:
             from experiments._video import check_gui
