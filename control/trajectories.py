@@ -5,7 +5,7 @@ Every trajectory here is a constant camera twist: with ``xi = (T, Omega)`` (6,) 
 
     world_T_camera[k] = start_world_T_camera @ exp6(k xi),   k = 0 .. n_frames - 1,
 
-so that ``log6(world_T_camera[k]^-1 world_T_camera[k+1]) = xi`` for every k (design.md §2): the
+so that ``log6(world_T_camera[k]^-1 world_T_camera[k+1]) = xi`` for every k (docs/design.md §2): the
 per-frame camera motion of the ground-truth flow field is exactly the requested one. The poses are
 computed in closed form from k (not by accumulating steps), so there is no drift.
 

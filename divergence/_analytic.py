@@ -1,7 +1,7 @@
 """The paper's closed forms, and planar scenes to evaluate them on (private: tests and the figure).
 
 Nothing here computes a motion field or differentiates one: these are transcriptions of the
-formulas of Nelson & Aloimonos (1989), Sec. II, and of design.md §3, in terms of scene geometry
+formulas of Nelson & Aloimonos (1989), Sec. II, and of docs/design.md §3, in terms of scene geometry
 (distance, slant, tilt, velocity components). They are the oracle the ground truth is checked
 against.
 
@@ -100,7 +100,7 @@ def perspective_rotation_residual(
 ) -> np.ndarray:
     """``D_phi`` of a rotational field in a perspective image (square pixels, no skew).
 
-    From design.md §3's field, ``u_rot = (x y / f) wx - (f + x^2 / f) wy + y wz`` and
+    From docs/design.md §3's field, ``u_rot = (x y / f) wx - (f + x^2 / f) wy + y wz`` and
     ``v_rot = (f + y^2 / f) wx - (x y / f) wy - x wz``, differentiated by hand::
 
         D_phi = [wx (y (1 + sin^2 phi) + x sin phi cos phi)

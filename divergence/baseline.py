@@ -1,6 +1,6 @@
 """Dense-flow baseline: OpenCV DIS optical flow, then the directional divergence of the flow.
 
-What a user would reach for today (design.md Sec. 4, last paragraph), kept so every claim about
+What a user would reach for today (docs/design.md §4, last paragraph), kept so every claim about
 the detector is a comparison on the same frames:
 
 1. DIS optical flow (``cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST``) between consecutive frames

@@ -1,7 +1,7 @@
 """Time and score the directional-divergence detector against the DIS baseline, side by side.
 
 Single-threaded (cv2.setNumThreads(1), OMP / OPENBLAS / MKL threads 1), in the same run, on the
-same frames: a default forward sequence at 320 x 210 (design.md Sec. 8). By default the sequence
+same frames: a default forward sequence at 320 x 210 (docs/design.md §8). By default the sequence
 is synthetic: the paper's Fig. 2 as two exact homography layers (a textured obstacle 0.35 m ahead,
 a textured background at 1.5 m, approached at 3 mm / frame for 24 frames). ``--frames FILE.npz``
 loads a rendered one instead: the ``capture.npz`` that ``python -m robots.capture --motion forward

@@ -5,7 +5,7 @@ estimates ``D_phi`` (1 / frame) from the flow projected on ``e_phi = (cos phi, s
 pixels whose gradient lies within ``bin_tolerance_deg`` of ``e_phi``, accumulates this sparse data
 over all frames, and labels hazards with the shared rule :func:`divergence.hazard.label_hazard`.
 
-Method (design.md Sec. 4, with four changes argued and measured below)
+Method (docs/design.md §4, with four changes argued and measured below)
 -----------------------------------------------------------------------
 1. Each frame ``I_k`` is smoothed, ``S_k = h * I_k`` (Gaussian, ``smoothing_sigma_px``). The spatial
    gradient g is the derivative-of-Gaussian of ``I_k`` (change 1: Scharr after the Gaussian
@@ -35,7 +35,7 @@ Method (design.md Sec. 4, with four changes argued and measured below)
    gradient and e_phi; ``|c| tan(delta)`` at worst); it is zero-mean but tied to the texture, so it
    does not average over frames when the texture moves slowly: a 0.1 px / frame translation gave
    D errors of 7.7e-4 / frame with it and 1e-5 without. (The normal flow ``sign(n . e) u_n`` of
-   design.md has the error ``f (cos Delta - 1) + c sin Delta``, a bias of up to ``|flow| sin(delta)``.)
+   docs/design.md §4 step 3 has the error ``f (cos Delta - 1) + c sin Delta``, a bias of up to ``|flow| sin(delta)``.)
 4. Estimate: least squares of ``y = g_e (a + b_x (x - x_p) + b_y (y - y_p)) + g_p c`` over a
    ``window_px`` square about each pixel p and over all central frames (change 5: in the fine
    pass the across-flow is affine too, ``c = c_0 + c_x (x - x_p) + c_y (y - y_p)``, see below) (in flow units this is the
@@ -166,7 +166,7 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   window would move the slope by up to ``3 beta / L`` (``sum |s| / sum s^2`` of a uniform window).
   Estimating c removes its constant part; what is left is the variation of c over the window.
   Reported, not used to label.
-- Hazard levels (design.md Sec. 4.6, shared with the ground truth): ``D_danger = v / d_danger`` and
+- Hazard levels (docs/design.md §4 step 6, shared with the ground truth): ``D_danger = v / d_danger`` and
   ``D_caution = v / d_caution`` (1 / frame) from :class:`HazardLevels` and the known forward speed v.
 - Information: a direction is informative at a pixel when it has enough data and its value is
   decided at the caution level: either significantly nonzero, ``|D| >= z stderr``, or confidently
@@ -186,7 +186,7 @@ The limit is what the coarsest pass linearises well (at most 1 px there): 2 px /
 default single coarse level, ``2^coarse_levels`` px / frame with more (``coarse_levels=2`` and
 ``max_image_motion_px=4``: a 3.5 px / frame translation gave rms D 2e-4 / frame). Samples within
 the filters' support of the border, and one-sided windows, are NO_INFORMATION. Perspective pan and
-tilt leave a true residual ``D_phi`` of about ``2 |omega| r / f`` (design.md Sec. 3), which the
+tilt leave a true residual ``D_phi`` of about ``2 |omega| r / f`` (docs/design.md §3), which the
 detector measures, as it should.
 """
 

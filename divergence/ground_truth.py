@@ -6,7 +6,7 @@ camera motion between frames), never from images. The conventions are the packag
 ``(u, v)``, flow ``(2, H, W)`` in px / frame with ``[0] = u``, twists ``(linear, angular)`` per
 frame in the first frame's camera axes, directions phi from +x towards +y.
 
-Perspective projection (design.md §3, Longuet-Higgins & Prazdny). With normalised coordinates
+Perspective projection (docs/design.md §3, Longuet-Higgins & Prazdny). With normalised coordinates
 ``(xn, yn) = K^-1 (u, v, 1)`` and ``rho = 1 / Z`` a static point moves in the camera frame as
 ``dP/dt = -T - Omega x P``, so its normalised image velocity is::
 
@@ -14,7 +14,7 @@ Perspective projection (design.md §3, Longuet-Higgins & Prazdny). With normalis
     dyn = rho (yn Tz - Ty) + (1 + yn^2) wx - xn yn wy - xn wz
 
 and the pixel flow is ``A (dxn, dyn)`` with ``A = K[:2, :2]`` (for ``fx = fy = f`` this is the
-formula of design.md §3 with ``x = f xn``). The Jacobian ``J = d(u, v) / d(u, v)_px = A J_n A^-1``
+formula of docs/design.md §3 with ``x = f xn``). The Jacobian ``J = d(u, v) / d(u, v)_px = A J_n A^-1``
 follows analytically from the formula; only ``grad rho`` is taken from the depth map, by central
 differences of rho (exact on planes, where rho is affine in the pixel coordinates). The paper's
 directional divergence (Sec. II) is ``D_phi = e^T J e`` with ``e = (cos phi, sin phi)`` in pixel
@@ -439,7 +439,7 @@ def spherical_divergence_of_flow(
 ) -> np.ndarray:
     """``D_phi`` on the image sphere of a measured perspective flow: (len(phis), H, W), 1 / frame.
 
-    The reprojection that removes the perspective rotation residual (design.md §3 item 1) from any
+    The reprojection that removes the perspective rotation residual (docs/design.md §3 item 1) from any
     dense flow (e.g. a DIS baseline), without knowing depth or motion. flow: (2, H, W) px / frame
     in the image. Each pixel's image velocity is mapped exactly to the velocity V of its point
     ``R_s d`` on the image sphere (a 3-vector tangent at d); D_phi is ``e_phi . dV/ds`` along the
@@ -574,7 +574,7 @@ def camera_twist(
     camera axes OpenCV, metres.
 
     Returns ``(linear (3,), angular (3,))`` in camera frame a's axes, metres and radians per frame
-    interval (design.md §2). For a camera moving with a constant twist xi, ``b = a exp(xi)`` and
+    interval (docs/design.md §2). For a camera moving with a constant twist xi, ``b = a exp(xi)`` and
     this returns xi exactly: the velocity whose motion field :func:`motion_field` computes.
     """
     a = _check_pose(world_T_camera_a, "world_T_camera_a")
@@ -740,7 +740,7 @@ def flow_discontinuity_band(
     frames: Sequence[int] | None = None,
     max_relative_jump: float = DEFAULT_MAX_RELATIVE_JUMP,
 ) -> np.ndarray:
-    """Band around the motion boundaries (design.md §6, Fig. 4): bool (H, W).
+    """Band around the motion boundaries (docs/design.md §6, Fig. 4): bool (H, W).
 
     A motion boundary is a depth edge (as in :func:`depth_discontinuities`) across which the
     perspective flow (px / frame, velocity as in :func:`accumulated_divergence`) differs by more

@@ -78,7 +78,7 @@ def score_hazard_map(
     reference: np.ndarray | None = None,
     valid: np.ndarray | None = None,
 ) -> dict:
-    """The hazard-map figures of design.md §6, as fractions in [0, 1] (None where undefined).
+    """The hazard-map figures of docs/design.md §6, as fractions in [0, 1] (None where undefined).
 
     labels: ``(H, W)`` Hazard codes. obstacle_interior / background_interior: obstacle and
     background pixels away from any boundary. boundary_band: pixels near a depth (flow)

@@ -54,7 +54,7 @@ MIN_CLEARANCE_M = 0.05  # [m] the camera must stay this far from the obstacle's 
 # The piece of bark: about half the image width at the default distance, as in the paper's Fig. 2.
 OBSTACLE_SIZE_M = (0.09, 0.07, 0.03)  # [m] width, height, thickness
 
-# Expected patterns (design.md §6): name -> list of (metric, comparison, threshold).
+# Expected patterns (docs/design.md §6): name -> list of (metric, comparison, threshold).
 PATTERNS: dict[str, list[tuple[str, str, float]]] = {
     "obstacle": [("obstacle_danger_recall", ">=", 0.8), ("background_danger_rate", "<=", 0.05)],
     "boundaries": [

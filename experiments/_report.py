@@ -40,7 +40,7 @@ def write_results_readme(
         "## Figs. 3-6: single motions",
         "",
         "Detector vs the DIS dense-flow baseline on the same frames; the expected pattern is the",
-        "paper's figure (design.md §6). Fractions are of image pixels; recall and rates as defined in",
+        "paper's figure (docs/design.md §6). Fractions are of image pixels; recall and rates as defined in",
         "divergence/scoring.py.",
         "",
         "| experiment | figure | check | threshold | detector | DIS baseline | ground truth | reproduced |",

@@ -6,7 +6,7 @@ analytic planes seen by a pinhole camera with the paper's 30 x 20 degree field o
 Rows of the figure, each at phi = 0 and phi = pi/2, computed by :mod:`divergence.ground_truth`
 beside the value the theory predicts:
 
-- pan (perspective): the residual's closed form (design.md §3 item 1), below 2 |omega| r / f;
+- pan (perspective): the residual's closed form (docs/design.md §3 item 1), below 2 |omega| r / f;
 - pan and roll (spherical), roll (perspective): exactly zero (the paper's ``D_phi f_rot = 0``);
 - pan, the perspective flow reprojected onto the sphere
   (:func:`divergence.ground_truth.spherical_divergence_of_flow`, finite differences): zero to

@@ -6,7 +6,7 @@ One URDF, one loader per backend with the same arguments, so both see the same r
 - :func:`urdf_path` locates the URDF in example-robot-data 6.x, which ships no Python module: its
   data sits under ``cmeel.prefix/share/example-robot-data`` of the installed distribution.
 - :func:`load_pinocchio` builds the kinematic model from that file and adds the camera as an
-  operational frame (``model.addFrame``), then makes a new ``Data`` (design.md §7).
+  operational frame (``model.addFrame``), then makes a new ``Data`` (docs/design.md §7).
 - :func:`load_pybullet` loads a copy of the same file whose ``package://`` prefixes are rewritten to
   absolute paths (PyBullet's search path does not resolve them for a copied URDF), maps joints by
   NAME (PyBullet joint 0 is the fixed world joint), and adds a collision-only box for the camera

@@ -1,13 +1,13 @@
 """Pinhole camera: intrinsics, projection, and the OpenGL matrices PyBullet renders with.
 
-Conventions (design.md §2): camera frame OpenCV (x right, y down, z forward); pixel (u, v) is
+Conventions (docs/design.md §2): camera frame OpenCV (x right, y down, z forward); pixel (u, v) is
 (column, row) with the origin at the centre of the top-left pixel, so pixel u covers
 ``[u - 0.5, u + 0.5)``. A camera point ``P = (X, Y, Z)`` lands on ``u = fx X / Z + cx``,
 ``v = fy Y / Z + cy``. Poses are 4 x 4 ``world_T_camera`` matrices, metres.
 
 PyBullet takes a view and a projection matrix as column-major 16-lists (OpenGL layout). They are
 built here from fx, fy, cx, cy, near and far directly: ``computeProjectionMatrixFOV`` only knows a
-vertical field of view and a centred principal point (design.md §7).
+vertical field of view and a centred principal point (docs/design.md §7).
 """
 
 from __future__ import annotations
@@ -189,7 +189,7 @@ def opengl_view_matrix(world_T_camera: np.ndarray) -> list[float]:
 
 
 def depth_from_zbuffer(zbuffer: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    """Metric depth along the optical axis from PyBullet's depth buffer d in [0, 1] (design.md §2)."""
+    """Metric depth along the optical axis from PyBullet's depth buffer d in [0, 1] (docs/design.md §2)."""
     d = np.asarray(zbuffer, dtype=np.float64)
     n, f = intrinsics.near_m, intrinsics.far_m
     return f * n / (f - (f - n) * d)

@@ -96,7 +96,7 @@ class Capture:
     """A captured sequence of N frames (H x W) and everything known about it.
 
     Camera frame OpenCV (x right, y down, z forward); twists per frame in camera frame k
-    (design.md §2), the layout ``divergence`` expects.
+    (docs/design.md §2), the layout ``divergence`` expects.
     """
 
     grey: np.ndarray  # (N, H, W) float32, grey levels 0..255

@@ -508,7 +508,7 @@ def subpixel_flicker(
     ``grey_after`` is rendered after a camera move that translates a fronto-parallel plane's
     image by ``shift_px`` along u (content moves left for a positive shift:
     ``after(u) = before(u + shift_px)``). Both images are smoothed with a Gaussian of
-    ``sigma_px`` (as the detector does, design.md §4 step 1), and the measure is
+    ``sigma_px`` (as the detector does, docs/design.md §4 step 1), and the measure is
 
         rms(after - T before) / rms(T before - before),   T = exact translation by shift_px,
 

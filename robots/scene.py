@@ -7,7 +7,7 @@ Geometry of an :class:`Obstacle`: a box with its own frame at ``center_m``, axes
 the front face's normal is -x), y (width along the face), z (height, world up), turned by
 ``yaw_rad`` about world z. With yaw 0 the front face looks towards a camera looking along +x.
 
-Rendering (design.md §7): every box is a mesh of textured triangles written to an OBJ file with
+Rendering (docs/design.md §7): every box is a mesh of textured triangles written to an OBJ file with
 ``vt`` coordinates (``GEOM_BOX`` maps textures wrongly), wound counter-clockwise seen from outside
 (TinyRenderer culls back faces), with a box collision shape of the same size so contact queries
 work. The texture is mapped at one texel density on every face, so a texel has the same size in

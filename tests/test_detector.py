@@ -2,7 +2,7 @@
 
 Planar scenes under known homographies (tests/_synthetic.py) give the exact answer: approach to a
 fronto-parallel plane has D_phi = v / Z in every direction, image translation and roll have
-D_phi = 0, perspective pan and tilt have a residual below 2 |omega| r / f (design.md Sec. 3).
+D_phi = 0, perspective pan and tilt have a residual below 2 |omega| r / f (docs/design.md §3).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Detector accuracy on rendered sequences from the rig (issue 4, accuracy section).
+"""Detector accuracy on rendered sequences from the rig, against the analytic ground truth.
 
 Two scenes of the paper's Fig. 2 (two texture families, two obstacle distances), each rendered
 once for the module: scene A (bark obstacle 0.35 m ahead) moves forward, pans and tilts; scene B

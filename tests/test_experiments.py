@@ -1,4 +1,4 @@
-"""Regression: the experiments reproduce the paper's patterns (design.md §6) end to end.
+"""Regression: the experiments reproduce the paper's patterns (docs/design.md §6) end to end.
 
 Each experiment runs with the rig, the detector and the ground truth exactly as its script does,
 with fewer frames where the checks still hold, for the default scene and for another seed and

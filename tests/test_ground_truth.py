@@ -279,7 +279,7 @@ def test_perspective_pan_tilt_residual_matches_closed_form_and_bound(beta, alpha
 
 
 def test_pan_residual_reaches_the_bound_on_the_horizontal_axis():
-    # u along +x at radius r, phi = 0, pan wy: D = -(2 r / f) wy exactly (design.md §3 item 1).
+    # u along +x at radius r, phi = 0, pan wy: D = -(2 r / f) wy exactly (docs/design.md §3 item 1).
     depth = np.full((3, 41), 2.0)
     k = np.array([[FOCAL, 0.0, 20.0], [0.0, FOCAL, 1.0], [0.0, 0.0, 1.0]])
     wy = 0.01
@@ -632,7 +632,7 @@ def test_accumulated_divergence_of_an_approach_is_the_mean_of_v_over_z():
 
 
 def test_accumulated_truth_is_the_pooled_least_squares_slope_of_a_moment_summing_fit():
-    # What the detector does (design.md §4): fit f_phi = a + b s + c t over a window, with the
+    # What the detector does (docs/design.md §4): fit f_phi = a + b s + c t over a window, with the
     # moments summed over frames before solving. On the exact field of an approach past a slanted
     # plane that pooled slope b must be the accumulated ground truth at the window centre.
     n, step = 7, 0.01

@@ -70,7 +70,7 @@ def test_ik_tracks_every_trajectory_kind(pin_arm, q_start, name):
     np.testing.assert_allclose(solution.position_error_m, position, atol=1e-9)
     assert np.all(solution.q >= pin_arm.model.lowerPositionLimit)
     assert np.all(solution.q <= pin_arm.model.upperPositionLimit)
-    # Warm-started: design.md §7 says one or two iterations per waypoint.
+    # Warm-started: docs/design.md §7 says one or two iterations per waypoint.
     assert solution.iterations[1:].max() <= 3
 
 
