@@ -9,7 +9,8 @@ finishes (one JSON object per line, flushed and synced), so rerunning the same c
 job already recorded is not run again. A job that raises is recorded with ``outcome`` ``"error"``
 and its message, and the sweep goes on. A job lost with its worker (the process died, or the
 cluster could not run the function) is recorded as an error too, with ``lost`` true, and is run
-again by the next rerun.
+again by the next rerun. One sweep at a time writes a folder (it holds ``OUT/.runs.lock``; a
+second one is refused with a ValueError instead of losing runs).
 
 Where the jobs run (:class:`EngineSettings`, flags from :func:`add_engine_flags`):
 
@@ -334,6 +335,31 @@ def run_jobs(
         raise ValueError("job keys must be unique")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    with _only_writer(out_dir):
+        return _run_jobs(fn, jobs, out_dir, engine, client, progress, desc, group)
+
+
+@contextlib.contextmanager
+def _only_writer(out_dir: Path) -> Iterator[None]:
+    """Hold OUT/.runs.lock: two sweeps writing one runs.jsonl would lose runs (ValueError)."""
+    import fcntl
+
+    with (out_dir / ".runs.lock").open("a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ValueError(
+                f"another sweep is writing to {out_dir} (it holds {out_dir / '.runs.lock'}); "
+                "wait for it to end, or use another --out"
+            ) from None
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _run_jobs(fn, jobs, out_dir, engine, client, progress, desc, group) -> list[dict]:
+    keys = [job.key for job in jobs]
     path = out_dir / RUNS_FILE
     by_key = {job.key: job for job in jobs}
     done: dict[str, dict] = {}

@@ -410,3 +410,16 @@ def test_a_group_runs_in_one_task_on_one_worker_and_keeps_the_records(tmp_path):
     for r in pids:
         by_group.setdefault(r["seed"] // 4, set()).add(r["metrics"]["pid"])
     assert all(len(p) == 1 for p in by_group.values())
+
+
+def test_a_second_sweep_on_the_same_folder_is_refused_while_the_first_writes(tmp_path):
+    import fcntl
+
+    with (tmp_path / ".runs.lock").open("a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running sweep holds it
+        with pytest.raises(ValueError, match="another sweep is writing to"):
+            run_jobs(noisy_job, _jobs(2), tmp_path, engine=EngineSettings(workers=1))
+        fcntl.flock(held, fcntl.LOCK_UN)
+    assert not (tmp_path / "runs.jsonl").exists()
+    records = run_jobs(noisy_job, _jobs(2), tmp_path, engine=EngineSettings(workers=1))
+    assert [summary_key(r) for r in records] == _expected(_jobs(2))
