@@ -39,6 +39,7 @@ from pathlib import Path
 from experiments._report import OTHER_TEXTURES, TEXTURE_EXPERIMENTS
 
 SINGLE = ("forward", "parallel", "pan", "tilt", "roll", "pan_forward")
+VIDEO_STEPS = ("forward", "gap_run")  # steps that also write the three-panel video and its GIF
 SWEEP_FLAGS = ("--policies", "detector,dis,straight", "--restart")  # the gap sweep, from scratch
 
 
@@ -73,6 +74,8 @@ def _single(name: str, texture: str | None = None) -> Callable[..., str]:
         module = importlib.import_module(f"experiments.{name}")
         out = results / name if texture is None else _report.texture_results(results, texture, name)
         flags = ["--out", str(out)] + ([] if texture is None else ["--texture", texture])
+        if name in VIDEO_STEPS and texture is None:
+            flags += ["--video", str(out / "run.mp4")]  # and run.gif, shown atop results/README
         _checked(name, _harness.main(module.EXPERIMENT, module.__doc__, flags, worker=worker))
         line = _harness.summary_line(module.EXPERIMENT, out)
         return line if texture is None else f"{line} [{texture}]"
@@ -96,7 +99,10 @@ def _gap_run(results: Path, worker) -> str:
     out = results / "gap_run"
     stdout = io.StringIO()
     with contextlib.redirect_stdout(stdout):
-        _checked("gap_run", gap_run.main(["--out", str(out)], worker=worker))
+        _checked(
+            "gap_run",
+            gap_run.main(["--out", str(out), "--video", str(out / "run.mp4")], worker=worker),
+        )
     return stdout.getvalue().strip().splitlines()[-1]
 
 

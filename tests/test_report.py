@@ -55,3 +55,12 @@ def test_the_calibration_section_counts_the_cells_that_miss(tmp_path):
     assert any(
         line.startswith("| portrait | roll 0.3 |") and "coverage_3" in line for line in lines
     )
+
+
+def test_the_run_gifs_are_shown_where_they_exist(tmp_path):
+    assert _report._videos(tmp_path) == []
+    (tmp_path / "gap_run").mkdir()
+    (tmp_path / "gap_run" / "run.gif").write_bytes(b"GIF89a")
+    lines = _report._videos(tmp_path)
+    assert "![gap_run run](gap_run/run.gif)" in lines
+    assert not any("forward/run.gif" in line for line in lines)
