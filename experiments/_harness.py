@@ -215,6 +215,13 @@ def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
         metavar="WxH",
         help="image size in pixels (default: %(default)s)",
     )
+    add_video_flags(ap)
+    add_verbose_flag(ap)
+    return ap
+
+
+def add_video_flags(ap: argparse.ArgumentParser) -> None:
+    """--video PATH and --gui: watch the run (experiments._video)."""
     ap.add_argument(
         "--video",
         type=Path,
@@ -223,8 +230,6 @@ def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
         help="also write a three-panel mp4 (arm, camera, hazard map) and a GIF beside it",
     )
     ap.add_argument("--gui", action="store_true", help="replay the run in PyBullet's GUI")
-    add_verbose_flag(ap)
-    return ap
 
 
 def add_verbose_flag(ap: argparse.ArgumentParser) -> None:

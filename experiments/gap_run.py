@@ -40,6 +40,7 @@ from experiments._harness import (
     HFOV_DEG,
     add_scene_flags,
     add_verbose_flag,
+    add_video_flags,
     check_scene_values,
     write_figure,
     write_json,
@@ -470,14 +471,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--max-steps", type=int, default=d.max_steps, help="step limit (default: %(default)s)"
     )
-    ap.add_argument(
-        "--video",
-        type=Path,
-        default=None,
-        metavar="PATH",
-        help="also write a three-panel mp4 (arm, camera, hazard map) and a GIF beside it",
-    )
-    ap.add_argument("--gui", action="store_true", help="replay the run in PyBullet's GUI")
+    add_video_flags(ap)
     add_verbose_flag(ap)
     return ap
 
