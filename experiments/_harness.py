@@ -745,7 +745,7 @@ def run(
         from experiments import _video
 
         if video is not None:
-            _video.write_video(video, scene, cap, frames, speed, levels)
+            _video.write_video(video, scene, cap, frames, speed, levels, worker=worker)
         if gui:
             _video.replay_gui(scene, cap.q)
     return metrics

@@ -60,8 +60,14 @@ def project(points_world: np.ndarray, world_T_camera: np.ndarray, k_matrix: np.n
     return uv, in_front
 
 
-def render_external(scene, q: np.ndarray, pose: np.ndarray, width: int, height: int):
-    """RGB ``(N, H, W, 3)`` of the arm at each joint vector ``q`` (N, nq), seen from ``pose``."""
+def render_external(
+    scene, q: np.ndarray, pose: np.ndarray, width: int, height: int, *, worker=None
+):
+    """RGB ``(N, H, W, 3)`` of the arm at each joint vector ``q`` (N, nq), seen from ``pose``.
+
+    ``worker``: the process's warm robots.worker.Worker, if it has one (a process can hold only
+    one EGL client, so the video must render in the worker's).
+    """
     from robots.arm import set_configuration
     from robots.camera import Intrinsics
     from robots.capture import Rig
@@ -69,7 +75,7 @@ def render_external(scene, q: np.ndarray, pose: np.ndarray, width: int, height: 
 
     intrinsics = Intrinsics.from_fov(width, height, EXTERNAL_HFOV_DEG)
     out = np.empty((len(q), height, width, 3), np.uint8)
-    with Rig(scene) as rig:
+    with Rig(scene, worker=worker) as rig:
         renderer = Renderer(rig.client_id, intrinsics, rig.scene_bodies, supersample=1)
         for i, q_i in enumerate(q):
             set_configuration(rig.bullet_arm, q_i)
@@ -123,15 +129,15 @@ def compose(external, path_uv, camera_rgb, hazard, k: int) -> np.ndarray:
 
 
 def write_video(
-    path: Path, scene, cap, frames: np.ndarray, speed_m_per_frame: float, levels
+    path: Path, scene, cap, frames: np.ndarray, speed_m_per_frame: float, levels, *, worker=None
 ) -> tuple[Path, Path]:
     """Write the three-panel mp4 of one capture at ``path`` and a short GIF beside it; the
     hazard panel is the streaming detector's sliding window over ``frames``."""
     maps = hazard_panels(frames, cap.intrinsics.K, speed_m_per_frame, levels)
-    return write_panels(path, scene, cap.q, cap.rgb, cap.world_T_camera, maps)
+    return write_panels(path, scene, cap.q, cap.rgb, cap.world_T_camera, maps, worker=worker)
 
 
-def write_gap_video(path: Path, result: dict) -> tuple[Path, Path]:
+def write_gap_video(path: Path, result: dict, *, worker=None) -> tuple[Path, Path]:
     """The gap run's video: every captured frame (forward steps and turns); the hazard panel is
     the map each step's decision was made on, shown from the end of that step on."""
     captures = result["_captures"]  # [(Capture, "forward" | "turn")] in order
@@ -154,11 +160,17 @@ def write_gap_video(path: Path, result: dict) -> tuple[Path, Path]:
                 current = hazard_image(step_labels)
         maps.append(current)
     return write_panels(
-        path, result["_scene"], np.concatenate(q), np.concatenate(rgb), np.concatenate(poses), maps
+        path,
+        result["_scene"],
+        np.concatenate(q),
+        np.concatenate(rgb),
+        np.concatenate(poses),
+        maps,
+        worker=worker,
     )
 
 
-def write_panels(path: Path, scene, q, rgb, poses, maps) -> tuple[Path, Path]:
+def write_panels(path: Path, scene, q, rgb, poses, maps, *, worker=None) -> tuple[Path, Path]:
     """Render the third-person view of joint vectors ``q`` (N, nq), compose it with the camera's
     ``rgb`` (N, H, W, 3) and the hazard ``maps`` (N entries, uint8 grey or None), and write the
     mp4 at ``path`` and a GIF (every other frame, half size) beside it, each under a temporary
@@ -168,7 +180,7 @@ def write_panels(path: Path, scene, q, rgb, poses, maps) -> tuple[Path, Path]:
     path = Path(path)
     height, width = rgb.shape[1:3]
     pose = external_pose(poses[0])
-    external, k_ext = render_external(scene, q, pose, 2 * width, 2 * height)
+    external, k_ext = render_external(scene, q, pose, 2 * width, 2 * height, worker=worker)
     path_uv, _ = project(poses[:, :3, 3], pose, k_ext)
     panels = [compose(external[k], path_uv, rgb[k].copy(), maps[k], k) for k in range(len(maps))]
     path.parent.mkdir(parents=True, exist_ok=True)

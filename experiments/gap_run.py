@@ -508,7 +508,7 @@ def main(argv: list[str] | None = None, *, worker: Worker | None = None) -> int:
     if args.video is not None:
         from experiments import _video
 
-        _video.write_gap_video(args.video, result)
+        _video.write_gap_video(args.video, result, worker=worker)
     if args.gui:
         from experiments import _video
 

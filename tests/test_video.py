@@ -33,14 +33,21 @@ def test_gui_refused_without_a_display(monkeypatch):
 
 
 @pytest.mark.slow
-def test_experiment_writes_the_three_panel_video(tmp_path):
+@pytest.mark.parametrize("warm", [False, True], ids=["fresh", "warm_worker"])
+def test_experiment_writes_the_three_panel_video(tmp_path, warm):
+    # In a process with a warm worker (make reproduce's steps) the video must render in the
+    # worker's client: a process can hold one EGL client only.
+    import contextlib
+
     from experiments import _harness, roll
+    from robots.worker import Worker
 
     video = tmp_path / "v" / "roll.mp4"
-    code = _harness.main(
-        roll.EXPERIMENT, roll.__doc__, ["--out", str(tmp_path / "roll"), "--frames", "14",
-                                        "--video", str(video)]
-    )  # fmt: skip
+    with Worker() if warm else contextlib.nullcontext() as worker:
+        code = _harness.main(
+            roll.EXPERIMENT, roll.__doc__, ["--out", str(tmp_path / "roll"), "--frames", "14",
+                                            "--video", str(video)], worker=worker
+        )  # fmt: skip
     assert code == 0
     capture = cv2.VideoCapture(str(video))
     frames = []
@@ -69,7 +76,9 @@ def test_gap_video_shows_each_steps_map_from_the_end_of_its_step(monkeypatch):
 
     seen = {}
     monkeypatch.setattr(
-        _video, "write_panels", lambda path, scene, q, rgb, poses, maps: seen.update(q=q, maps=maps)
+        _video,
+        "write_panels",
+        lambda path, scene, q, rgb, poses, maps, **_: seen.update(q=q, maps=maps),
     )
     labels0 = np.full((4, 5), 3, np.uint8)  # danger everywhere
     labels1 = np.full((4, 5), 1, np.uint8)  # safe everywhere
