@@ -185,11 +185,20 @@ def contacts_at_first_contact(rig, cap) -> list[str]:
     return sorted({f"{link}:{names[body]}" for link, body in report.pairs})
 
 
-def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None = None) -> dict:
+def run(
+    settings: GapSettings,
+    *,
+    progress: bool = False,
+    worker: Worker | None = None,
+    views: bool = True,
+) -> dict:
     """The closed loop; returns the result (path, headings, maps, verdict).
 
     worker: a warm :class:`robots.worker.Worker` to run in (its client and arm are reused; the
     result is bit-identical to a run without one); None opens a client for this run only.
+    views: render the camera's frames even where the policy does not look at them (the
+    straight-ahead policy: for figures and videos). Without them a straight run has the same
+    path, contacts and clearance, and no camera views.
     """
     from robots.capture import Rig
 
@@ -236,7 +245,8 @@ def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None 
                 cap = rig.capture(
                     trajectories.forward(
                         pose, n_frames=nav.frames_per_step, speed_m_per_frame=speed
-                    )
+                    ),
+                    render=views or settings.policy != "straight",
                 )
             except IKError as error:
                 left_workspace = str(error)
@@ -285,7 +295,7 @@ def run(settings: GapSettings, *, progress: bool = False, worker: Worker | None 
                 }
             )
             record["_labels"] = labels
-            record["_view"] = cap.rgb[-1]
+            record["_view"] = None if cap.rgb is None else cap.rgb[-1]
             steps.append(record)
             if abs(yaw) > 1e-9:
                 n_turn = max(2, math.ceil(abs(yaw) / TURN_STEP_RAD) + 1)

@@ -235,7 +235,7 @@ def _process_worker():
 def gap_job(job: Job) -> dict:
     """One gap run of the sweep: its outcome and metrics (a pure function of the job)."""
     try:
-        result = run(_settings(job), worker=_process_worker())
+        result = run(_settings(job), worker=_process_worker(), views=False)
     except LayoutUnreachable as error:
         return {"outcome": "unreachable", "metrics": {"reason": str(error)}}
     pairs = result["contact_pairs"]

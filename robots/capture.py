@@ -99,10 +99,10 @@ class Capture:
     (docs/design.md §2), the layout ``divergence`` expects.
     """
 
-    grey: np.ndarray  # (N, H, W) float32, grey levels 0..255
-    rgb: np.ndarray  # (N, H, W, 3) uint8
-    depth_m: np.ndarray  # (N, H, W) float32 [m] along the optical axis
-    segmentation: np.ndarray  # (N, H, W) int32: 0 wall, i + 1 obstacle i, -1 anything else
+    grey: np.ndarray | None  # (N, H, W) float32, grey levels 0..255 (None: not rendered)
+    rgb: np.ndarray | None  # (N, H, W, 3) uint8
+    depth_m: np.ndarray | None  # (N, H, W) float32 [m] along the optical axis
+    segmentation: np.ndarray | None  # (N, H, W) int32: 0 wall, i + 1 obstacle i, -1 else
     world_T_camera: np.ndarray  # (N, 4, 4) [m] rendered camera poses (the trajectory's)
     twists: np.ndarray  # (N - 1, 6) [m/frame, rad/frame] log6(T_k^-1 T_k+1) in camera frame k
     q: np.ndarray  # (N, nq) [rad] the arm's joint angles
@@ -114,7 +114,7 @@ class Capture:
     robot_pixels: np.ndarray  # (N,) int: pixels that are neither wall nor obstacle (must be 0)
     robot_links_in_view: np.ndarray  # (N,) int: arm links whose bounding box meets the frustum
     intrinsics: Intrinsics
-    render_ms_per_frame: float  # [ms] rendering only
+    render_ms_per_frame: float | None  # [ms] rendering only (None: not rendered)
     ik_ms_per_frame: float  # [ms] inverse kinematics only
     capture_ms_per_frame: float  # [ms] everything (IK, checks, rendering)
     settings: dict  # the effective settings (JSON-serialisable)
@@ -317,8 +317,15 @@ class Rig:
             settings=self.settings.ik,
         )
 
-    def capture(self, trajectory: CameraTrajectory, *, progress: bool = False) -> Capture:
-        """Follow ``trajectory`` with the arm and render every pose; see the module docstring."""
+    def capture(
+        self, trajectory: CameraTrajectory, *, progress: bool = False, render: bool = True
+    ) -> Capture:
+        """Follow ``trajectory`` with the arm and render every pose; see the module docstring.
+
+        ``render=False`` skips step 3: the capture then has the arm's motion, contacts and
+        clearance (bit-identical to a rendered one's) and no images (``grey``, ``rgb``,
+        ``depth_m``, ``segmentation`` are None, ``robot_pixels`` zero) - for runs that never look.
+        """
         trajectory = _check_trajectory(trajectory)
         if self.client_id is None:
             raise RuntimeError("use the Rig as a context manager: `with Rig(scene) as rig:`")
@@ -388,8 +395,8 @@ class Rig:
         depth = np.empty((n_frames, height, width), dtype=np.float32)
         segmentation = np.empty((n_frames, height, width), dtype=np.int32)
         render_seconds = 0.0
-        frames = range(n_frames)
-        if progress:
+        frames = range(n_frames if render else 0)
+        if progress and render:
             from tqdm import tqdm
 
             frames = tqdm(frames, desc=f"rendering {trajectory.kind}", unit="frame")
@@ -406,7 +413,11 @@ class Rig:
                 frame.depth_m,
                 frame.segmentation,
             )
-        robot_pixels = count_robot_pixels(segmentation)
+        if render:
+            robot_pixels = count_robot_pixels(segmentation)
+        else:
+            grey = rgb = depth = segmentation = None
+            robot_pixels = np.zeros(n_frames, dtype=np.int64)
 
         self.q = solution.q[-1].copy()
         self.world_T_camera = np.array(poses[-1])
@@ -427,7 +438,7 @@ class Rig:
             robot_pixels=robot_pixels,
             robot_links_in_view=links_seen,
             intrinsics=self.intrinsics,
-            render_ms_per_frame=1e3 * render_seconds / n_frames,
+            render_ms_per_frame=1e3 * render_seconds / n_frames if render else None,
             ik_ms_per_frame=1e3 * ik_seconds / n_frames,
             capture_ms_per_frame=1e3 * total_seconds / n_frames,
             settings=self._settings_dict(trajectory),

@@ -77,6 +77,19 @@ def test_same_inputs_give_bit_identical_captures(scene):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
+def test_a_capture_without_rendering_has_the_same_motion_contacts_and_clearance(scene):
+    trajectory = tr.forward(START, n_frames=4, speed_m_per_frame=0.01)
+    with Rig(scene, intrinsics=SMALL, settings=TINY) as rig:
+        rendered = rig.capture(trajectory)
+    with Rig(scene, intrinsics=SMALL, settings=TINY) as rig:
+        blind = rig.capture(trajectory, render=False)
+    for name in ("q", "twists", "world_T_camera", "contacts", "min_clearance_m"):
+        np.testing.assert_array_equal(getattr(blind, name), getattr(rendered, name), err_msg=name)
+    assert blind.grey is None and blind.rgb is None and blind.depth_m is None
+    assert blind.segmentation is None and blind.render_ms_per_frame is None
+    assert rendered.grey.shape == (4, SMALL.height, SMALL.width)
+
+
 def test_ik_failure_raises_before_anything_is_rendered(scene, monkeypatch):
     rendered = []
     original = capture_module.Renderer.render

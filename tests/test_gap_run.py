@@ -58,6 +58,11 @@ def test_driving_straight_into_an_obstacle_is_a_collision():
     assert not result["success"]
     # The checker stopped the run at the slab's front face, not past it.
     assert result["path"][-1][0] < result["layout"]["far_x_m"] + 0.01
+    # Without the camera's views (as the sweep runs it) the run is the same but for the views.
+    blind = run(GapSettings(gap_offset_m=0.12, policy="straight"), views=False)
+    for key in ("collided", "contact_pairs", "min_clearance_m", "steps", "path", "headings_deg"):
+        assert blind[key] == result[key], key
+    assert all(step.get("_view") is None for step in blind["_steps"])
 
 
 def test_bad_layouts_are_rejected_before_the_run():
