@@ -47,9 +47,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -59,6 +57,7 @@ import numpy as np
 
 from divergence import _synthetic
 from divergence.detector import DetectorParams, central_frames, detect
+from divergence.files import write_atomically
 from divergence.hazard import Hazard, HazardLevels
 
 MOTIONS: tuple[str, ...] = ("translation", "roll", "pan", "tilt", "zoom", "layers")
@@ -719,16 +718,8 @@ def figure(records: list[dict], z_by_texture: dict[str, np.ndarray], path: Path)
 
 
 def _atomic(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; results are for every reader
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """``write(temporary path)``, then the rename (:func:`divergence.files.write_atomically`)."""
+    write_atomically(path, write)
 
 
 def main(argv: list[str] | None = None) -> int:

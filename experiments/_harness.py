@@ -24,9 +24,7 @@ import argparse
 import io
 import json
 import math
-import os
 import sys
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -35,6 +33,7 @@ import numpy as np
 from control import trajectories
 from divergence.baseline import detect_dis
 from divergence.detector import Detection, DetectorParams, central_frames, detect
+from divergence.files import write_bytes_atomically
 from divergence.ground_truth import (
     accumulated_divergence,
     depth_discontinuities,
@@ -478,17 +477,7 @@ def expected_checks(pattern: str, scores: dict) -> list[dict]:
 # ------------------------------------------------------------------------------------ output
 
 
-def _replace_atomically(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file beside ``path``, then rename it over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+_replace_atomically = write_bytes_atomically  # the project's one atomic writer
 
 
 def _json_safe(value):

@@ -27,9 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -37,6 +35,7 @@ import numpy as np
 
 from divergence import _analytic as analytic
 from divergence import ground_truth as gt
+from divergence.files import write_atomically
 
 
 @dataclass(frozen=True)
@@ -243,16 +242,13 @@ def draw(path: Path, table: list[tuple[str, np.ndarray, np.ndarray]]) -> None:
 
 
 def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as stream:
+    """``write(binary stream)`` into ``path`` through the project's one atomic writer."""
+
+    def fill(tmp: Path) -> None:
+        with open(tmp, "wb") as stream:
             write(stream)
-        os.chmod(temp, 0o644)  # mkstemp creates 0600; results are for everyone to read
-        os.replace(temp, path)
-    except BaseException:
-        os.unlink(temp)
-        raise
+
+    write_atomically(path, fill)
 
 
 def main(argv: list[str] | None = None) -> int:

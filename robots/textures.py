@@ -56,13 +56,14 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 import numba
 import numpy as np
 import scipy.fft
+
+from divergence.files import write_bytes_atomically
 
 TEXTURE_FAMILIES: tuple[str, ...] = ("bark", "brick", "stone", "wall", "planks")
 NATURAL_FAMILIES: tuple[str, ...] = ("bark", "brick", "stone")
@@ -520,15 +521,7 @@ def _write_png_atomically(path: Path, rgb: np.ndarray) -> None:
     ok, encoded = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
     if not ok:
         raise OSError(f"could not encode texture {path}")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(encoded.tobytes())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_bytes_atomically(path, encoded.tobytes())
 
 
 def texture_png(
