@@ -399,14 +399,30 @@ def _tinted_uint8(luminance: np.ndarray, tint: np.ndarray) -> np.ndarray:
 
 
 def _read_image(path: Path) -> np.ndarray:
-    """An image file as (rows, cols, 3) uint8 RGB, or ValueError saying what is wrong with it."""
-    import cv2
+    """An image file as read-only (rows, cols, 3) uint8 RGB, or ValueError saying what is wrong.
 
+    Decoded once per file version (path, size, modification time): a scene checks its textures
+    when it is described and reads them again when it is built.
+    """
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"texture image {str(path)!r} does not exist or is not a file")
-    if path.stat().st_size == 0:
+    stat = path.stat()
+    if stat.st_size == 0:
         raise ValueError(f"texture image {str(path)!r} is empty (0 bytes)")
+    return _decoded_image(str(path), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=8)
+def _decoded_image(path: str, size: int, mtime_ns: int) -> np.ndarray:
+    rgb = _decode_image(Path(path))
+    rgb.setflags(write=False)
+    return rgb
+
+
+def _decode_image(path: Path) -> np.ndarray:
+    import cv2
+
     data = np.fromfile(path, dtype=np.uint8)
     bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
     if bgr is None:
@@ -554,7 +570,10 @@ def texture_png(
 
 def read_texture(path: Path) -> np.ndarray:
     """A texture PNG written by this module as ``(rows, cols, 3)`` uint8 RGB."""
-    return _read_image(Path(path))
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"texture {str(path)!r} does not exist or is not a file")
+    return _decode_image(path)
 
 
 def write_texture(path: Path, rgb: np.ndarray) -> Path:
