@@ -251,11 +251,13 @@ def execute_group(fn: Callable[[Job], dict], jobs: list[Job]) -> list[dict]:
     return [execute(fn, job) for job in jobs]
 
 
-def read_runs(path: Path) -> list[dict]:
+def read_runs(path: Path, *, repair: bool = True) -> list[dict]:
     """The records in a ``runs.jsonl`` (missing file: none).
 
-    A last line without its newline is what a kill during the write leaves: it is dropped (and cut
-    from the file, atomically). Any other line that is not a JSON object raises ValueError.
+    A last line without its newline is what a kill during the write leaves: it is dropped (and,
+    with ``repair``, cut from the file, atomically; without, the file is only read, which is what
+    a reader beside a running sweep must do). Any other line that is not a JSON object raises
+    ValueError.
     """
     path = Path(path)
     if not path.exists():
@@ -272,7 +274,7 @@ def read_runs(path: Path) -> list[dict]:
         if not isinstance(record, dict) or "key" not in record:
             raise ValueError(f"{path}:{number} is not a run record (no 'key'): {line[:80]!r}")
         records.append(record)
-    if tail:
+    if tail and repair:
         from experiments._harness import _replace_atomically
 
         _replace_atomically(path, "".join(line + "\n" for line in lines).encode())

@@ -280,6 +280,20 @@ def _targets(by_policy: dict) -> dict:
     }
 
 
+def _failing_layouts(by_policy: dict) -> list[dict]:
+    """Every layout some policy failed on: its seed, which policies failed it and how, and the
+    command that reruns it with the first of them (change --policy for the others)."""
+    layouts: dict[int, dict] = {}
+    for policy, s in by_policy.items():
+        for f in s["failing"]:
+            row = layouts.setdefault(
+                f["run"], {"run": f["run"], "seed": f["seed"], "failed": {}, "command": None}
+            )
+            row["failed"][policy] = f["outcome"]
+            row["command"] = row["command"] or f["command"]
+    return [layouts[k] for k in sorted(layouts)]
+
+
 def summarise_records(records: list[dict], jobs: list[Job]) -> dict:
     """Per family and policy: success with its Wilson interval, collisions, clearance, taxonomy.
 
@@ -288,12 +302,20 @@ def summarise_records(records: list[dict], jobs: list[Job]) -> dict:
     policy, counted in ``runs`` and ``errors``.
     """
     job_of = {job.key: job for job in jobs}
+    planned: dict[str, dict[str, int]] = {}  # family -> policy -> runs planned
+    for job in jobs:
+        fam = planned.setdefault(job.settings["family"], {})
+        fam[job.policy] = fam.get(job.policy, 0) + 1
     families: dict[str, dict] = {}
-    for family in dict.fromkeys(r["settings"]["family"] for r in records):
+    for family in planned:
         mine = [r for r in records if r["settings"]["family"] == family]
         out = sorted({r["settings"]["run"] for r in mine if r["outcome"] == "unreachable"})
+        recorded: dict[int, set] = {}
+        for r in mine:
+            recorded.setdefault(r["settings"]["run"], set()).add(r["policy"])
+        every = set(planned[family])
         by_policy = {}
-        for policy in dict.fromkeys(r["policy"] for r in mine):
+        for policy in planned[family]:
             done = [r for r in mine if r["policy"] == policy and r["settings"]["run"] not in out]
             wins = sum(r["outcome"] == "success" for r in done)
             clear = [c for c in map(_clearance, done) if c is not None]
@@ -304,6 +326,7 @@ def summarise_records(records: list[dict], jobs: list[Job]) -> dict:
                     for name in r["metrics"]["collided_with"]:
                         hits[name] = hits.get(name, 0) + 1
             by_policy[policy] = {
+                "runs_planned": planned[family][policy],
                 "runs": len(done),
                 "successes": wins,
                 "success_rate": wins / len(done) if done else None,
@@ -333,14 +356,24 @@ def summarise_records(records: list[dict], jobs: list[Job]) -> dict:
                 ],
             }
         families[family] = {
+            "layouts_planned": max(planned[family].values()),
+            # layouts with a record of every policy (unreachable ones included)
+            "layouts_done": sum(every <= got for got in recorded.values()),
             "unreachable_layouts": out,
             "policies": by_policy,
+            "failing_layouts": _failing_layouts(by_policy),
             "targets": _targets(by_policy),
         }
     versions: dict[str, int] = {}
     for r in records:
         versions[r.get("code_version")] = versions.get(r.get("code_version"), 0) + 1
-    summary: dict = {"families": families, "code_versions": versions}
+    summary: dict = {
+        "complete": len(records) == len(jobs),
+        "jobs_planned": len(jobs),
+        "jobs_done": len(records),
+        "families": families,
+        "code_versions": versions,
+    }
     gap = families.get("gap", {}).get("policies", {})
     if "detector" in gap:
         main = gap["detector"]
@@ -431,7 +464,7 @@ def sweep_parts(out: Path) -> list[dict]:
     ended or was stopped part-way (then its time runs to its last recorded run)."""
     path = out / PARTS_FILE
     events = [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
-    stamps = sorted(r.get("appended_utc") or 0.0 for r in read_runs(out / RUNS_FILE))
+    stamps = sorted(r.get("appended_utc") or 0.0 for r in read_runs(out / RUNS_FILE, repair=False))
     starts = [e for e in events if e["event"] == "start"]
     parts = []
     for i, e in enumerate(events):
@@ -459,8 +492,24 @@ def readme(summary: dict, out: Path) -> str:
     """OUT/README.md: the commands and time of every part, the table per family and policy."""
     parts = sweep_parts(out)
     wall = sum(p["wall_s"] for p in parts)
+    fams = summary["families"]
+    done = ", ".join(f"{k} {f['layouts_done']}" for k, f in fams.items())
+    planned = max(f["layouts_planned"] for f in fams.values())
+    if summary["complete"]:
+        status = [f"Complete: all {planned} layouts of every family, every policy."]
+    else:
+        status = [
+            f"**Partial**: {summary['jobs_done']} of {summary['jobs_planned']} runs. Layouts done "
+            f"so far, of {planned} per family (every policy run on each): {done}. The rates below "
+            "are over the layouts done; their intervals say how little that many can tell.",
+            "",
+            "The sweep resumes where it stopped with the same command (every run already in "
+            f"runs.jsonl is skipped): `{summary['resume_command']}`",
+        ]
     lines = [
-        "# Gap sweep: " + ", ".join(summary["families"]),
+        "# Gap sweep: " + ", ".join(fams),
+        "",
+        *status,
         "",
         f"Made in {len(parts)} part(s), {wall / 60:.1f} min wall time in all "
         f"({summary['job_seconds'] / 3600:.2f} h of run time summed over jobs):",
@@ -474,7 +523,7 @@ def readme(summary: dict, out: Path) -> str:
         )
     lines += [
         "",
-        "| family | policy | runs | success | 95 % interval | collision | stuck | left workspace "
+        "| family | policy | runs (of planned) | success | 95 % interval | collision | stuck | left workspace "
         "| missed gap | error | min clearance median [m] | mean steps |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -485,7 +534,7 @@ def readme(summary: dict, out: Path) -> str:
             clear = s["min_clearance_m"]["median"]
             steps = s["steps"]["mean"]
             lines.append(
-                f"| {family} | {policy} | {s['runs']} | {s['successes']} | {lo:.2f}-{hi:.2f} | "
+                f"| {family} | {policy} | {s['runs']} ({s['runs_planned']}) | {s['successes']} | {lo:.2f}-{hi:.2f} | "
                 f"{o['collision']} | {o['stuck']} | {o['left_workspace']} | {o['missed_gap']} | "
                 f"{o['error']} | {'-' if clear is None else f'{clear:.3f}'} | "
                 f"{'-' if steps is None else f'{steps:.1f}'} |"
@@ -498,14 +547,20 @@ def readme(summary: dict, out: Path) -> str:
     ]
     lines += ["", "Layouts the arm cannot reach (left out for every policy):", ""]
     lines += [f"- {k}: {len(f['unreachable_layouts'])}" for k, f in summary["families"].items()]
+    lines += ["", "## Failing layouts", ""]
     lines += [
-        "",
-        "Every failing run, with the command that reproduces it, is in summary.json "
+        "Per family, every layout some policy failed on: its seed, the policies that failed and "
+        "how, and the command that reruns it (with the first failing policy; change `--policy` "
+        "for the others). Every failing run, with its own command, is also in summary.json "
         '("failing" per family and policy); every run is in runs.jsonl.',
-        "",
-        "![summary](summary.png)",
-        "",
     ]
+    for family, f in fams.items():
+        rows = f["failing_layouts"]
+        lines += ["", f"### {family}: {len(rows)} of {f['layouts_done']} layouts", ""]
+        for row in rows:
+            how = ", ".join(f"{p} {o}" for p, o in row["failed"].items())
+            lines.append(f"- seed {row['seed']} (layout {row['run']}): {how}: `{row['command']}`")
+    lines += ["", "![summary](summary.png)", ""]
     return "\n".join(lines)
 
 
@@ -557,6 +612,12 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--restart", action="store_true", help=f"discard OUT/{RUNS_FILE} and run every job again"
     )
+    ap.add_argument(
+        "--summary-only",
+        action="store_true",
+        help=f"run nothing: write the summary, figure and README of the runs in OUT/{RUNS_FILE} "
+        "so far (safe beside a running sweep: the file is only read)",
+    )
     add_engine_flags(ap)
     return ap
 
@@ -574,6 +635,12 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path(
         "results/gap_sweep" if families == ("gap",) else "results/gap_sweep_full"
     )
+    if args.summary_only:
+        if args.restart:
+            print("error: --summary-only and --restart exclude each other", file=sys.stderr)
+            return 2
+        write_summary(out, jobs, recorded_runs(out, jobs), args, engine)
+        return 0
     if args.restart:
         (out / RUNS_FILE).unlink(missing_ok=True)
         (out / PARTS_FILE).unlink(missing_ok=True)
@@ -594,18 +661,45 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     _log_part(out, event="end", at=time.time(), wall_s=time.perf_counter() - started)
+    write_summary(out, jobs, records, args, engine)
+    return 0
+
+
+def recorded_runs(out: Path, jobs: list[Job]) -> list[dict]:
+    """The records of ``jobs`` in OUT/runs.jsonl so far, in job order (read only; lost runs and
+    runs of other settings left out)."""
+    by_key = {job.key: job for job in jobs}
+    done: dict[str, dict] = {}
+    for r in read_runs(out / RUNS_FILE, repair=False):
+        job = by_key.get(r["key"])
+        if job is None or r.get("lost"):
+            continue
+        if (r["seed"], r["policy"], r["settings"]) != (
+            job.seed,
+            job.policy,
+            json.loads(json.dumps(job.settings)),
+        ):
+            continue
+        done.setdefault(r["key"], r)
+    return [done[job.key] for job in jobs if job.key in done]
+
+
+def write_summary(out: Path, jobs: list[Job], records: list[dict], args, engine) -> dict:
+    """OUT/summary.json, OUT/summary.png and OUT/README.md for ``records`` (all or part of
+    ``jobs``); prints one line per family."""
     summary = summarise_records(records, jobs)
     summary["settings"] = {
         "runs": args.runs,
         "seed": args.seed,
-        "families": list(families),
-        "policies": list(policies),
+        "families": list(dict.fromkeys(j.settings["family"] for j in jobs)),
+        "policies": list(dict.fromkeys(j.policy for j in jobs)),
         "max_steps": args.max_steps,
         "engine": {k: (str(v) if v is not None else None) for k, v in asdict(engine).items()},
         "gap_ranges": asdict(LayoutRanges()),
     }
-    summary["sweep_seconds"] = time.perf_counter() - started
+    summary["sweep_seconds"] = sum(p["wall_s"] for p in sweep_parts(out))
     summary["job_seconds"] = sum(r["duration_s"] for r in records)
+    summary["resume_command"] = resume_command(args)
     import matplotlib.pyplot as plt
 
     fig = _figure(summary)
@@ -619,7 +713,23 @@ def main(argv: list[str] | None = None) -> int:
             lo, hi = s["success_rate_ci95"]
             cells.append(f"{policy} {s['successes']}/{s['runs']} ({lo:.2f}-{hi:.2f})")
         print(f"{family}: " + ", ".join(cells) + f"; unreachable {len(f['unreachable_layouts'])}")
-    return 0
+    return summary
+
+
+def resume_command(args) -> str:
+    """The command that runs (or resumes) this sweep: its flags as given, less --summary-only
+    and --restart."""
+    parts = ["python -m experiments.gap_sweep", "--runs", str(args.runs), "--family", args.family]
+    parts += ["--policies", args.policies, "--seed", str(args.seed)]
+    if args.max_steps != GapSettings().max_steps:
+        parts += ["--max-steps", str(args.max_steps)]
+    if args.out is not None:
+        parts += ["--out", str(args.out)]
+    if args.scheduler:
+        parts += ["--scheduler", args.scheduler]
+    else:
+        parts += ["--workers", str(args.workers)]
+    return " ".join(parts)
 
 
 if __name__ == "__main__":

@@ -227,3 +227,49 @@ def test_parts_stopped_part_way_are_timed_to_their_last_run(tmp_path):
     assert first["where"] == "2 local workers"
     assert (second["wall_s"], second["new_runs"], second["ended"]) == (15.0, 1, True)
     assert second["where"] == "tcp://h:1"
+
+
+def test_a_partial_sweep_says_what_is_done_and_how_to_resume(tmp_path, monkeypatch):
+    # Two families, 3 layouts each planned; the runs of layout 0 of both and of layout 1 of gap
+    # only are recorded (a sweep stopped part-way). Layout 1 of narrow fails for the detector.
+    jobs = sweep_jobs(("gap", "narrow"), 3, 0, POLICIES)
+    ran = [j for j in jobs if j.key.split("/")[1] == "0000"]
+    ran += [j for j in jobs if j.key.startswith("gap/0001/")]
+    ran += [j for j in jobs if j.key == "narrow/0001/detector"]  # its layout is not done
+
+    def fake_run(settings, **_):
+        return _fake_result(not (settings.family == "narrow" and settings.policy == "detector"))
+
+    monkeypatch.setattr(gap_sweep, "run", fake_run)
+    out = tmp_path / "full"
+    out.mkdir()
+    lines = [json.dumps(_sweep.execute(gap_sweep.gap_job, j)) + "\n" for j in ran]
+    # ... and a last line cut short by the kill: ignored, and the file is left as it is.
+    text = "".join(lines) + '{"key": "narrow/0002/dis", "se'
+    (out / "runs.jsonl").write_text(text)
+    argv = ["--runs", "3", "--family", "gap,narrow", "--policies", ",".join(POLICIES)]
+    assert gap_sweep.main([*argv, "--out", str(out), "--summary-only"]) == 0
+    assert (out / "runs.jsonl").read_text() == text  # only read
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] is False
+    assert (s["jobs_done"], s["jobs_planned"]) == (len(ran), len(jobs))
+    gap, narrow = s["families"]["gap"], s["families"]["narrow"]
+    assert (gap["layouts_done"], gap["layouts_planned"]) == (2, 3)
+    assert (narrow["layouts_done"], narrow["layouts_planned"]) == (1, 3)
+    assert narrow["policies"]["detector"]["runs"] == 2
+    assert narrow["policies"]["dis"]["runs"] == 1
+    assert narrow["policies"]["dis"]["runs_planned"] == 3
+    seeds = [jobs[i].seed for i, j in enumerate(jobs) if j.key.startswith("narrow/000")][::3]
+    assert [(f["run"], f["seed"]) for f in narrow["failing_layouts"]] == [
+        (0, seeds[0]),
+        (1, seeds[1]),
+    ]
+    assert narrow["failing_layouts"][0]["failed"] == {"detector": "stuck"}
+    command = narrow["failing_layouts"][0]["command"]
+    assert command.startswith(f"python -m experiments.gap_run --seed {seeds[0]} --family narrow")
+    assert gap["failing_layouts"] == []
+    readme = (out / "README.md").read_text()
+    assert "**Partial**" in readme and "gap 2, narrow 1" in readme
+    resume = f"python -m experiments.gap_sweep {' '.join(argv)} --seed 0 --out {out} --workers"
+    assert resume in readme and resume in s["resume_command"]
+    assert f"seed {seeds[0]} (layout 0): detector stuck: `{command}`" in readme
