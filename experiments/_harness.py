@@ -585,10 +585,14 @@ def run(
     worker: Worker | None = None,
     video: Path | None = None,
     gui: bool = False,
+    figures: bool = True,
+    capture_fn=None,
 ) -> dict:
     """Run one experiment end to end and write its outputs into ``out``; returns metrics.
 
     worker: a warm :class:`robots.worker.Worker` to capture in (same outputs as without one).
+    figures: False writes metrics.json only (no images; the metrics are the same). capture_fn:
+    called as robots.capture.capture is (default), for a caller that reuses captures.
     ``video``: also write experiments._video's three-panel video there; ``gui``: replay the run
     in PyBullet's GUI (needs a display).
     """
@@ -609,7 +613,9 @@ def run(
     traj = make_trajectory(experiment, settings, start)
     motion_px = check_trajectory(scene, traj, intrinsics, params, settings)
 
-    cap = capture(scene, traj, intrinsics=intrinsics, progress=progress, worker=worker)
+    cap = (capture if capture_fn is None else capture_fn)(
+        scene, traj, intrinsics=intrinsics, progress=progress, worker=worker
+    )
 
     rng = np.random.default_rng(settings.seed)
     frames = cap.grey.astype(np.float64) + rng.normal(
@@ -692,6 +698,9 @@ def run(
         "passed": all(c["passed"] for c in checks),
     }
 
+    if not figures and video is None and not gui:
+        write_json(out / "metrics.json", metrics)
+        return metrics
     score_maps = {
         "detector max|D_phi|": hazard_score(detection.divergence, detection.informative),
         "ground truth max|D_phi|": hazard_score(truth),

@@ -222,6 +222,29 @@ def code_version() -> str:
     return source_hash(Path(__file__).resolve().parents[1])
 
 
+_WORKER = None  # this process's warm rig (robots.worker.Worker), made at its first job
+
+
+def warm_worker():
+    """One warm rig per Dask worker process, kept across its jobs (results are bit-identical to
+    a fresh client's: tests/test_worker.py); None outside a Dask worker (a rig per job)."""
+    global _WORKER
+    try:
+        from distributed import get_worker
+
+        get_worker()
+    except (ImportError, ValueError):
+        return None
+    if _WORKER is None:
+        import atexit
+
+        from robots.worker import Worker
+
+        _WORKER = Worker()
+        atexit.register(_WORKER.close)
+    return _WORKER
+
+
 def execute(fn: Callable[[Job], dict], job: Job) -> dict:
     """Run one job where it is called; its record (an exception becomes an ``error`` record)."""
     _limit_threads()

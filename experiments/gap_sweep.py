@@ -50,6 +50,7 @@ from experiments._sweep import (
     engine_from_args,
     read_runs,
     run_jobs,
+    warm_worker,
 )
 from experiments.gap_run import POLICIES, GapSettings, LayoutUnreachable, run
 from robots.layouts import FAMILIES
@@ -209,33 +210,10 @@ def layout_of(job: Job) -> str:
     return job.key.rsplit("/", 1)[0]
 
 
-_WORKER = None  # this process's warm rig (robots.worker.Worker), made at its first job
-
-
-def _process_worker():
-    """One warm rig per Dask worker process, kept across its jobs (results are bit-identical to
-    a fresh client's: tests/test_worker.py); None outside a Dask worker (a rig per job)."""
-    global _WORKER
-    try:
-        from distributed import get_worker
-
-        get_worker()
-    except (ImportError, ValueError):
-        return None
-    if _WORKER is None:
-        import atexit
-
-        from robots.worker import Worker
-
-        _WORKER = Worker()
-        atexit.register(_WORKER.close)
-    return _WORKER
-
-
 def gap_job(job: Job) -> dict:
     """One gap run of the sweep: its outcome and metrics (a pure function of the job)."""
     try:
-        result = run(_settings(job), worker=_process_worker(), views=False)
+        result = run(_settings(job), worker=warm_worker(), views=False)
     except LayoutUnreachable as error:
         return {"outcome": "unreachable", "metrics": {"reason": str(error)}}
     pairs = result["contact_pairs"]

@@ -43,7 +43,14 @@ from pathlib import Path
 import numpy as np
 
 from experiments import _harness
-from experiments._sweep import RUNS_FILE, Job, add_engine_flags, engine_from_args, run_jobs
+from experiments._sweep import (
+    RUNS_FILE,
+    Job,
+    add_engine_flags,
+    engine_from_args,
+    run_jobs,
+    warm_worker,
+)
 from robots.textures import TEXTURE_FAMILIES
 
 MOTIONS = ("forward", "parallel", "pan", "tilt", "roll")
@@ -125,7 +132,11 @@ def _replace(settings: _harness.Settings, **changes) -> _harness.Settings:
 def robustness_jobs(
     motions: tuple[str, ...], axes: tuple[str, ...], seeds: int, grid: str = "full"
 ) -> list[Job]:
-    """One job per (motion, axis, value, seed); seeds 0 .. seeds - 1 at every point."""
+    """One job per (motion, axis, value, seed); seeds 0 .. seeds - 1 at every point.
+
+    Ordered motion, axis, seed, then value (the frame counts longest first), so the jobs that
+    can share a capture (``CaptureCache``) follow each other.
+    """
     if seeds < 1:
         raise ValueError(f"--seeds must be at least 1, got {seeds}")
     if grid not in GRIDS:
@@ -133,8 +144,11 @@ def robustness_jobs(
     jobs = []
     for motion in motions:
         for axis in axes:
-            for value in GRIDS[grid][axis]:
-                for seed in range(seeds):
+            values = GRIDS[grid][axis]
+            if axis == "frames":
+                values = sorted(values, reverse=True)
+            for seed in range(seeds):
+                for value in values:
                     jobs.append(
                         Job(
                             key=f"{motion}/{axis}/{value}/{seed:03d}",
@@ -165,13 +179,95 @@ def scene_of(job: Job) -> str:
     return f"{s['motion']}/{s['axis']}/{job.seed}"
 
 
+_PER_FRAME = (
+    "grey",
+    "rgb",
+    "depth_m",
+    "segmentation",
+    "world_T_camera",
+    "q",
+    "ik_position_error_m",
+    "ik_orientation_error_deg",
+    "fk_disagreement_m",
+    "contacts",
+    "min_clearance_m",
+    "robot_pixels",
+    "robot_links_in_view",
+)
+
+
+def first_frames(cap, n: int):
+    """The capture of the first ``n`` frames of ``cap`` (its arrays cut; the timings kept).
+
+    A capture is made frame by frame (IK from the previous frame, each frame rendered on its
+    own), so the first n frames of a longer capture along the same poses are the capture of
+    those n poses (tested: bit-identical).
+    """
+    from dataclasses import replace
+
+    if not 2 <= n <= cap.n_frames:
+        raise ValueError(f"n must be 2..{cap.n_frames} frames, got {n}")
+    cut = {k: None if getattr(cap, k) is None else getattr(cap, k)[:n] for k in _PER_FRAME}
+    return replace(cap, twists=cap.twists[: n - 1], **cut)
+
+
+class CaptureCache:
+    """The captures of this process's last scene, reused by the next jobs that need them.
+
+    The noise points of one motion and seed see the same frames (noise is added after the
+    capture) and the frame-count points see the first frames of the longest: those jobs run one
+    after the other on one worker (``scene_of``), longest first (``robustness_jobs``), and this
+    cache hands each the capture it would have made. Only equal scenes, intrinsics and workers
+    and exactly equal poses count (``numpy.array_equal``).
+    """
+
+    def __init__(self) -> None:
+        self._key = None
+        self._cap = None
+        self.hits = 0  # captures handed out from the cache
+        self.misses = 0  # captures made
+
+    def __call__(self, scene, trajectory, *, intrinsics, progress=False, worker=None):
+        from robots.capture import capture
+
+        poses = np.asarray(trajectory.world_T_camera)
+        key = (scene, intrinsics, id(worker))
+        cap = self._cap
+        if (
+            cap is not None
+            and self._key == key
+            and poses.shape[0] <= cap.n_frames
+            and np.array_equal(cap.world_T_camera[: poses.shape[0]], poses)
+        ):
+            self.hits += 1
+            return cap if poses.shape[0] == cap.n_frames else first_frames(cap, poses.shape[0])
+        cap = capture(scene, trajectory, intrinsics=intrinsics, progress=progress, worker=worker)
+        self._key, self._cap = key, cap
+        self.misses += 1
+        return cap
+
+
+_CACHE = CaptureCache()  # this process's
+
+
 def robustness_job(job: Job) -> dict:
-    """One experiment run; the scored figures of the detector, the DIS baseline and the truth."""
+    """One experiment run; the scored figures of the detector, the DIS baseline and the truth.
+
+    Runs in this process's warm rig (experiments._sweep.warm_worker) with its capture cache, and
+    writes no figures: the same metrics as ``experiments._harness.run`` alone.
+    """
     s = job.settings
     experiment = _experiment(s["motion"])
     settings = settings_at(s["motion"], s["axis"], s["value"], job.seed)
     with tempfile.TemporaryDirectory(prefix="robustness-") as folder:
-        metrics = _harness.run(experiment, settings, Path(folder))
+        metrics = _harness.run(
+            experiment,
+            settings,
+            Path(folder),
+            worker=warm_worker(),
+            figures=False,
+            capture_fn=_CACHE,
+        )
     return {
         "outcome": "passed" if metrics["passed"] else "failed",
         "metrics": {
@@ -228,7 +324,8 @@ def summarise(records: list[dict]) -> dict:
         out[motion] = {"pattern": pattern, "axes": {}}
         for axis, points in axes.items():
             rows, meets = [], {}
-            for value, rs in points.items():
+            order = sorted(points.items(), key=lambda kv: float(kv[1][0]["settings"]["value"]))
+            for value, rs in points.items() if axis == "texture" else order:
                 ok = [r for r in rs if r["outcome"] != "error"]
                 row = {
                     "value": rs[0]["settings"]["value"],

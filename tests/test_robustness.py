@@ -111,3 +111,23 @@ def test_a_tiny_grid_end_to_end(tmp_path):
     # The ground truth does not see the image noise: the same at 0 and 8 grey levels.
     assert points[0.0]["ground_truth"] == points[8.0]["ground_truth"]
     assert points[0.0]["detector"] != points[8.0]["detector"]
+
+
+@pytest.mark.slow
+def test_reused_captures_give_the_records_of_fresh_ones(monkeypatch):
+    # The frame-count points of a seed reuse the longest capture's first frames, the noise points
+    # one capture: each record must be the one a fresh capture gives.
+    cache = robustness.CaptureCache()
+    monkeypatch.setattr(robustness, "_CACHE", cache)
+    jobs = {j.key: j for j in robustness_jobs(("forward",), ("frames", "noise"), 1, "tiny")}
+    order = ["forward/frames/12/000", "forward/frames/5/000"]
+    order += ["forward/noise/0.0/000", "forward/noise/8.0/000"]
+    assert [k for k in jobs] == order  # longest first: the cache's order
+    reused = {k: robustness.robustness_job(jobs[k]) for k in order}
+    assert (cache.misses, cache.hits) == (2, 2)
+    for key in ("forward/frames/5/000", "forward/noise/8.0/000"):
+        monkeypatch.setattr(robustness, "_CACHE", robustness.CaptureCache())
+        assert robustness.robustness_job(jobs[key]) == reused[key]
+    cap = robustness._CACHE._cap
+    with pytest.raises(ValueError, match="n must be"):
+        robustness.first_frames(cap, cap.n_frames + 1)
