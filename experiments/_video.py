@@ -68,7 +68,7 @@ def render_external(
     ``worker``: the process's warm robots.worker.Worker, if it has one (a process can hold only
     one EGL client, so the video must render in the worker's).
     """
-    from robots.arm import set_configuration
+    from robots.arm import set_arm_visible, set_configuration
     from robots.camera import Intrinsics
     from robots.capture import Rig
     from robots.render import Renderer
@@ -77,6 +77,7 @@ def render_external(
     out = np.empty((len(q), height, width, 3), np.uint8)
     with Rig(scene, worker=worker) as rig:
         renderer = Renderer(rig.client_id, intrinsics, rig.scene_bodies, supersample=1)
+        set_arm_visible(rig.bullet_arm, True)  # the arm is what this view shows
         for i, q_i in enumerate(q):
             set_configuration(rig.bullet_arm, q_i)
             out[i] = renderer.render(pose).rgb

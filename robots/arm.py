@@ -12,6 +12,19 @@ One URDF, one loader per backend with the same arguments, so both see the same r
   NAME (PyBullet joint 0 is the fixed world joint), and adds a collision-only box for the camera
   housing so that contact checks see the camera too.
 
+What the renderer draws of the arm (:func:`set_arm_visible`): the arm's visual meshes are about
+9 MB of COLLADA, and the software OpenGL renderer (Mesa llvmpipe) transforms every one of their
+vertices at every frame, in view or not: with them, a 640 x 420 frame of a gap scene took 33 ms,
+without them 18 ms (median over a gap run's frames, one core). So the URDF multibody that
+kinematics and contacts use draws nothing (each ``<visual>`` of its URDF copy is a box of size
+zero, far out of view: a link without a visual element would be drawn with its collision
+mesh), and the visual
+meshes are a second body, joints set with the first and its collisions off, present only while
+:func:`set_arm_visible` says so. ``robots.capture`` shows it for a capture in which the arm's
+frustum test says it may be in view and hides it otherwise; a frame without the arm in view is
+the same image, bit for bit, either way (tested). Re-adding the visual body is cheap (PyBullet's
+cached graphics shapes: about 0.5 ms).
+
 The camera mount (:class:`CameraMount`): the optical centre sits ``offset_m`` ahead of the tool
 flange (URDF link ``tool0``) along the flange normal, tool z, and the camera frame has the flange's
 axes: camera z (OpenCV optical axis) = tool z, camera x = tool x, camera y = tool y. So
@@ -26,7 +39,8 @@ Configurations ``q`` are in Pinocchio's joint order (:data:`JOINT_NAMES`), radia
 from __future__ import annotations
 
 import importlib.metadata
-from dataclasses import dataclass
+import re
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -134,6 +148,38 @@ def pybullet_urdf(arm_name: str, out_dir: Path) -> Path:
     return out
 
 
+# Every <visual> element of the URDF, whatever it holds, and every link element's opening tag.
+_VISUAL_ELEMENT = re.compile(r"<visual>.*?</visual>", flags=re.DOTALL)
+_LINK_OPEN = re.compile(r'<link name="([^"]+)"\s*(/?)>')
+# What every link gets in the copy that draws nothing: PyBullet draws a link that has no visual
+# element with its collision shapes (the UR URDFs' ``ee_link``, a 1 cm box), so each link keeps a
+# visual: a box of size zero 1 km away, beyond the far plane of every view (measured: a box of
+# size zero at the link itself still lit a few pixels in the EGL renderer, a sphere of radius zero
+# in both renderers).
+_NO_VISUAL = '<visual><origin xyz="0 0 -1000"/><geometry><box size="0 0 0"/></geometry></visual>'
+
+
+def collision_only_urdf(arm_name: str, out_dir: Path) -> Path:
+    """Write the copy of :func:`pybullet_urdf` in which no link draws anything.
+
+    Every link's visual elements are replaced by one box of size zero; links, joints, inertias
+    and collision shapes are the same text.
+    """
+    text = pybullet_urdf(arm_name, out_dir).read_text()
+    text = _VISUAL_ELEMENT.sub("", text)
+
+    def no_visual(match: re.Match) -> str:
+        name, closed = match.groups()
+        return f'<link name="{name}">{_NO_VISUAL}' + ("</link>" if closed else "")
+
+    text, n_links = _LINK_OPEN.subn(no_visual, text)
+    if n_links == 0:
+        raise ValueError(f"found no <link> elements in the URDF of {arm_name!r}")
+    out = Path(out_dir) / f"{arm_name}_collision_only.urdf"
+    out.write_text(text)
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Pinocchio
 
@@ -212,23 +258,41 @@ def camera_pose_pinocchio(arm: PinocchioArm, data: pin.Data, q: np.ndarray) -> n
 # PyBullet
 
 
+@dataclass
+class _ArmVisuals:
+    """The body with the arm's visual meshes, when present (see :func:`set_arm_visible`)."""
+
+    urdf: Path  # the full URDF copy (visual meshes); loaded without collision shapes
+    body_id: int | None = None  # None: not in the client, nothing of the arm is drawn
+
+
 @dataclass(frozen=True)
 class PyBulletArm:
-    """The arm in one PyBullet client: body ids and joint indices mapped by name."""
+    """The arm in one PyBullet client: body ids and joint indices mapped by name.
+
+    ``body_id`` is the URDF multibody of kinematics and contacts; it draws nothing. The arm's
+    visual meshes are another body, present while :func:`set_arm_visible` says so.
+    """
 
     client_id: int
     body_id: int  # the URDF multibody
     joint_indices: tuple[int, ...]  # PyBullet joint index of each of JOINT_NAMES, Pinocchio order
     flange_link_index: int  # PyBullet link index of the flange (tool0)
     link_indices: tuple[int, ...]  # every link of body_id with a collision shape (-1 = base)
-    housing_body_id: int  # collision-only box of the camera housing (not rendered)
+    housing_body_id: int  # box of the camera housing: a collision shape, no visual shape
     mount: CameraMount
     arm_name: str
+    visuals: _ArmVisuals = field(compare=False, repr=False, kw_only=True)
 
     @property
     def body_ids(self) -> tuple[int, ...]:
-        """Every PyBullet body that belongs to the robot (for contacts and segmentation)."""
+        """The robot's bodies that are always there: the multibody and the camera housing."""
         return (self.body_id, self.housing_body_id)
+
+    @property
+    def visible(self) -> bool:
+        """Whether the arm's visual meshes are in the client (drawn by the renderer)."""
+        return self.visuals.body_id is not None
 
 
 def load_pybullet(
@@ -237,14 +301,17 @@ def load_pybullet(
     arm_name: str = DEFAULT_ARM,
     *,
     mount: CameraMount | None = None,
+    visible: bool = True,
 ) -> PyBulletArm:
     """Load the same URDF (package paths rewritten into ``asset_dir``) into client ``client_id``.
 
     The base is fixed at the world origin. Joints are found by name. The camera housing is a
     separate collision-only body that :func:`set_configuration` moves with the flange.
+    ``visible``: whether the arm's visual meshes are drawn from the start (:func:`set_arm_visible`).
     """
     mount = CameraMount() if mount is None else mount
-    path = pybullet_urdf(_check_arm_name(arm_name), Path(asset_dir))
+    _check_arm_name(arm_name)
+    path = collision_only_urdf(arm_name, Path(asset_dir))
     body_id = p.loadURDF(
         str(path),
         basePosition=(0.0, 0.0, 0.0),
@@ -290,9 +357,43 @@ def load_pybullet(
         housing_body_id=housing_body_id,
         mount=mount,
         arm_name=arm_name,
+        visuals=_ArmVisuals(urdf=pybullet_urdf(arm_name, Path(asset_dir))),
     )
     set_configuration(arm, np.zeros(len(JOINT_NAMES)))
+    set_arm_visible(arm, visible)
     return arm
+
+
+def set_arm_visible(arm: PyBulletArm, visible: bool) -> None:
+    """Add the arm's visual meshes to the client (``True``) or take them out (``False``).
+
+    The visual body is the plain URDF copy, joints set to the arm's present configuration (and
+    kept there by :func:`set_configuration`), its collisions turned off; contact checks and the
+    analytic ray casts never look at it. It is the client's last body while present: take it out (``False``) before bodies are
+    removed or added (robots.worker does), so that they get the ids a fresh client gives them.
+    """
+    visuals = arm.visuals
+    if bool(visible) == arm.visible:
+        return
+    if not visible:
+        p.removeBody(visuals.body_id, physicsClientId=arm.client_id)
+        visuals.body_id = None
+        return
+    visuals.body_id = p.loadURDF(
+        str(visuals.urdf),
+        basePosition=(0.0, 0.0, 0.0),
+        baseOrientation=(0.0, 0.0, 0.0, 1.0),
+        useFixedBase=True,
+        flags=p.URDF_ENABLE_CACHED_GRAPHICS_SHAPES,
+        physicsClientId=arm.client_id,
+    )
+    # Loaded as PyBullet loads any URDF, so it draws what the URDF draws (a link without a visual
+    # element is drawn with its collision shape); its collision shapes never collide.
+    for link in range(-1, p.getNumJoints(visuals.body_id, physicsClientId=arm.client_id)):
+        p.setCollisionFilterGroupMask(visuals.body_id, link, 0, 0, physicsClientId=arm.client_id)
+    for index in arm.joint_indices:
+        angle = p.getJointState(arm.body_id, index, physicsClientId=arm.client_id)[0]
+        p.resetJointState(visuals.body_id, index, angle, 0.0, physicsClientId=arm.client_id)
 
 
 def set_configuration(arm: PyBulletArm, q: np.ndarray) -> None:
@@ -300,8 +401,10 @@ def set_configuration(arm: PyBulletArm, q: np.ndarray) -> None:
     q = np.asarray(q, dtype=float)
     if q.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(q)):
         raise ValueError(f"q must be {len(JOINT_NAMES)} finite joint angles in rad, got {q!r}")
-    for index, angle in zip(arm.joint_indices, q, strict=True):
-        p.resetJointState(arm.body_id, index, float(angle), 0.0, physicsClientId=arm.client_id)
+    bodies = (arm.body_id,) if arm.visuals.body_id is None else (arm.body_id, arm.visuals.body_id)
+    for body in bodies:
+        for index, angle in zip(arm.joint_indices, q, strict=True):
+            p.resetJointState(body, index, float(angle), 0.0, physicsClientId=arm.client_id)
     world_T_housing = flange_pose_pybullet(arm) @ arm.mount.flange_T_housing
     position, orientation = matrix_to_pose(world_T_housing)
     p.resetBasePositionAndOrientation(

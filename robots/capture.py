@@ -51,6 +51,7 @@ from robots.arm import (
     initial_configuration,
     load_pinocchio,
     load_pybullet,
+    set_arm_visible,
     set_configuration,
 )
 from robots.camera import Intrinsics
@@ -265,7 +266,11 @@ class Rig:
                 self.scene_bodies = build_scene(self.client_id, self.scene, asset_dir=asset_dir)
                 t2 = clock()
                 self.bullet_arm = load_pybullet(
-                    self.client_id, asset_dir, self.settings.arm_name, mount=self.settings.mount
+                    self.client_id,
+                    asset_dir,
+                    self.settings.arm_name,
+                    mount=self.settings.mount,
+                    visible=False,  # each capture shows it if the arm may be in view
                 )
                 stages["set-up: connect (EGL plugin)"] += t1 - t0
                 stages["set-up: scene (textures, meshes, upload)"] += t2 - t1
@@ -396,6 +401,10 @@ class Rig:
         segmentation = np.empty((n_frames, height, width), dtype=np.int32)
         render_seconds = 0.0
         frames = range(n_frames if render else 0)
+        if render:
+            # The arm's visual meshes cost the renderer about half of a frame's time, in view or
+            # not (robots.arm): draw them only for a capture in which the arm may be seen.
+            set_arm_visible(self.bullet_arm, bool(arm_may_show.any()))
         if progress and render:
             from tqdm import tqdm
 

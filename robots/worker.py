@@ -43,6 +43,7 @@ from robots.arm import (
     PyBulletArm,
     load_pinocchio,
     load_pybullet,
+    set_arm_visible,
 )
 from robots.render import _EGL_CLIENTS, connect
 from robots.scene import Scene, SceneBodies, TextureSettings, build_scene
@@ -148,6 +149,8 @@ class Worker:
             self._n_scene_bodies != n_bodies or len(self._textures | wanted) > self.max_textures
         ):
             self._reconnect()
+        if self._arm is not None:
+            set_arm_visible(self._arm, False)  # bodies change: the visual arm is not the last
         self._remove_scene()
         try:
             bodies = build_scene(
@@ -158,7 +161,11 @@ class Worker:
             )
             if self._arm is None:
                 self._arm = load_pybullet(
-                    self.client_id, self.asset_dir, self.key.arm_name, mount=self.key.mount
+                    self.client_id,
+                    self.asset_dir,
+                    self.key.arm_name,
+                    mount=self.key.mount,
+                    visible=False,  # as a fresh Rig's: each capture shows it when needed
                 )
         except BaseException:
             self._reconnect()  # nothing half-built is kept

@@ -11,7 +11,7 @@ import pytest
 from control import trajectories as tr
 from control.ik import POSITION_LIMIT_M, IKError
 from robots import capture as capture_module
-from robots.arm import seed_configuration, set_configuration
+from robots.arm import seed_configuration, set_arm_visible, set_configuration
 from robots.camera import Intrinsics
 from robots.capture import Rig, RigSettings, capture, count_robot_pixels, links_in_view
 from robots.scene import fig2_scene
@@ -147,12 +147,14 @@ def test_robot_pixel_count_sees_the_arm_when_it_is_in_view(scene):
     behind = START.copy()
     behind[:3, 3] = [-0.9, 0.0, 0.55]
     with Rig(scene, intrinsics=SMALL, settings=TINY) as rig:
+        set_arm_visible(rig.bullet_arm, True)  # a direct render: show the arm's meshes
         set_configuration(rig.bullet_arm, seed_configuration())
         seen = count_robot_pixels(rig.renderer.render(behind).segmentation)[0]
         links_seen = links_in_view(rig.bullet_arm, behind, SMALL)
-        p.resetBasePositionAndOrientation(
-            rig.bullet_arm.body_id, (0, 0, -50), (0, 0, 0, 1), physicsClientId=rig.client_id
-        )
+        for body in (rig.bullet_arm.body_id, rig.bullet_arm.visuals.body_id):
+            p.resetBasePositionAndOrientation(
+                body, (0, 0, -50), (0, 0, 0, 1), physicsClientId=rig.client_id
+            )
         set_configuration(rig.bullet_arm, seed_configuration())  # refreshes the link poses
         gone = count_robot_pixels(rig.renderer.render(behind).segmentation)[0]
     assert seen > 50
