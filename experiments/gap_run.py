@@ -185,6 +185,11 @@ def contacts_at_first_contact(rig, cap) -> list[str]:
     return sorted({f"{link}:{names[body]}" for link, body in report.pairs})
 
 
+def _looks_at(policy: str) -> bool | str:
+    """What a policy needs of a forward capture: frames, depth only (the oracle) or nothing."""
+    return {"detector": True, "dis": True, "oracle": "depth", "straight": False}[policy]
+
+
 def run(
     settings: GapSettings,
     *,
@@ -196,9 +201,9 @@ def run(
 
     worker: a warm :class:`robots.worker.Worker` to run in (its client and arm are reused; the
     result is bit-identical to a run without one); None opens a client for this run only.
-    views: render the camera's frames even where the policy does not look at them (the
-    straight-ahead policy: for figures and videos). Without them a straight run has the same
-    path, contacts and clearance, and no camera views.
+    views: render the camera's frames even where the policy does not look at them (the turns, the
+    straight-ahead policy, the oracle, which needs depth only: for figures and videos). Without
+    them a run has the same path, contacts, clearance and decisions, and no camera views.
     """
     from robots.capture import Rig
 
@@ -246,7 +251,7 @@ def run(
                     trajectories.forward(
                         pose, n_frames=nav.frames_per_step, speed_m_per_frame=speed
                     ),
-                    render=views or settings.policy != "straight",
+                    render=views or _looks_at(settings.policy),
                 )
             except IKError as error:
                 left_workspace = str(error)
@@ -271,8 +276,9 @@ def run(
             if settings.policy == "straight":
                 yaw, section, labels, indices = 0.0, (1, 1), None, None
             else:
-                frames = cap.grey + rng.normal(0.0, settings.noise_sigma_grey, cap.grey.shape)
-                frames = frames.astype(np.float32)
+                if settings.policy in ("detector", "dis"):  # the oracle looks at no image
+                    noise = rng.normal(0.0, settings.noise_sigma_grey, cap.grey.shape)
+                    frames = (cap.grey + noise).astype(np.float32)
                 if settings.policy == "detector":
                     det = detect(
                         frames, intrinsics.K, speed_m_per_frame=speed, params=params, levels=levels
@@ -303,7 +309,7 @@ def run(
                     pose, n_frames=n_turn, pan_rad_per_frame=yaw / (n_turn - 1)
                 )
                 try:
-                    cap = rig.capture(turn)
+                    cap = rig.capture(turn, render=views)  # no policy looks at a turn's frames
                 except IKError as error:
                     left_workspace = str(error)
                     break

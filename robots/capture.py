@@ -323,14 +323,23 @@ class Rig:
         )
 
     def capture(
-        self, trajectory: CameraTrajectory, *, progress: bool = False, render: bool = True
+        self,
+        trajectory: CameraTrajectory,
+        *,
+        progress: bool = False,
+        render: bool | str = True,
     ) -> Capture:
         """Follow ``trajectory`` with the arm and render every pose; see the module docstring.
 
         ``render=False`` skips step 3: the capture then has the arm's motion, contacts and
         clearance (bit-identical to a rendered one's) and no images (``grey``, ``rgb``,
         ``depth_m``, ``segmentation`` are None, ``robot_pixels`` zero) - for runs that never look.
+        ``render="depth"``: depth and labels (bit-identical to a rendered capture's), no ``grey``
+        or ``rgb``; a frame in which the arm may be in view is rendered in full for them, the
+        others are only ray cast (``Renderer.depth``) - for the analytic ground truth alone.
         """
+        if render not in (True, False, "depth"):
+            raise ValueError(f'render must be True, False or "depth", got {render!r}')
         trajectory = _check_trajectory(trajectory)
         if self.client_id is None:
             raise RuntimeError("use the Rig as a context manager: `with Rig(scene) as rig:`")
@@ -414,14 +423,19 @@ class Rig:
             set_configuration(self.bullet_arm, solution.q[k])
             stages["checks: joints set, FK agreement"] += clock() - t0
             render_started = time.perf_counter()
-            frame = self.renderer.render(poses[k], others_in_view=bool(arm_may_show[k]))
+            if render == "depth" and not arm_may_show[k]:
+                depth[k], segmentation[k] = self.renderer.depth(poses[k])
+            else:
+                frame = self.renderer.render(poses[k], others_in_view=bool(arm_may_show[k]))
+                grey[k], rgb[k], depth[k], segmentation[k] = (
+                    frame.grey,
+                    frame.rgb,
+                    frame.depth_m,
+                    frame.segmentation,
+                )
             render_seconds += time.perf_counter() - render_started
-            grey[k], rgb[k], depth[k], segmentation[k] = (
-                frame.grey,
-                frame.rgb,
-                frame.depth_m,
-                frame.segmentation,
-            )
+        if render == "depth":
+            grey = rgb = None
         if render:
             robot_pixels = count_robot_pixels(segmentation)
         else:

@@ -409,6 +409,18 @@ class Renderer:
         self.stage_seconds: collections.Counter[str] = collections.Counter()
         self.frames_rendered = 0
 
+    def depth(self, world_T_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Depth ``(H, W)`` float32 [m] and labels ``(H, W)`` int32 of the scene, without drawing.
+
+        The ray cast of :meth:`render`: for a pose in which no body other than the scene's may be
+        in view (``others_in_view=False``), ``render(pose).depth_m`` and ``.segmentation`` are
+        these arrays, bit for bit (tested); for the analytic ground truth of runs that never look
+        at the images.
+        """
+        pose = check_pose(world_T_camera)
+        depth, labels = _cast_rays(self._boxes, pose, self.intrinsics, self._rays_camera)
+        return depth.astype(np.float32), labels.astype(np.int32)
+
     def render(self, world_T_camera: np.ndarray, *, others_in_view: bool = True) -> Frame:
         """Render the pose ``world_T_camera`` (4 x 4, metres) into a :class:`Frame`.
 

@@ -11,7 +11,12 @@ import pytest
 from control import trajectories as tr
 from control.ik import POSITION_LIMIT_M, IKError
 from robots import capture as capture_module
-from robots.arm import seed_configuration, set_arm_visible, set_configuration
+from robots.arm import (
+    camera_pose_pinocchio,
+    seed_configuration,
+    set_arm_visible,
+    set_configuration,
+)
 from robots.camera import Intrinsics
 from robots.capture import Rig, RigSettings, capture, count_robot_pixels, links_in_view
 from robots.scene import fig2_scene
@@ -88,6 +93,31 @@ def test_a_capture_without_rendering_has_the_same_motion_contacts_and_clearance(
     assert blind.grey is None and blind.rgb is None and blind.depth_m is None
     assert blind.segmentation is None and blind.render_ms_per_frame is None
     assert rendered.grey.shape == (4, SMALL.height, SMALL.width)
+
+
+def test_a_depth_only_capture_has_the_rendered_depth_and_labels(scene):
+    # render="depth" ray casts the frames in which the arm cannot be seen and renders the others
+    # in full: depth and labels must be the rendered capture's, bit for bit, in both cases.
+    trajectory = tr.forward(START, n_frames=3, speed_m_per_frame=0.01)
+    q_back = seed_configuration()
+    q_back[4] -= 2.5  # the camera looks back at the arm (tests/test_arm_visuals.py)
+    with Rig(scene, intrinsics=SMALL) as rig:
+        pose_back = camera_pose_pinocchio(rig.pin_arm, rig.pin_arm.model.createData(), q_back)
+        back = tr.forward(pose_back, n_frames=2, speed_m_per_frame=0.001)
+        rendered = [rig.capture(trajectory)]
+        rig.q = q_back
+        rendered.append(rig.capture(back))
+    with Rig(scene, intrinsics=SMALL) as rig:
+        depth_only = [rig.capture(trajectory, render="depth")]
+        rig.q = q_back
+        depth_only.append(rig.capture(back, render="depth"))
+    assert (rendered[0].robot_links_in_view == 0).all() and (rendered[1].robot_pixels > 0).all()
+    for full, blind in zip(rendered, depth_only, strict=True):
+        for name in ("depth_m", "segmentation", "robot_pixels", "q", "contacts"):
+            np.testing.assert_array_equal(getattr(blind, name), getattr(full, name), err_msg=name)
+        assert blind.grey is None and blind.rgb is None
+    with Rig(scene, intrinsics=SMALL) as rig, pytest.raises(ValueError, match="render must be"):
+        rig.capture(trajectory, render="grey")
 
 
 def test_ik_failure_raises_before_anything_is_rendered(scene, monkeypatch):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from experiments.gap_run import GapSettings, run, write_outputs
@@ -63,6 +64,18 @@ def test_driving_straight_into_an_obstacle_is_a_collision():
     for key in ("collided", "contact_pairs", "min_clearance_m", "steps", "path", "headings_deg"):
         assert blind[key] == result[key], key
     assert all(step.get("_view") is None for step in blind["_steps"])
+
+
+def test_the_oracle_decides_the_same_without_the_camera_views():
+    # The oracle needs depth alone: without views its forward captures are ray cast, not drawn,
+    # and the run must be the same run.
+    settings = GapSettings(gap_offset_m=0.06, policy="oracle", max_steps=3)
+    seen, blind = run(settings), run(settings, views=False)
+    for key in ("success", "collided", "min_clearance_m", "steps", "path", "headings_deg"):
+        assert blind[key] == seen[key], key
+    for a, b in zip(seen["_steps"], blind["_steps"], strict=True):
+        np.testing.assert_array_equal(a["_labels"], b["_labels"])
+        assert a["_view"] is not None and b["_view"] is None
 
 
 def test_bad_layouts_are_rejected_before_the_run():
