@@ -125,7 +125,7 @@ def _stream(results: Path, worker) -> str:
     from experiments import stream_demo
 
     out = results / "stream"
-    _checked("stream", stream_demo.main(["--out", str(out)]))
+    _checked("stream", stream_demo.main(["--out", str(out)], worker=worker))
     return f"stream: the streaming command on a rendered clip; wrote {out}"
 
 
@@ -158,9 +158,8 @@ def steps(*, sweep_runs: int = 20) -> tuple[Step, ...]:
         ),
         Step("gap_run", _gap_run, rig=True),
         Step("calibration", _calibration),
+        Step("stream", _stream, rig=True),
         Step("benchmark", _benchmark, alone=True),
-        # Alone: it opens an EGL client of its own, and a process holds one at a time.
-        Step("stream", _stream, alone=True),
         Step("gap_sweep", _gap_sweep(sweep_runs), alone=True),
     )
 

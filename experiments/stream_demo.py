@@ -35,8 +35,11 @@ DANGER_TTC_S = 0.5 / SPEED / FPS  # [s] the experiments' 0.5 m danger distance a
 CAUTION_TTC_S = 1.0 / SPEED / FPS  # [s] the experiments' 1 m caution distance
 
 
-def render_clip(approach_frames: int, pan_frames: int):
-    """The capture of the approach followed by the pan (one trajectory, one rig)."""
+def render_clip(approach_frames: int, pan_frames: int, *, worker=None):
+    """The capture of the approach followed by the pan (one trajectory, one rig).
+
+    ``worker``: a warm robots.worker.Worker to render in (the same frames as a fresh rig's).
+    """
     from control import trajectories
     from robots.capture import Rig
     from robots.scene import fig2_scene
@@ -49,7 +52,7 @@ def render_clip(approach_frames: int, pan_frames: int):
     poses = np.concatenate([forward.world_T_camera, pan.world_T_camera[1:]])
     clip = trajectories.CameraTrajectory(world_T_camera=poses, kind="sequence")
     scene = fig2_scene(camera_start_world_T_camera=start, obstacle_distance_m=0.35)
-    with Rig(scene) as rig:
+    with Rig(scene, worker=worker) as rig:
         return rig.capture(clip)
 
 
@@ -70,7 +73,7 @@ def _truth_ttc(cap, first: int) -> float | None:
     return float(np.median(1.0 / (FPS * d))) if d.size and on.mean() > 0.5 else None
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, worker=None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -83,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from divergence import stream
 
-    cap = render_clip(args.approach_frames, args.pan_frames)
+    cap = render_clip(args.approach_frames, args.pan_frames, worker=worker)
     n = cap.grey.shape[0]
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)

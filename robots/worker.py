@@ -12,8 +12,11 @@ after a body that came before it was removed. Measured: PyBullet hands out the i
 bodies again, last removed first; a scene rebuilt under other ids renders with another body's
 texture or other shading, and textures loaded after the arm was removed and loaded again come
 out blank. So the worker removes a scene's bodies last-created first, and the next scene, if it
-has as many bodies, takes back their ids while the arm stays; a scene with another number of
-bodies gets a new client (0.5 s; the Pinocchio model, imports and compiled kernels stay warm).
+has the same geometry (as many boxes, of the same sizes: :func:`_geometry`), takes back their
+ids while the arm stays; a scene of another geometry gets a new client (0.5 s; the Pinocchio
+model, imports and compiled kernels stay warm). Measured: a box of another size built in place
+of a removed one renders with the removed box's mesh (PyBullet reports the old mesh file for
+the new body), so only the bodies' poses and textures may change in a swap.
 Every swap is checked: ids that differ from a fresh client's raise RuntimeError rather than
 render differently.
 
@@ -58,6 +61,19 @@ class WorkerKey:
     backend: str  # renderer requested at connect: "auto", "tiny" or "egl"
 
 
+def _geometry(scene: Scene) -> tuple:
+    """What a scene's meshes and collision shapes are made of: the boxes' sizes, in order.
+
+    Two scenes with the same geometry differ only in where their bodies stand and in their
+    textures, which a swap in the same client renders exactly as a fresh client does.
+    """
+    background = scene.background
+    return (
+        tuple(tuple(o.size_m) for o in scene.obstacles),
+        (background.width_m, background.height_m),
+    )
+
+
 class Worker:
     """One PyBullet client with the arm loaded, reused for scene after scene.
 
@@ -89,7 +105,7 @@ class Worker:
         self._scene: Scene | None = None
         self._scene_bodies: SceneBodies | None = None
         self._arm: PyBulletArm | None = None
-        self._n_scene_bodies = 0
+        self._geometry: tuple | None = None  # _geometry() of the scene the client was made for
         self._textures: set[tuple[str, int]] = set()  # (texture, seed) loaded in this client
         self.max_textures = max_textures
         self._texture_settings: TextureSettings | None = None
@@ -146,7 +162,7 @@ class Worker:
         wanted = {(o.texture, o.seed) for o in scene.obstacles}
         wanted.add((scene.background.texture, scene.background.seed))
         if self._arm is not None and (
-            self._n_scene_bodies != n_bodies or len(self._textures | wanted) > self.max_textures
+            self._geometry != _geometry(scene) or len(self._textures | wanted) > self.max_textures
         ):
             self._reconnect()
         if self._arm is not None:
@@ -170,7 +186,7 @@ class Worker:
         except BaseException:
             self._reconnect()  # nothing half-built is kept
             raise
-        self._n_scene_bodies = n_bodies
+        self._geometry = _geometry(scene)
         self._texture_settings = textures
         self._textures |= wanted
         assert self._arm is not None

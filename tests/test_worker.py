@@ -56,6 +56,9 @@ def _assert_identical(a: Capture, b: Capture) -> None:
 SCENE = fig2_scene(camera_start_world_T_camera=START, seed=4)
 GAP = gap_scene(camera_start_world_T_camera=START, seed=2, gap_offset_m=0.03)
 OTHER_FIG2 = fig2_scene(camera_start_world_T_camera=START, seed=7, texture="stone")
+SMALLER_OBSTACLE = fig2_scene(
+    camera_start_world_T_camera=START, seed=4, obstacle_size_m=(0.09, 0.07, 0.03)
+)
 
 
 @pytest.mark.slow
@@ -113,6 +116,18 @@ def test_worker_key_is_what_the_rig_settings_ask_for():
             "mount": dataclasses.asdict(settings.mount),
             "backend": settings.backend,
         }
+
+
+def test_a_scene_with_boxes_of_other_sizes_gets_a_new_client():
+    # A box of another size built where a removed one stood renders with the removed box's mesh
+    # in the same client: the worker must open a new client for it, and match a fresh one.
+    fresh = _capture(SMALLER_OBSTACLE)
+    with Worker() as worker:
+        _capture(SCENE, worker)
+        warm = _capture(SMALLER_OBSTACLE, worker)
+        assert (worker.runs, worker.reconnects) == (2, 1)
+    for a, b in zip(fresh, warm, strict=True):
+        _assert_identical(a, b)
 
 
 @pytest.mark.skipif(not egl_available(), reason="the EGL renderer does not start here")
