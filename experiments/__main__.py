@@ -4,8 +4,8 @@ The steps are the table :data:`STEPS`, in the order of results/README.md: the th
 (experiments.theory), the single-motion experiments of Figs. 3-6 (forward, parallel, pan, tilt,
 roll, pan while moving forward), Figs. 3-6 again on the `wall` texture and on the portrait
 photograph (results/textures/), the gap run of Figs. 7-9, the error model's calibration study
-(divergence.calibration, default grid), the detector-vs-DIS speed benchmark, the streaming
-command on a rendered clip (experiments.stream_demo) and the Monte Carlo gap sweep; then
+(divergence.calibration, default grid), the streaming command on a rendered clip
+(experiments.stream_demo), the detector-vs-DIS speed benchmark and the Monte Carlo gap sweep; then
 results/README.md, a table of every experiment's metrics against its expected pattern, with the
 figures.
 

@@ -19,12 +19,12 @@ def test_every_experiment_is_a_step_once_in_report_order():
         for name in pipeline.TEXTURE_EXPERIMENTS
     ]
     assert names[1 + len(pipeline.SINGLE) : 1 + len(pipeline.SINGLE) + len(others)] == others
-    assert names[-5:] == ["gap_run", "calibration", "benchmark", "stream", "gap_sweep"]
+    assert names[-5:] == ["gap_run", "calibration", "stream", "benchmark", "gap_sweep"]
     # What times itself or spreads over the cores itself runs alone; what renders gets a rig.
     alone = {step.name for step in pipeline.steps() if step.alone}
-    assert alone == {"benchmark", "stream", "gap_sweep"}
+    assert alone == {"benchmark", "gap_sweep"}
     rig = {step.name for step in pipeline.steps() if step.rig}
-    assert rig == {*pipeline.SINGLE, *others, "gap_run"}
+    assert rig == {*pipeline.SINGLE, *others, "gap_run", "stream"}
 
 
 def test_steps_run_in_table_order_of_timings_with_one_line_each(monkeypatch, tmp_path, capsys):
