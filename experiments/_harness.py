@@ -25,7 +25,7 @@ import io
 import json
 import math
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -93,7 +93,7 @@ class Settings:
     background_texture: str | None = None  # wall texture; None: stone (brick behind stone)
     obstacle_distance_m: float = 0.35  # [m] camera start to the obstacle's front face
     frames: int = 24  # [-] frames captured
-    speed: float = 0.003  # [m/frame] or [deg/frame], as the motion's unit
+    speed: float | None = None  # [m/frame] or [deg/frame]; None: the experiment's speed_default
     noise_sigma_grey: float = 1.0  # [grey levels] additive Gaussian sensor noise
     width: int = 320  # [px]
     height: int = 210  # [px]
@@ -268,7 +268,7 @@ def check_settings(settings: Settings) -> None:
         raise ValueError(
             f"frames must be at least 5 (the detector needs 3, plus a margin), got {settings.frames}"
         )
-    if not (math.isfinite(settings.speed) and settings.speed > 0):
+    if settings.speed is not None and not (math.isfinite(settings.speed) and settings.speed > 0):
         raise ValueError(f"speed must be positive and finite, got {settings.speed!r}")
 
 
@@ -594,6 +594,8 @@ def run(
     """
     from robots.capture import capture
 
+    if settings.speed is None:
+        settings = replace(settings, speed=experiment.speed_default)
     check_settings(settings)
     intrinsics = Intrinsics.from_fov(settings.width, settings.height, HFOV_DEG)
     params = DetectorParams(noise_sigma_grey=max(settings.noise_sigma_grey, 0.5))

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -100,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.rounds < 1:
         parser.error(f"--rounds must be at least 1, got {args.rounds}")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # One thread: scipy.fft runs on one worker and the numba kernels are serial unless told
+    # otherwise; OpenCV is told here.
     import cv2
 
     cv2.setNumThreads(1)
