@@ -474,13 +474,11 @@ def residual_motion_px(params: DetectorParams) -> float:
 
 
 def _border_margin(params: DetectorParams) -> int:
-    """Pixels at the border whose smoothed gradient sees the reflected border (3 sigma + Scharr)."""
+    """Pixels at the border whose smoothed gradient sees the reflected border.
+
+    The derivative-of-Gaussian's radius ``ceil(3 sigma)`` and one pixel more.
+    """
     return int(np.ceil(3.0 * params.smoothing_sigma_px)) + 1
-
-
-def _centred_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
-    return x - (width - 1) / 2.0, y - (height - 1) / 2.0
 
 
 # Temporal derivative stencils over frames k-2..k+2 (or k-1..k+1), in 1 / frame.
@@ -738,7 +736,7 @@ def _upsample_flow(flow: np.ndarray, height: int, width: int) -> np.ndarray:
     return out
 
 
-# ----------------------------------------------------------------------------- public
+# ----------------------------------------------------------------------------- measurement
 
 
 def _coarse_flow(
@@ -869,6 +867,9 @@ def _measure(
         float(params.noise_sigma_grey),
         gain_rate,
     )
+
+
+# ----------------------------------------------------------------------------- public
 
 
 def detect(
