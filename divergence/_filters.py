@@ -5,7 +5,7 @@ What: :func:`smooth_and_gradients` gives, for a stack of float32 frames, every f
 gradient (what :func:`divergence._moments.gradients` gives): the same float32 kernels
 (:func:`~divergence._moments.gaussian_kernel`, :func:`~divergence._moments.gaussian_derivative_kernel`,
 radius ``r = ceil(3 sigma)``), the same ``BORDER_REFLECT_101`` borders, equal to float32
-rounding (design §4, step 1: ``S_k = h * I_k`` and its spatial gradient).
+rounding (docs/design.md §4, step 1: ``S_k = h * I_k`` and its spatial gradient).
 
 Why: OpenCV applies three separable filters per gradient frame (``g x g``, ``d x g``,
 ``g x d``: six 1-D passes) and shares nothing between them. Here the separable passes share
@@ -222,7 +222,7 @@ def smooth_and_gradients(
 
     ``frames``: ``(N, H, W)`` float32 C-contiguous raw frames (grey), ``H, W >= 2 r + 1`` with the
     kernel radius ``r = max(1, ceil(3 sigma_px))``. ``sigma_px``: Gaussian standard deviation
-    [px] (design §4, step 1: ``S_k = h * I_k``). ``gradient_frames``: 1-D integer array of F
+    [px] (docs/design.md §4, step 1: ``S_k = h * I_k``). ``gradient_frames``: 1-D integer array of F
     strictly increasing frame indices in ``[0, N)``. ``out_*``: optional float32 C-contiguous
     outputs of the returned shapes (not overlapping ``frames``).
 
