@@ -14,11 +14,11 @@ Perspective projection (docs/design.md §3, Longuet-Higgins & Prazdny). With nor
     dyn = rho (yn Tz - Ty) + (1 + yn^2) wx - xn yn wy - xn wz
 
 and the pixel flow is ``A (dxn, dyn)`` with ``A = K[:2, :2]`` (for ``fx = fy = f`` this is the
-formula of docs/design.md §3 with ``x = f xn``). The Jacobian ``J = d(u, v) / d(u, v)_px = A J_n A^-1``
-follows analytically from the formula; only ``grad rho`` is taken from the depth map, by central
-differences of rho (exact on planes, where rho is affine in the pixel coordinates). The paper's
-directional divergence (Sec. II) is ``D_phi = e^T J e`` with ``e = (cos phi, sin phi)`` in pixel
-axes.
+formula of docs/design.md §3 with ``x = f xn``). The Jacobian ``J = d(u, v) / d(u, v)_px = A J_n
+A^-1`` follows analytically from the formula; only ``grad rho`` is taken from the depth map, by
+central differences of rho (exact on planes, where rho is affine in the pixel coordinates). The
+paper's directional divergence (Sec. II) is ``D_phi = e^T J e`` with ``e = (cos phi, sin phi)`` in
+pixel axes.
 
 Spherical projection (the paper's image sphere, Sec. II). Each pixel's ray ``d = (xn, yn, 1) / |.|``
 is a point of the image sphere of radius ``R_s = sqrt(|det A|)`` px (``= f`` for square pixels). Its
@@ -439,9 +439,9 @@ def spherical_divergence_of_flow(
 ) -> np.ndarray:
     """``D_phi`` on the image sphere of a measured perspective flow: (len(phis), H, W), 1 / frame.
 
-    The reprojection that removes the perspective rotation residual (docs/design.md §3 item 1) from any
-    dense flow (e.g. a DIS baseline), without knowing depth or motion. flow: (2, H, W) px / frame
-    in the image. Each pixel's image velocity is mapped exactly to the velocity V of its point
+    The reprojection that removes the perspective rotation residual (docs/design.md §3 item 1) from
+    any dense flow (e.g. a DIS baseline), without knowing depth or motion. flow: (2, H, W) px /
+    frame in the image. Each pixel's image velocity is mapped exactly to the velocity V of its point
     ``R_s d`` on the image sphere (a 3-vector tangent at d); D_phi is ``e_phi . dV/ds`` along the
     sphere direction ``e_phi = cos phi e_x + sin phi e_y`` (:func:`tangent_frames`), which equals
     the derivative of the field's component along the great circle, since the circle's tangent
@@ -574,8 +574,8 @@ def camera_twist(
     camera axes OpenCV, metres.
 
     Returns ``(linear (3,), angular (3,))`` in camera frame a's axes, metres and radians per frame
-    interval (docs/design.md §2). For a camera moving with a constant twist xi, ``b = a exp(xi)`` and
-    this returns xi exactly: the velocity whose motion field :func:`motion_field` computes.
+    interval (docs/design.md §2). For a camera moving with a constant twist xi, ``b = a exp(xi)``
+    and this returns xi exactly: the velocity whose motion field :func:`motion_field` computes.
     """
     a = _check_pose(world_T_camera_a, "world_T_camera_a")
     b = _check_pose(world_T_camera_b, "world_T_camera_b")

@@ -180,8 +180,11 @@ def _divide_kernel(frames, gains, mid, out):
 
 
 def gain_fields(gains: np.ndarray, height: int, width: int) -> np.ndarray:
-    """``G_k(x)`` ``(N, H, W)`` float32 from the per-pair rates, 1 at the middle frame
-    ``(N - 1) // 2`` (module docstring), on an ``H x W`` grid (X, Y as in :func:`estimate_gains`)."""
+    """``G_k(x)`` ``(N, H, W)`` float32 from the per-pair rates, 1 at the middle frame.
+
+    The middle frame is ``(N - 1) // 2`` (module docstring); the grid is ``H x W`` (X, Y as in
+    :func:`estimate_gains`).
+    """
     n = gains.shape[0] + 1
     inverse = np.empty((n, height, width), dtype=np.float32)
     _divide_kernel(np.ones((n, height, width), np.float32), gains, (n - 1) // 2, inverse)

@@ -1,1 +1,4 @@
-"""The paper's experiments, one script each: ``python -m experiments.<name>``; ``python -m experiments all``."""
+"""The paper's experiments, one script each.
+
+``python -m experiments.<name>`` runs one; ``python -m experiments all`` runs them all.
+"""

@@ -126,7 +126,7 @@ def add_scene_flags(
     noise_sigma_grey: float,
     obstacle: str = "obstacle",
 ) -> None:
-    """--out, --seed, --texture, --obstacle-distance and --noise: the flags every experiment takes."""
+    """--out, --seed, --texture, --obstacle-distance and --noise: what every experiment takes."""
     ap.add_argument(
         "--out", type=Path, default=out_default, help=f"output folder (default: {out_default})"
     )
@@ -153,29 +153,33 @@ def add_scene_flags(
         type=float,
         default=obstacle_distance_m,
         metavar="M",
-        help=f"distance from the camera's start to the {obstacle}'s front face, metres (default: %(default)s)",
+        help=f"distance from the camera's start to the {obstacle}'s front face, metres "
+        "(default: %(default)s)",
     )
     ap.add_argument(
         "--noise",
         type=float,
         default=noise_sigma_grey,
         metavar="SIGMA",
-        help="additive Gaussian image noise, standard deviation in grey levels 0..255 (default: %(default)s)",
+        help="additive Gaussian image noise, standard deviation in grey levels 0..255 "
+        "(default: %(default)s)",
     )
 
 
 def check_scene_values(
     *, texture: str, obstacle_distance_m: float, noise_sigma_grey: float
 ) -> None:
-    """ValueError for a bad texture, obstacle distance or noise level (shared by every experiment)."""
+    """ValueError for a bad texture, obstacle distance or noise level (every experiment's check)."""
     check_texture(texture)
     if not (math.isfinite(obstacle_distance_m) and obstacle_distance_m > 0):
         raise ValueError(
-            f"obstacle distance must be positive (in front of the camera), got {obstacle_distance_m!r} m"
+            "obstacle distance must be positive (in front of the camera), got "
+            f"{obstacle_distance_m!r} m"
         )
     if not (math.isfinite(noise_sigma_grey) and noise_sigma_grey >= 0):
         raise ValueError(
-            f"noise must be a non-negative standard deviation in grey levels, got {noise_sigma_grey!r}"
+            "noise must be a non-negative standard deviation in grey levels, got "
+            f"{noise_sigma_grey!r}"
         )
 
 
@@ -266,7 +270,8 @@ def check_settings(settings: Settings) -> None:
         check_texture(settings.background_texture)
     if settings.frames < 5:
         raise ValueError(
-            f"frames must be at least 5 (the detector needs 3, plus a margin), got {settings.frames}"
+            "frames must be at least 5 (the detector needs 3, plus a margin), got "
+            f"{settings.frames}"
         )
     if settings.speed is not None and not (math.isfinite(settings.speed) and settings.speed > 0):
         raise ValueError(f"speed must be positive and finite, got {settings.speed!r}")
@@ -379,20 +384,23 @@ def check_trajectory(
     closest = face_x - traj.world_T_camera[:, 0, 3].max()
     if closest < MIN_CLEARANCE_M:
         raise ValueError(
-            f"the camera would come within {closest:.3f} m of the obstacle's face (at least {MIN_CLEARANCE_M} m "
-            f"needed): obstacle distance {settings.obstacle_distance_m} m is too short for {settings.frames} frames "
+            f"the camera would come within {closest:.3f} m of the obstacle's face (at least "
+            f"{MIN_CLEARANCE_M} m "
+            f"needed): obstacle distance {settings.obstacle_distance_m} m is too short for "
+            f"{settings.frames} frames "
             f"at {settings.speed} per frame"
         )
     motion = predicted_max_image_motion_px(scene, traj.world_T_camera, intrinsics)
     if motion > params.max_image_motion_px:
         raise ValueError(
             f"the image would move up to {motion:.2f} px per frame, more than the detector handles "
-            f"({params.max_image_motion_px} px/frame): lower --speed or increase --obstacle-distance"
+            f"({params.max_image_motion_px} px/frame): lower --speed or increase "
+            "--obstacle-distance"
         )
     return motion
 
 
-# ------------------------------------------------------------------------------------ masks and scores
+# ---------------------------------------------------------------------------- masks and scores
 
 
 def _erode(mask: np.ndarray, radius: int) -> np.ndarray:
@@ -791,9 +799,11 @@ def main(
     for check in metrics["expected"]:
         mark = "ok  " if check["passed"] else "FAIL"
         print(
-            f"{mark} {check['metric']} = {check['value']} ({check['comparison']} {check['threshold']})"
+            f"{mark} {check['metric']} = {check['value']} ({check['comparison']} "
+            f"{check['threshold']})"
         )
     print(
-        f"{experiment.name}: {'reproduced' if metrics['passed'] else 'NOT reproduced'}; wrote {args.out}"
+        f"{experiment.name}: {'reproduced' if metrics['passed'] else 'NOT reproduced'}; wrote "
+        f"{args.out}"
     )
     return 0

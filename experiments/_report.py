@@ -25,7 +25,7 @@ def _load(path: Path) -> dict | None:
 def write_results_readme(
     results: Path, singles: tuple[str, ...], timings: dict[str, float] | None = None
 ) -> None:
-    """Write results/README.md from the metrics on disk; run times kept in results/run_times.json."""
+    """Write results/README.md from the metrics on disk; run times are kept in run_times.json."""
     times_path = results / "run_times.json"
     if timings:
         _replace_atomically(times_path, (json.dumps(timings, indent=2) + "\n").encode())
@@ -41,10 +41,12 @@ def write_results_readme(
         "## Figs. 3-6: single motions",
         "",
         "Detector vs the DIS dense-flow baseline on the same frames; the expected pattern is the",
-        "paper's figure (docs/design.md §6). Fractions are of image pixels; recall and rates as defined in",
+        "paper's figure (docs/design.md §6). Fractions are of image pixels; recall and rates as "
+        "defined in",
         "divergence/scoring.py.",
         "",
-        "| experiment | figure | check | threshold | detector | DIS baseline | ground truth | reproduced |",
+        "| experiment | figure | check | threshold | detector | DIS baseline | ground truth | "
+        "reproduced |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name in singles:
@@ -56,14 +58,17 @@ def write_results_readme(
             base = m["baseline"].get(check["metric"])
             truth = m.get("ground_truth", {}).get(check["metric"])
             lines.append(
-                f"| {name if i == 0 else ''} | {m['figure'] if i == 0 else ''} | {check['metric']} | "
-                f"{check['comparison']} {check['threshold']} | {_fmt(check['value'])} | {_fmt(base)} | "
-                f"{_fmt(truth)} | {_fmt(m['passed']) if i == 0 else ''} |"
+                f"| {name if i == 0 else ''} | {m['figure'] if i == 0 else ''} "
+                f"| {check['metric']} | {check['comparison']} {check['threshold']} "
+                f"| {_fmt(check['value'])} | {_fmt(base)} | {_fmt(truth)} "
+                f"| {_fmt(m['passed']) if i == 0 else ''} |"
             )
     lines += [
         "",
-        "Median relative error of D_phi on the obstacle (detector / DIS) against the analytic ground",
-        "truth, where the truth is the approach's v / Z (under pure rotation the true D is only the",
+        "Median relative error of D_phi on the obstacle (detector / DIS) against the analytic "
+        "ground",
+        "truth, where the truth is the approach's v / Z (under pure rotation the true D is only "
+        "the",
         "small perspective residual, so a relative error says nothing there):",
         "",
     ]
@@ -115,7 +120,8 @@ def write_results_readme(
         for label, r in rows.items():
             lo, hi = r["success_rate_ci95"]
             lines.append(
-                f"| {label} | {r['runs']} | {_fmt(r['success_rate'])} | {lo:.2f}-{hi:.2f} | {r['collisions']} |"
+                f"| {label} | {r['runs']} | {_fmt(r['success_rate'])} | {lo:.2f}-{hi:.2f} | "
+                f"{r['collisions']} |"
             )
         lines += ["", "![sweep](gap_sweep/summary.png)", ""]
     b = _load(results / "benchmark" / "benchmark.json")
@@ -123,14 +129,14 @@ def write_results_readme(
         lines += [
             "## Speed (python -m divergence.benchmark)",
             "",
-            f"{b['size'][0]} x {b['size'][1]}, {b['frames']} frames, {b['threads']} thread, same run: "
-            f"detector {b['detector_ms_per_frame']:.2f} ms/frame, DIS baseline "
-            f"{b['baseline_ms_per_frame']:.2f} ms/frame, ratio {b['ratio_detector_to_baseline']:.2f} "
+            f"{b['size'][0]} x {b['size'][1]}, {b['frames']} frames, {b['threads']} thread, "
+            f"same run: detector {b['detector_ms_per_frame']:.2f} ms/frame, DIS baseline "
+            f"{b['baseline_ms_per_frame']:.2f} ms/frame, "
+            f"ratio {b['ratio_detector_to_baseline']:.2f} "
             "(targets: ratio <= 1.0, under 2 ms/frame)."
             + (
-                " Ratio within each timing round: median {1:.2f}, quartiles {0:.2f}-{2:.2f}.".format(
-                    *b["ratio_per_round_quartiles"]
-                )
+                " Ratio within each timing round: median {1:.2f}, quartiles "
+                "{0:.2f}-{2:.2f}.".format(*b["ratio_per_round_quartiles"])
                 if "ratio_per_round_quartiles" in b
                 else ""
             ),
@@ -175,7 +181,8 @@ def _stream_section(results: Path, bench: dict | None) -> list[str]:
         out += [
             f"Streaming cost (benchmark): {bench['stream_ms_per_frame']:.2f} ms per new frame "
             f"(window {bench['frames']}, stride 1; stride 8: "
-            f"{bench['stream_stride_8_ms_per_frame']:.2f}), {bench['ratio_stream_to_baseline']:.2f} "
+            f"{bench['stream_stride_8_ms_per_frame']:.2f}), "
+            f"{bench['ratio_stream_to_baseline']:.2f} "
             "times the DIS baseline's time per frame pair (target: at most 0.5, under 1 ms: "
             + (
                 "met)."
@@ -212,7 +219,8 @@ def _texture_section(results: Path) -> list[str]:
         "",
         "The same experiments and checks with the obstacle textured as a man-made brick wall",
         "(`--texture wall`: flat faces, straight joints) and as the portrait photograph that ships",
-        'with matplotlib (`--texture portrait`, the paper\'s "human faces"); the wall behind is stone',
+        'with matplotlib (`--texture portrait`, the paper\'s "human faces"); the wall behind is '
+        "stone",
         "as for the bark. Detector values; `yes` / `no`: every check of the experiment passed.",
         "",
         f"| experiment | check | threshold | {head} |",
@@ -263,12 +271,14 @@ def _calibration_section(results: Path) -> list[str]:
     lines = [
         "## Calibration of the error model (python -m divergence.calibration)",
         "",
-        "Sequences whose D_phi is known exactly (texture images under translation, roll, pan, tilt,",
+        "Sequences whose D_phi is known exactly (texture images under translation, roll, pan, "
+        "tilt,",
         "zoom and a two-layer scene; seeded noise, 8-bit rounding); z = (D - D_true) / stderr over",
         "the informative pixels. Targets per cell: |z| <= 3 for at least "
         f"{targets['coverage_3']:.0%} and |z| <= 2 for at least {targets['coverage_2']:.0%} of the "
-        f"samples; where D = 0, danger at most {targets['danger_fraction']:.1%} and caution at most "
-        f"{targets['caution_fraction']:.0%} of the pixels (docs/detector.md has the study in full).",
+        f"samples; where D = 0, danger at most {targets['danger_fraction']:.1%} and caution "
+        f"at most {targets['caution_fraction']:.0%} of the pixels (docs/detector.md has the "
+        "study in full).",
         "",
         f"Default grid ({c['settings'].get('command', '')}): {len(cells)} cells, "
         f"{len(cells) - len(missing)} meet every target; worst coverage within 3 standard errors "
@@ -281,8 +291,9 @@ def _calibration_section(results: Path) -> list[str]:
         lines += ["| --- | --- | --- | --- | --- | --- |"]
         for r in missing:
             lines.append(
-                f"| {r['texture']} | {r['motion']} | {r['noise_grey']} | {r.get('photometric', '')} "
-                f"| {r.get('noise_model', '')} | {', '.join(failures(r))} |"
+                f"| {r['texture']} | {r['motion']} | {r['noise_grey']} "
+                f"| {r.get('photometric', '')} | {r.get('noise_model', '')} "
+                f"| {', '.join(failures(r))} |"
             )
         lines.append("")
     if (results / "calibration" / "calibration.png").exists():

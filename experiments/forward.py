@@ -1,6 +1,7 @@
 """Fig. 3: the camera moves straight towards the piece of bark; the bark should stand out.
 
-Expected (paper Sec. III): the obstacle shows a greater divergence than the distant background, so it is labelled danger: obstacle danger recall >= 0.8, background danger rate <= 0.05.
+Expected (paper Sec. III): the obstacle shows a greater divergence than the distant background, so
+it is labelled danger: obstacle danger recall >= 0.8, background danger rate <= 0.05.
 
 Run: `python -m experiments.forward [--out DIR] [--seed N] [--texture NAME] [--obstacle-distance M]
 [--frames N] [--speed S] [--noise SIGMA] [--size WxH]`. Writes scene.png (the camera's view, as

@@ -1,6 +1,7 @@
 """Fig. 5: the camera pans (rotates about its vertical axis); the hazard map should be nearly empty.
 
-Expected (paper Sec. II-III): directional divergence is invariant under rotation: danger fraction <= 0.01, caution fraction <= 0.03 of the image.
+Expected (paper Sec. II-III): directional divergence is invariant under rotation: danger fraction <=
+0.01, caution fraction <= 0.03 of the image.
 
 Run: `python -m experiments.pan [--out DIR] [--seed N] [--texture NAME] [--obstacle-distance M]
 [--frames N] [--speed S] [--noise SIGMA] [--size WxH]`. Writes scene.png (the camera's view, as

@@ -1,6 +1,7 @@
-"""Fig. 4: the camera translates parallel to the bark; the flow discontinuities at its boundaries should stand out.
+"""Fig. 4: the camera moves parallel to the bark; the flow discontinuities at its edges stand out.
 
-Expected (paper Sec. III): the fronto-parallel faces give no divergence, the motion boundaries do: boundary flag rate >= 3 x interior flag rate, interior danger rate <= 0.05.
+Expected (paper Sec. III): the fronto-parallel faces give no divergence, the motion boundaries do:
+boundary flag rate >= 3 x interior flag rate, interior danger rate <= 0.05.
 
 Run: `python -m experiments.parallel [--out DIR] [--seed N] [--texture NAME] [--obstacle-distance M]
 [--frames N] [--speed S] [--noise SIGMA] [--size WxH]`. Writes scene.png (the camera's view, as

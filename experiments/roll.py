@@ -1,6 +1,7 @@
 """Fig. 6: the camera rolls about its optical axis; a few small spurious regions at most.
 
-Expected (paper Sec. III): the whirlpool flow has no divergence: danger fraction <= 0.01, caution fraction <= 0.03 of the image.
+Expected (paper Sec. III): the whirlpool flow has no divergence: danger fraction <= 0.01, caution
+fraction <= 0.03 of the image.
 
 Run: `python -m experiments.roll [--out DIR] [--seed N] [--texture NAME] [--obstacle-distance M]
 [--frames N] [--speed S] [--noise SIGMA] [--size WxH]`. Writes scene.png (the camera's view, as

@@ -1,4 +1,4 @@
-"""Tilt (named with pan and roll in Sec. III): the camera rotates about its horizontal axis; the map should be nearly empty.
+"""Tilt (Sec. III, with pan and roll): the camera rotates about its horizontal axis; empty map.
 
 Expected: as for pan, danger fraction <= 0.01, caution fraction <= 0.03 of the image.
 

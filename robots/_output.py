@@ -34,7 +34,7 @@ def set_verbose(on: bool) -> None:
 
 
 def log_path() -> Path:
-    """Where the caught output goes: ``$RIG_LOG``, else ``<user cache>/divergence-rig/pybullet.log``.
+    """Where the caught output goes: ``$RIG_LOG``, else ``<cache>/divergence-rig/pybullet.log``.
 
     The user cache is ``$XDG_CACHE_HOME``, else ``~/.cache``.
     """

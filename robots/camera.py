@@ -189,7 +189,10 @@ def opengl_view_matrix(world_T_camera: np.ndarray) -> list[float]:
 
 
 def depth_from_zbuffer(zbuffer: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    """Metric depth along the optical axis from PyBullet's depth buffer d in [0, 1] (docs/design.md §2)."""
+    """Metric depth along the optical axis from PyBullet's depth buffer d in [0, 1].
+
+    The conversion is in docs/design.md §2.
+    """
     d = np.asarray(zbuffer, dtype=np.float64)
     n, f = intrinsics.near_m, intrinsics.far_m
     return f * n / (f - (f - n) * d)

@@ -43,7 +43,7 @@ def test_default_gap_run_succeeds_and_writes_its_figures(tmp_path):
 def test_gap_to_one_side_is_found_by_turning_that_way(offset_m, sign):
     result = run(GapSettings(gap_offset_m=offset_m, seed=3))
     assert result["success"]
-    # The first decision already turns towards the gap (positive yaw is left), and so does the net turn.
+    # The first decision already turns towards the gap (positive yaw is left), so does the net turn.
     assert sign * result["headings_deg"][1] > 0
     assert sign * _net_turn_deg(result) > 0
     # The camera ends inside the gap: on the gap's side of the start heading.

@@ -1,4 +1,4 @@
-"""The warm worker: a run after other runs in one client gives what a fresh client gives, bit for bit."""
+"""The warm worker: a run after others in one client gives what a fresh client gives, bitwise."""
 
 from __future__ import annotations
 
