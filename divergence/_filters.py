@@ -3,9 +3,10 @@
 What: :func:`smooth_and_gradients` gives, for a stack of float32 frames, every frame smoothed
 (what :func:`divergence._moments.smooth` gives) and, for a chosen subset of frames, the smoothed
 gradient (what :func:`divergence._moments.gradients` gives): the same float32 kernels
-(:func:`~divergence._moments.gaussian_kernel`, :func:`~divergence._moments.gaussian_derivative_kernel`,
-radius ``r = ceil(3 sigma)``), the same ``BORDER_REFLECT_101`` borders, equal to float32
-rounding (docs/design.md §4, step 1: ``S_k = h * I_k`` and its spatial gradient).
+(:func:`~divergence._moments.gaussian_kernel`,
+:func:`~divergence._moments.gaussian_derivative_kernel`, radius ``r = ceil(3 sigma)``), the same
+``BORDER_REFLECT_101`` borders, equal to float32 rounding (docs/design.md §4, step 1:
+``S_k = h * I_k`` and its spatial gradient).
 
 Why: OpenCV applies three separable filters per gradient frame (``g x g``, ``d x g``,
 ``g x d``: six 1-D passes) and shares nothing between them. Here the separable passes share

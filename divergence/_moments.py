@@ -3,10 +3,11 @@
 Nothing here is public. Arrays are float32 while frames are processed and float64 once moment
 images are filtered (the windowed sums of ``w x^2`` cancel badly in float32). The per-frame work,
 the fit and the small per-pixel passes run in Numba kernels (single-threaded, compiled on first
-use and cached on disk): :func:`accumulate_blocks`, :func:`directional_fits`, :func:`upsample2`, :func:`nearest2`, :func:`sampling_region`,
-:func:`block_counts`, :func:`flow_from_offsets`, :func:`finish`, :func:`all_finite`;
-:func:`windowed_affine_fit` is the plain numpy fit they replace, kept as the test oracle, and
-each kernel is tested against a numpy statement of its definition (tests/test_detector_fast.py).
+use and cached on disk): :func:`accumulate_blocks`, :func:`directional_fits`, :func:`upsample2`,
+:func:`nearest2`, :func:`sampling_region`, :func:`block_counts`, :func:`flow_from_offsets`,
+:func:`finish`, :func:`all_finite`; :func:`windowed_affine_fit` is the plain numpy fit they replace,
+kept as the test oracle, and each kernel is tested against a numpy statement of its definition
+(tests/test_detector_fast.py).
 The frames' smoothing and gradients are in :mod:`divergence._filters`. Speed: docs/detector.md."""
 
 from __future__ import annotations

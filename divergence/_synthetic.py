@@ -1,4 +1,4 @@
-"""Exact synthetic sequences (tests and the benchmark fallback): a seeded texture under homographies.
+"""Exact synthetic sequences (tests, the benchmark fallback): a seeded texture under homographies.
 
 Planar scenes give exact homographies: frame k is the texture under H_k (texture pixel -> frame
 pixel). Rendering is supersampled: the texture is made at ``SUPERSAMPLE`` times the resolution,
@@ -15,13 +15,13 @@ SUPERSAMPLE = 4
 
 
 def camera_matrix(width: int, height: int, hfov_deg: float = 30.0) -> np.ndarray:
-    """K with square pixels and the principal point at the image centre (pixel-centre convention)."""
+    """K with square pixels, the principal point at the image centre (pixel-centre convention)."""
     f = (width / 2.0) / np.tan(np.deg2rad(hfov_deg) / 2.0)
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
 def texture(seed: int, shape: tuple[int, int], *, sigma_px: float = 1.5, contrast: float = 40.0):
-    """Gaussian-filtered white noise at SUPERSAMPLE x ``shape`` (sigma in output pixels), mean 128."""
+    """Gaussian-filtered white noise at SUPERSAMPLE x ``shape`` (sigma in output px), mean 128."""
     rng = np.random.default_rng(seed)
     big = rng.standard_normal((shape[0] * SUPERSAMPLE, shape[1] * SUPERSAMPLE)).astype(np.float32)
     big = cv2.GaussianBlur(big, (0, 0), sigma_px * SUPERSAMPLE)
@@ -40,7 +40,7 @@ def octave_texture(seed: int, shape: tuple[int, int], *, contrast: float = 40.0)
 
 
 def render(homographies, tex: np.ndarray, width: int, height: int, offset_px: tuple[float, float]):
-    """Frames ``(N, H, W)`` float32: frame k at pixel x shows texture point ``H_k^-1 x + offset``."""
+    """Frames ``(N, H, W)`` float32; frame k at pixel x shows the point ``H_k^-1 x + offset``."""
     s = SUPERSAMPLE
     to_fine = np.array([[s, 0.0, (s - 1) / 2.0], [0.0, s, (s - 1) / 2.0], [0.0, 0.0, 1.0]])
     shift = np.array([[1.0, 0.0, -offset_px[0]], [0.0, 1.0, -offset_px[1]], [0.0, 0.0, 1.0]])

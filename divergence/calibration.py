@@ -22,8 +22,9 @@ with ``cv2.resize(..., INTER_AREA)``. Then a photometric change (optional, see `
 seeded Gaussian noise of ``noise_grey`` grey levels, and 8-bit quantisation (round, clip to
 0..255) are applied; in the cells with a photometric change the detector runs with
 ``photometric_normalisation=True`` (:mod:`divergence.photometric`). The noise the detector is
-told in a ``given`` cell is the total, ``sqrt(noise_grey^2 + 1 / 12)`` (quantisation adds a uniform error of variance 1 / 12); in an
-``estimated`` cell the detector estimates it from the frames (``noise_sigma_grey=None``).
+told in a ``given`` cell is the total, ``sqrt(noise_grey^2 + 1 / 12)`` (quantisation adds a uniform
+error of variance 1 / 12); in an ``estimated`` cell the detector estimates it from the frames
+(``noise_sigma_grey=None``).
 
 Scores per cell, over the scored pixels (at least ``border_px`` from the frame border, off the
 layers' edge band) and their informative directions: ``n`` (informative pixel-directions),
@@ -604,7 +605,8 @@ def rig_cells(
                 rel = np.abs(det.divergence[big] - truth[big]) / np.abs(truth[big])
                 record = {
                     "texture": texture_label(tex),
-                    "motion": f"rig {name} {rate:g}{'m' if name in ('forward', 'parallel') else 'deg'}",
+                    "motion": f"rig {name} {rate:g}"
+                    f"{'m' if name in ('forward', 'parallel') else 'deg'}",
                     "noise_grey": noise_grey,
                     "photometric": "none",
                     "noise_model": "given",

@@ -9,8 +9,8 @@ Method (docs/design.md §4, with four changes argued and measured below)
 -----------------------------------------------------------------------
 1. Each frame ``I_k`` is smoothed, ``S_k = h * I_k`` (Gaussian, ``smoothing_sigma_px``). The spatial
    gradient g is the derivative-of-Gaussian of ``I_k`` (change 1: Scharr after the Gaussian
-   attenuates wavenumber k by a further ``sin(k) / k``, which made the flow ``-S_t / g`` 5 % too large
-   at full resolution and 19 % at half resolution; the Gaussian derivative has exactly the
+   attenuates wavenumber k by a further ``sin(k) / k``, which made the flow ``-S_t / g`` 5 % too
+   large at full resolution and 19 % at half resolution; the Gaussian derivative has exactly the
    attenuation of the temporal difference). The temporal derivative ``S_t`` is the 5-frame central
    stencil ``(8 (S_{k+1} - S_{k-1}) - (S_{k+2} - S_{k-2})) / 12`` at the central frames
    k = 2 .. N-3 (change 2: for a motion of r px its relative error is ``(k r)^4 / 30`` instead of
@@ -18,12 +18,12 @@ Method (docs/design.md §4, with four changes argued and measured below)
    from 1.2e-3 to 3.3e-4 / frame). With 3 or 4 frames the 3-frame stencil at k = 1 .. N-2 is used.
    :func:`central_frames` gives the frames, for the ground truth to be accumulated over.
 2. Coarse-to-fine. A first pass of steps 3-4 on the frames reduced once by ``cv2.pyrDown`` gives
-   a local mean flow ``w`` (the per-direction offsets ``a_phi = e_phi . w`` combined by weighted least
-   squares, upsampled). The fine pass samples frame k+m at ``x + m round(w)``: an integer shift, so
-   exact (cv2.remap quantises sub-pixel positions to 1/32 px, which on a static texture with a
-   0.1 px warp gave D errors of 1e-4 / frame, and a 29 % bias near the focus of expansion); only
-   the residual motion ``u - round(w)``, at most about 0.5 px, is linearised. The coarse pass uses
-   every other central frame (it only places the shift); where its fit has too little data (the
+   a local mean flow ``w`` (the per-direction offsets ``a_phi = e_phi . w`` combined by weighted
+   least squares, upsampled). The fine pass samples frame k+m at ``x + m round(w)``: an integer
+   shift, so exact (cv2.remap quantises sub-pixel positions to 1/32 px, which on a static texture
+   with a 0.1 px warp gave D errors of 1e-4 / frame, and a 29 % bias near the focus of expansion);
+   only the residual motion ``u - round(w)``, at most about 0.5 px, is linearised. The coarse pass
+   uses every other central frame (it only places the shift); where its fit has too little data (the
    border) the flow is filled by normalised convolution over a wider window. With
    ``coarse_levels`` > 1 the coarse pass is itself shifted by a coarser one, recursively.
 3. Projected flow. In bin phi (gradient within ``bin_tolerance_deg`` of e_phi) brightness
@@ -35,16 +35,17 @@ Method (docs/design.md §4, with four changes argued and measured below)
    gradient and e_phi; ``|c| tan(delta)`` at worst); it is zero-mean but tied to the texture, so it
    does not average over frames when the texture moves slowly: a 0.1 px / frame translation gave
    D errors of 7.7e-4 / frame with it and 1e-5 without. (The normal flow ``sign(n . e) u_n`` of
-   docs/design.md §4 step 3 has the error ``f (cos Delta - 1) + c sin Delta``, a bias of up to ``|flow| sin(delta)``.)
+   docs/design.md §4 step 3 has the error ``f (cos Delta - 1) + c sin Delta``, a bias of up to
+   ``|flow| sin(delta)``.)
 4. Estimate: least squares of ``y = g_e (a + b_x (x - x_p) + b_y (y - y_p)) + g_p c`` over a
    ``window_px`` square about each pixel p and over all central frames (change 5: in the fine
-   pass the across-flow is affine too, ``c = c_0 + c_x (x - x_p) + c_y (y - y_p)``, see below) (in flow units this is the
-   fit of ``f`` with weights ``g_e^2``, and the residual is in grey levels, homoscedastic for the
-   noise). ``D_phi = b_x cos phi + b_y sin phi``, the slope of the projected flow along phi, the
-   paper's ``D_phi f = d f_phi / d r_phi``; a, the slope across phi and c are nuisance parameters.
-   Pixel coordinates do not change between frames, so only per-pixel sums over frames of
-   ``g_e^2, g_e g_p, g_p^2, g_e y, g_p y, y^2`` and the count are kept (change 4 relative to a
-   per-frame fit: the moment images are box-filtered once, after the accumulation; the paper's
+   pass the across-flow is affine too, ``c = c_0 + c_x (x - x_p) + c_y (y - y_p)``, see below) (in
+   flow units this is the fit of ``f`` with weights ``g_e^2``, and the residual is in grey levels,
+   homoscedastic for the noise). ``D_phi = b_x cos phi + b_y sin phi``, the slope of the projected
+   flow along phi, the paper's ``D_phi f = d f_phi / d r_phi``; a, the slope across phi and c are
+   nuisance parameters. Pixel coordinates do not change between frames, so only per-pixel sums over
+   frames of ``g_e^2, g_e g_p, g_p^2, g_e y, g_p y, y^2`` and the count are kept (change 4 relative
+   to a per-frame fit: the moment images are box-filtered once, after the accumulation; the paper's
    "accumulating this sparse, approximate data over time"). For speed the sums are added over
    2 x 2 pixel blocks first, the fit runs on the block grid and its results are interpolated
    back to the pixels. Each block also keeps the moments of its samples' offsets (dx, dy =
@@ -52,10 +53,10 @@ Method (docs/design.md §4, with four changes argued and measured below)
    so that the window sums of ``A x^i y^j`` are those of every sample at its own position
    (change 9; placing the samples at the block centre made an error ``b . delta`` per sample,
    b the slope, that is the same in every frame where the texture moves slowly: brick zooming
-   at 0.005 / frame, rms z 0.91 -> 0.65, at 0.015 / frame 1.51 -> 1.04). ``pyramid_level`` > 0 runs everything on a pyrDown copy
-   (faster, coarser; not the default, see docs/detector.md). The filtering
-   (:mod:`divergence._filters`), the accumulation and the fit (:mod:`divergence._moments`) run
-   in compiled kernels, each tested against a numpy statement of its definition (speed:
+   at 0.005 / frame, rms z 0.91 -> 0.65, at 0.015 / frame 1.51 -> 1.04). ``pyramid_level`` > 0 runs
+   everything on a pyrDown copy (faster, coarser; not the default, see docs/detector.md). The
+   filtering (:mod:`divergence._filters`), the accumulation and the fit (:mod:`divergence._moments`)
+   run in compiled kernels, each tested against a numpy statement of its definition (speed:
    docs/detector.md).
 5. Affine across-flow (fine pass). The term ``g_p (e_perp . (s - w))`` of y assumes the across-flow
    is the coarse flow w; what w misses is the across residual ``delta(x)``, and a constant c
@@ -91,9 +92,10 @@ Method (docs/design.md §4, with four changes argued and measured below)
    growing by 1 % of the width per frame): danger 0.1-72 % and caution 0.4-37 % without it,
    at most 0.01 % and 0.05 % with it, coverage at 3 standard errors 0.996-1.0.
 8. Smoothing and motion do not commute. For a flow with gradient A (locally affine),
-   ``h * (u . grad I) = u . grad S + sigma^2 A : Hess S`` (the Gaussian's ``x h = -sigma^2 grad h``),
-   so the smoothed frames obey ``S_t + u . grad S = -sigma^2 A : Hess S``, a term tied to the
-   texture and the same at every frame. The fine pass adds ``sigma^2 A : Hess S`` back to S_t,
+   ``h * (u . grad I) = u . grad S + sigma^2 A : Hess S`` (the Gaussian's
+   ``x h = -sigma^2 grad h``), so the smoothed frames obey
+   ``S_t + u . grad S = -sigma^2 A : Hess S``, a term tied to the texture and the same at every
+   frame. The fine pass adds ``sigma^2 A : Hess S`` back to S_t,
    with A the central differences of the coarse flow and the Hessian the central differences
    of the smoothed gradients. Measured (1 grey level): brick zooming at 0.005 / frame, coverage
    at 3 stderr 0.944 -> 0.986, at 0.015 / frame 0.878 -> 0.946; bark 0.995 -> 0.999. The camera's
@@ -109,7 +111,8 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   and c the temporal stencil, a gradient component of pure noise has standard deviation
   ``sigma_g = sigma_n ||d||_2`` and the temporal derivative ``sigma_t = sigma_n ||h||_2 ||c||_2``
   (``||c||_2^2 = 130 / 144`` for the 5-frame stencil, 1 / 2 for the 3-frame one).
-- Gradient floor: ``g_min = gradient_floor_k * sigma_g``. Pure-noise gradient magnitudes are Rayleigh
+- Gradient floor: ``g_min = gradient_floor_k * sigma_g``. Pure-noise gradient magnitudes are
+Rayleigh
   with scale sigma_g, so ``P(|g| > g_min) = exp(-k^2 / 2)`` (1.1 % for k = 3): below the floor the
   orientation, hence the bin, is noise.
 - Noise unknown (``noise_sigma_grey=None``): sigma_n is estimated from the frames by
@@ -126,11 +129,11 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
 - Correlation factor. Neighbouring samples share noise through h and texture through d, so the
   n samples of a window are not independent. For a sum ``sum_i (g_i . e) eps_i x_i`` with
   ``eps`` smoothed noise and ``g`` the gradient of a white texture, both filtered as above,
-  ``var = sigma_t^2 E[(g.e)^2] C sum_i x_i x_i^T`` with ``C = sum_delta rho_d(delta) rho_h(delta)``, the
-  overlap of the two normalised autocorrelations: computed from the kernels, about 4.2 for
+  ``var = sigma_t^2 E[(g.e)^2] C sum_i x_i x_i^T`` with ``C = sum_delta rho_d(delta) rho_h(delta)``,
+  the overlap of the two normalised autocorrelations: computed from the kernels, about 4.2 for
   sigma = 1 px. Hence ``cov(a, b_x, b_y) = C s^2 M^-1``, ``M = sum w [1, x, y]^T [1, x, y]``, and
-  ``stderr(D_phi)^2 = C s^2 e^T (M^-1)_slope e``. Accumulating over frames adds samples: M grows like
-  the number of central frames and the standard error falls like its inverse square root.
+  ``stderr(D_phi)^2 = C s^2 e^T (M^-1)_slope e``. Accumulating over frames adds samples: M grows
+  like the number of central frames and the standard error falls like its inverse square root.
   This treats the stencils of successive frames as independent. They share frames, and the
   shared noise cancels partly in the sum over frames (entirely for a static scene: the sum of
   central differences telescopes), so for the noise the model is an upper bound: measured on
@@ -166,8 +169,9 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   window would move the slope by up to ``3 beta / L`` (``sum |s| / sum s^2`` of a uniform window).
   Estimating c removes its constant part; what is left is the variation of c over the window.
   Reported, not used to label.
-- Hazard levels (docs/design.md §4 step 6, shared with the ground truth): ``D_danger = v / d_danger`` and
-  ``D_caution = v / d_caution`` (1 / frame) from :class:`HazardLevels` and the known forward speed v.
+- Hazard levels (docs/design.md §4 step 6, shared with the ground truth):
+  ``D_danger = v / d_danger`` and ``D_caution = v / d_caution`` (1 / frame) from
+  :class:`HazardLevels` and the known forward speed v.
 - Information: a direction is informative at a pixel when it has enough data and its value is
   decided at the caution level: either significantly nonzero, ``|D| >= z stderr``, or confidently
   below caution, ``|D| + z stderr < D_caution`` (z = ``significance``). In between the value is
@@ -515,10 +519,10 @@ def _accumulate(
     """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
     ``raw``: ``(N, H, W)`` float32 frames (smoothed here, with their gradients at every
-    ``frame_step``-th central frame, by :func:`divergence._filters.smooth_and_gradients`). ``shift``:
-    ``(2, H, W)`` integer px / frame by which frame k+m is sampled at ``x + m shift`` (exact, no
-    interpolation), and ``flow`` the smooth flow it was rounded from, or both None. Returns the
-    block sums ``(ceil(H / pool), n_phi, 7, ceil(W / pool))`` float64 of
+    ``frame_step``-th central frame, by :func:`divergence._filters.smooth_and_gradients`).
+    ``shift``: ``(2, H, W)`` integer px / frame by which frame k+m is sampled at ``x + m shift``
+    (exact, no interpolation), and ``flow`` the smooth flow it was rounded from, or both None.
+    Returns the block sums ``(ceil(H / pool), n_phi, 7, ceil(W / pool))`` float64 of
     :data:`divergence._moments.BLOCK_SUMS` (``g_e^2, g_e y, y^2, n, g_e g_p, g_p^2, g_p y`` with
     ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t``, module docstring step 3) and the sampling
     region ``(H, W)`` uint8 (1 where samples can exist: away from the border, shifted samples
@@ -905,7 +909,8 @@ def detect(
     if min(height, width) < smallest:
         raise ValueError(
             f"frames must be at least {smallest} px on each side for a {params.window_px} px "
-            f"window, pyramid level {params.pyramid_level} and a coarse pass, got {width} x {height}"
+            f"window, pyramid level {params.pyramid_level} and a coarse pass, got "
+            f"{width} x {height}"
         )
     # The working level: pyramid_level pyrDown steps; lengths and noise rescale with it.
     work, level_params = stack, params

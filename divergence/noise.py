@@ -110,8 +110,8 @@ def estimate_noise_sigma(
     whose rounding ``s`` is the shift (frame k+m sampled at ``x + m s``, the detector's
     coarse-to-fine shift), or None for no shift (then every pixel is used). Only pixels whose
     residual ``T flow - s`` is at most ``max_residual_px`` in each component (or, if that leaves
-    fewer than a quarter of them, the quarter with the smallest residual) are used: the texture's leak into d4 goes as
-    ``r^4``, 16 times less at 0.25 px than at 0.5 px.
+    fewer than a quarter of them, the quarter with the smallest residual) are used: the texture's
+    leak into d4 goes as ``r^4``, 16 times less at 0.25 px than at 0.5 px.
     margin: px kept from the border. stride: every stride-th row and column (speed: at 2 a
     320 x 210 sequence of 24 frames still gives some 10^5 differences, a relative precision of
     ``1 / sqrt(2 n)``, 0.2 %).
