@@ -116,7 +116,8 @@ def add_engine_flags(ap) -> None:
         "--workers",
         type=int,
         default=os.cpu_count() or 1,
-        help="local worker processes, on 127.0.0.1 only (default: the number of cores, %(default)s)",
+        help="local worker processes, on 127.0.0.1 only "
+        "(default: the number of cores, %(default)s)",
     )
     g.add_argument(
         "--scheduler",
@@ -142,7 +143,7 @@ def engine_from_args(args) -> EngineSettings:
 
 @contextlib.contextmanager
 def open_client(engine: EngineSettings) -> Iterator:
-    """A ``distributed.Client`` on the engine's cluster (a new local one by default), closed after."""
+    """A ``distributed.Client`` on the engine's cluster (default: a new local one), closed after."""
     from distributed import Client, LocalCluster
 
     if engine.scheduler is not None:

@@ -493,7 +493,8 @@ def readme(summary: dict, out: Path) -> str:
     versions = summary["code_versions"]
     lines += [
         "",
-        f"Runs by code version (SHA-256 of the sources, experiments._sweep.code_version): {versions}"
+        "Runs by code version (SHA-256 of the sources, experiments._sweep.code_version): "
+        f"{versions}"
         + ("" if len(versions) == 1 else " (more than one: parts made by different code)"),
     ]
     lines += ["", "Layouts the arm cannot reach (left out for every policy):", ""]
@@ -536,7 +537,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--family",
         default="gap",
-        help=f"layout families, 'all' or a comma list of {', '.join(FAMILIES)} (default: %(default)s)",
+        help=f"layout families, 'all' or a comma list of {', '.join(FAMILIES)} "
+        "(default: %(default)s)",
     )
     ap.add_argument(
         "--policies",
@@ -552,7 +554,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--out",
         type=Path,
-        help="output folder (default: results/gap_sweep for --family gap, else results/gap_sweep_full)",
+        help="output folder "
+        "(default: results/gap_sweep for --family gap, else results/gap_sweep_full)",
     )
     ap.add_argument(
         "--restart", action="store_true", help=f"discard OUT/{RUNS_FILE} and run every job again"

@@ -1,5 +1,5 @@
-"""Robustness curves: how the scored figures of Figs. 3-6 degrade with noise, speed, distance, texture
-and the number of frames.
+"""Robustness curves: how the scored figures of Figs. 3-6 degrade with noise, speed, distance,
+texture and the number of frames.
 
 For each motion (forward, Fig. 3; parallel, Fig. 4; pan, Fig. 5; tilt and roll, Fig. 6) and each
 axis, one setting is varied from the experiment's default (everything else at its default) and the
@@ -382,7 +382,8 @@ def main(argv: list[str] | None = None) -> int:
         for axis, a in data["axes"].items():
             b = a["breakdown"]
             print(
-                f"{motion} / {axis}: detector meets the pattern at {b['detector_meets_pattern_at']}, "
+                f"{motion} / {axis}: detector meets the pattern at "
+                f"{b['detector_meets_pattern_at']}, "
                 f"not at {b['detector_fails_pattern_at']}"
             )
     return 0

@@ -187,7 +187,7 @@ def _overlap(a: Box, b: Box) -> bool:
 def passable_route(
     boxes: tuple[Box, ...] | list[Box], ranges: FamilyRanges = FamilyRanges()
 ) -> list[tuple[float, float]] | None:
-    """A route (s, t) from the start (0, 0) to beyond the farthest far face, or None if there is none.
+    """A route (s, t) from the start (0, 0) past the farthest far face, or None if there is none.
 
     The route is monotone in ``s``, with slope ``|dt/ds| <= 1``, stays within
     ``workspace_half_width_m`` of the start line, and keeps ``clearance_m`` from every footprint

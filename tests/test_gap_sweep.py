@@ -181,7 +181,10 @@ def test_a_real_slice_is_identical_on_one_and_two_workers_and_resumes(tmp_path):
 
     def runs(folder):
         lines = (folder / "runs.jsonl").read_text().splitlines()
-        return sorted((json.loads(x)["key"], json.dumps(_sweep.summary_key(json.loads(x)), sort_keys=True)) for x in lines)  # fmt: skip
+        records = [json.loads(x) for x in lines]
+        return sorted(
+            (r["key"], json.dumps(_sweep.summary_key(r), sort_keys=True)) for r in records
+        )
 
     one, two = runs(tmp_path / "one"), runs(tmp_path / "two")
     assert one == two and len(one) == 2

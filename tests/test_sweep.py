@@ -1,4 +1,4 @@
-"""The sweep engine (experiments._sweep) on real Dask clusters: local, a scheduler on localhost, TLS.
+"""The sweep engine (experiments._sweep) on real Dask clusters: local, a localhost scheduler, TLS.
 
 The job functions here are cheap and pure: a record is a function of the job's seed only, so the
 expected records are known without the engine (computed by calling the function directly).
@@ -147,7 +147,8 @@ _SCRIPT = textwrap.dedent(
         return {"outcome": "done", "metrics": {"x": np.random.default_rng(job.seed).normal()}}
 
     if __name__ == "__main__":
-        jobs = [Job(key=f"k{i:02d}", seed=i, policy="p", settings={}) for i in range(int(sys.argv[2]))]
+        n = int(sys.argv[2])
+        jobs = [Job(key=f"k{i:02d}", seed=i, policy="p", settings={}) for i in range(n)]
         run_jobs(slow_job, jobs, sys.argv[1], engine=EngineSettings(workers=2), progress=False)
     """
 )
