@@ -886,13 +886,50 @@ def detect(
 ) -> Detection:
     """Directional divergence and hazard map of a grey sequence (paper Sec. II-III).
 
-    frames: ``(N, H, W)`` grey levels, uint8 or float (0..255 scale assumed by the noise model),
-    N >= 3, or a sequence of equal ``(H, W)`` arrays. intrinsics: 3 x 3 K or an object with ``.K``
-    (checked against the frame size; the detector itself needs no calibration).
-    speed_m_per_frame: known forward speed (m / frame), which sets the hazard levels.
-    Returns a :class:`Detection`: D_phi ``(n_phi, H, W)`` in 1 / frame, stderr, informative,
-    labels ``(H, W)``; the data of frames 0..N-1 enter through central differences at 1..N-2.
-    Raises ValueError on bad input or on image motion beyond ``params.max_image_motion_px``.
+    Parameters
+    ----------
+    frames : array_like, shape (N, H, W)
+        Grey levels, uint8 or float on the 0..255 scale the noise model assumes, N >= 3; or a
+        sequence of equal ``(H, W)`` arrays.
+    intrinsics : array_like, shape (3, 3), or an object with ``.K``
+        The camera matrix K [px], checked against the frame size (the detector itself needs no
+        calibration).
+    speed_m_per_frame : float
+        The known forward speed [m / frame]; it sets the hazard levels' divergence thresholds.
+    params : DetectorParams
+        The detector's tunables.
+    levels : divergence.hazard.HazardLevels
+        The danger and caution distances [m].
+
+    Returns
+    -------
+    Detection
+        D_phi ``(n_phi, H, W)`` [1 / frame], its standard error, where it is informative, and the
+        hazard labels ``(H, W)``. The frames enter through the temporal stencil at the
+        :func:`central_frames`.
+
+    Raises
+    ------
+    ValueError
+        On bad input (shape, type, too small for the window, non-finite values), or when the
+        image moves faster than ``params.max_image_motion_px``.
+
+    Examples
+    --------
+    A textured plane zooming by 0.4 % per frame about the principal point: its divergence is
+    ``0.004 / (1 + 0.004 k)``, about 0.0039 / frame, in every direction.
+
+    >>> import cv2
+    >>> import numpy as np
+    >>> texture = cv2.GaussianBlur(np.random.default_rng(0).normal(128, 40, (96, 128)), (0, 0), 1.5)
+    >>> zoom = [cv2.getRotationMatrix2D((63.5, 47.5), 0, 1 + 0.004 * k) for k in range(8)]
+    >>> frames = np.stack([cv2.warpAffine(texture, m, (128, 96)) for m in zoom]).astype(np.float32)
+    >>> k_matrix = np.array([[240.0, 0, 63.5], [0, 240.0, 47.5], [0, 0, 1]])
+    >>> found = detect(frames, k_matrix, speed_m_per_frame=0.003)
+    >>> found.divergence.shape, found.labels.shape
+    ((4, 96, 128), (96, 128))
+    >>> bool(abs(np.nanmedian(found.divergence) - 0.0039) < 0.0005)
+    True
     """
     if not isinstance(params, DetectorParams):
         raise ValueError(f"params must be a DetectorParams, got {type(params).__name__}")
