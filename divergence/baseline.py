@@ -94,14 +94,48 @@ def detect_dis(
     intrinsics: object,
     *,
     speed_m_per_frame: float,
-    levels: HazardLevels = _DEFAULT_LEVELS,
     params: BaselineParams = BaselineParams(),
+    levels: HazardLevels = _DEFAULT_LEVELS,
 ) -> Detection:
     """The DIS baseline on the same input as :func:`divergence.detector.detect`.
 
-    frames ``(N, H, W)`` grey 0..255, N >= 3; intrinsics a 3 x 3 K or an object with ``.K``
-    (checked against the frame size). Returns a Detection: D_phi ``(n_phi, H, W)`` in 1 / frame of
-    the mean DIS flow over the N-1 pairs, its split-half standard error, informative, labels.
+    Parameters
+    ----------
+    frames : array_like, shape (N, H, W)
+        Grey levels 0..255, uint8 or float (rounded and clipped to uint8 for DIS), N >= 3.
+    intrinsics : array_like, shape (3, 3), or an object with ``.K``
+        The camera matrix K [px], checked against the frame size.
+    speed_m_per_frame : float
+        The known forward speed [m / frame]; it sets the hazard levels' divergence thresholds.
+    params : BaselineParams
+        The baseline's tunables.
+    levels : divergence.hazard.HazardLevels
+        The danger and caution distances [m].
+
+    Returns
+    -------
+    divergence.detector.Detection
+        D_phi ``(n_phi, H, W)`` [1 / frame] of the mean DIS flow over the N - 1 frame pairs, its
+        split-half standard error, where it is informative, and the hazard labels ``(H, W)``.
+
+    Raises
+    ------
+    ValueError
+        On bad input (shape, type, non-finite values, K not matching the frames).
+
+    Examples
+    --------
+    Eight frames of a still texture: no flow, so D_phi is exactly zero and nothing is a hazard.
+
+    >>> import numpy as np
+    >>> still = np.random.default_rng(0).integers(0, 256, (96, 128), dtype=np.uint8)
+    >>> k_matrix = np.array([[240.0, 0, 63.5], [0, 240.0, 47.5], [0, 0, 1]])
+    >>> found = detect_dis(np.stack([still] * 8), k_matrix, speed_m_per_frame=0.003)
+    >>> found.divergence.shape, float(np.abs(found.divergence).max())
+    ((4, 96, 128), 0.0)
+    >>> from divergence.hazard import Hazard
+    >>> bool((found.labels == Hazard.SAFE).all())
+    True
     """
     if not isinstance(params, BaselineParams):
         raise ValueError(f"params must be a BaselineParams, got {type(params).__name__}")

@@ -7,7 +7,7 @@ import importlib
 
 import pytest
 
-MODULES = ["divergence.ground_truth"]
+MODULES = ["divergence.ground_truth", "divergence.detector", "divergence.baseline"]
 
 
 @pytest.mark.parametrize("name", MODULES)
