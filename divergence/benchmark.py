@@ -47,17 +47,13 @@ from divergence import ground_truth as gt  # noqa: E402
 from divergence.baseline import detect_dis, dis_flows  # noqa: E402
 from divergence.detector import Detection, DetectorParams, central_frames, detect  # noqa: E402
 from divergence.hazard import Hazard  # noqa: E402
+from divergence.scoring import interior  # noqa: E402
 from divergence.stream import FLOW_EVERY, StreamingDetector  # noqa: E402
 
 DEFAULT_OUT = Path("results/benchmark/benchmark.json")
 # Frames pushed into the stream per timed round: a multiple of the stream's flow re-estimation
 # period (4) and of the larger stride timed (8), so that every round is the same steady state.
 STREAM_PUSHES = 8
-
-
-def _erode(mask: np.ndarray, radius_px: int) -> np.ndarray:
-    kernel = np.ones((2 * radius_px + 1, 2 * radius_px + 1), np.uint8)
-    return cv2.erode(mask.astype(np.uint8), kernel, borderValue=0) > 0
 
 
 def forward_accuracy(
@@ -73,14 +69,17 @@ def forward_accuracy(
 
     ``depth_m`` (N, H, W), ``obstacle`` (N, H, W) bool, ``twists`` (N - 1, 6); the truth is
     :func:`divergence.ground_truth.accumulated_divergence` over ``frames`` (NaN at depth
-    discontinuities). Obstacle interior: on the obstacle in every one of ``frames``, eroded by
-    ``boundary_px``; background interior likewise.
+    discontinuities). Obstacle interior: on the obstacle in every one of ``frames`` and at least
+    ``boundary_px`` from the background (:func:`divergence.scoring.interior`) and from the image
+    border; background interior likewise.
     """
     idx = list(frames)
     truth = gt.accumulated_divergence(depth_m, k_matrix, twists, det.phis, frames=idx)
-    inner = _erode(np.ones(obstacle.shape[1:], bool), boundary_px)
-    on = _erode(obstacle[idx].all(axis=0), boundary_px) & inner
-    off = _erode((~obstacle[idx]).all(axis=0), boundary_px) & inner
+    height, width = obstacle.shape[1:]
+    inner = np.zeros((height, width), bool)
+    inner[boundary_px : height - boundary_px, boundary_px : width - boundary_px] = True
+    on = interior(obstacle[idx].all(axis=0), boundary_px) & inner
+    off = interior((~obstacle[idx]).all(axis=0), boundary_px) & inner
     ok = det.informative & on[None] & np.isfinite(truth)
     errors = np.abs(det.divergence[ok] - truth[ok]) / np.abs(truth[ok])
     return {

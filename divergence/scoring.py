@@ -8,6 +8,7 @@ paper's maps draw it.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from divergence.hazard import Hazard
@@ -25,6 +26,37 @@ def _fraction(selected: np.ndarray, within: np.ndarray) -> float | None:
     if n == 0:
         return None
     return float((selected & within).sum()) / n
+
+
+def interior(mask: np.ndarray, margin_px: int) -> np.ndarray:
+    """The pixels of ``mask`` at least ``margin_px`` from any pixel outside it: its interior.
+
+    Parameters
+    ----------
+    mask : ndarray of bool, shape (H, W)
+        A region, e.g. the pixels that see the obstacle in every frame used.
+    margin_px : int
+        The distance [px] kept from the region's boundary: a pixel stays when the disc of this
+        radius about it lies in ``mask``. The image border is not a boundary (what lies beyond
+        it is unknown, not another region).
+
+    Returns
+    -------
+    ndarray of bool, shape (H, W)
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> square = np.zeros((9, 9), bool)
+    >>> square[1:8, 1:8] = True
+    >>> interior(square, 2).astype(int)[4]
+    array([0, 0, 0, 1, 1, 1, 0, 0, 0])
+    """
+    if margin_px < 0:
+        raise ValueError(f"margin_px must be at least 0, got {margin_px}")
+    size = 2 * int(margin_px) + 1
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+    return cv2.erode(np.asarray(mask).astype(np.uint8), kernel, borderType=cv2.BORDER_REPLICATE) > 0
 
 
 def _check_mask(name: str, mask: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray | None:

@@ -1,10 +1,12 @@
 """Hazard-map scores count what they say, on hand-built maps with known answers."""
 
+import math
+
 import numpy as np
 import pytest
 
 from divergence.hazard import Hazard
-from divergence.scoring import agreement, score_hazard_map
+from divergence.scoring import agreement, interior, score_hazard_map
 
 
 def _masks(shape):
@@ -69,3 +71,26 @@ def test_mask_shape_is_checked():
     ok = np.zeros((4, 4), bool)
     with pytest.raises(ValueError, match="boundary_band"):
         score_hazard_map(labels, obstacle_interior=ok, background_interior=ok, boundary_band=ok[:3])
+
+
+@pytest.mark.parametrize("margin", [0, 1, 3, 5])
+def test_interior_keeps_pixels_at_least_the_margin_from_the_outside(margin):
+    # One outside pixel in the middle: along the row and column the interior starts exactly
+    # margin + 1 px from it, along the diagonal past margin / sqrt(2); the image border is no
+    # boundary, so the corners stay.
+    mask = np.ones((31, 41), bool)
+    mask[15, 20] = False
+    inside = interior(mask, margin)
+    for d in range(1, 12):
+        assert inside[15, 20 + d] == (d > margin) and inside[15 - d, 20] == (d > margin)
+    assert not inside[15, 20]
+    assert inside[0, 0] and inside[-1, -1]
+    diagonal = [d for d in range(1, 12) if not inside[15 + d, 20 + d]]
+    assert max(diagonal, default=0) <= math.ceil(margin / math.sqrt(2))
+
+
+def test_interior_of_an_empty_or_full_mask():
+    assert not interior(np.zeros((8, 8), bool), 2).any()
+    assert interior(np.ones((8, 8), bool), 2).all()
+    with pytest.raises(ValueError, match="margin_px"):
+        interior(np.ones((8, 8), bool), -1)
