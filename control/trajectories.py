@@ -29,6 +29,7 @@ The motions (positive speed; signs are the camera's own axes):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -160,6 +161,59 @@ def roll(
     """Rotation about the optical axis +z (camera x turns towards camera y)."""
     w = _check_speed("speed_rad_per_frame", speed_rad_per_frame)
     return from_twist(start_world_T_camera, [0, 0, 0, 0, 0, w], n_frames=n_frames, kind="roll")
+
+
+MOTIONS = ("forward", "parallel", "pan", "tilt", "roll")  # the single motions, by name
+_TRANSLATIONS = {"forward": forward, "parallel": parallel}
+_ROTATIONS = {"pan": pan, "tilt": tilt, "roll": roll}
+
+
+def single_motion(
+    motion: str, start_world_T_camera: np.ndarray, *, n_frames: int, speed: float
+) -> CameraTrajectory:
+    """One of :data:`MOTIONS` by name, at ``speed`` in the units a command line takes.
+
+    Parameters
+    ----------
+    motion : str
+        "forward", "parallel", "pan", "tilt" or "roll".
+    start_world_T_camera : ndarray, shape (4, 4)
+        The first pose.
+    n_frames : int
+        Poses in the trajectory, at least 2.
+    speed : float
+        [m / frame] for forward and parallel, [deg / frame] for pan, tilt and roll; > 0.
+
+    Returns
+    -------
+    CameraTrajectory
+        What :func:`forward`, :func:`parallel`, :func:`pan`, :func:`tilt` or :func:`roll` give.
+
+    Raises
+    ------
+    ValueError
+        For an unknown motion, a speed that is not finite and positive, or a bad pose or count.
+
+    Examples
+    --------
+    Panning at 0.5 deg / frame turns the optical axis by 1 deg over two frames:
+
+    >>> import math
+    >>> poses = single_motion("pan", default_start_pose(), n_frames=3, speed=0.5).world_T_camera
+    >>> round(math.degrees(math.acos(float(poses[0, :3, 2] @ poses[2, :3, 2]))), 6)
+    1.0
+    """
+    if motion in _TRANSLATIONS:
+        return _TRANSLATIONS[motion](
+            start_world_T_camera, n_frames=n_frames, speed_m_per_frame=speed
+        )
+    if motion not in _ROTATIONS:
+        raise ValueError(f"motion must be one of {MOTIONS}, got {motion!r}")
+    if not math.isfinite(speed) or speed <= 0:
+        raise ValueError(f"speed must be finite and > 0 deg/frame, got {speed!r}")
+    return _ROTATIONS[motion](
+        start_world_T_camera, n_frames=n_frames, speed_rad_per_frame=math.radians(speed)
+    )
 
 
 def compose(

@@ -41,7 +41,7 @@ from divergence.ground_truth import (
     ground_truth_labels,
 )
 from divergence.hazard import HazardLevels, hazard_image, hazard_score
-from divergence.scoring import score_hazard_map
+from divergence.scoring import interior, score_hazard_map
 from robots.camera import Intrinsics
 from robots.scene import Scene, fig2_scene
 from robots.textures import NAMED_IMAGES, TEXTURE_FAMILIES, check_texture
@@ -280,27 +280,17 @@ def check_settings(settings: Settings) -> None:
 def make_trajectory(
     experiment: Experiment, settings: Settings, start: np.ndarray
 ) -> trajectories.CameraTrajectory:
-    n = settings.frames
-    s = settings.speed
-    if experiment.motion == "forward":
-        return trajectories.forward(start, n_frames=n, speed_m_per_frame=s)
-    if experiment.motion == "parallel":
-        return trajectories.parallel(start, n_frames=n, speed_m_per_frame=s)
-    rad = math.radians(s)
-    if experiment.motion == "pan":
-        return trajectories.pan(start, n_frames=n, speed_rad_per_frame=rad)
-    if experiment.motion == "tilt":
-        return trajectories.tilt(start, n_frames=n, speed_rad_per_frame=rad)
-    if experiment.motion == "roll":
-        return trajectories.roll(start, n_frames=n, speed_rad_per_frame=rad)
+    """The experiment's camera path: its single motion, or pan_forward's pan and forward at once."""
     if experiment.motion == "pan_forward":
         return trajectories.compose(
             start,
-            n_frames=n,
+            n_frames=settings.frames,
             forward_m_per_frame=settings.forward_speed_m_per_frame,
-            pan_rad_per_frame=rad,
+            pan_rad_per_frame=math.radians(settings.speed),
         )
-    raise ValueError(f"unknown motion {experiment.motion!r}")
+    return trajectories.single_motion(
+        experiment.motion, start, n_frames=settings.frames, speed=settings.speed
+    )
 
 
 def known_speed_m_per_frame(twists: np.ndarray) -> float:
@@ -403,14 +393,6 @@ def check_trajectory(
 # ---------------------------------------------------------------------------- masks and scores
 
 
-def _erode(mask: np.ndarray, radius: int) -> np.ndarray:
-    import cv2
-
-    size = 2 * radius + 1
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
-    return cv2.erode(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_REPLICATE).astype(bool)
-
-
 def boundary_margin_px(params: DetectorParams) -> int:
     """What "away from boundaries" means: the detector's spatial support radius (px).
 
@@ -430,8 +412,8 @@ def region_masks(
     least ``margin_px`` from any other label; likewise the background (the wall).
     """
     seg = segmentation[frames]
-    obstacle = _erode((seg > 0).all(axis=0), margin_px)
-    background = _erode((seg == 0).all(axis=0), margin_px)
+    obstacle = interior((seg > 0).all(axis=0), margin_px)
+    background = interior((seg == 0).all(axis=0), margin_px)
     return obstacle, background
 
 

@@ -7,7 +7,12 @@ import importlib
 
 import pytest
 
-MODULES = ["divergence.ground_truth", "divergence.detector", "divergence.baseline"]
+MODULES = [
+    "divergence.ground_truth",
+    "divergence.detector",
+    "divergence.baseline",
+    "control.trajectories",
+]
 
 
 @pytest.mark.parametrize("name", MODULES)

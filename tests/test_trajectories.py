@@ -185,3 +185,31 @@ def test_concatenate_refuses_a_jump():
         tr.concatenate(first, elsewhere)
     with pytest.raises(ValueError, match="CameraTrajectory"):
         tr.concatenate(first, START)
+
+
+@pytest.mark.parametrize(
+    ("motion", "make", "rate"),
+    [
+        ("forward", lambda s, n: tr.forward(s, n_frames=n, speed_m_per_frame=0.004), 0.004),
+        ("parallel", lambda s, n: tr.parallel(s, n_frames=n, speed_m_per_frame=0.004), 0.004),
+        ("pan", lambda s, n: tr.pan(s, n_frames=n, speed_rad_per_frame=np.pi / 360), 0.5),
+        ("tilt", lambda s, n: tr.tilt(s, n_frames=n, speed_rad_per_frame=np.pi / 360), 0.5),
+        ("roll", lambda s, n: tr.roll(s, n_frames=n, speed_rad_per_frame=np.pi / 360), 0.5),
+    ],
+)
+def test_single_motion_by_name_is_the_named_motion(motion, make, rate):
+    start = tr.default_start_pose()
+    by_name = tr.single_motion(motion, start, n_frames=5, speed=rate)
+    np.testing.assert_allclose(by_name.world_T_camera, make(start, 5).world_T_camera, atol=1e-15)
+    assert by_name.kind == motion
+
+
+def test_single_motion_refuses_an_unknown_name_or_speed():
+    start = tr.default_start_pose()
+    with pytest.raises(ValueError, match="motion must be one of"):
+        tr.single_motion("zoom", start, n_frames=5, speed=1.0)
+    for speed in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="deg/frame"):
+            tr.single_motion("pan", start, n_frames=5, speed=speed)
+        with pytest.raises(ValueError, match="speed_m_per_frame"):
+            tr.single_motion("forward", start, n_frames=5, speed=speed)
