@@ -197,12 +197,13 @@ detector measures, as it should.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from divergence import _filters, _moments, noise, photometric
+from divergence.detection import Detection
 from divergence.hazard import HazardLevels, label_hazard
 
 __all__ = ["Detection", "DetectorParams", "detect"]
@@ -292,28 +293,6 @@ class DetectorParams:
     def phis(self) -> np.ndarray:
         """Principal directions ``(n_directions,)`` in radians, ``j pi / n``."""
         return np.arange(self.n_directions) * (np.pi / self.n_directions)
-
-
-@dataclass(frozen=True)
-class Detection:
-    """Detector output; the DIS baseline returns the same layout.
-
-    divergence: ``(n_phi, H, W)`` D_phi in 1 / frame (NaN where it could not be fitted).
-    stderr: ``(n_phi, H, W)`` its standard error, 1 / frame.
-    informative: ``(n_phi, H, W)`` bool, the value decides its hazard level (module docstring).
-    labels: ``(H, W)`` uint8 :class:`divergence.hazard.Hazard` codes, NO_INFORMATION kept distinct.
-    phis: ``(n_phi,)`` radians. thresholds: name -> (value, unit) of every derived threshold.
-    frames_used: number of frames at which D was measured, the frames over which a ground truth
-    must be accumulated: the detector's :func:`central_frames`, DIS's first frame of each pair.
-    """
-
-    divergence: np.ndarray
-    stderr: np.ndarray
-    informative: np.ndarray
-    labels: np.ndarray
-    phis: np.ndarray
-    thresholds: dict[str, tuple[float, str]] = field(default_factory=dict)
-    frames_used: int = 0
 
 
 # ----------------------------------------------------------------------------- validation
