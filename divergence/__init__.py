@@ -7,13 +7,14 @@ Public names (import them from their modules):
 - ``divergence.ground_truth``: ``motion_field``, ``directional_divergence``,
   ``depth_discontinuities``, ``camera_twist``, ``camera_twists``, ``accumulated_divergence``,
   ``ground_truth_labels``, ``flow_discontinuity_band``, ``spherical_divergence_of_flow``.
-- ``divergence.detector``: ``detect``, ``Detection``, ``DetectorParams``, ``central_frames``.
+- ``divergence.detection``: ``Detection``, the type both detectors return.
+- ``divergence.detector``: ``detect``, ``DetectorParams``, ``central_frames`` (``Detection`` too).
 - ``divergence.baseline``: ``detect_dis``, ``BaselineParams`` (OpenCV DIS, the dense-flow baseline).
 - ``divergence.hazard``: ``Hazard``, ``HazardLevels``, ``TimeToContactLevels``, ``label_hazard``,
   ``hazard_image``, ``time_to_contact_s``, ``grid_hazard_indices``, ``choose_section``.
 - ``divergence.stream``: ``StreamingDetector``, ``StreamWindow``; ``python -m divergence.stream``
   runs it over a video or a folder of images (docs/stream.md).
-- ``divergence.scoring``: ``score_hazard_map``, ``agreement``.
+- ``divergence.scoring``: ``score_hazard_map``, ``agreement``, ``interior``.
 - ``python -m divergence.benchmark``: detector vs DIS, ms per frame, side by side.
 
 Conventions (used by every module here):

@@ -18,7 +18,7 @@ the detector is a comparison on the same frames:
    (``|D| >= z stderr`` or ``|D| + z stderr < D_caution``)
    and :func:`divergence.hazard.label_hazard`, so the two are labelled alike.
 
-The returned :class:`divergence.detector.Detection` has the detector's layout.
+The returned :class:`divergence.detection.Detection` has the detector's layout.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ import cv2
 import numpy as np
 
 from divergence import _moments
-from divergence.detector import Detection, check_frames, check_intrinsics
+from divergence.detection import Detection
+from divergence.detector import check_frames, check_intrinsics
 from divergence.hazard import HazardLevels, label_hazard
 
 __all__ = ["BaselineParams", "detect_dis", "dis_flows"]
@@ -114,7 +115,7 @@ def detect_dis(
 
     Returns
     -------
-    divergence.detector.Detection
+    divergence.detection.Detection
         D_phi ``(n_phi, H, W)`` [1 / frame] of the mean DIS flow over the N - 1 frame pairs, its
         split-half standard error, where it is informative, and the hazard labels ``(H, W)``.
 

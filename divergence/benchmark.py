@@ -45,7 +45,8 @@ import numpy as np  # noqa: E402
 from divergence import _synthetic  # noqa: E402
 from divergence import ground_truth as gt  # noqa: E402
 from divergence.baseline import detect_dis, dis_flows  # noqa: E402
-from divergence.detector import Detection, DetectorParams, central_frames, detect  # noqa: E402
+from divergence.detection import Detection  # noqa: E402
+from divergence.detector import DetectorParams, central_frames, detect  # noqa: E402
 from divergence.hazard import Hazard  # noqa: E402
 from divergence.scoring import interior  # noqa: E402
 from divergence.stream import FLOW_EVERY, StreamingDetector  # noqa: E402

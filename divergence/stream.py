@@ -73,7 +73,8 @@ import numpy as np
 
 from divergence import _filters, _moments, noise
 from divergence import detector as _det
-from divergence.detector import Detection, DetectorParams
+from divergence.detection import Detection
+from divergence.detector import DetectorParams
 from divergence.hazard import (
     HazardLevels,
     TimeToContactLevels,
@@ -103,7 +104,7 @@ class StreamWindow:
     """One window of the stream.
 
     first_frame, last_frame: stream indices of the window's first and last frame (inclusive).
-    detection: the batch detector's output for the window (:class:`divergence.detector.Detection`).
+    detection: the batch detector's output for the window (:class:`divergence.detection.Detection`).
     ttc_s: ``(H, W)`` time to contact in seconds (NaN where no informative direction has D > 0).
     region_ttc_s: ``(3, 3)`` per grid section, the median time to contact of its most dangerous
     part (its pixels of the highest label), NaN where none.

@@ -32,7 +32,8 @@ import numpy as np
 
 from control import trajectories
 from divergence.baseline import detect_dis
-from divergence.detector import Detection, DetectorParams, central_frames, detect
+from divergence.detection import Detection
+from divergence.detector import DetectorParams, central_frames, detect
 from divergence.files import write_bytes_atomically
 from divergence.ground_truth import (
     accumulated_divergence,
