@@ -1,0 +1,180 @@
+"""The plain numpy least-squares fits that :func:`divergence._moments.directional_fits` replaces.
+
+Test oracles of the compiled fit (tests/test_detector_fast.py): each states the fit directly, a
+normal-equation solve per pixel from window sums, in float64, with no shortcut the kernel takes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from divergence import _moments
+
+
+def windowed_affine_fit(
+    weight: np.ndarray,
+    weighted_value: np.ndarray,
+    weighted_square: np.ndarray,
+    count: np.ndarray,
+    cross: np.ndarray,
+    perp_weight: np.ndarray,
+    perp_value: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    window_px: int,
+) -> dict[str, np.ndarray]:
+    """Per-pixel least squares of ``y_i = g_e,i (a + bx (x - x_p) + by (y - y_p)) + g_p,i c``.
+
+    The sums over frames, per pixel ``(H, W)``: ``weight = sum g_e^2``, ``weighted_value =
+    sum g_e y``, ``weighted_square = sum y^2``, ``count``, ``cross = sum g_e g_p``, ``perp_weight
+    = sum g_p^2``, ``perp_value = sum g_p y``; ``x``, ``y`` are the pixel coordinates ``(H, W)``.
+    (g_e, g_p: the gradient along and across e_phi; y: the brightness change to explain; the
+    along-flow is affine over the window, the across-flow c constant.) Because coordinates do not
+    change from frame to frame, ``sum_window sum_frames w x^i y^j`` is the window sum of
+    ``x^i y^j sum_frames w``: the frames are accumulated first and the window filtered once.
+
+    The nuisance c is eliminated by its Schur complement, leaving a 3 x 3 system solved by
+    cofactors. Returns float64 ``(H, W)`` images: ``a``, ``bx``, ``by`` (NaN where singular),
+    ``m_inv_aa``, ``m_inv_xx``, ``m_inv_xy``, ``m_inv_yy`` (entries of the inverse normal matrix
+    for (a, bx, by)), ``rss`` (residual sum of squares) and ``n`` (samples in the window).
+    """
+    w = weight.astype(np.float64)
+    fw = weighted_value.astype(np.float64)
+    xw = cross.astype(np.float64)
+    s0 = _moments.box_sum(w, window_px)
+    sx = _moments.box_sum(w * x, window_px)
+    sy = _moments.box_sum(w * y, window_px)
+    sxx = _moments.box_sum(w * (x * x), window_px)
+    sxy = _moments.box_sum(w * (x * y), window_px)
+    syy = _moments.box_sum(w * (y * y), window_px)
+    f0 = _moments.box_sum(fw, window_px)
+    fx = _moments.box_sum(fw * x, window_px)
+    fy = _moments.box_sum(fw * y, window_px)
+    c0 = _moments.box_sum(xw, window_px)
+    cx = _moments.box_sum(xw * x, window_px)
+    cy = _moments.box_sum(xw * y, window_px)
+    pp = _moments.box_sum(perp_weight.astype(np.float64), window_px)
+    hv = _moments.box_sum(perp_value.astype(np.float64), window_px)
+    q = _moments.box_sum(weighted_square.astype(np.float64), window_px)
+    n = _moments.box_sum(count.astype(np.float64), window_px)
+
+    # Moments about the window centre p = (x, y): sum w (x' - x_p)^i (y' - y_p)^j.
+    mx = sx - x * s0
+    my = sy - y * s0
+    mxx = sxx - 2.0 * x * sx + x * x * s0
+    mxy = sxy - x * sy - y * sx + x * y * s0
+    myy = syy - 2.0 * y * sy + y * y * s0
+    rx = fx - x * f0
+    ry = fy - y * f0
+    kx = cx - x * c0
+    ky = cy - y * c0
+
+    # Eliminate c: M' = M - k k^T / pp, r' = r - k hv / pp, with k = (c0, kx, ky).
+    with np.errstate(divide="ignore", invalid="ignore"):
+        use = pp > 1e-12 * np.maximum(s0, 1e-300)
+        ip = np.where(use, 1.0 / np.where(use, pp, 1.0), 0.0)
+    a00 = s0 - c0 * c0 * ip
+    a01 = mx - c0 * kx * ip
+    a02 = my - c0 * ky * ip
+    a11 = mxx - kx * kx * ip
+    a12 = mxy - kx * ky * ip
+    a22 = myy - ky * ky * ip
+    b0 = f0 - c0 * hv * ip
+    b1 = rx - kx * hv * ip
+    b2 = ry - ky * hv * ip
+
+    # Symmetric 3 x 3 inverse by cofactors.
+    k00 = a11 * a22 - a12 * a12
+    k01 = -(a01 * a22 - a12 * a02)
+    k02 = a01 * a12 - a11 * a02
+    k11 = a00 * a22 - a02 * a02
+    k12 = -(a00 * a12 - a01 * a02)
+    k22 = a00 * a11 - a01 * a01
+    det = a00 * k00 + a01 * k01 + a02 * k02
+    scale = a00 * a11 * a22  # det against the diagonal's product: a scale-free conditioning
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = (n >= 4) & (scale > 0) & (det > 1e-9 * scale)
+        inv_det = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
+        a = (k00 * b0 + k01 * b1 + k02 * b2) * inv_det
+        bx = (k01 * b0 + k11 * b1 + k12 * b2) * inv_det
+        by = (k02 * b0 + k12 * b1 + k22 * b2) * inv_det
+        c = (hv - c0 * a - kx * bx - ky * by) * ip
+        rss = q - (a * f0 + bx * rx + by * ry + c * hv)
+    return {
+        "a": a,
+        "bx": bx,
+        "by": by,
+        "m_inv_aa": k00 * inv_det,
+        "m_inv_xx": k11 * inv_det,
+        "m_inv_xy": k12 * inv_det,
+        "m_inv_yy": k22 * inv_det,
+        "rss": np.maximum(rss, 0.0),
+        "n": n,
+    }
+
+
+def windowed_fit_affine_across(
+    weight: np.ndarray,
+    weighted_value: np.ndarray,
+    weighted_square: np.ndarray,
+    count: np.ndarray,
+    cross: np.ndarray,
+    perp_weight: np.ndarray,
+    perp_value: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    window_px: int,
+) -> dict[str, np.ndarray]:
+    """As ``windowed_affine_fit`` with the across-flow affine too: per-pixel least squares of
+    ``y_i = g_e,i (a + bx X_i + by Y_i) + g_p,i (c0 + cx X_i + cy Y_i)``, ``X = x - x_p``,
+    ``Y = y - y_p``, over the window. Plain numpy: the 6 x 6 normal equations built from window
+    sums and solved by ``np.linalg.solve`` pixel by pixel (the test oracle of the compiled fit).
+    Returns ``a, bx, by`` (NaN where singular), ``m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy`` (the
+    (a, bx, by) block of the inverse of the 6 x 6 normal matrix), ``rss`` and ``n``.
+    """
+    height, width = weight.shape
+    basis = [np.ones_like(x, dtype=np.float64), x.astype(np.float64), y.astype(np.float64)]
+    sums = {}
+    for name, image in (("w", weight), ("k", cross), ("p", perp_weight)):
+        for i in range(3):
+            for j in range(i, 3):
+                sums[name, i, j] = _moments.box_sum(
+                    image.astype(np.float64) * basis[i] * basis[j], window_px
+                )
+    for name, image in (("f", weighted_value), ("h", perp_value)):
+        for i in range(3):
+            sums[name, i] = _moments.box_sum(image.astype(np.float64) * basis[i], window_px)
+    q = _moments.box_sum(weighted_square.astype(np.float64), window_px)
+    n = _moments.box_sum(count.astype(np.float64), window_px)
+    out = {k: np.full((height, width), np.nan) for k in ("a", "bx", "by", "m_inv_aa")}
+    out.update({k: np.full((height, width), np.nan) for k in ("m_inv_xx", "m_inv_xy", "m_inv_yy")})
+    out["rss"] = np.full((height, width), np.nan)
+    for r in range(height):
+        for c in range(width):
+            xp, yp = x[r, c], y[r, c]
+            # The basis about the centre: 1, X = x - xp, Y = y - yp, from the raw sums.
+            t = np.array([[1.0, 0.0, 0.0], [-xp, 1.0, 0.0], [-yp, 0.0, 1.0]])
+            blocks = {}
+            for name in ("w", "k", "p"):
+                raw = np.empty((3, 3))
+                for i in range(3):
+                    for j in range(3):
+                        raw[i, j] = sums[name, min(i, j), max(i, j)][r, c]
+                blocks[name] = t @ raw @ t.T
+            rhs = {name: t @ np.array([sums[name, i][r, c] for i in range(3)]) for name in "fh"}
+            m = np.block([[blocks["w"], blocks["k"]], [blocks["k"], blocks["p"]]])
+            b = np.concatenate([rhs["f"], rhs["h"]])
+            if n[r, c] < 6 or not np.isfinite(m).all():
+                continue
+            if np.linalg.cond(m) > 1e12:
+                continue
+            inv = np.linalg.inv(m)
+            theta = np.linalg.solve(m, b)
+            out["a"][r, c], out["bx"][r, c], out["by"][r, c] = theta[:3]
+            out["m_inv_aa"][r, c] = inv[0, 0]
+            out["m_inv_xx"][r, c] = inv[1, 1]
+            out["m_inv_xy"][r, c] = inv[1, 2]
+            out["m_inv_yy"][r, c] = inv[2, 2]
+            out["rss"][r, c] = max(q[r, c] - theta @ b, 0.0)
+    out["n"] = n
+    return out
