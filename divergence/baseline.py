@@ -102,16 +102,11 @@ def detect_dis(
 
     Parameters
     ----------
-    frames : array_like, shape (N, H, W)
-        Grey levels 0..255, uint8 or float (rounded and clipped to uint8 for DIS), N >= 3.
-    intrinsics : array_like, shape (3, 3), or an object with ``.K``
-        The camera matrix K [px], checked against the frame size.
-    speed_m_per_frame : float
-        The known forward speed [m / frame]; it sets the hazard levels' divergence thresholds.
+    frames, intrinsics, speed_m_per_frame, levels
+        As for :func:`divergence.detector.detect`; float frames are rounded and clipped to uint8
+        for DIS.
     params : BaselineParams
         The baseline's tunables.
-    levels : divergence.hazard.HazardLevels
-        The danger and caution distances [m].
 
     Returns
     -------
