@@ -12,22 +12,14 @@ from divergence import _moments
 
 
 def windowed_affine_fit(
-    weight: np.ndarray,
-    weighted_value: np.ndarray,
-    weighted_square: np.ndarray,
-    count: np.ndarray,
-    cross: np.ndarray,
-    perp_weight: np.ndarray,
-    perp_value: np.ndarray,
-    x: np.ndarray,
-    y: np.ndarray,
-    window_px: int,
+    sums: np.ndarray, x: np.ndarray, y: np.ndarray, window_px: int
 ) -> dict[str, np.ndarray]:
     """Per-pixel least squares of ``y_i = g_e,i (a + bx (x - x_p) + by (y - y_p)) + g_p,i c``.
 
-    The sums over frames, per pixel ``(H, W)``: ``weight = sum g_e^2``, ``weighted_value =
-    sum g_e y``, ``weighted_square = sum y^2``, ``count``, ``cross = sum g_e g_p``, ``perp_weight
-    = sum g_p^2``, ``perp_value = sum g_p y``; ``x``, ``y`` are the pixel coordinates ``(H, W)``.
+    ``sums`` ``(7, H, W)``: the sums over frames per pixel, the first seven of
+    :data:`divergence._moments.BLOCK_SUMS`: ``weight = sum g_e^2``, ``weighted_value = sum g_e y``,
+    ``weighted_square = sum y^2``, ``count``, ``cross = sum g_e g_p``, ``perp_weight = sum g_p^2``,
+    ``perp_value = sum g_p y``; ``x``, ``y`` are the pixel coordinates ``(H, W)``.
     (g_e, g_p: the gradient along and across e_phi; y: the brightness change to explain; the
     along-flow is affine over the window, the across-flow c constant.) Because coordinates do not
     change from frame to frame, ``sum_window sum_frames w x^i y^j`` is the window sum of
@@ -38,6 +30,7 @@ def windowed_affine_fit(
     ``m_inv_aa``, ``m_inv_xx``, ``m_inv_xy``, ``m_inv_yy`` (entries of the inverse normal matrix
     for (a, bx, by)), ``rss`` (residual sum of squares) and ``n`` (samples in the window).
     """
+    weight, weighted_value, weighted_square, count, cross, perp_weight, perp_value = sums
     w = weight.astype(np.float64)
     fw = weighted_value.astype(np.float64)
     xw = cross.astype(np.float64)
@@ -114,24 +107,17 @@ def windowed_affine_fit(
 
 
 def windowed_fit_affine_across(
-    weight: np.ndarray,
-    weighted_value: np.ndarray,
-    weighted_square: np.ndarray,
-    count: np.ndarray,
-    cross: np.ndarray,
-    perp_weight: np.ndarray,
-    perp_value: np.ndarray,
-    x: np.ndarray,
-    y: np.ndarray,
-    window_px: int,
+    sums: np.ndarray, x: np.ndarray, y: np.ndarray, window_px: int
 ) -> dict[str, np.ndarray]:
     """As ``windowed_affine_fit`` with the across-flow affine too: per-pixel least squares of
     ``y_i = g_e,i (a + bx X_i + by Y_i) + g_p,i (c0 + cx X_i + cy Y_i)``, ``X = x - x_p``,
     ``Y = y - y_p``, over the window. Plain numpy: the 6 x 6 normal equations built from window
     sums and solved by ``np.linalg.solve`` pixel by pixel (the test oracle of the compiled fit).
     Returns ``a, bx, by`` (NaN where singular), ``m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy`` (the
-    (a, bx, by) block of the inverse of the 6 x 6 normal matrix), ``rss`` and ``n``.
+    (a, bx, by) block of the inverse of the 6 x 6 normal matrix), ``rss`` and ``n``. ``sums``,
+    ``x``, ``y`` and ``window_px`` as for ``windowed_affine_fit``.
     """
+    weight, weighted_value, weighted_square, count, cross, perp_weight, perp_value = sums
     height, width = weight.shape
     basis = [np.ones_like(x, dtype=np.float64), x.astype(np.float64), y.astype(np.float64)]
     sums = {}

@@ -230,7 +230,7 @@ def test_directional_fits_follow_the_error_model_from_the_numpy_fit(window):
     )
     assert got.shape == (5, len(PHIS), height, width)
     for j, phi in enumerate(PHIS):
-        fit = windowed_affine_fit(*plain[:, j].transpose(1, 0, 2), xx, yy, window)
+        fit = windowed_affine_fit(plain[:, j].transpose(1, 0, 2), xx, yy, window)
         c, s = np.cos(phi), np.sin(phi)
         s2 = np.maximum(fit["rss"] / np.maximum(fit["n"] - 4.0, 1.0), sigma_t**2)
         slope = c * c * fit["m_inv_xx"] + 2 * c * s * fit["m_inv_xy"] + s * s * fit["m_inv_yy"]
@@ -278,7 +278,7 @@ def test_affine_across_fit_equals_the_six_parameter_least_squares(window):
     correlation, sigma_t = 4.2, 0.3
     got = _moments.directional_fits(blocks, x, y, window, PHIS, correlation, sigma_t)
     for j, phi in enumerate(PHIS):
-        fit = windowed_fit_affine_across(*plain[:, j].transpose(1, 0, 2), xx, yy, window)
+        fit = windowed_fit_affine_across(plain[:, j].transpose(1, 0, 2), xx, yy, window)
         c, s = np.cos(phi), np.sin(phi)
         s2 = np.maximum(fit["rss"] / np.maximum(fit["n"] - 6.0, 1.0), sigma_t**2)
         slope = c * c * fit["m_inv_xx"] + 2 * c * s * fit["m_inv_xy"] + s * s * fit["m_inv_yy"]
