@@ -216,6 +216,21 @@ def solve_pose(
     return q
 
 
+def initial_configuration(
+    arm, world_T_camera: np.ndarray, *, q_seed: np.ndarray | None = None
+) -> np.ndarray:
+    """(nq,) rad putting the arm's camera at (4, 4) ``world_T_camera``, solved from a seed.
+
+    ``arm``: the arm's Pinocchio model with its camera frame (``robots.arm.PinocchioArm``: its
+    ``model``, ``camera_frame_id`` and IK seed ``q_seed`` are used). ``q_seed`` (nq,) rad: another
+    seed instead of the arm's. :func:`solve_pose` from the seed, whose branch (for the UR arms
+    here: elbow up, wrist behind the camera) the solution keeps. Raises :class:`IKError` if the
+    pose cannot be reached from it.
+    """
+    seed = np.asarray(arm.q_seed if q_seed is None else q_seed, dtype=float)
+    return solve_pose(arm.model, arm.camera_frame_id, world_T_camera, seed)
+
+
 def _check_solution(
     model: pin.Model,
     data: pin.Data,

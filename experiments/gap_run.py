@@ -136,8 +136,8 @@ def check_reachable(scene: Scene, start: np.ndarray, route_m: tuple | None = Non
     and turn there 30 degrees either way (the widest heading the rule allows per step); with
     ``route_m`` ((x, y) world points of a drawn layout's passable route) it follows that instead.
     """
-    from control.ik import solve_trajectory
-    from robots.arm import initial_configuration, load_pinocchio
+    from control.ik import initial_configuration, solve_trajectory
+    from robots.arm import load_pinocchio
 
     arm = load_pinocchio()
     if route_m is not None:

@@ -9,7 +9,8 @@ Public names (import them from their modules):
   ``build_scene``.
 - ``robots.render``: ``connect`` (a DIRECT client, always disconnected), ``Renderer``, ``Frame``.
 - ``robots.arm``: ``load_pinocchio``, ``load_pybullet``, ``CameraMount`` (the camera 0.15 m ahead
-  of the flange), ``initial_configuration``.
+  of the flange), ``seed_configuration`` (the IK seed; ``control.ik.initial_configuration``
+  solves the start pose from it). ``python -m robots.reach``: the reach study (docs/rig.md).
 - ``robots.contacts``: ``check_contacts``.
 - ``robots.capture``: ``capture``, ``Rig`` (closed-loop session), ``Capture``, ``RigSettings``;
   ``python -m robots.capture`` writes one capture.

@@ -47,8 +47,6 @@ import numpy as np
 import pinocchio as pin
 import pybullet as p
 
-from control.ik import solve_pose
-
 ARM_NAMES = ("ur5", "ur10")
 DEFAULT_ARM = "ur10"
 JOINT_NAMES = (
@@ -193,6 +191,7 @@ class PinocchioArm:
     flange_frame_id: int  # Pinocchio frame index of the flange (tool0)
     mount: CameraMount
     arm_name: str
+    q_seed: tuple[float, ...]  # [rad] (nq,) the IK seed: :func:`seed_configuration`
 
 
 def load_pinocchio(
@@ -229,23 +228,13 @@ def load_pinocchio(
         flange_frame_id=flange_frame_id,
         mount=mount,
         arm_name=arm_name,
+        q_seed=tuple(seed_configuration(arm_name)),
     )
 
 
 def seed_configuration(arm_name: str = DEFAULT_ARM) -> np.ndarray:
     """(nq,) rad: the arm's IK seed (elbow up, wrist above and behind the camera)."""
     return np.array(SEED_CONFIGURATIONS_RAD[_check_arm_name(arm_name)])
-
-
-def initial_configuration(
-    arm: PinocchioArm, world_T_camera: np.ndarray, *, q_seed: np.ndarray | None = None
-) -> np.ndarray:
-    """(nq,) rad putting the camera at (4, 4) ``world_T_camera``, solved from the seed.
-
-    Raises ``control.ik.IKError`` if the pose cannot be reached from the seed's branch.
-    """
-    seed = seed_configuration(arm.arm_name) if q_seed is None else q_seed
-    return solve_pose(arm.model, arm.camera_frame_id, world_T_camera, seed)
 
 
 def camera_pose_pinocchio(arm: PinocchioArm, data: pin.Data, q: np.ndarray) -> np.ndarray:
@@ -441,107 +430,3 @@ def matrix_to_pose(matrix: np.ndarray) -> tuple[list[float], list[float]]:
     quaternion = pin.Quaternion(np.asarray(matrix[:3, :3], dtype=float))
     quaternion.normalize()
     return matrix[:3, 3].tolist(), [quaternion.x, quaternion.y, quaternion.z, quaternion.w]
-
-
-# --------------------------------------------------------------------------------------------
-# Reach study (docs/rig.md): how far the camera can go from a start pose.
-
-
-def reach_along_heading(
-    arm: PinocchioArm,
-    world_T_start: np.ndarray,
-    heading_deg: float,
-    *,
-    step_m: float = 0.005,
-    max_travel_m: float = 1.5,
-) -> dict[str, float]:
-    """Turn in place by ``heading_deg`` (positive left, 1 deg/frame), then go straight ahead.
-
-    Returns the forward travel in m reached before the first IK failure (or ``max_travel_m``),
-    the smallest singular value of the camera Jacobian on the way, and the largest depth (m along
-    the optical axis, negative = behind the camera) of any joint origin: all from Pinocchio.
-    """
-    from control import trajectories
-    from control.ik import IKError, solve_trajectory
-
-    model = arm.model
-    data = model.createData()
-    q = initial_configuration(arm, world_T_start)
-    poses = [np.asarray(world_T_start, dtype=float)[None]]
-    if heading_deg:
-        turn = trajectories.compose(
-            world_T_start,
-            n_frames=round(abs(heading_deg)) + 1,
-            pan_rad_per_frame=float(np.radians(np.sign(heading_deg))),
-        )
-        poses.append(turn.world_T_camera[1:])
-    turned = poses[-1][-1]
-    ahead = trajectories.forward(
-        turned, n_frames=round(max_travel_m / step_m) + 1, speed_m_per_frame=step_m
-    )
-    poses.append(ahead.world_T_camera[1:])
-    sequence = np.concatenate(poses)
-    n_turn = sequence.shape[0] - ahead.n_frames + 1
-    try:
-        solution = solve_trajectory(model, arm.camera_frame_id, sequence, q)
-        solved = solution.q
-    except IKError as error:
-        failed = error.frame_index
-        solution = solve_trajectory(model, arm.camera_frame_id, sequence[:failed], q)
-        solved = solution.q
-    travel = max(0.0, (solved.shape[0] - n_turn) * step_m)
-    smallest_singular, deepest_joint = np.inf, -np.inf
-    for q_k, pose in zip(solved, sequence, strict=False):
-        pin.computeJointJacobians(model, data, q_k)
-        pin.framesForwardKinematics(model, data, q_k)
-        jacobian = pin.getFrameJacobian(model, data, arm.camera_frame_id, pin.ReferenceFrame.LOCAL)
-        smallest_singular = min(smallest_singular, np.linalg.svd(jacobian, compute_uv=False)[-1])
-        joints = np.array([data.oMi[j].translation for j in range(1, model.njoints)])
-        deepest_joint = max(deepest_joint, float(((joints - pose[:3, 3]) @ pose[:3, 2]).max()))
-    return {
-        "heading_deg": float(heading_deg),
-        "forward_travel_m": float(min(travel, max_travel_m)),
-        "min_singular_value": float(smallest_singular),
-        "max_joint_depth_along_axis_m": deepest_joint,
-    }
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m robots.arm``: print the reach study of docs/rig.md as JSON."""
-    import argparse
-    import json
-
-    from control.trajectories import default_start_pose
-
-    parser = argparse.ArgumentParser(
-        prog="python -m robots.arm",
-        description="Reach study: forward travel of the camera from a start pose, per heading.",
-    )
-    parser.add_argument("--arm", choices=ARM_NAMES, default=DEFAULT_ARM, help="which UR arm")
-    parser.add_argument(
-        "--start",
-        type=float,
-        nargs=3,
-        metavar=("X", "Y", "Z"),
-        default=None,
-        help="camera start position in world metres (default: default_start_pose())",
-    )
-    parser.add_argument(
-        "--headings",
-        type=float,
-        nargs="+",
-        default=[-30.0, -15.0, 0.0, 15.0, 30.0],
-        help="heading changes to test, degrees (positive left)",
-    )
-    args = parser.parse_args(argv)
-    start = default_start_pose()
-    if args.start is not None:
-        start[:3, 3] = args.start
-    arm = load_pinocchio(args.arm)
-    rows = [reach_along_heading(arm, start, heading) for heading in args.headings]
-    print(json.dumps({"arm": args.arm, "start_m": start[:3, 3].tolist(), "reach": rows}, indent=1))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

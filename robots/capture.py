@@ -34,7 +34,7 @@ from types import TracebackType
 import numpy as np
 import pybullet as p
 
-from control.ik import IKError, IKSettings, solve_trajectory
+from control.ik import IKError, IKSettings, initial_configuration, solve_trajectory
 from control.trajectories import CameraTrajectory, default_start_pose
 from control.trajectories import forward as forward_trajectory
 from control.trajectories import pan as pan_trajectory
@@ -48,7 +48,6 @@ from robots.arm import (
     PyBulletArm,
     camera_pose_pinocchio,
     camera_pose_pybullet,
-    initial_configuration,
     load_pinocchio,
     load_pybullet,
     set_arm_visible,

@@ -70,12 +70,13 @@ def test_camera_sits_on_the_flange_normal(arm_name):
 
 
 def test_seed_puts_the_arm_behind_the_camera():
+    from control import ik
     from control.trajectories import default_start_pose
 
     pin_arm = robot_arm.load_pinocchio()
     data = pin_arm.model.createData()
     start = default_start_pose()
-    q = robot_arm.initial_configuration(pin_arm, start)
+    q = ik.initial_configuration(pin_arm, start)
     pin.framesForwardKinematics(pin_arm.model, data, q)
     joints = np.array([data.oMi[j].translation for j in range(1, pin_arm.model.njoints)])
     depth_along_axis = (joints - start[:3, 3]) @ start[:3, 2]
@@ -180,7 +181,7 @@ def test_straight_through_the_gap_only_the_housing_comes_near(client, tmp_path):
         pin_arm.model,
         pin_arm.camera_frame_id,
         trajectory.world_T_camera,
-        robot_arm.initial_configuration(pin_arm, start),
+        ik.initial_configuration(pin_arm, start),
     )
     clearances = []
     for q in solution.q:

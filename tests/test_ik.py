@@ -22,7 +22,7 @@ def pin_arm():
 
 @pytest.fixture(scope="module")
 def q_start(pin_arm):
-    return robot_arm.initial_configuration(pin_arm, START)
+    return ik.initial_configuration(pin_arm, START)
 
 
 def _fk_errors(pin_arm, q_seq, poses):
