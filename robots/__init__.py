@@ -7,7 +7,8 @@ Public names (import them from their modules):
 - ``robots.textures``: ``TEXTURE_FAMILIES`` ("bark", "brick", "stone"), ``make_texture``.
 - ``robots.scene``: ``Obstacle``, ``Background``, ``Scene``, ``fig2_scene``, ``gap_scene``,
   ``build_scene``.
-- ``robots.render``: ``connect`` (a DIRECT client, always disconnected), ``Renderer``, ``Frame``.
+- ``robots.render``: ``connect`` (a DIRECT client, always disconnected), ``Renderer``, ``Frame``;
+  ``robots.flicker``: ``subpixel_flicker``; ``python -m robots.render_benchmark`` times them.
 - ``robots.arm``: ``load_pinocchio``, ``load_pybullet``, ``CameraMount`` (the camera 0.15 m ahead
   of the flange), ``seed_configuration`` (the IK seed; ``control.ik.initial_configuration``
   solves the start pose from it). ``python -m robots.reach``: the reach study (docs/rig.md).

@@ -10,14 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from robots.camera import Intrinsics, look_along_x_pose, project
-from robots.render import (
-    Frame,
-    Renderer,
-    client_backend,
-    connect,
-    subpixel_flicker,
-    translate_subpixel,
-)
+from robots.flicker import subpixel_flicker, translate_subpixel
+from robots.render import Frame, Renderer, client_backend, connect
 from robots.scene import (
     Background,
     Obstacle,

@@ -10,7 +10,8 @@ from __future__ import annotations
 import pytest
 
 from robots.camera import Intrinsics, look_along_x_pose
-from robots.render import Renderer, subpixel_flicker
+from robots.flicker import subpixel_flicker
+from robots.render import Renderer
 from robots.scene import build_scene, fig2_scene
 
 START = look_along_x_pose((0.0, 0.0, 0.5))
