@@ -35,12 +35,7 @@ import numpy as np
 import pybullet as p
 
 from control.ik import IKError, IKSettings, initial_configuration, solve_trajectory
-from control.trajectories import CameraTrajectory, default_start_pose
-from control.trajectories import forward as forward_trajectory
-from control.trajectories import pan as pan_trajectory
-from control.trajectories import parallel as parallel_trajectory
-from control.trajectories import roll as roll_trajectory
-from control.trajectories import tilt as tilt_trajectory
+from control.trajectories import MOTIONS, CameraTrajectory, default_start_pose, single_motion
 from divergence.ground_truth import camera_twists
 from robots.arm import (
     DEFAULT_ARM,
@@ -60,7 +55,6 @@ from robots.scene import Scene, build_scene, fig2_scene
 from robots.textures import TEXTURE_FAMILIES
 from robots.worker import Worker, WorkerKey
 
-MOTIONS = ("forward", "parallel", "pan", "tilt", "roll")
 DEFAULT_FRAMES = 24
 DEFAULT_SPEED_M_PER_FRAME = 0.005  # [m/frame] forward and parallel
 DEFAULT_SPEED_DEG_PER_FRAME = 0.2  # [deg/frame] pan, tilt and roll
@@ -508,24 +502,6 @@ def capture(
 # Command line
 
 
-def make_trajectory(
-    motion: str, *, n_frames: int, speed: float, start_world_T_camera: np.ndarray
-) -> CameraTrajectory:
-    """The CLI's trajectory: ``speed`` in m/frame (forward, parallel) or deg/frame (rotations)."""
-    if motion == "forward":
-        return forward_trajectory(start_world_T_camera, n_frames=n_frames, speed_m_per_frame=speed)
-    if motion == "parallel":
-        return parallel_trajectory(start_world_T_camera, n_frames=n_frames, speed_m_per_frame=speed)
-    rotations = {"pan": pan_trajectory, "tilt": tilt_trajectory, "roll": roll_trajectory}
-    if motion not in rotations:
-        raise ValueError(f"motion must be one of {MOTIONS}, got {motion!r}")
-    if not math.isfinite(speed) or speed <= 0:
-        raise ValueError(f"speed must be finite and > 0 deg/frame, got {speed!r}")
-    return rotations[motion](
-        start_world_T_camera, n_frames=n_frames, speed_rad_per_frame=math.radians(speed)
-    )
-
-
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m robots.capture",
@@ -669,9 +645,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out if args.out is not None else Path("results") / "captures" / args.motion
     start = default_start_pose()
     try:
-        trajectory = make_trajectory(
-            args.motion, n_frames=args.frames, speed=speed, start_world_T_camera=start
-        )
+        trajectory = single_motion(args.motion, start, n_frames=args.frames, speed=speed)
         scene = fig2_scene(camera_start_world_T_camera=start, texture=args.texture, seed=args.seed)
     except ValueError as error:
         parser.error(str(error))
