@@ -29,7 +29,6 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import TracebackType
 
 import numpy as np
 import pybullet as p
@@ -37,6 +36,7 @@ import pybullet as p
 from control.ik import IKError, IKSettings, initial_configuration, solve_trajectory
 from control.trajectories import MOTIONS, CameraTrajectory, default_start_pose, single_motion
 from divergence.ground_truth import camera_twists
+from robots._closing import ClosedOnExit
 from robots.arm import (
     DEFAULT_ARM,
     CameraMount,
@@ -186,7 +186,7 @@ def _check_trajectory(trajectory: object) -> CameraTrajectory:
     return trajectory
 
 
-class Rig:
+class Rig(ClosedOnExit):
     """One PyBullet client with the scene built once and the arm, for capture after capture.
 
     Use as a context manager. The arm's configuration is carried from one :meth:`capture` to the
@@ -280,14 +280,6 @@ class Rig:
             raise
         self._stack = stack
         return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        traceback: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def close(self) -> None:
         """Disconnect the PyBullet client and remove the assets (idempotent)."""

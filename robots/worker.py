@@ -32,10 +32,10 @@ from __future__ import annotations
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 
 import pybullet as p
 
+from robots._closing import ClosedOnExit
 from robots.arm import (
     DEFAULT_ARM,
     CameraMount,
@@ -58,7 +58,7 @@ class WorkerKey:
     backend: str  # renderer requested at connect: "auto", "tiny" or "egl"
 
 
-class Worker:
+class Worker(ClosedOnExit):
     """One PyBullet client with the arm loaded, reused for scene after scene.
 
     Use as a context manager (or call :meth:`close`). ``backend``, ``arm_name`` and ``mount`` are
@@ -104,14 +104,6 @@ class Worker:
 
     def __enter__(self) -> Worker:
         return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        traceback: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def close(self) -> None:
         """Disconnect the client and remove the assets (idempotent)."""
