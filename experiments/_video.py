@@ -138,11 +138,14 @@ def write_video(
     return write_panels(path, scene, cap.q, cap.rgb, cap.world_T_camera, maps, worker=worker)
 
 
-def write_gap_video(path: Path, result: dict, *, worker=None) -> tuple[Path, Path]:
+def write_gap_video(path: Path, result, *, worker=None) -> tuple[Path, Path]:
     """The gap run's video: every captured frame (forward steps and turns); the hazard panel is
-    the map each step's decision was made on, shown from the end of that step on."""
-    captures = result["_captures"]  # [(Capture, "forward" | "turn")] in order
-    labels = [step.get("_labels") for step in result["_steps"]]
+    the map each step's decision was made on, shown from the end of that step on.
+
+    ``result``: an :class:`experiments.gap_run.GapResult` (its captures, steps and scene).
+    """
+    captures = result.captures  # ((Capture, "forward" | "turn"), ...) in order
+    labels = [step.labels for step in result.steps_detail]
     from divergence.hazard import hazard_image
 
     q, rgb, poses, maps = [], [], [], []
@@ -162,7 +165,7 @@ def write_gap_video(path: Path, result: dict, *, worker=None) -> tuple[Path, Pat
         maps.append(current)
     return write_panels(
         path,
-        result["_scene"],
+        result.scene,
         np.concatenate(q),
         np.concatenate(rgb),
         np.concatenate(poses),

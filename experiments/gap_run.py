@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -185,6 +185,84 @@ def contacts_at_first_contact(rig, cap) -> list[str]:
     return sorted({f"{link}:{names[body]}" for link, body in report.pairs})
 
 
+@dataclass(frozen=True)
+class GapStep:
+    """One forward step of a gap run: where it ended and what was decided there."""
+
+    step: int  # [-] 0, 1, ...
+    position_m: list[float]  # [m] the camera's world position at the end of the step
+    heading_deg: float  # [deg] heading at the end of the step, before its turn (positive left)
+    turn_deg: float | None = None  # [deg] the decided turn; None: no decision (run ended here)
+    section: list[int] | None = None  # (row, column) of the 3 x 3 grid steered towards
+    hazard_indices: list[list[float]] | None = None  # (3, 3) danger + 0.1 caution per section
+    labels: np.ndarray | None = None  # (H, W) the hazard map decided on (None: straight policy)
+    view: np.ndarray | None = None  # (H, W, 3) uint8 the step's last camera view (None: not drawn)
+
+    def metrics(self) -> dict:
+        """The step as metrics.json records it (no images)."""
+        record = {"step": self.step, "position_m": self.position_m, "heading_deg": self.heading_deg}
+        if self.turn_deg is not None:
+            record.update(
+                {
+                    "turn_deg": self.turn_deg,
+                    "section": self.section,
+                    "hazard_indices": self.hazard_indices,
+                }
+            )
+        return record
+
+
+@dataclass(frozen=True)
+class GapResult:
+    """What a gap run found (:func:`run`); :func:`write_outputs` writes it."""
+
+    success: bool  # no contact, the workspace kept, past the obstacles and inside the gap
+    collided: bool  # a robot link touched an obstacle at some frame
+    contact_pairs: list[str]  # "robot link:obstacle" in contact at the first contact frame
+    left_workspace: str | None  # the IK error that ended the run, if one did
+    past_obstacles: bool  # the camera ended beyond the obstacles' far face
+    inside_gap: bool  # ... between the gap's edges (True where the layout has no single gap)
+    min_clearance_m: float  # [m] the closest any robot part came to an obstacle
+    steps: int  # [-] forward steps taken
+    path: list[list[float]]  # [m] (x, y, z) world position of the camera at every frame
+    headings_deg: list[float]  # [deg] heading after each step's turn, the start's 0 first
+    layout: dict  # front and far face x, gap edges y [m] (:func:`layout`)
+    settings: dict  # every effective setting, as metrics.json logs them
+    steps_detail: tuple[GapStep, ...]  # the steps, in order
+    scene: Scene  # the layout run through
+    captures: tuple = ()  # ((robots.capture.Capture, "forward" | "turn"), ...) in order
+
+    @property
+    def collided_with(self) -> list[str]:
+        """The obstacles in :attr:`contact_pairs`, sorted, each once."""
+        return sorted({pair.split(":", 1)[1] for pair in self.contact_pairs})
+
+    @property
+    def final_position_m(self) -> list[float]:
+        """[m] (x, y, z) where the camera ended."""
+        return self.path[-1]
+
+    def metrics(self) -> dict:
+        """The run as metrics.json records it: the fields above but the images and the scene."""
+        return {
+            "experiment": "gap_run",
+            "success": self.success,
+            "collided": self.collided,
+            "contact_pairs": self.contact_pairs,
+            "left_workspace": self.left_workspace,
+            "past_obstacles": self.past_obstacles,
+            "inside_gap": self.inside_gap,
+            "min_clearance_m": self.min_clearance_m,
+            "steps": self.steps,
+            "path": self.path,
+            "headings_deg": self.headings_deg,
+            "layout": self.layout,
+            "settings": self.settings,
+            "steps_detail": [s.metrics() for s in self.steps_detail],
+            "passed": bool(self.success),
+        }
+
+
 def _looks_at(policy: str) -> bool | str:
     """What a policy needs of a forward capture: frames, depth only (the oracle) or nothing."""
     return {"detector": True, "dis": True, "oracle": "depth", "straight": False}[policy]
@@ -196,14 +274,46 @@ def run(
     progress: bool = False,
     worker: Worker | None = None,
     views: bool = True,
-) -> dict:
-    """The closed loop; returns the result (path, headings, maps, verdict).
+) -> GapResult:
+    """The closed loop of the module docstring: step, look, decide, turn, until past or stopped.
 
-    worker: a warm :class:`robots.worker.Worker` to run in (its client and arm are reused; the
-    result is bit-identical to a run without one); None opens a client for this run only.
-    views: render the camera's frames even where the policy does not look at them (the turns, the
-    straight-ahead policy, the oracle, which needs depth only: for figures and videos). Without
-    them a run has the same path, contacts, clearance and decisions, and no camera views.
+    Computes only; :func:`write_outputs` writes the figures and metrics.json.
+
+    Parameters
+    ----------
+    settings : GapSettings
+        The layout, the policy and the run's limits.
+    progress : bool
+        Show a progress bar of the steps.
+    worker : robots.worker.Worker, optional
+        A warm worker to run in (its client and arm are reused; the result is bit-identical to a
+        run without one); None opens a client for this run only.
+    views : bool
+        Render the camera's frames even where the policy does not look at them (the turns, the
+        straight-ahead policy, the oracle, which needs depth only: for figures and videos).
+        Without them a run has the same path, contacts, clearance and decisions, and no views.
+
+    Returns
+    -------
+    GapResult
+        The verdict, path, headings, clearance, contacts, every step's decision and hazard map,
+        and the captures.
+
+    Raises
+    ------
+    LayoutUnreachable
+        Before the run, if the arm cannot carry the camera through the layout.
+    ValueError
+        If the detector refuses the frames (e.g. image motion too fast).
+
+    Examples
+    --------
+    Two steps straight ahead without drawing a frame (a second or two): the camera has not yet
+    passed the slabs, so the run is no success; ``write_outputs(result, out)`` would write it.
+
+    >>> result = run(GapSettings(policy="straight", max_steps=2), views=False)
+    >>> result.steps, result.success, result.past_obstacles
+    (2, False, False)
     """
     from robots.capture import Rig
 
@@ -260,11 +370,9 @@ def run(
             min_clearance = min(min_clearance, float(cap.min_clearance_m.min()))
             pose = cap.world_T_camera[-1]
             path.extend(cap.world_T_camera[1:, :3, 3].tolist())
-            record = {
-                "step": step,
-                "position_m": pose[:3, 3].tolist(),
-                "heading_deg": math.degrees(heading),
-            }
+            record = GapStep(
+                step=step, position_m=pose[:3, 3].tolist(), heading_deg=math.degrees(heading)
+            )
             if cap.contacts.any():
                 collided = True
                 contact_pairs = contacts_at_first_contact(rig, cap)
@@ -293,15 +401,14 @@ def run(
                     )
                     labels = ground_truth_labels(truth, speed_m_per_frame=speed, levels=levels)
                 yaw, section, indices = heading_change_rad(labels, intrinsics.K, nav)
-            record.update(
-                {
-                    "turn_deg": math.degrees(yaw),
-                    "section": list(section),
-                    "hazard_indices": None if indices is None else indices.tolist(),
-                }
+            record = replace(
+                record,
+                turn_deg=math.degrees(yaw),
+                section=list(section),
+                hazard_indices=None if indices is None else indices.tolist(),
+                labels=labels,
+                view=None if cap.rgb is None else cap.rgb[-1],
             )
-            record["_labels"] = labels
-            record["_view"] = None if cap.rgb is None else cap.rgb[-1]
             steps.append(record)
             if abs(yaw) > 1e-9:
                 n_turn = max(2, math.ceil(abs(yaw) / TURN_STEP_RAD) + 1)
@@ -329,33 +436,32 @@ def run(
         geo["gap_right_y_m"] < end[1] < geo["gap_left_y_m"]
     )
     success = (not collided) and left_workspace is None and past and inside_gap
-    return {
-        "experiment": "gap_run",
-        "success": success,
-        "collided": collided,
-        "contact_pairs": contact_pairs,
-        "left_workspace": left_workspace,
-        "past_obstacles": past,
-        "inside_gap": inside_gap,
-        "min_clearance_m": min_clearance,
-        "steps": len(steps),
-        "path": path,
-        "headings_deg": headings_deg,
-        "layout": geo,
-        "settings": {
+    return GapResult(
+        success=success,
+        collided=collided,
+        contact_pairs=contact_pairs,
+        left_workspace=left_workspace,
+        past_obstacles=past,
+        inside_gap=inside_gap,
+        min_clearance_m=min_clearance,
+        steps=len(steps),
+        path=path,
+        headings_deg=headings_deg,
+        layout=geo,
+        settings={
             **asdict(settings),
             "navigation": asdict(nav),
             "speed_m_per_frame": speed,
             "detector": asdict(params),
             "hazard_levels": asdict(levels),
         },
-        "_steps": steps,
-        "_scene": scene,
-        "_captures": captures,
-    }
+        steps_detail=tuple(steps),
+        scene=scene,
+        captures=tuple(captures),
+    )
 
 
-def _path_figure(result: dict):
+def _path_figure(result: GapResult):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -363,7 +469,7 @@ def _path_figure(result: dict):
     from matplotlib.patches import Polygon
 
     fig, ax = plt.subplots(figsize=(6, 6))
-    for ob in result["_scene"].obstacles:
+    for ob in result.scene.obstacles:
         cx, cy, _ = ob.center_m
         w, _, t = ob.size_m
         c, s = math.cos(ob.yaw_rad), math.sin(ob.yaw_rad)
@@ -372,32 +478,35 @@ def _path_figure(result: dict):
             for dx, dy in ((-t / 2, -w / 2), (t / 2, -w / 2), (t / 2, w / 2), (-t / 2, w / 2))
         ]
         ax.add_patch(Polygon(corners, closed=True, color="saddlebrown", alpha=0.8))
-    path = np.asarray(result["path"])
+    path = np.asarray(result.path)
     ax.plot(path[:, 0], path[:, 1], "-", color="tab:blue", lw=1.5, label="camera path")
-    for step in result["_steps"]:
-        x, y, _ = step["position_m"]
+    for step in result.steps_detail:
+        x, y, _ = step.position_m
         ax.plot(x, y, "o", color="tab:blue", ms=3)
-        ax.annotate(
-            str(step["step"]), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7
-        )
+        ax.annotate(str(step.step), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
     ax.plot(*path[0, :2], "ks", label="start")
     ax.set_aspect("equal")
     ax.set_xlabel("world x [m] (start heading)")
     ax.set_ylabel("world y [m] (left)")
-    verdict = "success" if result["success"] else ("collision" if result["collided"] else "failure")
-    ax.set_title(f"Fig. 7: path seen from above ({result['settings']['policy']}: {verdict})")
+    verdict = "success" if result.success else ("collision" if result.collided else "failure")
+    ax.set_title(f"Fig. 7: path seen from above ({result.settings['policy']}: {verdict})")
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(alpha=0.3)
     return fig
 
 
-def _steps_figure(result: dict):
+def _decided(result: GapResult) -> list[GapStep]:
+    """The steps that decided on a hazard map (not the straight policy's, not the last)."""
+    return [s for s in result.steps_detail if s.labels is not None]
+
+
+def _steps_figure(result: GapResult):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    steps = [s for s in result["_steps"] if s.get("_labels") is not None]
+    steps = _decided(result)
     n = max(1, len(steps))
     cols = min(4, n)
     rows = math.ceil(n / cols)
@@ -405,40 +514,39 @@ def _steps_figure(result: dict):
     for ax in axes.ravel():
         ax.axis("off")
     for ax, step in zip(axes.ravel(), steps, strict=False):
-        labels = step["_labels"]
+        labels = step.labels
         ax.imshow(hazard_image(labels), cmap="gray", vmin=0, vmax=255)
         h, w = labels.shape
         for k in (1, 2):
             ax.axvline(k * w / 3, color="tab:red", lw=0.6)
             ax.axhline(k * h / 3, color="tab:red", lw=0.6)
-        r, c = step["section"]
+        r, c = step.section
         ax.plot((c + 0.5) * w / 3, (r + 0.5) * h / 3, "x", color="tab:green", ms=10, mew=2)
-        ax.set_title(f"step {step['step']}: turn {step['turn_deg']:+.1f} deg", fontsize=8)
+        ax.set_title(f"step {step.step}: turn {step.turn_deg:+.1f} deg", fontsize=8)
     fig.tight_layout()
     return fig
 
 
-def write_outputs(result: dict, out: Path) -> None:
-    """Figures first, metrics.json last (each written under a temporary name, then renamed)."""
+def write_outputs(result: GapResult, out: Path) -> None:
+    """Write a run's figures into ``out``, then its metrics.json (each file atomically).
+
+    path.png (Fig. 7), and where a step decided on a hazard map steps.png, step4_scene.png and
+    step4_hazard.png (Figs. 8 and 9: the fifth decision, or the last if there are fewer).
+    """
     import matplotlib.pyplot as plt
 
     fig = _path_figure(result)
     write_figure(out / "path.png", fig)
     plt.close(fig)
-    steps = [s for s in result["_steps"] if s.get("_labels") is not None]
+    steps = _decided(result)
     if steps:
         fig = _steps_figure(result)
         write_figure(out / "steps.png", fig)
         plt.close(fig)
         step4 = steps[min(4, len(steps) - 1)]
-        write_png(out / "step4_scene.png", step4["_view"])
-        write_png(out / "step4_hazard.png", hazard_image(step4["_labels"]))
-    public = {k: v for k, v in result.items() if not k.startswith("_")}
-    public["steps_detail"] = [
-        {k: v for k, v in s.items() if not k.startswith("_")} for s in result["_steps"]
-    ]
-    public["passed"] = bool(result["success"])
-    write_json(out / "metrics.json", public)
+        write_png(out / "step4_scene.png", step4.view)
+        write_png(out / "step4_hazard.png", hazard_image(step4.labels))
+    write_json(out / "metrics.json", result.metrics())
 
 
 def parser() -> argparse.ArgumentParser:
@@ -528,10 +636,12 @@ def main(argv: list[str] | None = None, *, worker: Worker | None = None) -> int:
     if args.gui:
         from experiments import _video
 
-        _video.replay_gui(result["_scene"], np.concatenate([c.q for c, _ in result["_captures"]]))
+        _video.replay_gui(result.scene, np.concatenate([c.q for c, _ in result.captures]))
+    verdict = "success" if result.success else "failure"
     print(
-        f"gap run ({settings.policy}): {'success' if result['success'] else 'failure'} in {result['steps']} steps, "
-        f"collided={result['collided']}, min clearance {result['min_clearance_m']:.3f} m; wrote {args.out}"
+        f"gap run ({settings.policy}): {verdict} in {result.steps} steps, "
+        f"collided={result.collided}, min clearance {result.min_clearance_m:.3f} m; "
+        f"wrote {args.out}"
     )
     return 0
 

@@ -191,15 +191,15 @@ def reproduce_command(job: Job) -> str:
     return " ".join(parts)
 
 
-def outcome_of(result: dict) -> str:
+def outcome_of(result) -> str:
     """The failure taxonomy of one gap run's result (``success`` if it succeeded)."""
-    if result["success"]:
+    if result.success:
         return "success"
-    if result["collided"]:
+    if result.collided:
         return "collision"
-    if result["left_workspace"] is not None:
+    if result.left_workspace is not None:
         return "left_workspace"
-    if not result["past_obstacles"]:
+    if not result.past_obstacles:
         return "stuck"
     return "missed_gap"
 
@@ -238,21 +238,20 @@ def gap_job(job: Job) -> dict:
         result = run(_settings(job), worker=_process_worker(), views=False)
     except LayoutUnreachable as error:
         return {"outcome": "unreachable", "metrics": {"reason": str(error)}}
-    pairs = result["contact_pairs"]
     return {
         "outcome": outcome_of(result),
         "metrics": {
-            "success": result["success"],
-            "collided": result["collided"],
-            "collided_with": sorted({p.split(":", 1)[1] for p in pairs}),
-            "contact_pairs": pairs,
-            "left_workspace": result["left_workspace"],
-            "past_obstacles": result["past_obstacles"],
-            "inside_gap": result["inside_gap"],
-            "steps": result["steps"],
-            "min_clearance_m": result["min_clearance_m"],
-            "final_position_m": result["path"][-1],
-            "headings_deg": result["headings_deg"],
+            "success": result.success,
+            "collided": result.collided,
+            "collided_with": result.collided_with,
+            "contact_pairs": result.contact_pairs,
+            "left_workspace": result.left_workspace,
+            "past_obstacles": result.past_obstacles,
+            "inside_gap": result.inside_gap,
+            "steps": result.steps,
+            "min_clearance_m": result.min_clearance_m,
+            "final_position_m": result.final_position_m,
+            "headings_deg": result.headings_deg,
         },
     }
 

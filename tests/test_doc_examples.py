@@ -12,6 +12,7 @@ MODULES = [
     "divergence.detector",
     "divergence.baseline",
     "control.trajectories",
+    "experiments.gap_run",
 ]
 
 

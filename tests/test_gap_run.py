@@ -10,16 +10,16 @@ import pytest
 from experiments.gap_run import GapSettings, run, write_outputs
 
 
-def _net_turn_deg(result: dict) -> float:
-    return result["headings_deg"][-1]
+def _net_turn_deg(result) -> float:
+    return result.headings_deg[-1]
 
 
 @pytest.mark.slow
 def test_default_gap_run_succeeds_and_writes_its_figures(tmp_path):
     result = run(GapSettings())
-    assert result["success"], result["left_workspace"]
-    assert not result["collided"]
-    assert result["min_clearance_m"] > 0
+    assert result.success, result.left_workspace
+    assert not result.collided
+    assert result.min_clearance_m > 0
     write_outputs(result, tmp_path)
     for name in ("path.png", "steps.png", "step4_scene.png", "step4_hazard.png"):
         assert (tmp_path / name).stat().st_size > 0
@@ -43,27 +43,27 @@ def test_default_gap_run_succeeds_and_writes_its_figures(tmp_path):
 @pytest.mark.parametrize(("offset_m", "sign"), [(0.07, +1), (-0.07, -1)], ids=["left", "right"])
 def test_gap_to_one_side_is_found_by_turning_that_way(offset_m, sign):
     result = run(GapSettings(gap_offset_m=offset_m, seed=3))
-    assert result["success"]
+    assert result.success
     # The first decision already turns towards the gap (positive yaw is left), so does the net turn.
-    assert sign * result["headings_deg"][1] > 0
+    assert sign * result.headings_deg[1] > 0
     assert sign * _net_turn_deg(result) > 0
     # The camera ends inside the gap: on the gap's side of the start heading.
-    assert sign * result["path"][-1][1] > 0
+    assert sign * result.path[-1][1] > 0
 
 
 @pytest.mark.slow
 def test_driving_straight_into_an_obstacle_is_a_collision():
     # The gap is far to the left: straight ahead is the right slab's face.
     result = run(GapSettings(gap_offset_m=0.12, policy="straight"))
-    assert result["collided"]
-    assert not result["success"]
+    assert result.collided
+    assert not result.success
     # The checker stopped the run at the slab's front face, not past it.
-    assert result["path"][-1][0] < result["layout"]["far_x_m"] + 0.01
+    assert result.path[-1][0] < result.layout["far_x_m"] + 0.01
     # Without the camera's views (as the sweep runs it) the run is the same but for the views.
     blind = run(GapSettings(gap_offset_m=0.12, policy="straight"), views=False)
     for key in ("collided", "contact_pairs", "min_clearance_m", "steps", "path", "headings_deg"):
-        assert blind[key] == result[key], key
-    assert all(step.get("_view") is None for step in blind["_steps"])
+        assert getattr(blind, key) == getattr(result, key), key
+    assert all(step.view is None for step in blind.steps_detail)
 
 
 def test_the_oracle_decides_the_same_without_the_camera_views():
@@ -72,10 +72,10 @@ def test_the_oracle_decides_the_same_without_the_camera_views():
     settings = GapSettings(gap_offset_m=0.06, policy="oracle", max_steps=3)
     seen, blind = run(settings), run(settings, views=False)
     for key in ("success", "collided", "min_clearance_m", "steps", "path", "headings_deg"):
-        assert blind[key] == seen[key], key
-    for a, b in zip(seen["_steps"], blind["_steps"], strict=True):
-        np.testing.assert_array_equal(a["_labels"], b["_labels"])
-        assert a["_view"] is not None and b["_view"] is None
+        assert getattr(blind, key) == getattr(seen, key), key
+    for a, b in zip(seen.steps_detail, blind.steps_detail, strict=True):
+        np.testing.assert_array_equal(a.labels, b.labels)
+        assert a.view is not None and b.view is None
 
 
 def test_bad_layouts_are_rejected_before_the_run():

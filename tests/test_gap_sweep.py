@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 
 from experiments import _sweep, gap_sweep
-from experiments.gap_run import GapSettings, LayoutUnreachable, check_reachable
+from experiments.gap_run import GapResult, GapSettings, LayoutUnreachable, check_reachable
 from experiments.gap_sweep import (
     draw_layouts,
     outcome_of,
@@ -31,19 +32,23 @@ def test_reachability_check_raises_its_own_exception():
     check_reachable(build_scene(GapSettings(), start), start)
 
 
-def _fake_result(success: bool) -> dict:
-    return {
-        "success": success,
-        "collided": False,
-        "left_workspace": None,
-        "past_obstacles": success,
-        "inside_gap": success,
-        "steps": 3,
-        "min_clearance_m": 0.02,
-        "contact_pairs": [],
-        "path": [[0.0, 0.0, 0.45]],
-        "headings_deg": [0.0],
-    }
+def _fake_result(success: bool) -> GapResult:
+    return GapResult(
+        success=success,
+        collided=False,
+        contact_pairs=[],
+        left_workspace=None,
+        past_obstacles=success,
+        inside_gap=success,
+        min_clearance_m=0.02,
+        steps=3,
+        path=[[0.0, 0.0, 0.45]],
+        headings_deg=[0.0],
+        layout={},
+        settings={},
+        steps_detail=(),
+        scene=None,
+    )
 
 
 def test_unreachable_layout_is_left_out_and_any_other_error_is_a_failed_run(monkeypatch):
@@ -141,10 +146,10 @@ def test_wilson_interval_matches_the_closed_form():
 def test_failure_taxonomy():
     ok = _fake_result(True)
     assert outcome_of(ok) == "success"
-    assert outcome_of({**ok, "success": False, "collided": True}) == "collision"
-    assert outcome_of({**ok, "success": False, "left_workspace": "IK"}) == "left_workspace"
-    assert outcome_of({**ok, "success": False, "past_obstacles": False}) == "stuck"
-    assert outcome_of({**ok, "success": False, "inside_gap": False}) == "missed_gap"
+    assert outcome_of(replace(ok, success=False, collided=True)) == "collision"
+    assert outcome_of(replace(ok, success=False, left_workspace="IK")) == "left_workspace"
+    assert outcome_of(replace(ok, success=False, past_obstacles=False)) == "stuck"
+    assert outcome_of(replace(ok, success=False, inside_gap=False)) == "missed_gap"
 
 
 @pytest.mark.slow
@@ -210,9 +215,9 @@ def test_the_oracle_finds_a_gap_to_the_left_by_turning_left():
     from experiments.gap_run import run
 
     result = run(GapSettings(policy="oracle", gap_offset_m=0.07, seed=3))
-    assert result["success"] and not result["collided"]
-    assert result["headings_deg"][1] > 0  # the first decision turns left, towards the gap
-    assert result["path"][-1][1] > 0
+    assert result.success and not result.collided
+    assert result.headings_deg[1] > 0  # the first decision turns left, towards the gap
+    assert result.path[-1][1] > 0
 
 
 def test_parts_stopped_part_way_are_timed_to_their_last_run(tmp_path):

@@ -82,11 +82,16 @@ def test_gap_video_shows_each_steps_map_from_the_end_of_its_step(monkeypatch):
     )
     labels0 = np.full((4, 5), 3, np.uint8)  # danger everywhere
     labels1 = np.full((4, 5), 1, np.uint8)  # safe everywhere
-    result = {
-        "_captures": [(fake(3, 0.0), "forward"), (fake(2, 1.0), "turn"), (fake(3, 2.0), "forward")],
-        "_steps": [{"_labels": labels0}, {"_labels": labels1}],
-        "_scene": None,
-    }
+    from experiments.gap_run import GapStep
+
+    result = SimpleNamespace(
+        captures=[(fake(3, 0.0), "forward"), (fake(2, 1.0), "turn"), (fake(3, 2.0), "forward")],
+        steps_detail=[
+            GapStep(step=k, position_m=[0.0, 0.0, 0.0], heading_deg=0.0, turn_deg=0.0, labels=m)
+            for k, m in enumerate((labels0, labels1))
+        ],
+        scene=None,
+    )
     _video.write_gap_video("unused.mp4", result)
     assert seen["q"][:, 0].tolist() == [0, 0, 0, 1, 1, 2, 2, 2]
     maps = seen["maps"]
