@@ -27,6 +27,7 @@ import math
 import sys
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -47,6 +48,9 @@ from robots.camera import Intrinsics
 from robots.scene import Scene, fig2_scene
 from robots.textures import NAMED_IMAGES, TEXTURE_FAMILIES, check_texture
 from robots.worker import Worker
+
+if TYPE_CHECKING:
+    from robots.capture import Capture
 
 CRUISE_SPEED_M_PER_FRAME = 0.003  # [m/frame] the robot's forward speed: the hazard levels' speed
 HFOV_DEG = 30.0  # [deg] the paper's camera: about 30 x 20 degrees
@@ -567,21 +571,66 @@ def _divergence_figure(
 # ------------------------------------------------------------------------------------ the run
 
 
+@dataclass(frozen=True)
+class ExperimentResult:
+    """What one experiment run found (:func:`run`); :func:`write_outputs` writes it."""
+
+    experiment: Experiment
+    metrics: dict  # metrics.json's content: settings, scores, checks, verdict ("passed")
+    scene: Scene
+    capture: Capture  # the rendered sequence with its depth, labels and twists
+    frames: np.ndarray  # (N, H, W) float32 grey levels with the sensor noise: the detectors' input
+    detection: Detection  # the detector's output
+    baseline: Detection  # the DIS baseline's output
+    truth: np.ndarray  # (n_phi, H, W) ground-truth D_phi [1/frame], NaN where undefined
+    truth_labels: np.ndarray  # (H, W) hazard labels of the ground truth
+    speed_m_per_frame: float  # [m/frame] the speed the hazard levels are measured at
+    levels: HazardLevels
+
+    @property
+    def passed(self) -> bool:
+        """Every check of the figure's expected pattern holds."""
+        return bool(self.metrics["passed"])
+
+
 def run(
     experiment: Experiment,
     settings: Settings,
-    out: Path,
     *,
     progress: bool = False,
     worker: Worker | None = None,
-    video: Path | None = None,
-    gui: bool = False,
-) -> dict:
-    """Run one experiment end to end and write its outputs into ``out``; returns metrics.
+) -> ExperimentResult:
+    """Run one experiment: render, detect, score against the ground truth. Writes nothing.
 
-    worker: a warm :class:`robots.worker.Worker` to capture in (same outputs as without one).
-    ``video``: also write experiments._video's three-panel video there; ``gui``: replay the run
-    in PyBullet's GUI (needs a display).
+    Parameters
+    ----------
+    experiment : Experiment
+        The motion, the figure and the pattern expected of it.
+    settings : Settings
+        The scene, the camera and the noise; ``speed`` None is the experiment's ``speed_default``.
+    progress : bool
+        Show a progress bar of the capture.
+    worker : robots.worker.Worker, optional
+        A warm worker to capture in (the same result as without one).
+
+    Returns
+    -------
+    ExperimentResult
+        The metrics (what metrics.json holds) and the arrays they were computed from;
+        :func:`write_outputs` writes the images, figures and metrics.json.
+
+    Raises
+    ------
+    ValueError
+        Before anything is rendered, for a bad setting, a camera path that comes too close to
+        the obstacle or image motion the detector cannot follow; after, if a detector refuses.
+
+    Examples
+    --------
+    ``result = run(forward.EXPERIMENT, Settings())`` (``from experiments import forward``)
+    renders and scores Fig. 3 in several seconds; ``result.metrics["obstacle_danger_recall"]``
+    is the recall it checks (>= 0.8), and ``write_outputs(result, Path("results/forward"))``
+    writes it.
     """
     from robots.capture import capture
 
@@ -685,28 +734,50 @@ def run(
         "passed": all(c["passed"] for c in checks),
     }
 
+    return ExperimentResult(
+        experiment=experiment,
+        metrics=metrics,
+        scene=scene,
+        capture=cap,
+        frames=frames,
+        detection=detection,
+        baseline=baseline,
+        truth=truth,
+        truth_labels=truth_labels,
+        speed_m_per_frame=speed,
+        levels=levels,
+    )
+
+
+def write_outputs(result: ExperimentResult, out: Path) -> None:
+    """Write a run's images and figures into ``out``, then its metrics.json (each atomically).
+
+    scene.png (the first frame), hazard.png, ground_truth_hazard.png, baseline_hazard.png,
+    figure.png (all of them with the max |D_phi| maps) and divergence.png (D_phi per direction).
+    """
+    import matplotlib.pyplot as plt
+
+    experiment, detection, baseline = result.experiment, result.detection, result.baseline
+    d_danger, _ = result.levels.thresholds_per_frame(result.speed_m_per_frame)
     score_maps = {
         "detector max|D_phi|": hazard_score(detection.divergence, detection.informative),
-        "ground truth max|D_phi|": hazard_score(truth),
+        "ground truth max|D_phi|": hazard_score(result.truth),
         "DIS baseline max|D_phi|": hazard_score(baseline.divergence, baseline.informative),
     }
-    d_danger, _ = levels.thresholds_per_frame(speed)
     fig = _summary_figure(
         experiment,
-        cap.rgb[0],
+        result.capture.rgb[0],
         {
             "detector hazard map": detection.labels,
-            "ground-truth hazard map": truth_labels,
+            "ground-truth hazard map": result.truth_labels,
             "DIS baseline hazard map": baseline.labels,
         },
         score_maps,
         2.0 * d_danger,
     )
-    import matplotlib.pyplot as plt
-
-    write_png(out / "scene.png", cap.rgb[0])
+    write_png(out / "scene.png", result.capture.rgb[0])
     write_png(out / "hazard.png", hazard_image(detection.labels))
-    write_png(out / "ground_truth_hazard.png", hazard_image(truth_labels))
+    write_png(out / "ground_truth_hazard.png", hazard_image(result.truth_labels))
     write_png(out / "baseline_hazard.png", hazard_image(baseline.labels))
     write_figure(out / "figure.png", fig)
     plt.close(fig)
@@ -714,7 +785,7 @@ def run(
         experiment,
         {
             "detector": np.where(detection.informative, detection.divergence, np.nan),
-            "ground truth": truth,
+            "ground truth": result.truth,
             "DIS": np.where(baseline.informative, baseline.divergence, np.nan),
         },
         detection.phis,
@@ -722,15 +793,7 @@ def run(
     )
     write_figure(out / "divergence.png", fig)
     plt.close(fig)
-    write_json(out / "metrics.json", metrics)
-    if video is not None or gui:
-        from experiments import _video
-
-        if video is not None:
-            _video.write_video(video, scene, cap, frames, speed, levels, worker=worker)
-        if gui:
-            _video.replay_gui(scene, cap.q)
-    return metrics
+    write_json(out / "metrics.json", result.metrics)
 
 
 def summary_line(experiment: Experiment, out: Path) -> str:
@@ -767,18 +830,27 @@ def main(
             from experiments._video import check_gui
 
             check_gui()
-        metrics = run(
-            experiment,
-            settings,
-            args.out,
-            progress=sys.stderr.isatty(),
-            video=args.video,
-            gui=args.gui,
-            worker=worker,
-        )
+        result = run(experiment, settings, progress=sys.stderr.isatty(), worker=worker)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    write_outputs(result, args.out)
+    if args.video is not None or args.gui:
+        from experiments import _video
+
+        if args.video is not None:
+            _video.write_video(
+                args.video,
+                result.scene,
+                result.capture,
+                result.frames,
+                result.speed_m_per_frame,
+                result.levels,
+                worker=worker,
+            )
+        if args.gui:
+            _video.replay_gui(result.scene, result.capture.q)
+    metrics = result.metrics
     for check in metrics["expected"]:
         mark = "ok  " if check["passed"] else "FAIL"
         print(

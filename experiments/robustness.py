@@ -36,7 +36,6 @@ import argparse
 import importlib
 import math
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -170,8 +169,7 @@ def robustness_job(job: Job) -> dict:
     s = job.settings
     experiment = _experiment(s["motion"])
     settings = settings_at(s["motion"], s["axis"], s["value"], job.seed)
-    with tempfile.TemporaryDirectory(prefix="robustness-") as folder:
-        metrics = _harness.run(experiment, settings, Path(folder))
+    metrics = _harness.run(experiment, settings).metrics  # computed only: nothing is written
     return {
         "outcome": "passed" if metrics["passed"] else "failed",
         "metrics": {

@@ -13,7 +13,14 @@ from dataclasses import replace
 import pytest
 
 from experiments import forward, pan, pan_forward, parallel, roll, tilt
-from experiments._harness import Settings, check_settings, parse_size, run
+from experiments._harness import (
+    Settings,
+    check_settings,
+    main,
+    parse_size,
+    run,
+    write_outputs,
+)
 
 SCENES = {
     "default": Settings(),
@@ -21,10 +28,13 @@ SCENES = {
 }
 
 
-def _run(module, scene: str, tmp_path, frames: int = 24):
+def _run(module, scene: str, tmp_path, frames: int = 24) -> dict:
+    """The run's metrics, its outputs written into ``tmp_path / <experiment>``."""
     experiment = module.EXPERIMENT
     settings = replace(SCENES[scene], speed=experiment.speed_default, frames=frames)
-    return run(experiment, settings, tmp_path / experiment.name)
+    result = run(experiment, settings)
+    write_outputs(result, tmp_path / experiment.name)
+    return result.metrics
 
 
 @pytest.mark.slow
@@ -109,10 +119,15 @@ def test_malformed_size_is_rejected(text):
         parse_size(text)
 
 
-def test_unreachable_distance_and_too_fast_motion_fail_before_anything_is_written(tmp_path):
+def test_unreachable_distance_and_too_fast_motion_fail_before_anything_is_written(tmp_path, capsys):
     out = tmp_path / "forward"
     with pytest.raises(ValueError, match="within"):
-        run(forward.EXPERIMENT, replace(Settings(), obstacle_distance_m=0.08, frames=24), out)
+        run(forward.EXPERIMENT, replace(Settings(), obstacle_distance_m=0.08, frames=24))
     with pytest.raises(ValueError, match="px per frame"):
-        run(pan.EXPERIMENT, replace(Settings(), speed=1.5), out)
+        run(pan.EXPERIMENT, replace(Settings(), speed=1.5))
+    # The command line reports the same errors and writes nothing.
+    assert main(forward.EXPERIMENT, "", ["--out", str(out), "--obstacle-distance", "0.08"]) == 2
+    assert main(pan.EXPERIMENT, "", ["--out", str(out), "--speed", "1.5"]) == 2
+    err = capsys.readouterr().err
+    assert "within" in err and "px per frame" in err
     assert not out.exists()
