@@ -193,6 +193,37 @@ class Rig(ClosedOnExit):
     next, so a closed loop (the gap run) warm-starts IK from where the last capture ended. Before
     the first capture the arm is put at the trajectory's start by IK from ``q_start`` (default: the
     arm's seed, elbow up, wrist behind the camera).
+
+    Parameters
+    ----------
+    scene : robots.scene.Scene
+        What the camera looks at; built when the rig is entered.
+    intrinsics : robots.camera.Intrinsics, optional
+        The camera; default ``Intrinsics.default()`` (the paper's 320 x 210, 30 deg).
+    settings : RigSettings, optional
+        The arm, camera mount, renderer and tolerances; default ``RigSettings()``.
+    q_start : array_like, shape (nq,), optional
+        [rad] the IK seed of the first capture's first pose (default: the arm's seed).
+    worker : robots.worker.Worker, optional
+        A warm worker whose client, arm and scene the rig uses instead of its own (it must have
+        been made for the same arm, mount and backend).
+
+    Raises
+    ------
+    ValueError
+        For a scene, intrinsics or worker of the wrong type, or a worker made for another arm.
+
+    Examples
+    --------
+    Three frames straight ahead in the Fig. 2 scene: the obstacle 0.35 m ahead fills the centre.
+
+    >>> from control import trajectories
+    >>> from robots.scene import fig2_scene
+    >>> start = trajectories.default_start_pose()
+    >>> with Rig(fig2_scene(camera_start_world_T_camera=start)) as rig:
+    ...     cap = rig.capture(trajectories.forward(start, n_frames=3, speed_m_per_frame=0.003))
+    >>> cap.grey.shape, round(float(cap.depth_m[0, 105, 160]), 6), int(cap.contacts.sum())
+    ((3, 210, 320), 0.35, 0)
     """
 
     def __init__(
@@ -316,12 +347,41 @@ class Rig(ClosedOnExit):
     ) -> Capture:
         """Follow ``trajectory`` with the arm and render every pose; see the module docstring.
 
-        ``render=False`` skips step 3: the capture then has the arm's motion, contacts and
-        clearance (bit-identical to a rendered one's) and no images (``grey``, ``rgb``,
-        ``depth_m``, ``segmentation`` are None, ``robot_pixels`` zero) - for runs that never look.
-        ``render="depth"``: depth and labels (bit-identical to a rendered capture's), no ``grey``
-        or ``rgb``; a frame in which the arm may be in view is rendered in full for them, the
-        others are only ray cast (``Renderer.depth``) - for the analytic ground truth alone.
+        Parameters
+        ----------
+        trajectory : control.trajectories.CameraTrajectory
+            The camera poses, (N, 4, 4) [m]; the arm follows them by inverse kinematics from
+            where it is (or, for the first capture, from the seed).
+        progress : bool
+            Show a progress bar of the frames.
+        render : {True, False, "depth"}
+            True: every image. False skips step 3: the capture then has the arm's motion,
+            contacts and clearance (bit-identical to a rendered one's) and no images (``grey``,
+            ``rgb``, ``depth_m``, ``segmentation`` are None, ``robot_pixels`` zero) - for runs
+            that never look. "depth": depth and labels (bit-identical to a rendered capture's),
+            no ``grey`` or ``rgb``; a frame in which the arm may be in view is rendered in full
+            for them, the others are only ray cast (``Renderer.depth``) - for the analytic
+            ground truth alone.
+
+        Returns
+        -------
+        Capture
+            The frames, depth, labels, poses, twists, joint angles, IK and contact checks.
+
+        Raises
+        ------
+        control.ik.IKError
+            If a pose cannot be reached (its ``frame_index`` says which); nothing is rendered.
+        RigError
+            If PyBullet and Pinocchio disagree on the camera position (a broken invariant).
+        ValueError
+            For a trajectory that is not a ``CameraTrajectory`` or a bad ``render``.
+        RuntimeError
+            Outside a ``with`` block.
+
+        Examples
+        --------
+        See :class:`Rig`.
         """
         if render not in (True, False, "depth"):
             raise ValueError(f'render must be True, False or "depth", got {render!r}')

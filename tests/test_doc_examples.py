@@ -13,6 +13,7 @@ MODULES = [
     "divergence.baseline",
     "control.trajectories",
     "experiments.gap_run",
+    "robots.capture",
 ]
 
 
