@@ -584,8 +584,8 @@ def _moment_images_kernel(blocks, j, x, y, v, m):
 def _solve_sums(s0, sx, sy, sxx, sxy, syy, f0, fx, fy, c0, cx, cy, pp, hv, qq, n, xp, yp):
     # One window: its 16 window sums (_moment_images_kernel's images, in order) and centre
     # (xp, yp). Returns windowed_affine_fit's (tests/_fit_oracles.py) a, bx, by, m_inv_aa,
-    # m_inv_xx, m_inv_xy, m_inv_yy, rss, n (same formulas, same order of operations). Selects, no branches: the
-    # loops calling it vectorise.
+    # m_inv_xx, m_inv_xy, m_inv_yy, rss, n (same formulas, same order of operations). Selects,
+    # no branches: the loops calling it vectorise.
     mx = sx - xp * s0
     my = sy - yp * s0
     mxx = sxx - 2.0 * xp * sx + xp * xp * s0
@@ -926,9 +926,9 @@ def directional_fits(
     error model). NaN where singular. ``affine_across``: the across-flow is affine over the
     window (p = 6 parameters; the oracle is ``windowed_fit_affine_across`` of
     tests/_fit_oracles.py), else constant (p = 4; ``windowed_affine_fit``). ``offset_variance``:
-    ``sum dx^2`` per sample of the offsets from the block centres (:data:`POOL2_OFFSET_VARIANCE` for blocks of
-    :func:`accumulate_blocks` with pool 2, 0 with pool 1): with the offset moments of
-    :data:`BLOCK_SUMS` every sample then sits at its own position.
+    ``sum dx^2`` per sample of the offsets from the block centres (:data:`POOL2_OFFSET_VARIANCE`
+    for blocks of :func:`accumulate_blocks` with pool 2, 0 with pool 1): with the offset moments
+    of :data:`BLOCK_SUMS` every sample then sits at its own position.
     """
     _check_window(window_px)
     blocks = np.ascontiguousarray(blocks, dtype=np.float64)

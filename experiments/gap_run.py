@@ -171,7 +171,7 @@ def check_reachable(scene: Scene, start: np.ndarray, route_m: tuple | None = Non
 
 
 def contacts_at_first_contact(rig, cap) -> list[str]:
-    """The pairs in contact, as "robot link:obstacle name", at the first contact frame of ``cap``."""
+    """The pairs in contact, "robot link:obstacle name", at the first contact frame of ``cap``."""
     from robots.arm import set_configuration
     from robots.contacts import check_contacts
 
@@ -329,7 +329,7 @@ def run(
     nav = settings.navigation
     intrinsics = Intrinsics.from_fov(320, 210, HFOV_DEG)
     # Near the slabs the image moves faster than 2 px/frame at the sides: two coarse levels
-    # handle up to 4 px/frame (docs/detector.md), so those pixels answer instead of "no information".
+    # handle up to 4 px/frame (docs/detector.md), so those pixels answer, not "no information".
     params = DetectorParams(
         noise_sigma_grey=max(settings.noise_sigma_grey, 0.5),
         coarse_levels=2,
@@ -577,7 +577,8 @@ def parser() -> argparse.ArgumentParser:
         type=float,
         default=d.gap_offset_m,
         metavar="M",
-        help="lateral offset of the gap's centre from the start heading, metres, positive to the camera's left (default: %(default)s)",
+        help="lateral offset of the gap's centre from the start heading, metres, positive to the "
+        "camera's left (default: %(default)s)",
     )
     ap.add_argument(
         "--policy",

@@ -358,8 +358,9 @@ def set_arm_visible(arm: PyBulletArm, visible: bool) -> None:
 
     The visual body is the plain URDF copy, joints set to the arm's present configuration (and
     kept there by :func:`set_configuration`), its collisions turned off; contact checks and the
-    analytic ray casts never look at it. It is the client's last body while present: take it out (``False``) before bodies are
-    removed or added (robots.worker does), so that they get the ids a fresh client gives them.
+    analytic ray casts never look at it. It is the client's last body while present: take it out
+    (``False``) before bodies are removed or added (robots.worker does), so that they get the ids
+    a fresh client gives them.
     """
     visuals = arm.visuals
     if bool(visible) == arm.visible:

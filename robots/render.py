@@ -137,7 +137,7 @@ def _settle(client_id: int) -> None:
 
 
 def client_backend(client_id: int) -> str:
-    """``"egl"`` if the client was opened by :func:`connect` with the EGL plugin, else ``"tiny"``."""
+    """``"egl"`` if :func:`connect` opened the client with the EGL plugin, else ``"tiny"``."""
     return "egl" if client_id in _EGL_CLIENTS else "tiny"
 
 

@@ -3,8 +3,8 @@
 ``python -m robots.render_benchmark [--backends tiny egl] [--supersample 1 2 3] [--frames N]
 [--out FILE]`` renders the Fig. 2 scene with each backend and supersampling factor, times
 ``--frames`` frames of a forward move after a warm-up render, measures the flicker of a
-quarter-pixel camera move on three planes (:func:`robots.flicker.subpixel_flicker`) and prints the results as
-JSON (docs/rendering.md has the measured values).
+quarter-pixel camera move on three planes (:func:`robots.flicker.subpixel_flicker`) and prints
+the results as JSON (docs/rendering.md has the measured values).
 """
 
 from __future__ import annotations
