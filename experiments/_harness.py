@@ -52,6 +52,10 @@ from robots.worker import Worker
 if TYPE_CHECKING:
     from robots.capture import Capture
 
+# [grey levels] the least noise the detector's error model is told: rendered frames are never
+# exact (the renderer's samples are 8-bit RGB before the grey average), so --noise 0 must not
+# tell the model they are. Used by every experiment (detector_noise_sigma).
+NOISE_FLOOR_GREY = 0.5
 CRUISE_SPEED_M_PER_FRAME = 0.003  # [m/frame] the robot's forward speed: the hazard levels' speed
 HFOV_DEG = 30.0  # [deg] the paper's camera: about 30 x 20 degrees
 MIN_CLEARANCE_M = 0.05  # [m] the camera must stay this far from the obstacle's face
@@ -296,6 +300,11 @@ def make_trajectory(
     return trajectories.single_motion(
         experiment.motion, start, n_frames=settings.frames, speed=settings.speed
     )
+
+
+def detector_noise_sigma(noise_sigma_grey: float) -> float:
+    """[grey levels] the noise the detector is told: the added noise, at least NOISE_FLOOR_GREY."""
+    return max(noise_sigma_grey, NOISE_FLOOR_GREY)
 
 
 def known_speed_m_per_frame(twists: np.ndarray) -> float:
@@ -638,7 +647,7 @@ def run(
         settings = replace(settings, speed=experiment.speed_default)
     check_settings(settings)
     intrinsics = Intrinsics.from_fov(settings.width, settings.height, HFOV_DEG)
-    params = DetectorParams(noise_sigma_grey=max(settings.noise_sigma_grey, 0.5))
+    params = DetectorParams(noise_sigma_grey=detector_noise_sigma(settings.noise_sigma_grey))
     start = trajectories.default_start_pose()
     scene = fig2_scene(
         camera_start_world_T_camera=start,

@@ -42,6 +42,7 @@ from experiments._harness import (
     add_verbose_flag,
     add_video_flags,
     check_scene_values,
+    detector_noise_sigma,
     write_figure,
     write_json,
     write_png,
@@ -331,7 +332,7 @@ def run(
     # Near the slabs the image moves faster than 2 px/frame at the sides: two coarse levels
     # handle up to 4 px/frame (docs/detector.md), so those pixels answer, not "no information".
     params = DetectorParams(
-        noise_sigma_grey=max(settings.noise_sigma_grey, 0.5),
+        noise_sigma_grey=detector_noise_sigma(settings.noise_sigma_grey),
         coarse_levels=2,
         max_image_motion_px=4.0,
     )
