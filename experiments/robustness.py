@@ -1,5 +1,5 @@
-"""Robustness curves: how the scored figures of Figs. 3-6 degrade with noise, speed, distance, texture
-and the number of frames.
+"""Robustness curves: how the scored figures of Figs. 3-6 degrade with noise, speed, distance,
+texture and the number of frames.
 
 For each motion (forward, Fig. 3; parallel, Fig. 4; pan, Fig. 5; tilt and roll, Fig. 6) and each
 axis, one setting is varied from the experiment's default (everything else at its default) and the
@@ -36,7 +36,6 @@ import argparse
 import importlib
 import math
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -259,15 +258,9 @@ def robustness_job(job: Job) -> dict:
     s = job.settings
     experiment = _experiment(s["motion"])
     settings = settings_at(s["motion"], s["axis"], s["value"], job.seed)
-    with tempfile.TemporaryDirectory(prefix="robustness-") as folder:
-        metrics = _harness.run(
-            experiment,
-            settings,
-            Path(folder),
-            worker=warm_worker(),
-            figures=False,
-            capture_fn=_CACHE,
-        )
+    metrics = _harness.run(  # computed only: nothing is written
+        experiment, settings, worker=warm_worker(), capture_fn=_CACHE
+    ).metrics
     return {
         "outcome": "passed" if metrics["passed"] else "failed",
         "metrics": {
@@ -479,7 +472,8 @@ def main(argv: list[str] | None = None) -> int:
         for axis, a in data["axes"].items():
             b = a["breakdown"]
             print(
-                f"{motion} / {axis}: detector meets the pattern at {b['detector_meets_pattern_at']}, "
+                f"{motion} / {axis}: detector meets the pattern at "
+                f"{b['detector_meets_pattern_at']}, "
                 f"not at {b['detector_fails_pattern_at']}"
             )
     return 0

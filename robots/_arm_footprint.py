@@ -1,8 +1,9 @@
 """The UR10's footprint behind the camera, from above, in the obstacles' height band.
 
-Made by `python -m robots.layouts --measure-footprint` (robots.layouts.measure_arm_footprint);
-do not edit. ``rows[k]``: (cells behind the optical centre, lowest and highest cell to the
-left) runs of the arm at heading ``yaws_deg[k]``, cells of ``cell_m``.
+Made by `python -m robots.layouts --measure-footprint`
+(robots.layouts.measure_arm_footprint); do not edit. ``rows[k]``: (cells behind the
+optical centre, lowest and highest cell to the left) runs of the arm at heading
+``yaws_deg[k]``, cells of ``cell_m``.
 """
 
 FOOTPRINT = {

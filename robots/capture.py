@@ -29,26 +29,20 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import TracebackType
 
 import numpy as np
 import pybullet as p
 
-from control.ik import IKError, IKSettings, solve_trajectory
-from control.trajectories import CameraTrajectory, default_start_pose
-from control.trajectories import forward as forward_trajectory
-from control.trajectories import pan as pan_trajectory
-from control.trajectories import parallel as parallel_trajectory
-from control.trajectories import roll as roll_trajectory
-from control.trajectories import tilt as tilt_trajectory
+from control.ik import IKError, IKSettings, initial_configuration, solve_trajectory
+from control.trajectories import MOTIONS, CameraTrajectory, default_start_pose, single_motion
 from divergence.ground_truth import camera_twists
+from robots._closing import ClosedOnExit
 from robots.arm import (
     DEFAULT_ARM,
     CameraMount,
     PyBulletArm,
     camera_pose_pinocchio,
     camera_pose_pybullet,
-    initial_configuration,
     load_pinocchio,
     load_pybullet,
     set_arm_visible,
@@ -61,7 +55,6 @@ from robots.scene import Scene, build_scene, fig2_scene
 from robots.textures import TEXTURE_FAMILIES
 from robots.worker import Worker, WorkerKey
 
-MOTIONS = ("forward", "parallel", "pan", "tilt", "roll")
 DEFAULT_FRAMES = 24
 DEFAULT_SPEED_M_PER_FRAME = 0.005  # [m/frame] forward and parallel
 DEFAULT_SPEED_DEG_PER_FRAME = 0.2  # [deg/frame] pan, tilt and roll
@@ -193,13 +186,44 @@ def _check_trajectory(trajectory: object) -> CameraTrajectory:
     return trajectory
 
 
-class Rig:
+class Rig(ClosedOnExit):
     """One PyBullet client with the scene built once and the arm, for capture after capture.
 
     Use as a context manager. The arm's configuration is carried from one :meth:`capture` to the
     next, so a closed loop (the gap run) warm-starts IK from where the last capture ended. Before
     the first capture the arm is put at the trajectory's start by IK from ``q_start`` (default: the
     arm's seed, elbow up, wrist behind the camera).
+
+    Parameters
+    ----------
+    scene : robots.scene.Scene
+        What the camera looks at; built when the rig is entered.
+    intrinsics : robots.camera.Intrinsics, optional
+        The camera; default ``Intrinsics.default()`` (the paper's 320 x 210, 30 deg).
+    settings : RigSettings, optional
+        The arm, camera mount, renderer and tolerances; default ``RigSettings()``.
+    q_start : array_like, shape (nq,), optional
+        [rad] the IK seed of the first capture's first pose (default: the arm's seed).
+    worker : robots.worker.Worker, optional
+        A warm worker whose client, arm and scene the rig uses instead of its own (it must have
+        been made for the same arm, mount and backend).
+
+    Raises
+    ------
+    ValueError
+        For a scene, intrinsics or worker of the wrong type, or a worker made for another arm.
+
+    Examples
+    --------
+    Three frames straight ahead in the Fig. 2 scene: the obstacle 0.35 m ahead fills the centre.
+
+    >>> from control import trajectories
+    >>> from robots.scene import fig2_scene
+    >>> start = trajectories.default_start_pose()
+    >>> with Rig(fig2_scene(camera_start_world_T_camera=start)) as rig:
+    ...     cap = rig.capture(trajectories.forward(start, n_frames=3, speed_m_per_frame=0.003))
+    >>> cap.grey.shape, round(float(cap.depth_m[0, 105, 160]), 6), int(cap.contacts.sum())
+    ((3, 210, 320), 0.35, 0)
     """
 
     def __init__(
@@ -288,14 +312,6 @@ class Rig:
         self._stack = stack
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        traceback: TracebackType | None,
-    ) -> None:
-        self.close()
-
     def close(self) -> None:
         """Disconnect the PyBullet client and remove the assets (idempotent)."""
         if self._stack is not None:
@@ -331,12 +347,41 @@ class Rig:
     ) -> Capture:
         """Follow ``trajectory`` with the arm and render every pose; see the module docstring.
 
-        ``render=False`` skips step 3: the capture then has the arm's motion, contacts and
-        clearance (bit-identical to a rendered one's) and no images (``grey``, ``rgb``,
-        ``depth_m``, ``segmentation`` are None, ``robot_pixels`` zero) - for runs that never look.
-        ``render="depth"``: depth and labels (bit-identical to a rendered capture's), no ``grey``
-        or ``rgb``; a frame in which the arm may be in view is rendered in full for them, the
-        others are only ray cast (``Renderer.depth``) - for the analytic ground truth alone.
+        Parameters
+        ----------
+        trajectory : control.trajectories.CameraTrajectory
+            The camera poses, (N, 4, 4) [m]; the arm follows them by inverse kinematics from
+            where it is (or, for the first capture, from the seed).
+        progress : bool
+            Show a progress bar of the frames.
+        render : {True, False, "depth"}
+            True: every image. False skips step 3: the capture then has the arm's motion,
+            contacts and clearance (bit-identical to a rendered one's) and no images (``grey``,
+            ``rgb``, ``depth_m``, ``segmentation`` are None, ``robot_pixels`` zero) - for runs
+            that never look. "depth": depth and labels (bit-identical to a rendered capture's),
+            no ``grey`` or ``rgb``; a frame in which the arm may be in view is rendered in full
+            for them, the others are only ray cast (``Renderer.depth``) - for the analytic
+            ground truth alone.
+
+        Returns
+        -------
+        Capture
+            The frames, depth, labels, poses, twists, joint angles, IK and contact checks.
+
+        Raises
+        ------
+        control.ik.IKError
+            If a pose cannot be reached (its ``frame_index`` says which); nothing is rendered.
+        RigError
+            If PyBullet and Pinocchio disagree on the camera position (a broken invariant).
+        ValueError
+            For a trajectory that is not a ``CameraTrajectory`` or a bad ``render``.
+        RuntimeError
+            Outside a ``with`` block.
+
+        Examples
+        --------
+        See :class:`Rig`.
         """
         if render not in (True, False, "depth"):
             raise ValueError(f'render must be True, False or "depth", got {render!r}')
@@ -509,24 +554,6 @@ def capture(
 # Command line
 
 
-def make_trajectory(
-    motion: str, *, n_frames: int, speed: float, start_world_T_camera: np.ndarray
-) -> CameraTrajectory:
-    """The CLI's trajectory: ``speed`` in m/frame (forward, parallel) or deg/frame (rotations)."""
-    if motion == "forward":
-        return forward_trajectory(start_world_T_camera, n_frames=n_frames, speed_m_per_frame=speed)
-    if motion == "parallel":
-        return parallel_trajectory(start_world_T_camera, n_frames=n_frames, speed_m_per_frame=speed)
-    rotations = {"pan": pan_trajectory, "tilt": tilt_trajectory, "roll": roll_trajectory}
-    if motion not in rotations:
-        raise ValueError(f"motion must be one of {MOTIONS}, got {motion!r}")
-    if not math.isfinite(speed) or speed <= 0:
-        raise ValueError(f"speed must be finite and > 0 deg/frame, got {speed!r}")
-    return rotations[motion](
-        start_world_T_camera, n_frames=n_frames, speed_rad_per_frame=math.radians(speed)
-    )
-
-
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m robots.capture",
@@ -670,9 +697,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out if args.out is not None else Path("results") / "captures" / args.motion
     start = default_start_pose()
     try:
-        trajectory = make_trajectory(
-            args.motion, n_frames=args.frames, speed=speed, start_world_T_camera=start
-        )
+        trajectory = single_motion(args.motion, start, n_frames=args.frames, speed=speed)
         scene = fig2_scene(camera_start_world_T_camera=start, texture=args.texture, seed=args.seed)
     except ValueError as error:
         parser.error(str(error))

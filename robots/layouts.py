@@ -269,12 +269,13 @@ def plan_route(
     The camera moves in steps of ``route_step_m`` along the start heading, each with a lateral
     move of k grid cells, k in -2..2 (with the defaults headings 0, +-14.0 and +-26.6 degrees:
     within the navigation rule's 30 degree limit); the heading changes by at most one class per
-    step, turning in place at the step's start. At every pose (and at the new heading before each step) the whole arm,
-    as measured from above in the obstacles' height band (:func:`measure_arm_footprint`: the
-    camera housing, the wrist and the links behind it), must keep ``arm_margin_m`` from every
-    footprint; the camera stays within ``workspace_half_width_m`` of the start line and ends
-    ``finish_overshoot_m`` beyond the farthest far face, at most ``reach_s_m`` from the start.
-    Among the routes found, the one ending nearest the start line (then straightest) is returned.
+    step, turning in place at the step's start. At every pose (and at the new heading before
+    each step) the whole arm, as measured from above in the obstacles' height band
+    (:func:`measure_arm_footprint`: the camera housing, the wrist and the links behind it),
+    must keep ``arm_margin_m`` from every footprint; the camera stays within
+    ``workspace_half_width_m`` of the start line and ends ``finish_overshoot_m`` beyond the
+    farthest far face, at most ``reach_s_m`` from the start. Among the routes found, the one
+    ending nearest the start line (then straightest) is returned.
     """
     from scipy.signal import correlate
 
@@ -465,10 +466,10 @@ def measure_arm_footprint(
 
     import pybullet as p
 
-    from control.ik import IKError, solve_trajectory
+    from control.ik import IKError, initial_configuration, solve_trajectory
     from control.navigation import yawed
     from control.trajectories import default_start_pose
-    from robots.arm import initial_configuration, load_pinocchio, load_pybullet, set_configuration
+    from robots.arm import load_pinocchio, load_pybullet, set_configuration
 
     start = default_start_pose()
     pin_arm = load_pinocchio()
@@ -560,9 +561,10 @@ def footprint_module_source(footprint: dict) -> str:
     lines = [
         '"""The UR10\'s footprint behind the camera, from above, in the obstacles\' height band.',
         "",
-        "Made by `python -m robots.layouts --measure-footprint` (robots.layouts.measure_arm_footprint);",
-        "do not edit. ``rows[k]``: (cells behind the optical centre, lowest and highest cell to the",
-        "left) runs of the arm at heading ``yaws_deg[k]``, cells of ``cell_m``.",
+        "Made by `python -m robots.layouts --measure-footprint`",
+        "(robots.layouts.measure_arm_footprint); do not edit. ``rows[k]``: (cells behind the",
+        "optical centre, lowest and highest cell to the left) runs of the arm at heading",
+        "``yaws_deg[k]``, cells of ``cell_m``.",
         '"""',
         "",
         "FOOTPRINT = {",

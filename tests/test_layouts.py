@@ -146,9 +146,9 @@ def _follow_route_with_the_arm(lay) -> float:
     obstacles while the camera follows the planned route (turning in place, then stepping)."""
     import pybullet as p
 
-    from control.ik import solve_trajectory
+    from control.ik import initial_configuration, solve_trajectory
     from control.navigation import yawed
-    from robots.arm import initial_configuration, load_pinocchio, load_pybullet, set_configuration
+    from robots.arm import load_pinocchio, load_pybullet, set_configuration
     from robots.contacts import check_contacts
 
     def pose(s, t, heading):
