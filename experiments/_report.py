@@ -124,6 +124,8 @@ def write_results_readme(
                 f"{r['collisions']} |"
             )
         lines += ["", "![sweep](gap_sweep/summary.png)", ""]
+    lines += _gap_sweep_full_section(results)
+    lines += _robustness_section(results)
     b = _load(results / "benchmark" / "benchmark.json")
     if b is not None:
         lines += [
@@ -298,6 +300,79 @@ def _calibration_section(results: Path) -> list[str]:
         lines.append("")
     if (results / "calibration" / "calibration.png").exists():
         lines += ["![calibration](calibration/calibration.png)", ""]
+    return lines
+
+
+def _gap_sweep_full_section(results: Path) -> list[str]:
+    """The committed sweep over every layout family (never rerun by make reproduce)."""
+    s = _load(results / "gap_sweep_full" / "summary.json")
+    if s is None:
+        return []
+    fams = s["families"]
+    policies = list(dict.fromkeys(p for f in fams.values() for p in f["policies"]))
+    lines = [
+        "## Gap sweep over six layout families (results/gap_sweep_full)",
+        "",
+        f"`{s['resume_command']}`, {s['sweep_seconds'] / 60:.0f} min wall time; not rerun by "
+        "`make reproduce`. Success / runs (Wilson 95 % interval) per family and policy, on the "
+        "same layouts:",
+        "",
+    ]
+    if not s["complete"]:
+        lines[-1:-1] = [
+            f"**Partial**: {s['jobs_done']} of {s['jobs_planned']} runs; the same command "
+            "resumes it.",
+            "",
+        ]
+    lines += [
+        "| family | layouts done | " + " | ".join(policies) + " |",
+        "| --- | --- | " + " | ".join("---" for _ in policies) + " |",
+    ]
+    for family, f in fams.items():
+        cells = []
+        for policy in policies:
+            r = f["policies"].get(policy)
+            if r is None or not r["runs"]:
+                cells.append("-")
+                continue
+            lo, hi = r["success_rate_ci95"]
+            cells.append(f"{r['successes']}/{r['runs']} ({lo:.2f}-{hi:.2f})")
+        done = f"{f['layouts_done']} of {f['layouts_planned']}"
+        lines.append(f"| {family} | {done} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Failure causes, the failing layouts and the command that reruns each: "
+        "[gap_sweep_full/README.md](gap_sweep_full/README.md).",
+        "",
+        "![families](gap_sweep_full/summary.png)",
+        "",
+    ]
+    return lines
+
+
+def _robustness_section(results: Path) -> list[str]:
+    """The robustness curves: per motion the figure, and where the detector stops meeting its
+    figure's pattern along each axis (from the curves' means)."""
+    s = _load(results / "robustness" / "summary.json")
+    if s is None:
+        return []
+    lines = [
+        "## Robustness curves (results/robustness)",
+        "",
+        f"`python -m experiments.robustness`: {s['jobs']} runs ({s['errors']} refused by the "
+        f"pipeline), {s['settings']['seeds']} seeds per point; mean over seeds and its 95 % "
+        "interval. Where the detector's mean meets its figure's expected pattern along each "
+        "axis, one setting moved at a time:",
+        "",
+    ]
+    for motion, data in s["motions"].items():
+        lines += [f"### {motion} ({data['pattern']} pattern)", ""]
+        for axis, a in data["axes"].items():
+            b = a["breakdown"]
+            meets = ", ".join(b["detector_meets_pattern_at"]) or "none"
+            fails = ", ".join(b["detector_fails_pattern_at"]) or "none"
+            lines.append(f"- {axis}: meets at {meets}; not at {fails}")
+        lines += ["", f"![{motion}](robustness/{motion}.png)", ""]
     return lines
 
 

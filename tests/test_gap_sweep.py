@@ -249,7 +249,7 @@ def test_a_partial_sweep_says_what_is_done_and_how_to_resume(tmp_path, monkeypat
         return _fake_result(not (settings.family == "narrow" and settings.policy == "detector"))
 
     monkeypatch.setattr(gap_sweep, "run", fake_run)
-    out = tmp_path / "full"
+    out = tmp_path / "gap_sweep_full"
     out.mkdir()
     lines = [json.dumps(_sweep.execute(gap_sweep.gap_job, j)) + "\n" for j in ran]
     # ... and a last line cut short by the kill: ignored, and the file is left as it is.
@@ -281,3 +281,10 @@ def test_a_partial_sweep_says_what_is_done_and_how_to_resume(tmp_path, monkeypat
     resume = f"python -m experiments.gap_sweep {' '.join(argv)} --seed 0 --out {out} --workers"
     assert resume in readme and resume in s["resume_command"]
     assert f"seed {seeds[0]} (layout 0): detector stuck: `{command}`" in readme
+    # results/README.md's section says the same.
+    from experiments._report import _gap_sweep_full_section
+
+    section = "\n".join(_gap_sweep_full_section(tmp_path))
+    assert f"**Partial**: {len(ran)} of {len(jobs)} runs" in section
+    assert "| narrow | 1 of 3 | 0/2 (0.00-0.66) | 1/1 (0.21-1.00) | 1/1 (0.21-1.00) |" in section
+    assert "| gap | 2 of 3 | 2/2 (0.34-1.00) |" in section

@@ -94,6 +94,25 @@ def test_summary_means_and_breakdown():
     }
 
 
+def test_results_readme_says_where_the_detector_stops_meeting_its_pattern(tmp_path):
+    from experiments._report import _robustness_section
+
+    records = [_record("forward", "noise", v, k, r) for v, r in ((8.0, 0.5), (0.0, 1.0), (2.0, 0.9))
+               for k in range(2)]  # fmt: skip
+    summary = {
+        "motions": robustness.summarise(records),
+        "settings": {"seeds": 2},
+        "jobs": len(records),
+        "errors": 0,
+    }
+    (tmp_path / "robustness").mkdir()
+    (tmp_path / "robustness" / "summary.json").write_text(json.dumps(summary))
+    text = "\n".join(_robustness_section(tmp_path))
+    # Points in axis order whatever the record order; the forward pattern is recall >= 0.8.
+    assert "- noise: meets at 0.0, 2.0; not at 8.0" in text
+    assert "![forward](robustness/forward.png)" in text and "6 runs (0 refused" in text
+
+
 @pytest.mark.slow
 def test_a_tiny_grid_end_to_end(tmp_path):
     out = tmp_path / "r"
