@@ -359,19 +359,29 @@ def _robustness_section(results: Path) -> list[str]:
     lines = [
         "## Robustness curves (results/robustness)",
         "",
-        f"`python -m experiments.robustness`: {s['jobs']} runs ({s['errors']} refused by the "
-        f"pipeline), {s['settings']['seeds']} seeds per point; mean over seeds and its 95 % "
-        "interval. Where the detector's mean meets its figure's expected pattern along each "
-        "axis, one setting moved at a time:",
+        f"`{s.get('command', 'python -m experiments.robustness')}`: {s['jobs']} runs "
+        f"({s['errors']} refused by the pipeline), {s['settings']['seeds']} seeds per point; "
+        "mean over seeds and its 95 % interval. Where the detector's mean meets its figure's "
+        "expected pattern along each axis, one setting moved at a time:",
         "",
     ]
+    if not s.get("complete", True):
+        lines[-1:-1] = [
+            f"**Partial**: {s['jobs']} of {s['jobs_planned']} runs (motions "
+            f"{', '.join(s['motions'])} so far); the same command resumes it.",
+            "",
+        ]
     for motion, data in s["motions"].items():
         lines += [f"### {motion} ({data['pattern']} pattern)", ""]
         for axis, a in data["axes"].items():
             b = a["breakdown"]
             meets = ", ".join(b["detector_meets_pattern_at"]) or "none"
             fails = ", ".join(b["detector_fails_pattern_at"]) or "none"
-            lines.append(f"- {axis}: meets at {meets}; not at {fails}")
+            refused = ", ".join(str(v) for v in b.get("refused_at", []))
+            lines.append(
+                f"- {axis}: meets at {meets}; not at {fails}"
+                + (f" (refused by the pipeline at {refused})" if refused else "")
+            )
         lines += ["", f"![{motion}](robustness/{motion}.png)", ""]
     return lines
 

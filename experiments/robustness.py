@@ -47,6 +47,7 @@ from experiments._sweep import (
     Job,
     add_engine_flags,
     engine_from_args,
+    read_runs,
     run_jobs,
     warm_worker,
 )
@@ -339,6 +340,8 @@ def summarise(records: list[dict]) -> dict:
                 "breakdown": {
                     "detector_meets_pattern_at": [k for k, v in meets.items() if v],
                     "detector_fails_pattern_at": [k for k, v in meets.items() if v is False],
+                    # every run of the point refused by the pipeline (counted as failing)
+                    "refused_at": [r["value"] for r in rows if r["errors"] == r["runs"]],
                 },
             }
     return out
@@ -429,6 +432,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--restart", action="store_true", help=f"discard OUT/{RUNS_FILE} and run every job again"
     )
+    ap.add_argument(
+        "--summary-only",
+        action="store_true",
+        help=f"run nothing: write the summary and curves of the runs in OUT/{RUNS_FILE} so far "
+        "(the file is only read)",
+    )
     add_engine_flags(ap)
     args = ap.parse_args(argv)
     try:
@@ -439,24 +448,41 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    if args.restart:
-        (args.out / RUNS_FILE).unlink(missing_ok=True)
     started = time.perf_counter()
-    try:
-        records = run_jobs(
-            robustness_job, jobs, args.out, engine=engine, desc="robustness", group=scene_of
-        )
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
+    if args.summary_only:
+        by_key = {job.key: job for job in jobs}
+        done: dict[str, dict] = {}
+        for r in read_runs(args.out / RUNS_FILE, repair=False):
+            if r["key"] in by_key and not r.get("lost"):
+                done.setdefault(r["key"], r)
+        records = [done[job.key] for job in jobs if job.key in done]
+    else:
+        if args.restart:
+            (args.out / RUNS_FILE).unlink(missing_ok=True)
+        try:
+            records = run_jobs(
+                robustness_job, jobs, args.out, engine=engine, desc="robustness", group=scene_of
+            )
+        except ValueError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+    if not records:
+        print(f"error: no runs of this sweep in {args.out / RUNS_FILE}", file=sys.stderr)
         return 2
     summary = {
+        "complete": len(records) == len(jobs),
+        "jobs_planned": len(jobs),
+        "command": (
+            f"python -m experiments.robustness --seeds {args.seeds} --motions {args.motions} "
+            f"--axes {args.axes} --grid {args.grid} --out {args.out}"
+        ),
         "motions": summarise(records),
         "settings": {
             "seeds": args.seeds,
             "grid": {axis: GRIDS[args.grid][axis] for axis in axes},
             "motions": list(motions),
         },
-        "sweep_seconds": time.perf_counter() - started,
+        "sweep_seconds": None if args.summary_only else time.perf_counter() - started,
         "job_seconds": sum(r["duration_s"] for r in records),
         "jobs": len(records),
         "errors": sum(r["outcome"] == "error" for r in records),

@@ -91,6 +91,7 @@ def test_summary_means_and_breakdown():
     assert s["breakdown"] == {
         "detector_meets_pattern_at": ["0.0"],
         "detector_fails_pattern_at": ["8.0", "9.0"],
+        "refused_at": [9.0],
     }
 
 
