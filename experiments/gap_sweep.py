@@ -496,7 +496,11 @@ def readme(summary: dict, out: Path) -> str:
         lines.append(
             f"- `{p['command']}`: {p['started_utc']}, {p['wall_s'] / 60:.1f} min, "
             f"{p['new_runs']} new runs, {p['where']}"
-            + ("" if p["ended"] else " (stopped part-way)")
+            + (
+                ""
+                if p["ended"]
+                else " (no end recorded: stopped part-way, or still running; timed to its last run)"
+            )
         )
     lines += [
         "",

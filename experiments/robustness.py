@@ -7,10 +7,14 @@ experiment (experiments._harness) is run for --seeds seeds per point; the detect
 baseline and the ground truth are scored on the same frames. Axes:
 
 - ``noise``: additive Gaussian image noise, grey levels;
-- ``speed``: image motion in px/frame of the obstacle's fastest point at the start, turned into
-  the motion's speed by the pinhole model: parallel ``v = u Z / f``, forward ``v = u Z^2 / (f R)``
-  and roll ``omega = u Z / (f R)`` at the obstacle's corner (``R`` its distance from the optical
-  axis), pan and tilt ``omega = u / f`` (``f`` focal length in px, ``Z`` the obstacle distance);
+- ``speed``: image motion in px/frame, the largest over the run of any visible point of the
+  obstacle or the wall (``experiments._harness.predicted_max_image_motion_px``, the figure the
+  pipeline checks against the detector's limit), turned into the motion's speed by bisection
+  from the pinhole model's first guess at the start (parallel ``v = u Z / f``, forward
+  ``v = u Z^2 / (f R)`` and roll ``omega = u Z / (f R)`` at the obstacle's corner, ``R`` its
+  distance from the optical axis, pan and tilt ``omega = u / f``; ``f`` focal length in px,
+  ``Z`` the obstacle distance). A forward run's image motion grows as the camera closes in, so
+  its start's is lower;
 - ``distance``: the obstacle's distance, metres;
 - ``texture``: the obstacle's texture family;
 - ``frames``: the number of frames captured and accumulated.
@@ -106,14 +110,62 @@ def speed_for_image_motion(motion: str, px_per_frame: float, distance_m: float) 
     raise ValueError(f"unknown motion {motion!r}; expected one of {', '.join(MOTIONS)}")
 
 
+def speed_for_max_image_motion(
+    motion: str, px_per_frame: float, settings: _harness.Settings
+) -> float:
+    """The largest speed (m/frame or deg/frame) at which no visible scene point moves more than
+    ``px_per_frame`` px between frames anywhere along the run of ``settings``.
+
+    The image motion is ``experiments._harness.predicted_max_image_motion_px`` of the run's
+    scene and trajectory (geometry only), found to within 1e-9 of the speed by bisection
+    between 0 and a bracket grown from :func:`speed_for_image_motion`.
+    """
+    from dataclasses import replace
+
+    from control.trajectories import default_start_pose
+    from robots.camera import Intrinsics
+    from robots.scene import fig2_scene
+
+    if not (math.isfinite(px_per_frame) and px_per_frame > 0):
+        raise ValueError(f"image motion must be positive, got {px_per_frame!r} px/frame")
+    experiment = _experiment(motion)
+    start = default_start_pose()
+    scene = fig2_scene(
+        camera_start_world_T_camera=start,
+        obstacle_distance_m=settings.obstacle_distance_m,
+        texture=settings.texture,
+        seed=settings.seed,
+        obstacle_size_m=_harness.OBSTACLE_SIZE_M,
+    )
+    intrinsics = Intrinsics.from_fov(settings.width, settings.height, _harness.HFOV_DEG)
+
+    def image_motion(speed: float) -> float:
+        trajectory = _harness.make_trajectory(experiment, replace(settings, speed=speed), start)
+        return _harness.predicted_max_image_motion_px(scene, trajectory.world_T_camera, intrinsics)
+
+    low, high = 0.0, speed_for_image_motion(motion, px_per_frame, settings.obstacle_distance_m)
+    for _ in range(60):
+        if image_motion(high) > px_per_frame:
+            break
+        low, high = high, 2.0 * high
+    else:
+        raise ValueError(f"no {motion} speed moves the image {px_per_frame} px/frame")
+    while high - low > 1e-9 * high:
+        middle = 0.5 * (low + high)
+        if image_motion(middle) > px_per_frame:
+            high = middle
+        else:
+            low = middle
+    return low
+
+
 def settings_at(motion: str, axis: str, value, seed: int) -> _harness.Settings:
     """The experiment's settings with one axis moved to ``value``."""
     base = _harness.Settings(seed=seed, speed=_experiment(motion).speed_default)
     if axis == "noise":
         return _replace(base, noise_sigma_grey=float(value))
     if axis == "speed":
-        speed = speed_for_image_motion(motion, float(value), base.obstacle_distance_m)
-        return _replace(base, speed=speed)
+        return _replace(base, speed=speed_for_max_image_motion(motion, float(value), base))
     if axis == "distance":
         return _replace(base, obstacle_distance_m=float(value))
     if axis == "texture":

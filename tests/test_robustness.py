@@ -44,6 +44,40 @@ def test_speed_moves_the_obstacle_by_the_asked_image_motion():
         speed_for_image_motion("spin", u, z)
 
 
+def test_speed_axis_gives_the_asked_largest_image_motion_over_the_run():
+    base = _harness.Settings()
+    # Parallel: every point at depth Z moves f v / Z, the obstacle's face is the nearest: the
+    # pinhole answer exactly.
+    v = robustness.speed_for_max_image_motion("parallel", 1.5, base)
+    assert v == pytest.approx(speed_for_image_motion("parallel", 1.5, 0.35), rel=1e-6)
+    # Forward: the image moves faster as the camera closes in, so the speed is below the start's
+    # pinhole answer, and it is the largest whose run stays within 2 px/frame.
+    from dataclasses import replace
+
+    from control.trajectories import default_start_pose
+    from robots.scene import fig2_scene
+
+    v = robustness.speed_for_max_image_motion("forward", 2.0, base)
+    assert v < speed_for_image_motion("forward", 2.0, 0.35)
+    start = default_start_pose()
+    scene = fig2_scene(
+        camera_start_world_T_camera=start,
+        obstacle_distance_m=base.obstacle_distance_m,
+        obstacle_size_m=_harness.OBSTACLE_SIZE_M,
+    )
+    experiment = robustness._experiment("forward")
+    k = Intrinsics.from_fov(base.width, base.height, _harness.HFOV_DEG)
+
+    def motion(speed):
+        poses = _harness.make_trajectory(experiment, replace(base, speed=speed), start)
+        return _harness.predicted_max_image_motion_px(scene, poses.world_T_camera, k)
+
+    assert motion(v) <= 2.0 < motion(v * (1 + 1e-6))
+    assert robustness.settings_at("forward", "speed", 2.0, 3).speed == pytest.approx(v)
+    with pytest.raises(ValueError, match="must be positive"):
+        robustness.speed_for_max_image_motion("forward", 0.0, base)
+
+
 def test_mean_interval_is_the_student_t_interval():
     # Two values 1 and 3: mean 2, s = sqrt(2), t(0.975, 1) = 12.7062 (tables): half 12.7062.
     r = mean_interval([1.0, 3.0])
