@@ -369,7 +369,7 @@ def summarise(records: list[dict]) -> dict:
         pattern = _experiment(motion).pattern
         out[motion] = {"pattern": pattern, "axes": {}}
         for axis, points in axes.items():
-            rows, meets = [], {}
+            rows, meets, truth_meets = [], {}, {}
             order = sorted(points.items(), key=lambda kv: float(kv[1][0]["settings"]["value"]))
             for value, rs in points.items() if axis == "texture" else order:
                 ok = [r for r in rs if r["outcome"] != "error"]
@@ -386,6 +386,8 @@ def summarise(records: list[dict]) -> dict:
                     }
                 means = {m: row["detector"][m]["mean"] for m in METRICS}
                 meets[value] = False if row["errors"] == len(rs) else _meets(pattern, means)
+                truth = {m: row["ground_truth"][m]["mean"] for m in METRICS}
+                truth_meets[value] = None if row["errors"] == len(rs) else _meets(pattern, truth)
                 rows.append(row)
             out[motion]["axes"][axis] = {
                 "points": rows,
@@ -394,6 +396,12 @@ def summarise(records: list[dict]) -> dict:
                     "detector_fails_pattern_at": [k for k, v in meets.items() if v is False],
                     # every run of the point refused by the pipeline (counted as failing)
                     "refused_at": [r["value"] for r in rows if r["errors"] == r["runs"]],
+                    # the ground truth's own map against the same pattern (None: a metric the
+                    # truth has no value of, such as the interior danger rate)
+                    "ground_truth_meets_pattern_at": [k for k, v in truth_meets.items() if v],
+                    "ground_truth_fails_pattern_at": [
+                        k for k, v in truth_meets.items() if v is False
+                    ],
                 },
             }
     return out
@@ -426,7 +434,7 @@ def _figure(motion: str, summary: dict):
         x = np.arange(len(points)) if categorical else np.array([p["value"] for p in points], float)
         for i, metric in enumerate(METRICS):
             ax = grid[i, j]
-            for source in SOURCES:
+            for source in ("ground_truth", "dis", "detector"):  # the detector drawn on top
                 cells = [p[source][metric] for p in points]
                 mean = np.array([np.nan if c["mean"] is None else c["mean"] for c in cells])
                 if np.all(np.isnan(mean)):

@@ -126,6 +126,8 @@ def test_summary_means_and_breakdown():
         "detector_meets_pattern_at": ["0.0"],
         "detector_fails_pattern_at": ["8.0", "9.0"],
         "refused_at": [9.0],
+        "ground_truth_meets_pattern_at": ["0.0"],
+        "ground_truth_fails_pattern_at": ["8.0"],
     }
 
 
