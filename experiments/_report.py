@@ -379,9 +379,11 @@ def _robustness_section(results: Path) -> list[str]:
             fails = ", ".join(b["detector_fails_pattern_at"]) or "none"
             refused = ", ".join(str(v) for v in b.get("refused_at", []))
             truth_fails = ", ".join(b.get("ground_truth_fails_pattern_at", []))
+            unknown = ", ".join(b.get("detector_undetermined_at", []))
             lines.append(
                 f"- {axis}: meets at {meets}; not at {fails}"
                 + (f" (refused by the pipeline at {refused})" if refused else "")
+                + (f"; a pattern metric has no value at {unknown}" if unknown else "")
                 + (f"; the ground truth's own map does not either at {truth_fails}"
                    if truth_fails else "")
             )  # fmt: skip

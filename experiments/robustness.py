@@ -370,8 +370,10 @@ def summarise(records: list[dict]) -> dict:
         out[motion] = {"pattern": pattern, "axes": {}}
         for axis, points in axes.items():
             rows, meets, truth_meets = [], {}, {}
-            order = sorted(points.items(), key=lambda kv: float(kv[1][0]["settings"]["value"]))
-            for value, rs in points.items() if axis == "texture" else order:
+            order = list(points.items())  # textures as drawn; numbers ascending
+            if axis != "texture":
+                order.sort(key=lambda kv: float(kv[1][0]["settings"]["value"]))
+            for value, rs in order:
                 ok = [r for r in rs if r["outcome"] != "error"]
                 row = {
                     "value": rs[0]["settings"]["value"],
@@ -394,6 +396,8 @@ def summarise(records: list[dict]) -> dict:
                 "breakdown": {
                     "detector_meets_pattern_at": [k for k, v in meets.items() if v],
                     "detector_fails_pattern_at": [k for k, v in meets.items() if v is False],
+                    # a pattern metric without a value (e.g. a ratio over no flags at all)
+                    "detector_undetermined_at": [k for k, v in meets.items() if v is None],
                     # every run of the point refused by the pipeline (counted as failing)
                     "refused_at": [r["value"] for r in rows if r["errors"] == r["runs"]],
                     # the ground truth's own map against the same pattern (None: a metric the

@@ -116,6 +116,9 @@ def test_summary_means_and_breakdown():
     records = [_record("forward", "noise", 0.0, k, r) for k, r in enumerate((1.0, 0.9))]
     records += [_record("forward", "noise", 8.0, k, r) for k, r in enumerate((0.5, 0.7))]
     records += [_record("forward", "noise", 9.0, k, None, "error") for k in range(2)]
+    records += [_record("forward", "texture", t, 0, 1.0) for t in ("stone", "bark")]
+    textures = robustness.summarise(records)["forward"]["axes"]["texture"]["points"]
+    assert [p["value"] for p in textures] == ["stone", "bark"]  # categories as they come
     s = robustness.summarise(records)["forward"]["axes"]["noise"]
     by = {p["value"]: p for p in s["points"]}
     assert by[0.0]["detector"]["obstacle_danger_recall"]["mean"] == pytest.approx(0.95)
@@ -125,6 +128,7 @@ def test_summary_means_and_breakdown():
     assert s["breakdown"] == {
         "detector_meets_pattern_at": ["0.0"],
         "detector_fails_pattern_at": ["8.0", "9.0"],
+        "detector_undetermined_at": [],
         "refused_at": [9.0],
         "ground_truth_meets_pattern_at": ["0.0"],
         "ground_truth_fails_pattern_at": ["8.0"],
