@@ -319,7 +319,7 @@ def _gap_sweep_full_section(results: Path) -> list[str]:
         "",
     ]
     if not s["complete"]:
-        lines[-1:-1] = [
+        lines += [
             f"**Partial**: {s['jobs_done']} of {s['jobs_planned']} runs; the same command "
             "resumes it.",
             "",
@@ -366,7 +366,7 @@ def _robustness_section(results: Path) -> list[str]:
         "",
     ]
     if not s.get("complete", True):
-        lines[-1:-1] = [
+        lines += [
             f"**Partial**: {s['jobs']} of {s['jobs_planned']} runs (motions "
             f"{', '.join(s['motions'])} so far); the same command resumes it.",
             "",
