@@ -324,6 +324,9 @@ def _accumulate_blocks_kernel(
     gx,
     gy,
     frames,
+    own_index,
+    select_index,
+    select_next,
     half,
     shift,
     flow,
@@ -350,7 +353,8 @@ def _accumulate_blocks_kernel(
     # loops: a division by the runtime ``pool`` per element cost more than all the rest.
     # smoothed (H, N, W), gx and gy (H, F, W): the rows y of every frame side by side, so one
     # image row's data are contiguous (streams that the prefetcher follows).
-    n_frames = gx.shape[1]
+    n_frames = frames.shape[0]
+    n_grad = gx.shape[1]
     n_all = smoothed.shape[1]
     n_phi = cos_phi.shape[0]
     height, width = region.shape
@@ -371,6 +375,15 @@ def _accumulate_blocks_kernel(
     offsets = np.empty((4, width), dtype=np.uint32)  # unsigned: no wraparound test, vectorises
     flat = smoothed.reshape(height * n_all * width)
     row_stride = n_all * width
+    # The selecting gradient (floor and bin) of frame k - 1 at x - shift, when select_index[f]
+    # >= 0: its flat offsets in gx, gy, and the gathered row.
+    grad_offsets = np.empty(width, dtype=np.uint32)
+    next_offsets = np.empty(width, dtype=np.uint32)
+    flat_gx = gx.reshape(height * n_grad * width)
+    flat_gy = gy.reshape(height * n_grad * width)
+    grad_stride = n_grad * width
+    sel_a = np.empty(width, dtype=f32)
+    sel_b = np.empty(width, dtype=f32)
     cf = cos_phi.astype(f32)
     sf = sin_phi.astype(f32)
     c8 = f32(8.0 / 12.0)
@@ -391,6 +404,14 @@ def _accumulate_blocks_kernel(
                 xs = min(max(x + m * shift[0, y, x], 0), width - 1)
                 ys = min(max(y + m * shift[1, y, x], 0), height - 1)
                 offsets[i, x] = ys * row_stride + xs
+        for x in range(width):
+            xs = min(max(x - shift[0, y, x], 0), width - 1)
+            ys = min(max(y - shift[1, y, x], 0), height - 1)
+            grad_offsets[x] = ys * grad_stride + xs
+        for x in range(width):
+            xs = min(max(x + shift[0, y, x], 0), width - 1)
+            ys = min(max(y + shift[1, y, x], 0), height - 1)
+            next_offsets[x] = ys * grad_stride + xs
         for j in range(n_phi):
             c = cf[j]
             s = sf[j]
@@ -403,9 +424,29 @@ def _accumulate_blocks_kernel(
                     f32(shift[1, y, x]) - flow[1, y, x]
                 )
         for f in range(n_frames):
-            a = gx[y, f]
-            b = gy[y, f]
+            a = gx[y, own_index[f]]
+            b = gy[y, own_index[f]]
             k = frames[f]
+            sa = a
+            sb = b
+            if select_index[f] >= 0:
+                base_x = flat_gx[select_index[f] * width :]
+                base_y = flat_gy[select_index[f] * width :]
+                for x in range(width):
+                    sel_a[x] = base_x[grad_offsets[x]]
+                for x in range(width):
+                    sel_b[x] = base_y[grad_offsets[x]]
+                if select_next[f] >= 0:
+                    # The mean of frame k - 1's gradient at x - shift and frame k + 1's at
+                    # x + shift: the texture at -r and +r from the sample, its mean at 0.
+                    next_x = flat_gx[select_next[f] * width :]
+                    next_y = flat_gy[select_next[f] * width :]
+                    for x in range(width):
+                        sel_a[x] = (sel_a[x] + next_x[next_offsets[x]]) * f32(0.5)
+                    for x in range(width):
+                        sel_b[x] = (sel_b[x] + next_y[next_offsets[x]]) * f32(0.5)
+                sa = sel_a
+                sb = sel_b
             # Temporal derivative, 5-frame (half = 2) or 3-frame stencil, of the shifted frames.
             if half == 2:
                 s_m2 = flat[(k - 2) * width :]
@@ -432,10 +473,10 @@ def _accumulate_blocks_kernel(
                 # with gradient A, d/dk (h * I) = -u . grad S - sigma^2 A : Hess S. The
                 # stencil's S_t gets sigma^2 A : Hess S back (A from the coarse flow, the
                 # Hessian by central differences of the smoothed gradients).
-                a_up = gx[y + 1, f]
-                a_dn = gx[y - 1, f]
-                b_up = gy[y + 1, f]
-                b_dn = gy[y - 1, f]
+                a_up = gx[y + 1, own_index[f]]
+                a_dn = gx[y - 1, own_index[f]]
+                b_up = gy[y + 1, own_index[f]]
+                b_dn = gy[y - 1, own_index[f]]
                 cxx = commutator[0, y]
                 cxy = commutator[1, y]
                 cyy = commutator[2, y]
@@ -454,8 +495,8 @@ def _accumulate_blocks_kernel(
                 c0, c1_, c2, c3 = cf[0], cf[1], cf[2], cf[3]
                 s0, s1, s2, s3 = sf[0], sf[1], sf[2], sf[3]
                 for x in range(width):
-                    ax = a[x]
-                    bx = b[x]
+                    ax = sa[x]
+                    bx = sb[x]
                     p0 = c0 * ax + s0 * bx
                     p1 = c1_ * ax + s1 * bx
                     p2 = c2 * ax + s2 * bx
@@ -478,7 +519,7 @@ def _accumulate_blocks_kernel(
                     s = sf[j]
                     vj = v[j]
                     for x in range(width):
-                        p = c * a[x] + s * b[x]
+                        p = c * sa[x] + s * sb[x]
                         vj[x] = p * p
                 for x in range(width):
                     best[x] = v[0, x]
@@ -487,7 +528,7 @@ def _accumulate_blocks_kernel(
                     for x in range(width):
                         best[x] = max(best[x], vj[x])
                 for x in range(width):
-                    mag2 = a[x] * a[x] + b[x] * b[x]
+                    mag2 = sa[x] * sa[x] + sb[x] * sb[x]
                     ok = (reg[x] != 0) & (mag2 >= floor2_32) & (best[x] >= cos2_32 * mag2)
                     keep[x] = f32(n_phi) if ok else f32(-1.0)
                 for jj in range(n_phi):
@@ -625,6 +666,9 @@ def accumulate_blocks(
     rows_first: bool = False,
     noise_gradient_sigma: float = 0.0,
     commutator: np.ndarray | None = None,
+    gradient_index: np.ndarray | None = None,
+    select_index: np.ndarray | None = None,
+    select_next: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sums over frames and ``pool x pool`` pixel blocks of the brightness-constancy products.
 
@@ -661,7 +705,26 @@ def accumulate_blocks(
             for a in (smoothed, gx, gy)
         )
     n_all = smoothed.shape[1]
-    height, width = gx.shape[0], gx.shape[2]
+    height, n_grad, width = gx.shape
+    n_used = len(frames)
+    own = np.arange(n_used) if gradient_index is None else np.asarray(gradient_index)
+    select = np.full(n_used, -1) if select_index is None else np.asarray(select_index)
+    after = np.full(n_used, -1) if select_next is None else np.asarray(select_next)
+    if after.shape != (n_used,) or after.max(initial=-1) >= n_grad:
+        raise ValueError(
+            f"select_next must have one entry per frame ({n_used}) indexing the {n_grad} "
+            f"gradient frames, got {after.tolist()}"
+        )
+    if own.shape != (n_used,) or select.shape != (n_used,):
+        raise ValueError(
+            f"gradient_index and select_index must have one entry per frame ({n_used}), got "
+            f"shapes {own.shape} and {select.shape}"
+        )
+    if n_used and (own.min() < 0 or own.max() >= n_grad or select.max() >= n_grad):
+        raise ValueError(
+            f"gradient_index and select_index must index the {n_grad} gradient frames, got "
+            f"{own.tolist()} and {select.tolist()}"
+        )
     cos_phi, sin_phi = np.cos(phis), np.sin(phis)
     # Axis-aligned directions exactly: g_e = g_x or g_y, no rounding from cos(pi / 2).
     cos_phi[np.abs(cos_phi) < 1e-12] = 0.0
@@ -679,6 +742,9 @@ def accumulate_blocks(
         np.ascontiguousarray(gx, dtype=f32),
         np.ascontiguousarray(gy, dtype=f32),
         np.ascontiguousarray(frames, dtype=np.int64),
+        np.ascontiguousarray(own, dtype=np.int64),
+        np.ascontiguousarray(select, dtype=np.int64),
+        np.ascontiguousarray(after, dtype=np.int64),
         int(half),
         np.ascontiguousarray(shift, dtype=np.int32),
         np.ascontiguousarray(flow, dtype=f32),

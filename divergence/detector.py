@@ -534,8 +534,9 @@ def _accumulate(
     # The shifted samples must be as far from the border as the unshifted ones.
     region = _moments.sampling_region(shift, margin, half)
     frames = np.array(central_frames(n_frames)[::frame_step], dtype=np.int64)
+    gradient_frames, own, select, after = selection_frames(frames)
     smoothed, gx, gy = _filters.smooth_and_gradients(
-        raw, params.smoothing_sigma_px, frames, rows_first=True
+        raw, params.smoothing_sigma_px, gradient_frames, rows_first=True
     )
     blocks = _accumulate_filtered(
         smoothed,
@@ -551,8 +552,32 @@ def _accumulate(
         pool,
         noise_gradient_sigma=noise_gradient_sigma,
         commutator=_commutator_terms(flow, params.smoothing_sigma_px) if commutator else None,
+        gradient_index=own,
+        select_index=select,
+        select_next=after,
     )
     return blocks, region
+
+
+_SELECT_PREVIOUS = True
+_SELECT_PAIR = True
+
+
+def selection_frames(frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The frames whose gradients the accumulation needs, for the central frames ``frames``:
+    ``(gradient_frames, own, select)``, ``gradient_frames`` every frame from ``frames[0] - 1`` to
+    ``frames[-1]``, ``own[f]`` the index there of frame ``frames[f]`` and ``select[f]`` that of
+    frame ``frames[f] - 1``, whose gradient (at ``x - shift``) selects and bins the sample
+    (change 10 of the module docstring)."""
+    frames = np.asarray(frames, dtype=np.int64)
+    none = np.full(len(frames), -1)
+    if not _SELECT_PREVIOUS:
+        return frames, np.arange(len(frames)), none, none
+    first = int(frames[0]) - 1
+    last = int(frames[-1]) + (1 if _SELECT_PAIR else 0)
+    gradient_frames = np.arange(first, last + 1, dtype=np.int64)
+    after = frames + 1 - first if _SELECT_PAIR else none
+    return gradient_frames, frames - first, frames - 1 - first, after
 
 
 def _accumulate_filtered(
@@ -570,11 +595,18 @@ def _accumulate_filtered(
     *,
     noise_gradient_sigma: float = 0.0,
     commutator: np.ndarray | None = None,
+    gradient_index: np.ndarray | None = None,
+    select_index: np.ndarray | None = None,
+    select_next: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`_accumulate`'s sums from frames already filtered (rows-first ``(H, N, W)`` smoothed,
     ``(H, F, W)`` gradients at the central frames ``frames``): the per-frame step that
     :mod:`divergence.stream` also calls, one frame at a time, for its running sums.
     ``commutator``: the ``(3, H, W)`` terms of :func:`_commutator_terms`, or None."""
+    # The floor applies to the gradient that selects: the mean of two frames' has noise
+    # sigma_g / sqrt(2), and the floor is k times the selecting gradient's noise.
+    if select_next is not None and np.any(np.asarray(select_next) >= 0):
+        gradient_floor = gradient_floor * float(np.sqrt(0.5))
     return _moments.accumulate_blocks(
         smoothed,
         gx,
@@ -591,6 +623,9 @@ def _accumulate_filtered(
         rows_first=True,
         noise_gradient_sigma=noise_gradient_sigma,
         commutator=commutator,
+        gradient_index=gradient_index,
+        select_index=select_index,
+        select_next=select_next,
     )
 
 

@@ -410,10 +410,13 @@ class StreamingDetector:
         half = self._half
         idx = [k % self._ring for k in range(k0 - half, k1 + half + 1)]
         smoothed = np.stack([self._smoothed[j] for j in idx], axis=1)  # (H, F + 2 half, W)
-        grad = [k % self._ring for k in range(k0, k1 + 1)]
+        frames = np.arange(half, half + k1 - k0 + 1, dtype=np.int64)
+        # The gradients of the central frames and of the frames before them (the batch's
+        # selection_frames, in window indices: frame `half` is stream frame k0).
+        gradient_frames, own, select, after = _det.selection_frames(frames)
+        grad = [(k0 - half + int(j)) % self._ring for j in gradient_frames]
         gx = np.stack([self._gx[j] for j in grad], axis=1)
         gy = np.stack([self._gy[j] for j in grad], axis=1)
-        frames = np.arange(half, half + len(grad), dtype=np.int64)
         return _det._accumulate_filtered(
             smoothed,
             gx,
@@ -428,6 +431,9 @@ class StreamingDetector:
             2,
             noise_gradient_sigma=self._model.sigma_grad,
             commutator=self._commutator,
+            gradient_index=own,
+            select_index=select,
+            select_next=after,
         )
 
     def _update_sums(self, first: int) -> None:

@@ -18,12 +18,30 @@ PHIS = np.arange(4) * (np.pi / 4)
 
 
 def _reference_blocks(
-    smoothed, gx, gy, frames, half, shift, flow, region, tol_rad, floor, pool, phis=PHIS, eiv=0.0
+    smoothed,
+    gx,
+    gy,
+    frames,
+    half,
+    shift,
+    flow,
+    region,
+    tol_rad,
+    floor,
+    pool,
+    phis=PHIS,
+    eiv=0.0,
+    own=None,
+    select=None,
+    after=None,
 ):
     """Block sums (grid_h, n_phi, N_BLOCK_SUMS, grid_w) by the definition, in float64; ``eiv``:
     sigma_g^2 of the errors-in-variables terms ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` added per
     sample to the sums of g_e y and g_p y (r = flow - shift). With pool 2 the offset moments:
-    each product times dx, dy (and dx dy) of the sample from its block's centre (+-0.5 px)."""
+    each product times dx, dy (and dx dy) of the sample from its block's centre (+-0.5 px).
+    ``own[f]``: the index in gx, gy of frame f's gradient (default f); ``select[f]``: that of the
+    gradient which, taken at ``x - shift``, decides the floor and the bin (default: the own);
+    ``after[f]``: with it, the mean of that and the gradient ``after[f]`` at ``x + shift``."""
     n_phi = len(phis)
     height, width = region.shape
     grid_h, grid_w = -(-height // pool), -(-width // pool)
@@ -34,19 +52,30 @@ def _reference_blocks(
     names = _moments.BLOCK_SUMS
     stencil = {2: {-2: 1 / 12, -1: -8 / 12, 1: 8 / 12, 2: -1 / 12}, 1: {-1: -0.5, 1: 0.5}}[half]
     for f, k in enumerate(frames):
-        a = gx[f].astype(np.float64)
-        b = gy[f].astype(np.float64)
+        a = gx[f if own is None else own[f]].astype(np.float64)
+        b = gy[f if own is None else own[f]].astype(np.float64)
+        sa, sb = a, b
+        if select is not None:
+            ys = np.clip(yy - shift[1], 0, height - 1)
+            xs = np.clip(xx - shift[0], 0, width - 1)
+            sa = gx[select[f]][ys, xs].astype(np.float64)
+            sb = gy[select[f]][ys, xs].astype(np.float64)
+        if after is not None:
+            ys = np.clip(yy + shift[1], 0, height - 1)
+            xs = np.clip(xx + shift[0], 0, width - 1)
+            sa = 0.5 * (sa + gx[after[f]][ys, xs])
+            sb = 0.5 * (sb + gy[after[f]][ys, xs])
         st = np.zeros((height, width))
         for m, weight in stencil.items():
             ys = np.clip(yy + m * shift[1], 0, height - 1)
             xs = np.clip(xx + m * shift[0], 0, width - 1)
             st += weight * smoothed[k + m][ys, xs].astype(np.float64)
-        theta = np.mod(np.arctan2(b, a), np.pi)  # orientation mod pi
+        theta = np.mod(np.arctan2(sb, sa), np.pi)  # orientation mod pi
         step = np.pi / n_phi
         nearest = np.rint(theta / step)
         off = np.abs(theta - nearest * step)
         j_of = nearest.astype(int) % n_phi
-        keep = (region > 0) & (a * a + b * b >= floor**2) & (off <= tol_rad + 1e-12)
+        keep = (region > 0) & (sa * sa + sb * sb >= floor**2) & (off <= tol_rad + 1e-12)
         for j, phi in enumerate(phis):
             c, s = np.cos(phi), np.sin(phi)
             sel = keep & (j_of == j)
@@ -157,6 +186,48 @@ def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift
         if pool == 1 and i >= 7:
             np.testing.assert_array_equal(got[:, :, i], 0.0)
             continue
+        np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
+
+
+@pytest.mark.parametrize(
+    ("half", "pool", "n_phi", "pair"),
+    [(2, 2, 4, False), (2, 2, 4, True), (1, 1, 4, True), (2, 2, 5, True), (1, 2, 3, False)],
+)
+def test_fused_accumulation_selects_by_the_neighbouring_frames_gradients(half, pool, n_phi, pair):
+    # The floor and the bin from frame k - 1's gradient at x - shift (pair: its mean with frame
+    # k + 1's at x + shift), the products from frame k's own (gradients of frames half - 1 ..
+    # N - half, as detector.selection_frames).
+    phis = np.arange(n_phi) * (np.pi / n_phi)
+    height, width, n_frames = 23, 31, 2 * half + 4
+    smoothed, gx, gy, shift, flow, region = _scene(3 + half, height, width, n_frames, 1)
+    frames = np.arange(half, n_frames - half)
+    own = frames - (half - 1)
+    select = own - 1
+    after = own + 1 if pair else None
+    grads = slice(0, len(frames) + 2)
+    tol = np.deg2rad(22.5 if n_phi == 4 else 15.0)
+    args = (smoothed, gx[grads], gy[grads], frames, half, shift, flow, region)
+    got = _moments.accumulate_blocks(
+        *args,
+        phis,
+        3.0,
+        tol,
+        pool,
+        noise_gradient_sigma=1.3,
+        gradient_index=own,
+        select_index=select,
+        select_next=after,
+    )
+    want = _reference_blocks(
+        *args, tol, 3.0, pool, phis, eiv=1.3**2, own=own, select=select, after=after
+    )
+    np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
+    assert want[:, :, 3].sum() > 0.2 * len(frames) * region.sum()
+    # Not the same samples as selecting by the own gradient.
+    same = _reference_blocks(*args[:1], gx[1:], gy[1:], *args[3:], tol, 3.0, pool, phis)
+    assert not np.array_equal(same[:, :, 3], want[:, :, 3])
+    for i in range(_moments.N_BLOCK_SUMS if pool == 2 else 7):
+        scale = np.abs(want[:, :, i]).max()
         np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
 
 

@@ -74,6 +74,20 @@ def _held_flow_reference(frames, stream, levels, speed):
     return d, se, informative, labels
 
 
+def _assert_same_decisions(got, d, se, informative, labels, levels, speed):
+    z = got.thresholds["significance"][0]
+    d_danger, d_caution = levels.thresholds_per_frame(speed)
+    tol = 4 * D_TOL
+    with np.errstate(invalid="ignore"):
+        mag = np.abs(d)
+        tie = (np.abs(mag - z * se) <= tol) | (np.abs(mag + z * se - d_caution) <= tol)
+        tie_d = (np.abs(mag - d_danger) <= tol) | (np.abs(mag - d_caution) <= tol)
+    assert not np.any((got.informative != informative) & ~tie)
+    tie_px = (tie | tie_d).any(axis=0)
+    assert not np.any((got.labels != labels) & ~tie_px)
+    assert (got.informative != informative).sum() <= 1e-4 * informative.size
+
+
 def _assert_close(a, b, tol):
     assert np.array_equal(np.isnan(a), np.isnan(b))
     ok = np.isfinite(a)
@@ -137,8 +151,9 @@ def _check_stream_equals_batch(frames, k_matrix, window, stride, flow_every, par
         d, se, informative, labels = _held_flow_reference(seq, stream, levels, speed)
         _assert_close(got.divergence, d, D_TOL)
         _assert_close(got.stderr, se, D_TOL)
-        np.testing.assert_array_equal(got.informative, informative)
-        np.testing.assert_array_equal(got.labels, labels)
+        # The information test and the labels agree except where the batch's value lies within
+        # the float tolerance of a decision boundary (|D| = z se, |D| + z se = D_caution).
+        _assert_same_decisions(got, d, se, informative, labels, levels, speed)
     assert windows == len(range(0, frames.shape[0] - window + 1, stride))
     assert anchors >= 1 and (flow_every >= frames.shape[0] - window + 1 or anchors >= 2)
 
