@@ -551,7 +551,9 @@ def _accumulate(
         gradient_floor,
         pool,
         noise_gradient_sigma=noise_gradient_sigma,
-        commutator=_commutator_terms(flow, params.smoothing_sigma_px) if commutator else None,
+        commutator=_commutator_terms(flow, params.smoothing_sigma_px, params.window_px)
+        if commutator
+        else None,
         gradient_index=own,
         select_index=select,
         select_next=after,
@@ -629,9 +631,10 @@ def _accumulate_filtered(
     )
 
 
-def _commutator_terms(flow: np.ndarray, sigma_px: float) -> np.ndarray:
+def _commutator_terms(flow: np.ndarray, sigma_px: float, window_px: int = 1) -> np.ndarray:
     """``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` ``(3, H, W)`` float32 of the flow ``(2, H, W)``: its
-    gradient A by central differences, one-sided at the border (change 8 of the module
+    gradient A by central differences, one-sided at the border, averaged over a ``window_px``
+    square (the fit's window: the gradient of the window's affine flow; change 8 of the module
     docstring)."""
     u = np.asarray(flow[0], dtype=np.float32)
     v = np.asarray(flow[1], dtype=np.float32)
@@ -655,6 +658,9 @@ def _commutator_terms(flow: np.ndarray, sigma_px: float) -> np.ndarray:
     np.multiply(d_dx(u), s2, out=out[0])
     np.multiply(d_dy(u) + d_dx(v), s2, out=out[1])
     np.multiply(d_dy(v), s2, out=out[2])
+    if window_px > 1:
+        for plane in out:
+            cv2.blur(plane, (window_px, window_px), dst=plane, borderType=cv2.BORDER_REPLICATE)
     return out
 
 

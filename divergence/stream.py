@@ -373,7 +373,9 @@ class StreamingDetector:
             shift = _moments.rounded_shift(flow)
             too_fast = _moments.faster_than(flow, params.max_image_motion_px)
             if _det._COMMUTATOR:
-                commutator = _det._commutator_terms(flow, params.smoothing_sigma_px)
+                commutator = _det._commutator_terms(
+                    flow, params.smoothing_sigma_px, params.window_px
+                )
         else:
             shift = np.zeros((2, *self._shape), dtype=np.int32)
             flow = np.zeros((2, *self._shape), dtype=np.float32)
