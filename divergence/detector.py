@@ -78,9 +78,8 @@ Method (docs/design.md §4, with four changes argued and measured below)
    local gradient strength, so it reaches the slope. The accumulation adds ``sigma_g^2 r`` per
    sample, with r = w - s from the coarse flow. Measured (calibration study, 4 grey levels, D = 0):
    danger 1.2 -> 0.3 % (brick, translating), 1.9 -> 0.6 % and 2.8 -> 1.2 % (portrait, translating
-   and rolling). What is left comes from the gradient floor: a sample is kept when
-   ``|g + nu| >= g_min``, which favours noise along g, so near the floor ``E[g_e nu_e]`` exceeds
-   sigma_g^2 (not modelled).
+   and rolling). What was left came from the gradient floor and the bin, which favoured noise
+   along g (change 10 removes it).
 7. Light that changes (``photometric_normalisation=True``, off by default: it about doubles the
    detector's time). A gain ``G_k(x)``, affine over the image per frame pair, is measured
    after the coarse pass from the motion-compensated frame differences and divided out before
@@ -98,7 +97,30 @@ Method (docs/design.md §4, with four changes argued and measured below)
    of the smoothed gradients. Measured (1 grey level): brick zooming at 0.005 / frame, coverage
    at 3 stderr 0.944 -> 0.986, at 0.015 / frame 0.878 -> 0.946; bark 0.995 -> 0.999. The camera's
    own blur (pixel area, optics) adds its second moment to sigma^2; the detector does not know
-   it, so that part stays (about 1 / 12 px^2 for area sampling against sigma^2 = 1).
+   it, so that part stays (about 1 / 12 px^2 for area sampling against sigma^2 = 1). A is the
+   coarse flow's gradient averaged over the fit's window (the gradient of the window's affine
+   flow): per-pixel central differences of the coarse flow carry its texture-tied errors into
+   every frame alike (measured, 0.5 grey: brick zooming at 0.015 / frame, coverage at 3 stderr
+   0.952 -> 0.966, the exact A gives 0.982; wall rolling at 0.5 deg / frame, 1 grey, 0.978 ->
+   0.992; full calibration grid, cells missing a target 125 -> 103 of 720).
+10. Selection independent of the regressors' noise. Change 6's correction is the expectation
+   of ``sum g_e (nu . r)`` over the noise, ``sigma_g^2 sum r_e``, only if the samples are kept
+   and binned independently of nu. Kept by ``|g + nu| >= g_min`` and binned by the direction of
+   ``g + nu``, they are not: where the texture is weak (flat faces) the kept samples are those
+   whose noise is large along their gradient, ``E[(g + nu)_e nu_e | kept] >> sigma_g^2``, their
+   flow is pulled towards the integer shift, ``f -> e . s``, and the pull changes across a
+   window with the share of such samples: a false slope of about ``|r| / L``. So the gradient
+   that decides the floor and the bin is another one: the mean of frame k-1's gradient at
+   ``x - s`` and frame k+1's at ``x + s`` (the texture at -r and +r from the sample, so its mean
+   is the sample's own to second order in r), whose noise is independent of frame k's (other
+   frames) and of the temporal derivative's (a smoothed value and the smoothed gradient at the
+   same point are uncorrelated, hence independent for Gaussian noise). The products still use
+   frame k's own gradient. The mean of two frames has noise ``sigma_g / sqrt(2)``, so its floor
+   is ``k sigma_g / sqrt(2)`` (the same Rayleigh exceedance). Measured (calibration study): the
+   wall translating at 0.8 px / frame at 4 grey levels, danger 7.5 -> 0 %, coverage at 3 stderr
+   0.856 -> 1.000; full grid, cells missing a target 187 -> 125 of 720. The single frame k-1
+   (half the gathers) gave 131, and raised the rms D of a noise-free 2.5 px / frame translation
+   by 30 % (the texture at -r only); the pair leaves it within 20 %.
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -111,7 +133,8 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   (``||c||_2^2 = 130 / 144`` for the 5-frame stencil, 1 / 2 for the 3-frame one).
 - Gradient floor: ``g_min = gradient_floor_k * sigma_g``. Pure-noise gradient magnitudes are Rayleigh
   with scale sigma_g, so ``P(|g| > g_min) = exp(-k^2 / 2)`` (1.1 % for k = 3): below the floor the
-  orientation, hence the bin, is noise.
+  orientation, hence the bin, is noise. The floor applies to the gradient that selects (change
+  10: the mean of two frames', noise ``sigma_g / sqrt(2)``), at ``k sigma_g / sqrt(2)``.
 - Noise unknown (``noise_sigma_grey=None``): sigma_n is estimated from the frames by
   :mod:`divergence.noise` (a motion-compensated 4th temporal difference along the coarse shift,
   robust spread; -2.1 % to +1.7 % of the added noise on the procedural families in every cell of

@@ -86,6 +86,30 @@ def test_calibration_targets_hold_on_a_fixed_subset(texture, motion, noise_grey,
     assert metrics["informative_fraction"] >= 0.5
 
 
+# The man-made wall (flat faces, mortar joints: a small informative fraction) where the error
+# model used to fail: translating at 4 grey levels (false danger from samples selected by their
+# own gradient noise: 6 % before the selection by the neighbouring frames' gradients), and
+# rolling at 0.5 deg / frame (the commutator's flow gradient, texture-tied before it was
+# averaged over the window).
+WALL_SUBSET = [
+    ("wall", cal.Motion("translation", 0.8), 4.0, "given"),
+    ("wall", cal.Motion("translation", 1.5), 2.0, "estimated"),
+    ("wall", cal.Motion("roll", 0.5), 1.0, "given"),
+]
+
+
+@pytest.mark.parametrize(("texture", "motion", "noise_grey", "model"), WALL_SUBSET)
+def test_calibration_targets_hold_on_the_wall(texture, motion, noise_grey, model):
+    seq = cal.make_sequence(texture, motion, SETTINGS, PHIS)
+    metrics, z = cal.run_cell(seq, motion, noise_grey, SETTINGS, noise_model=model, noise_seed=7)
+    assert metrics["n"] == z.size > 15_000
+    assert metrics["coverage_3"] >= 0.99
+    assert metrics["coverage_2"] >= 0.95
+    assert metrics["danger_fraction"] <= 0.005
+    assert metrics["caution_fraction"] <= 0.02
+    assert metrics["informative_fraction"] >= 0.1
+
+
 @pytest.mark.parametrize("texture", ["bark", "brick", "stone", "portrait"])
 def test_estimated_noise_is_within_15_percent_of_the_added_noise(texture):
     # Known added noise (Gaussian, then 8-bit rounding: total variance sigma^2 + 1 / 12), from 0.5
