@@ -718,7 +718,13 @@ def run(args: argparse.Namespace) -> dict:
         latest = None
         n_frames = 0
         with tmp["windows.jsonl"].open("w") as jsonl:
-            bar = tqdm(source.frames, total=source.count, unit="frame", file=sys.stderr)
+            bar = tqdm(
+                source.frames,
+                total=source.count,
+                unit="frame",
+                file=sys.stderr,
+                disable=args.no_progress,
+            )
             for image in bar:
                 h0, w0 = image.shape[:2]
                 if size is None:
@@ -832,6 +838,9 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="[grey levels] per-pixel image noise std (default: estimated from the frames)",
+    )
+    parser.add_argument(
+        "--no-progress", action="store_true", help="no progress bar (for scripts and pipelines)"
     )
     return parser
 

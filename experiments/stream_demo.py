@@ -99,6 +99,7 @@ def main(argv: list[str] | None = None, *, worker=None) -> int:
         command = [
             str(clip), "--out", str(tmp / "out"), "--hfov-deg", "30",
             "--danger-ttc-s", f"{DANGER_TTC_S:.4f}", "--caution-ttc-s", f"{CAUTION_TTC_S:.4f}",
+            "--no-progress",
         ]  # fmt: skip
         code = stream.main(command)
         if code:
