@@ -50,6 +50,7 @@ from robots.textures import NAMED_IMAGES, TEXTURE_FAMILIES, check_texture
 from robots.worker import Worker
 
 if TYPE_CHECKING:
+    from experiments.gap_run import GapSettings
     from robots.capture import Capture
 
 # [grey levels] the least noise the detector's error model is told: rendered frames are never
@@ -125,29 +126,38 @@ def parse_size(text: str) -> tuple[int, int]:
     return width, height
 
 
+def add_number_flag(
+    ap: argparse.ArgumentParser, flag: str, *, default: float, metavar: str, help: str
+) -> None:
+    """A float flag whose help (with its unit) ends in its default."""
+    ap.add_argument(
+        flag, type=float, default=default, metavar=metavar, help=f"{help} (default: %(default)s)"
+    )
+
+
 def add_scene_flags(
     ap: argparse.ArgumentParser,
     *,
     out_default: Path,
-    seed: int,
-    texture: str,
-    obstacle_distance_m: float,
-    noise_sigma_grey: float,
+    defaults: Settings | GapSettings,
     obstacle: str = "obstacle",
 ) -> None:
-    """--out, --seed, --texture, --obstacle-distance and --noise: what every experiment takes."""
+    """--out, --seed, --texture, --obstacle-distance and --noise: what every experiment takes.
+
+    ``defaults``: the settings whose seed, texture, obstacle distance and noise are the defaults.
+    """
     ap.add_argument(
         "--out", type=Path, default=out_default, help=f"output folder (default: {out_default})"
     )
     ap.add_argument(
         "--seed",
         type=int,
-        default=seed,
+        default=defaults.seed,
         help="seed of textures and image noise (default: %(default)s)",
     )
     ap.add_argument(
         "--texture",
-        default=texture,
+        default=defaults.texture,
         help=f"{obstacle} texture: a family ({', '.join(TEXTURE_FAMILIES)}), a named photograph "
         f"({', '.join(NAMED_IMAGES)}) or a PNG / JPEG file (default: %(default)s)",
     )
@@ -157,39 +167,40 @@ def add_scene_flags(
         metavar="NAME|PATH",
         help="texture of the wall behind, as --texture (default: stone, brick behind stone)",
     )
-    ap.add_argument(
+    add_number_flag(
+        ap,
         "--obstacle-distance",
-        type=float,
-        default=obstacle_distance_m,
+        default=defaults.obstacle_distance_m,
         metavar="M",
-        help=f"distance from the camera's start to the {obstacle}'s front face, metres "
-        "(default: %(default)s)",
+        help=f"distance from the camera's start to the {obstacle}'s front face, metres",
     )
-    ap.add_argument(
+    add_number_flag(
+        ap,
         "--noise",
-        type=float,
-        default=noise_sigma_grey,
+        default=defaults.noise_sigma_grey,
         metavar="SIGMA",
-        help="additive Gaussian image noise, standard deviation in grey levels 0..255 "
-        "(default: %(default)s)",
+        help="additive Gaussian image noise, standard deviation in grey levels 0..255",
     )
 
 
-def check_scene_values(
-    *, texture: str, obstacle_distance_m: float, noise_sigma_grey: float
-) -> None:
-    """ValueError for a bad texture, obstacle distance or noise level (every experiment's check)."""
-    check_texture(texture)
-    if not (math.isfinite(obstacle_distance_m) and obstacle_distance_m > 0):
+def check_scene_values(settings: Settings | GapSettings) -> None:
+    """ValueError for a bad texture, obstacle distance, noise level or background texture.
+
+    Every experiment's check of the scene settings it shares (:func:`add_scene_flags`).
+    """
+    check_texture(settings.texture)
+    distance = settings.obstacle_distance_m
+    if not (math.isfinite(distance) and distance > 0):
         raise ValueError(
-            "obstacle distance must be positive (in front of the camera), got "
-            f"{obstacle_distance_m!r} m"
+            f"obstacle distance must be positive (in front of the camera), got {distance!r} m"
         )
-    if not (math.isfinite(noise_sigma_grey) and noise_sigma_grey >= 0):
+    noise = settings.noise_sigma_grey
+    if not (math.isfinite(noise) and noise >= 0):
         raise ValueError(
-            "noise must be a non-negative standard deviation in grey levels, got "
-            f"{noise_sigma_grey!r}"
+            f"noise must be a non-negative standard deviation in grey levels, got {noise!r}"
         )
+    if settings.background_texture is not None:
+        check_texture(settings.background_texture)
 
 
 def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
@@ -200,26 +211,19 @@ def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     d = Settings()
-    add_scene_flags(
-        ap,
-        out_default=Path("results") / experiment.name,
-        seed=d.seed,
-        texture=d.texture,
-        obstacle_distance_m=d.obstacle_distance_m,
-        noise_sigma_grey=d.noise_sigma_grey,
-    )
+    add_scene_flags(ap, out_default=Path("results") / experiment.name, defaults=d)
     ap.add_argument(
         "--frames",
         type=int,
         default=d.frames,
         help="number of frames captured (default: %(default)s)",
     )
-    ap.add_argument(
+    add_number_flag(
+        ap,
         "--speed",
-        type=float,
         default=experiment.speed_default,
         metavar="S",
-        help=f"camera speed, {experiment.speed_unit} (default: %(default)s)",
+        help=f"camera speed, {experiment.speed_unit}",
     )
     ap.add_argument(
         "--size",
@@ -270,13 +274,7 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
 def check_settings(settings: Settings) -> None:
     """ValueError naming the first bad setting (before anything is rendered)."""
-    check_scene_values(
-        texture=settings.texture,
-        obstacle_distance_m=settings.obstacle_distance_m,
-        noise_sigma_grey=settings.noise_sigma_grey,
-    )
-    if settings.background_texture is not None:
-        check_texture(settings.background_texture)
+    check_scene_values(settings)
     if settings.frames < 5:
         raise ValueError(
             "frames must be at least 5 (the detector needs 3, plus a margin), got "

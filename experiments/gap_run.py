@@ -38,6 +38,7 @@ from divergence.ground_truth import accumulated_divergence, ground_truth_labels
 from divergence.hazard import HazardLevels, hazard_image
 from experiments._harness import (
     HFOV_DEG,
+    add_number_flag,
     add_scene_flags,
     add_verbose_flag,
     add_video_flags,
@@ -50,7 +51,6 @@ from experiments._harness import (
 from robots.camera import Intrinsics
 from robots.layouts import FAMILIES, draw_layout
 from robots.scene import Scene, gap_scene
-from robots.textures import check_texture
 from robots.worker import Worker
 
 POLICIES = ("detector", "dis", "straight", "oracle")  # oracle: the ground-truth hazard map
@@ -86,13 +86,7 @@ class GapSettings:
     navigation: NavigationParams = field(default_factory=NavigationParams)
 
     def __post_init__(self) -> None:
-        check_scene_values(
-            texture=self.texture,
-            obstacle_distance_m=self.obstacle_distance_m,
-            noise_sigma_grey=self.noise_sigma_grey,
-        )
-        if self.background_texture is not None:
-            check_texture(self.background_texture)
+        check_scene_values(self)
         if self.policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
         if not (math.isfinite(self.gap_width_m) and self.gap_width_m > 0):
@@ -557,29 +551,21 @@ def parser() -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    add_scene_flags(
+    add_scene_flags(ap, out_default=Path("results/gap_run"), defaults=d, obstacle="slab")
+    add_number_flag(
         ap,
-        out_default=Path("results/gap_run"),
-        seed=d.seed,
-        texture=d.texture,
-        obstacle_distance_m=d.obstacle_distance_m,
-        noise_sigma_grey=d.noise_sigma_grey,
-        obstacle="slab",
-    )
-    ap.add_argument(
         "--gap-width",
-        type=float,
         default=d.gap_width_m,
         metavar="M",
-        help="gap between the slabs' inner edges, metres (default: %(default)s)",
+        help="gap between the slabs' inner edges, metres",
     )
-    ap.add_argument(
+    add_number_flag(
+        ap,
         "--gap-offset",
-        type=float,
         default=d.gap_offset_m,
         metavar="M",
         help="lateral offset of the gap's centre from the start heading, metres, positive to the "
-        "camera's left (default: %(default)s)",
+        "camera's left",
     )
     ap.add_argument(
         "--policy",
