@@ -4,8 +4,8 @@ The steps are the table :data:`STEPS`, in the order of results/README.md: the th
 (experiments.theory), the single-motion experiments of Figs. 3-6 (forward, parallel, pan, tilt,
 roll, pan while moving forward), Figs. 3-6 again on the `wall` texture and on the portrait
 photograph (results/textures/), the gap run of Figs. 7-9, the error model's calibration study
-(divergence.calibration, default grid), the detector-vs-DIS speed benchmark, the streaming
-command on a rendered clip (experiments.stream_demo) and the Monte Carlo gap sweep; then
+(divergence.calibration, default grid), the streaming command on a rendered clip
+(experiments.stream_demo), the detector-vs-DIS speed benchmark and the Monte Carlo gap sweep; then
 results/README.md, a table of every experiment's metrics against its expected pattern, with the
 figures.
 
@@ -125,7 +125,7 @@ def _stream(results: Path, worker) -> str:
     from experiments import stream_demo
 
     out = results / "stream"
-    _checked("stream", stream_demo.main(["--out", str(out)]))
+    _checked("stream", stream_demo.main(["--out", str(out)], worker=worker))
     return f"stream: the streaming command on a rendered clip; wrote {out}"
 
 
@@ -158,9 +158,8 @@ def steps(*, sweep_runs: int = 20) -> tuple[Step, ...]:
         ),
         Step("gap_run", _gap_run, rig=True),
         Step("calibration", _calibration),
+        Step("stream", _stream, rig=True),
         Step("benchmark", _benchmark, alone=True),
-        # Alone: it opens an EGL client of its own, and a process holds one at a time.
-        Step("stream", _stream, alone=True),
         Step("gap_sweep", _gap_sweep(sweep_runs), alone=True),
     )
 
