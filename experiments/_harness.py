@@ -25,14 +25,16 @@ import io
 import json
 import math
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from control import trajectories
 from divergence.baseline import detect_dis
-from divergence.detector import Detection, DetectorParams, central_frames, detect
+from divergence.detection import Detection
+from divergence.detector import DetectorParams, central_frames, detect
 from divergence.files import write_bytes_atomically
 from divergence.ground_truth import (
     accumulated_divergence,
@@ -41,12 +43,20 @@ from divergence.ground_truth import (
     ground_truth_labels,
 )
 from divergence.hazard import HazardLevels, hazard_image, hazard_score
-from divergence.scoring import score_hazard_map
+from divergence.scoring import interior, score_hazard_map
 from robots.camera import Intrinsics
 from robots.scene import Scene, fig2_scene
 from robots.textures import NAMED_IMAGES, TEXTURE_FAMILIES, check_texture
 from robots.worker import Worker
 
+if TYPE_CHECKING:
+    from experiments.gap_run import GapSettings
+    from robots.capture import Capture
+
+# [grey levels] the least noise the detector's error model is told: rendered frames are never
+# exact (the renderer's samples are 8-bit RGB before the grey average), so --noise 0 must not
+# tell the model they are. Used by every experiment (detector_noise_sigma).
+NOISE_FLOOR_GREY = 0.5
 CRUISE_SPEED_M_PER_FRAME = 0.003  # [m/frame] the robot's forward speed: the hazard levels' speed
 HFOV_DEG = 30.0  # [deg] the paper's camera: about 30 x 20 degrees
 MIN_CLEARANCE_M = 0.05  # [m] the camera must stay this far from the obstacle's face
@@ -93,7 +103,7 @@ class Settings:
     background_texture: str | None = None  # wall texture; None: stone (brick behind stone)
     obstacle_distance_m: float = 0.35  # [m] camera start to the obstacle's front face
     frames: int = 24  # [-] frames captured
-    speed: float = 0.003  # [m/frame] or [deg/frame], as the motion's unit
+    speed: float | None = None  # [m/frame] or [deg/frame]; None: the experiment's speed_default
     noise_sigma_grey: float = 1.0  # [grey levels] additive Gaussian sensor noise
     width: int = 320  # [px]
     height: int = 210  # [px]
@@ -116,29 +126,38 @@ def parse_size(text: str) -> tuple[int, int]:
     return width, height
 
 
+def add_number_flag(
+    ap: argparse.ArgumentParser, flag: str, *, default: float, metavar: str, help: str
+) -> None:
+    """A float flag whose help (with its unit) ends in its default."""
+    ap.add_argument(
+        flag, type=float, default=default, metavar=metavar, help=f"{help} (default: %(default)s)"
+    )
+
+
 def add_scene_flags(
     ap: argparse.ArgumentParser,
     *,
     out_default: Path,
-    seed: int,
-    texture: str,
-    obstacle_distance_m: float,
-    noise_sigma_grey: float,
+    defaults: Settings | GapSettings,
     obstacle: str = "obstacle",
 ) -> None:
-    """--out, --seed, --texture, --obstacle-distance and --noise: the flags every experiment takes."""
+    """--out, --seed, --texture, --obstacle-distance and --noise: what every experiment takes.
+
+    ``defaults``: the settings whose seed, texture, obstacle distance and noise are the defaults.
+    """
     ap.add_argument(
         "--out", type=Path, default=out_default, help=f"output folder (default: {out_default})"
     )
     ap.add_argument(
         "--seed",
         type=int,
-        default=seed,
+        default=defaults.seed,
         help="seed of textures and image noise (default: %(default)s)",
     )
     ap.add_argument(
         "--texture",
-        default=texture,
+        default=defaults.texture,
         help=f"{obstacle} texture: a family ({', '.join(TEXTURE_FAMILIES)}), a named photograph "
         f"({', '.join(NAMED_IMAGES)}) or a PNG / JPEG file (default: %(default)s)",
     )
@@ -148,35 +167,40 @@ def add_scene_flags(
         metavar="NAME|PATH",
         help="texture of the wall behind, as --texture (default: stone, brick behind stone)",
     )
-    ap.add_argument(
+    add_number_flag(
+        ap,
         "--obstacle-distance",
-        type=float,
-        default=obstacle_distance_m,
+        default=defaults.obstacle_distance_m,
         metavar="M",
-        help=f"distance from the camera's start to the {obstacle}'s front face, metres (default: %(default)s)",
+        help=f"distance from the camera's start to the {obstacle}'s front face, metres",
     )
-    ap.add_argument(
+    add_number_flag(
+        ap,
         "--noise",
-        type=float,
-        default=noise_sigma_grey,
+        default=defaults.noise_sigma_grey,
         metavar="SIGMA",
-        help="additive Gaussian image noise, standard deviation in grey levels 0..255 (default: %(default)s)",
+        help="additive Gaussian image noise, standard deviation in grey levels 0..255",
     )
 
 
-def check_scene_values(
-    *, texture: str, obstacle_distance_m: float, noise_sigma_grey: float
-) -> None:
-    """ValueError for a bad texture, obstacle distance or noise level (shared by every experiment)."""
-    check_texture(texture)
-    if not (math.isfinite(obstacle_distance_m) and obstacle_distance_m > 0):
+def check_scene_values(settings: Settings | GapSettings) -> None:
+    """ValueError for a bad texture, obstacle distance, noise level or background texture.
+
+    Every experiment's check of the scene settings it shares (:func:`add_scene_flags`).
+    """
+    check_texture(settings.texture)
+    distance = settings.obstacle_distance_m
+    if not (math.isfinite(distance) and distance > 0):
         raise ValueError(
-            f"obstacle distance must be positive (in front of the camera), got {obstacle_distance_m!r} m"
+            f"obstacle distance must be positive (in front of the camera), got {distance!r} m"
         )
-    if not (math.isfinite(noise_sigma_grey) and noise_sigma_grey >= 0):
+    noise = settings.noise_sigma_grey
+    if not (math.isfinite(noise) and noise >= 0):
         raise ValueError(
-            f"noise must be a non-negative standard deviation in grey levels, got {noise_sigma_grey!r}"
+            f"noise must be a non-negative standard deviation in grey levels, got {noise!r}"
         )
+    if settings.background_texture is not None:
+        check_texture(settings.background_texture)
 
 
 def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
@@ -187,26 +211,19 @@ def parser(experiment: Experiment, description: str) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     d = Settings()
-    add_scene_flags(
-        ap,
-        out_default=Path("results") / experiment.name,
-        seed=d.seed,
-        texture=d.texture,
-        obstacle_distance_m=d.obstacle_distance_m,
-        noise_sigma_grey=d.noise_sigma_grey,
-    )
+    add_scene_flags(ap, out_default=Path("results") / experiment.name, defaults=d)
     ap.add_argument(
         "--frames",
         type=int,
         default=d.frames,
         help="number of frames captured (default: %(default)s)",
     )
-    ap.add_argument(
+    add_number_flag(
+        ap,
         "--speed",
-        type=float,
         default=experiment.speed_default,
         metavar="S",
-        help=f"camera speed, {experiment.speed_unit} (default: %(default)s)",
+        help=f"camera speed, {experiment.speed_unit}",
     )
     ap.add_argument(
         "--size",
@@ -257,45 +274,35 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
 def check_settings(settings: Settings) -> None:
     """ValueError naming the first bad setting (before anything is rendered)."""
-    check_scene_values(
-        texture=settings.texture,
-        obstacle_distance_m=settings.obstacle_distance_m,
-        noise_sigma_grey=settings.noise_sigma_grey,
-    )
-    if settings.background_texture is not None:
-        check_texture(settings.background_texture)
+    check_scene_values(settings)
     if settings.frames < 5:
         raise ValueError(
-            f"frames must be at least 5 (the detector needs 3, plus a margin), got {settings.frames}"
+            "frames must be at least 5 (the detector needs 3, plus a margin), got "
+            f"{settings.frames}"
         )
-    if not (math.isfinite(settings.speed) and settings.speed > 0):
+    if settings.speed is not None and not (math.isfinite(settings.speed) and settings.speed > 0):
         raise ValueError(f"speed must be positive and finite, got {settings.speed!r}")
 
 
 def make_trajectory(
     experiment: Experiment, settings: Settings, start: np.ndarray
 ) -> trajectories.CameraTrajectory:
-    n = settings.frames
-    s = settings.speed
-    if experiment.motion == "forward":
-        return trajectories.forward(start, n_frames=n, speed_m_per_frame=s)
-    if experiment.motion == "parallel":
-        return trajectories.parallel(start, n_frames=n, speed_m_per_frame=s)
-    rad = math.radians(s)
-    if experiment.motion == "pan":
-        return trajectories.pan(start, n_frames=n, speed_rad_per_frame=rad)
-    if experiment.motion == "tilt":
-        return trajectories.tilt(start, n_frames=n, speed_rad_per_frame=rad)
-    if experiment.motion == "roll":
-        return trajectories.roll(start, n_frames=n, speed_rad_per_frame=rad)
+    """The experiment's camera path: its single motion, or pan_forward's pan and forward at once."""
     if experiment.motion == "pan_forward":
         return trajectories.compose(
             start,
-            n_frames=n,
+            n_frames=settings.frames,
             forward_m_per_frame=settings.forward_speed_m_per_frame,
-            pan_rad_per_frame=rad,
+            pan_rad_per_frame=math.radians(settings.speed),
         )
-    raise ValueError(f"unknown motion {experiment.motion!r}")
+    return trajectories.single_motion(
+        experiment.motion, start, n_frames=settings.frames, speed=settings.speed
+    )
+
+
+def detector_noise_sigma(noise_sigma_grey: float) -> float:
+    """[grey levels] the noise the detector is told: the added noise, at least NOISE_FLOOR_GREY."""
+    return max(noise_sigma_grey, NOISE_FLOOR_GREY)
 
 
 def known_speed_m_per_frame(twists: np.ndarray) -> float:
@@ -379,28 +386,23 @@ def check_trajectory(
     closest = face_x - traj.world_T_camera[:, 0, 3].max()
     if closest < MIN_CLEARANCE_M:
         raise ValueError(
-            f"the camera would come within {closest:.3f} m of the obstacle's face (at least {MIN_CLEARANCE_M} m "
-            f"needed): obstacle distance {settings.obstacle_distance_m} m is too short for {settings.frames} frames "
+            f"the camera would come within {closest:.3f} m of the obstacle's face (at least "
+            f"{MIN_CLEARANCE_M} m "
+            f"needed): obstacle distance {settings.obstacle_distance_m} m is too short for "
+            f"{settings.frames} frames "
             f"at {settings.speed} per frame"
         )
     motion = predicted_max_image_motion_px(scene, traj.world_T_camera, intrinsics)
     if motion > params.max_image_motion_px:
         raise ValueError(
             f"the image would move up to {motion:.2f} px per frame, more than the detector handles "
-            f"({params.max_image_motion_px} px/frame): lower --speed or increase --obstacle-distance"
+            f"({params.max_image_motion_px} px/frame): lower --speed or increase "
+            "--obstacle-distance"
         )
     return motion
 
 
-# ------------------------------------------------------------------------------------ masks and scores
-
-
-def _erode(mask: np.ndarray, radius: int) -> np.ndarray:
-    import cv2
-
-    size = 2 * radius + 1
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
-    return cv2.erode(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_REPLICATE).astype(bool)
+# ---------------------------------------------------------------------------- masks and scores
 
 
 def boundary_margin_px(params: DetectorParams) -> int:
@@ -422,8 +424,8 @@ def region_masks(
     least ``margin_px`` from any other label; likewise the background (the wall).
     """
     seg = segmentation[frames]
-    obstacle = _erode((seg > 0).all(axis=0), margin_px)
-    background = _erode((seg == 0).all(axis=0), margin_px)
+    obstacle = interior((seg > 0).all(axis=0), margin_px)
+    background = interior((seg == 0).all(axis=0), margin_px)
     return obstacle, background
 
 
@@ -576,27 +578,74 @@ def _divergence_figure(
 # ------------------------------------------------------------------------------------ the run
 
 
+@dataclass(frozen=True)
+class ExperimentResult:
+    """What one experiment run found (:func:`run`); :func:`write_outputs` writes it."""
+
+    experiment: Experiment
+    metrics: dict  # metrics.json's content: settings, scores, checks, verdict ("passed")
+    scene: Scene
+    capture: Capture  # the rendered sequence with its depth, labels and twists
+    frames: np.ndarray  # (N, H, W) float32 grey levels with the sensor noise: the detectors' input
+    detection: Detection  # the detector's output
+    baseline: Detection  # the DIS baseline's output
+    truth: np.ndarray  # (n_phi, H, W) ground-truth D_phi [1/frame], NaN where undefined
+    truth_labels: np.ndarray  # (H, W) hazard labels of the ground truth
+    speed_m_per_frame: float  # [m/frame] the speed the hazard levels are measured at
+    levels: HazardLevels
+
+    @property
+    def passed(self) -> bool:
+        """Every check of the figure's expected pattern holds."""
+        return bool(self.metrics["passed"])
+
+
 def run(
     experiment: Experiment,
     settings: Settings,
-    out: Path,
     *,
     progress: bool = False,
     worker: Worker | None = None,
-    video: Path | None = None,
-    gui: bool = False,
-) -> dict:
-    """Run one experiment end to end and write its outputs into ``out``; returns metrics.
+) -> ExperimentResult:
+    """Run one experiment: render, detect, score against the ground truth. Writes nothing.
 
-    worker: a warm :class:`robots.worker.Worker` to capture in (same outputs as without one).
-    ``video``: also write experiments._video's three-panel video there; ``gui``: replay the run
-    in PyBullet's GUI (needs a display).
+    Parameters
+    ----------
+    experiment : Experiment
+        The motion, the figure and the pattern expected of it.
+    settings : Settings
+        The scene, the camera and the noise; ``speed`` None is the experiment's ``speed_default``.
+    progress : bool
+        Show a progress bar of the capture.
+    worker : robots.worker.Worker, optional
+        A warm worker to capture in (the same result as without one).
+
+    Returns
+    -------
+    ExperimentResult
+        The metrics (what metrics.json holds) and the arrays they were computed from;
+        :func:`write_outputs` writes the images, figures and metrics.json.
+
+    Raises
+    ------
+    ValueError
+        Before anything is rendered, for a bad setting, a camera path that comes too close to
+        the obstacle or image motion the detector cannot follow; after, if a detector refuses.
+
+    Examples
+    --------
+    ``result = run(forward.EXPERIMENT, Settings())`` (``from experiments import forward``)
+    renders and scores Fig. 3 in several seconds; ``result.metrics["obstacle_danger_recall"]``
+    is the recall it checks (>= 0.8), and ``write_outputs(result, Path("results/forward"))``
+    writes it.
     """
     from robots.capture import capture
 
+    if settings.speed is None:
+        settings = replace(settings, speed=experiment.speed_default)
     check_settings(settings)
     intrinsics = Intrinsics.from_fov(settings.width, settings.height, HFOV_DEG)
-    params = DetectorParams(noise_sigma_grey=max(settings.noise_sigma_grey, 0.5))
+    params = DetectorParams(noise_sigma_grey=detector_noise_sigma(settings.noise_sigma_grey))
     start = trajectories.default_start_pose()
     scene = fig2_scene(
         camera_start_world_T_camera=start,
@@ -692,28 +741,50 @@ def run(
         "passed": all(c["passed"] for c in checks),
     }
 
+    return ExperimentResult(
+        experiment=experiment,
+        metrics=metrics,
+        scene=scene,
+        capture=cap,
+        frames=frames,
+        detection=detection,
+        baseline=baseline,
+        truth=truth,
+        truth_labels=truth_labels,
+        speed_m_per_frame=speed,
+        levels=levels,
+    )
+
+
+def write_outputs(result: ExperimentResult, out: Path) -> None:
+    """Write a run's images and figures into ``out``, then its metrics.json (each atomically).
+
+    scene.png (the first frame), hazard.png, ground_truth_hazard.png, baseline_hazard.png,
+    figure.png (all of them with the max |D_phi| maps) and divergence.png (D_phi per direction).
+    """
+    import matplotlib.pyplot as plt
+
+    experiment, detection, baseline = result.experiment, result.detection, result.baseline
+    d_danger, _ = result.levels.thresholds_per_frame(result.speed_m_per_frame)
     score_maps = {
         "detector max|D_phi|": hazard_score(detection.divergence, detection.informative),
-        "ground truth max|D_phi|": hazard_score(truth),
+        "ground truth max|D_phi|": hazard_score(result.truth),
         "DIS baseline max|D_phi|": hazard_score(baseline.divergence, baseline.informative),
     }
-    d_danger, _ = levels.thresholds_per_frame(speed)
     fig = _summary_figure(
         experiment,
-        cap.rgb[0],
+        result.capture.rgb[0],
         {
             "detector hazard map": detection.labels,
-            "ground-truth hazard map": truth_labels,
+            "ground-truth hazard map": result.truth_labels,
             "DIS baseline hazard map": baseline.labels,
         },
         score_maps,
         2.0 * d_danger,
     )
-    import matplotlib.pyplot as plt
-
-    write_png(out / "scene.png", cap.rgb[0])
+    write_png(out / "scene.png", result.capture.rgb[0])
     write_png(out / "hazard.png", hazard_image(detection.labels))
-    write_png(out / "ground_truth_hazard.png", hazard_image(truth_labels))
+    write_png(out / "ground_truth_hazard.png", hazard_image(result.truth_labels))
     write_png(out / "baseline_hazard.png", hazard_image(baseline.labels))
     write_figure(out / "figure.png", fig)
     plt.close(fig)
@@ -721,7 +792,7 @@ def run(
         experiment,
         {
             "detector": np.where(detection.informative, detection.divergence, np.nan),
-            "ground truth": truth,
+            "ground truth": result.truth,
             "DIS": np.where(baseline.informative, baseline.divergence, np.nan),
         },
         detection.phis,
@@ -729,15 +800,7 @@ def run(
     )
     write_figure(out / "divergence.png", fig)
     plt.close(fig)
-    write_json(out / "metrics.json", metrics)
-    if video is not None or gui:
-        from experiments import _video
-
-        if video is not None:
-            _video.write_video(video, scene, cap, frames, speed, levels, worker=worker)
-        if gui:
-            _video.replay_gui(scene, cap.q)
-    return metrics
+    write_json(out / "metrics.json", result.metrics)
 
 
 def summary_line(experiment: Experiment, out: Path) -> str:
@@ -774,24 +837,35 @@ def main(
             from experiments._video import check_gui
 
             check_gui()
-        metrics = run(
-            experiment,
-            settings,
-            args.out,
-            progress=sys.stderr.isatty(),
-            video=args.video,
-            gui=args.gui,
-            worker=worker,
-        )
+        result = run(experiment, settings, progress=sys.stderr.isatty(), worker=worker)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    write_outputs(result, args.out)
+    if args.video is not None or args.gui:
+        from experiments import _video
+
+        if args.video is not None:
+            _video.write_video(
+                args.video,
+                result.scene,
+                result.capture,
+                result.frames,
+                result.speed_m_per_frame,
+                result.levels,
+                worker=worker,
+            )
+        if args.gui:
+            _video.replay_gui(result.scene, result.capture.q)
+    metrics = result.metrics
     for check in metrics["expected"]:
         mark = "ok  " if check["passed"] else "FAIL"
         print(
-            f"{mark} {check['metric']} = {check['value']} ({check['comparison']} {check['threshold']})"
+            f"{mark} {check['metric']} = {check['value']} ({check['comparison']} "
+            f"{check['threshold']})"
         )
     print(
-        f"{experiment.name}: {'reproduced' if metrics['passed'] else 'NOT reproduced'}; wrote {args.out}"
+        f"{experiment.name}: {'reproduced' if metrics['passed'] else 'NOT reproduced'}; wrote "
+        f"{args.out}"
     )
     return 0
