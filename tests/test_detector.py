@@ -19,6 +19,7 @@ from divergence.detector import (
     derived_thresholds,
     detect,
     error_model,
+    selection_frames,
 )
 from divergence.hazard import Hazard, HazardLevels
 
@@ -392,3 +393,15 @@ def test_pyramid_level_one_keeps_the_layout_and_the_accuracy(tex):
     assert ok[:, INTERIOR[0], INTERIOR[1]].mean() > 0.9
     assert np.median(np.abs(det.divergence[ok] - d_true)) / d_true < 0.15
     assert _fractions(det.labels[INTERIOR])[Hazard.DANGER] > 0.95
+
+
+def test_selection_frames_index_each_central_frame_and_its_neighbours():
+    # Change 10: the gradients of frames k - 1, k and k + 1 for every central frame k.
+    for n_frames, step in ((24, 1), (24, 2), (4, 1)):
+        frames = np.array(central_frames(n_frames)[::step])
+        grads, own, select, after = selection_frames(frames)
+        np.testing.assert_array_equal(grads, np.arange(frames[0] - 1, frames[-1] + 2))
+        np.testing.assert_array_equal(grads[own], frames)
+        np.testing.assert_array_equal(grads[select], frames - 1)
+        np.testing.assert_array_equal(grads[after], frames + 1)
+        assert grads.min() >= 0 and grads.max() < n_frames

@@ -35,6 +35,7 @@ def _reference_blocks(
     own=None,
     select=None,
     after=None,
+    commutator=None,
 ):
     """Block sums (grid_h, n_phi, N_BLOCK_SUMS, grid_w) by the definition, in float64; ``eiv``:
     sigma_g^2 of the errors-in-variables terms ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` added per
@@ -42,7 +43,10 @@ def _reference_blocks(
     each product times dx, dy (and dx dy) of the sample from its block's centre (+-0.5 px).
     ``own[f]``: the index in gx, gy of frame f's gradient (default f); ``select[f]``: that of the
     gradient which, taken at ``x - shift``, decides the floor and the bin (default: the own);
-    ``after[f]``: with it, the mean of that and the gradient ``after[f]`` at ``x + shift``."""
+    ``after[f]``: with it, the mean of that and the gradient ``after[f]`` at ``x + shift``.
+    ``commutator``: ``(3, H, W)`` terms ``(c_xx, c_xy, c_yy)`` added to the temporal derivative
+    times the Hessian of the smoothed frame by central differences of its gradients,
+    ``c_xx d(g_x)/dx + c_xy (d(g_x)/dy + d(g_y)/dx) / 2 + c_yy d(g_y)/dy``."""
     n_phi = len(phis)
     height, width = region.shape
     grid_h, grid_w = -(-height // pool), -(-width // pool)
@@ -71,6 +75,14 @@ def _reference_blocks(
             ys = np.clip(yy + m * shift[1], 0, height - 1)
             xs = np.clip(xx + m * shift[0], 0, width - 1)
             st += weight * smoothed[k + m][ys, xs].astype(np.float64)
+        if commutator is not None:
+            hxx = np.zeros((height, width))
+            hyy = np.zeros((height, width))
+            hxy = np.zeros((height, width))
+            hxx[:, 1:-1] = (a[:, 2:] - a[:, :-2]) / 2
+            hyy[1:-1] = (b[2:] - b[:-2]) / 2
+            hxy[1:-1, 1:-1] = ((a[2:, 1:-1] - a[:-2, 1:-1]) + (b[1:-1, 2:] - b[1:-1, :-2])) / 4
+            st += commutator[0] * hxx + commutator[1] * hxy + commutator[2] * hyy
         theta = np.mod(np.arctan2(sb, sa), np.pi)  # orientation mod pi
         step = np.pi / n_phi
         nearest = np.rint(theta / step)
@@ -230,6 +242,46 @@ def test_fused_accumulation_selects_by_the_neighbouring_frames_gradients(half, p
     for i in range(_moments.N_BLOCK_SUMS if pool == 2 else 7):
         scale = np.abs(want[:, :, i]).max()
         np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
+
+
+@pytest.mark.parametrize(("half", "pool"), [(2, 2), (1, 1)])
+def test_fused_accumulation_adds_the_commutator_to_the_temporal_derivative(half, pool):
+    height, width, n_frames = 23, 31, 2 * half + 3
+    smoothed, gx, gy, shift, flow, region = _scene(11 + half, height, width, n_frames, 1)
+    frames = np.arange(half, n_frames - half)
+    terms = np.random.default_rng(4).normal(0.0, 0.3, (3, height, width)).astype(np.float32)
+    args = (smoothed, gx[: len(frames)], gy[: len(frames)], frames, half, shift, flow, region)
+    tol = np.deg2rad(22.5)
+    got = _moments.accumulate_blocks(*args, PHIS, 3.0, tol, pool, commutator=terms)
+    want = _reference_blocks(*args, tol, 3.0, pool, commutator=terms)
+    plain = _reference_blocks(*args, tol, 3.0, pool)
+    np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
+    assert not np.allclose(want[:, :, 1], plain[:, :, 1])  # the terms do change y
+    for i in range(_moments.N_BLOCK_SUMS if pool == 2 else 7):
+        scale = np.abs(want[:, :, i]).max()
+        np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
+
+
+def test_commutator_terms_of_an_affine_flow_are_its_gradient_everywhere():
+    # u = A x + b: the central (one-sided at the border) differences are exact, and their mean
+    # over any window is the same constant: sigma^2 (A_xx, A_xy + A_yx, A_yy) at every pixel.
+    from divergence.detector import _commutator_terms
+
+    a_mat = np.array([[0.013, -0.004], [0.007, 0.021]])
+    y, x = np.mgrid[0:40, 0:50].astype(np.float64)
+    flow = np.stack(
+        [a_mat[0, 0] * x + a_mat[0, 1] * y + 0.3, a_mat[1, 0] * x + a_mat[1, 1] * y - 0.2]
+    ).astype(np.float32)
+    want = 1.5**2 * np.array([a_mat[0, 0], a_mat[0, 1] + a_mat[1, 0], a_mat[1, 1]])
+    for window in (1, 21):
+        got = _commutator_terms(flow, 1.5, window)
+        assert got.shape == (3, 40, 50) and got.dtype == np.float32
+        np.testing.assert_allclose(got, want[:, None, None] * np.ones((3, 40, 50)), atol=2e-6)
+    # A flow whose gradient changes: the window mean smooths it (a sine along x).
+    wavy = np.stack([np.sin(x / 3.0), np.zeros_like(x)]).astype(np.float32)
+    raw = _commutator_terms(wavy, 1.0, 1)[0]
+    smooth = _commutator_terms(wavy, 1.0, 21)[0]
+    assert smooth[:, 15:35].std() < 0.2 * raw[:, 15:35].std()
 
 
 def test_fused_accumulation_is_zero_outside_the_region_and_for_flat_frames():
