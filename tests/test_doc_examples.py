@@ -7,7 +7,14 @@ import importlib
 
 import pytest
 
-MODULES = ["divergence.ground_truth"]
+MODULES = [
+    "divergence.ground_truth",
+    "divergence.detector",
+    "divergence.baseline",
+    "control.trajectories",
+    "experiments.gap_run",
+    "robots.capture",
+]
 
 
 @pytest.mark.parametrize("name", MODULES)
