@@ -52,7 +52,6 @@ from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
-from scipy import ndimage
 
 from divergence.hazard import HazardLevels, label_hazard
 from divergence.poses import check_pose, check_pose_sequence
@@ -771,4 +770,6 @@ def flow_discontinuity_band(
         return edges
     offsets = np.arange(-radius, radius + 1)
     disk = offsets[:, None] ** 2 + offsets[None, :] ** 2 <= radius**2
+    from scipy import ndimage  # here: importing it costs every run that never gets here 0.2 s
+
     return ndimage.binary_dilation(edges, structure=disk)
