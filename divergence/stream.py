@@ -374,7 +374,9 @@ class StreamingDetector:
             shift = _moments.rounded_shift(flow)
             too_fast = _moments.faster_than(flow, params.max_image_motion_px)
             if _det._COMMUTATOR:
-                commutator = _det._commutator_terms(flow, params.smoothing_sigma_px)
+                commutator = _det._commutator_terms(
+                    flow, params.smoothing_sigma_px, params.window_px
+                )
         else:
             shift = np.zeros((2, *self._shape), dtype=np.int32)
             flow = np.zeros((2, *self._shape), dtype=np.float32)
@@ -411,10 +413,13 @@ class StreamingDetector:
         half = self._half
         idx = [k % self._ring for k in range(k0 - half, k1 + half + 1)]
         smoothed = np.stack([self._smoothed[j] for j in idx], axis=1)  # (H, F + 2 half, W)
-        grad = [k % self._ring for k in range(k0, k1 + 1)]
+        frames = np.arange(half, half + k1 - k0 + 1, dtype=np.int64)
+        # The gradients of the central frames and of the frames before them (the batch's
+        # selection_frames, in window indices: frame `half` is stream frame k0).
+        gradient_frames, own, select, after = _det.selection_frames(frames)
+        grad = [(k0 - half + int(j)) % self._ring for j in gradient_frames]
         gx = np.stack([self._gx[j] for j in grad], axis=1)
         gy = np.stack([self._gy[j] for j in grad], axis=1)
-        frames = np.arange(half, half + len(grad), dtype=np.int64)
         return _det._accumulate_filtered(
             smoothed,
             gx,
@@ -429,6 +434,9 @@ class StreamingDetector:
             2,
             noise_gradient_sigma=self._model.sigma_grad,
             commutator=self._commutator,
+            gradient_index=own,
+            select_index=select,
+            select_next=after,
         )
 
     def _update_sums(self, first: int) -> None:
@@ -719,7 +727,13 @@ def run(args: argparse.Namespace) -> dict:
         latest = None
         n_frames = 0
         with tmp["windows.jsonl"].open("w") as jsonl:
-            bar = tqdm(source.frames, total=source.count, unit="frame", file=sys.stderr)
+            bar = tqdm(
+                source.frames,
+                total=source.count,
+                unit="frame",
+                file=sys.stderr,
+                disable=args.no_progress,
+            )
             for image in bar:
                 h0, w0 = image.shape[:2]
                 if size is None:
@@ -833,6 +847,9 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="[grey levels] per-pixel image noise std (default: estimated from the frames)",
+    )
+    parser.add_argument(
+        "--no-progress", action="store_true", help="no progress bar (for scripts and pipelines)"
     )
     return parser
 

@@ -19,12 +19,34 @@ PHIS = np.arange(4) * (np.pi / 4)
 
 
 def _reference_blocks(
-    smoothed, gx, gy, frames, half, shift, flow, region, tol_rad, floor, pool, phis=PHIS, eiv=0.0
+    smoothed,
+    gx,
+    gy,
+    frames,
+    half,
+    shift,
+    flow,
+    region,
+    tol_rad,
+    floor,
+    pool,
+    phis=PHIS,
+    eiv=0.0,
+    own=None,
+    select=None,
+    after=None,
+    commutator=None,
 ):
     """Block sums (grid_h, n_phi, N_BLOCK_SUMS, grid_w) by the definition, in float64; ``eiv``:
     sigma_g^2 of the errors-in-variables terms ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` added per
     sample to the sums of g_e y and g_p y (r = flow - shift). With pool 2 the offset moments:
-    each product times dx, dy (and dx dy) of the sample from its block's centre (+-0.5 px)."""
+    each product times dx, dy (and dx dy) of the sample from its block's centre (+-0.5 px).
+    ``own[f]``: the index in gx, gy of frame f's gradient (default f); ``select[f]``: that of the
+    gradient which, taken at ``x - shift``, decides the floor and the bin (default: the own);
+    ``after[f]``: with it, the mean of that and the gradient ``after[f]`` at ``x + shift``.
+    ``commutator``: ``(3, H, W)`` terms ``(c_xx, c_xy, c_yy)`` added to the temporal derivative
+    times the Hessian of the smoothed frame by central differences of its gradients,
+    ``c_xx d(g_x)/dx + c_xy (d(g_x)/dy + d(g_y)/dx) / 2 + c_yy d(g_y)/dy``."""
     n_phi = len(phis)
     height, width = region.shape
     grid_h, grid_w = -(-height // pool), -(-width // pool)
@@ -35,19 +57,38 @@ def _reference_blocks(
     names = _moments.BLOCK_SUMS
     stencil = {2: {-2: 1 / 12, -1: -8 / 12, 1: 8 / 12, 2: -1 / 12}, 1: {-1: -0.5, 1: 0.5}}[half]
     for f, k in enumerate(frames):
-        a = gx[f].astype(np.float64)
-        b = gy[f].astype(np.float64)
+        a = gx[f if own is None else own[f]].astype(np.float64)
+        b = gy[f if own is None else own[f]].astype(np.float64)
+        sa, sb = a, b
+        if select is not None:
+            ys = np.clip(yy - shift[1], 0, height - 1)
+            xs = np.clip(xx - shift[0], 0, width - 1)
+            sa = gx[select[f]][ys, xs].astype(np.float64)
+            sb = gy[select[f]][ys, xs].astype(np.float64)
+        if after is not None:
+            ys = np.clip(yy + shift[1], 0, height - 1)
+            xs = np.clip(xx + shift[0], 0, width - 1)
+            sa = 0.5 * (sa + gx[after[f]][ys, xs])
+            sb = 0.5 * (sb + gy[after[f]][ys, xs])
         st = np.zeros((height, width))
         for m, weight in stencil.items():
             ys = np.clip(yy + m * shift[1], 0, height - 1)
             xs = np.clip(xx + m * shift[0], 0, width - 1)
             st += weight * smoothed[k + m][ys, xs].astype(np.float64)
-        theta = np.mod(np.arctan2(b, a), np.pi)  # orientation mod pi
+        if commutator is not None:
+            hxx = np.zeros((height, width))
+            hyy = np.zeros((height, width))
+            hxy = np.zeros((height, width))
+            hxx[:, 1:-1] = (a[:, 2:] - a[:, :-2]) / 2
+            hyy[1:-1] = (b[2:] - b[:-2]) / 2
+            hxy[1:-1, 1:-1] = ((a[2:, 1:-1] - a[:-2, 1:-1]) + (b[1:-1, 2:] - b[1:-1, :-2])) / 4
+            st += commutator[0] * hxx + commutator[1] * hxy + commutator[2] * hyy
+        theta = np.mod(np.arctan2(sb, sa), np.pi)  # orientation mod pi
         step = np.pi / n_phi
         nearest = np.rint(theta / step)
         off = np.abs(theta - nearest * step)
         j_of = nearest.astype(int) % n_phi
-        keep = (region > 0) & (a * a + b * b >= floor**2) & (off <= tol_rad + 1e-12)
+        keep = (region > 0) & (sa * sa + sb * sb >= floor**2) & (off <= tol_rad + 1e-12)
         for j, phi in enumerate(phis):
             c, s = np.cos(phi), np.sin(phi)
             sel = keep & (j_of == j)
@@ -159,6 +200,88 @@ def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift
             np.testing.assert_array_equal(got[:, :, i], 0.0)
             continue
         np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
+
+
+@pytest.mark.parametrize(
+    ("half", "pool", "n_phi", "pair"),
+    [(2, 2, 4, False), (2, 2, 4, True), (1, 1, 4, True), (2, 2, 5, True), (1, 2, 3, False)],
+)
+def test_fused_accumulation_selects_by_the_neighbouring_frames_gradients(half, pool, n_phi, pair):
+    # The floor and the bin from frame k - 1's gradient at x - shift (pair: its mean with frame
+    # k + 1's at x + shift), the products from frame k's own (gradients of frames half - 1 ..
+    # N - half, as detector.selection_frames).
+    phis = np.arange(n_phi) * (np.pi / n_phi)
+    height, width, n_frames = 23, 31, 2 * half + 4
+    smoothed, gx, gy, shift, flow, region = _scene(3 + half, height, width, n_frames, 1)
+    frames = np.arange(half, n_frames - half)
+    own = frames - (half - 1)
+    select = own - 1
+    after = own + 1 if pair else None
+    grads = slice(0, len(frames) + 2)
+    tol = np.deg2rad(22.5 if n_phi == 4 else 15.0)
+    args = (smoothed, gx[grads], gy[grads], frames, half, shift, flow, region)
+    got = _moments.accumulate_blocks(
+        *args,
+        phis,
+        3.0,
+        tol,
+        pool,
+        noise_gradient_sigma=1.3,
+        gradient_index=own,
+        select_index=select,
+        select_next=after,
+    )
+    want = _reference_blocks(
+        *args, tol, 3.0, pool, phis, eiv=1.3**2, own=own, select=select, after=after
+    )
+    np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
+    assert want[:, :, 3].sum() > 0.2 * len(frames) * region.sum()
+    # Not the same samples as selecting by the own gradient.
+    same = _reference_blocks(*args[:1], gx[1:], gy[1:], *args[3:], tol, 3.0, pool, phis)
+    assert not np.array_equal(same[:, :, 3], want[:, :, 3])
+    for i in range(_moments.N_BLOCK_SUMS if pool == 2 else 7):
+        scale = np.abs(want[:, :, i]).max()
+        np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
+
+
+@pytest.mark.parametrize(("half", "pool"), [(2, 2), (1, 1)])
+def test_fused_accumulation_adds_the_commutator_to_the_temporal_derivative(half, pool):
+    height, width, n_frames = 23, 31, 2 * half + 3
+    smoothed, gx, gy, shift, flow, region = _scene(11 + half, height, width, n_frames, 1)
+    frames = np.arange(half, n_frames - half)
+    terms = np.random.default_rng(4).normal(0.0, 0.3, (3, height, width)).astype(np.float32)
+    args = (smoothed, gx[: len(frames)], gy[: len(frames)], frames, half, shift, flow, region)
+    tol = np.deg2rad(22.5)
+    got = _moments.accumulate_blocks(*args, PHIS, 3.0, tol, pool, commutator=terms)
+    want = _reference_blocks(*args, tol, 3.0, pool, commutator=terms)
+    plain = _reference_blocks(*args, tol, 3.0, pool)
+    np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
+    assert not np.allclose(want[:, :, 1], plain[:, :, 1])  # the terms do change y
+    for i in range(_moments.N_BLOCK_SUMS if pool == 2 else 7):
+        scale = np.abs(want[:, :, i]).max()
+        np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
+
+
+def test_commutator_terms_of_an_affine_flow_are_its_gradient_everywhere():
+    # u = A x + b: the central (one-sided at the border) differences are exact, and their mean
+    # over any window is the same constant: sigma^2 (A_xx, A_xy + A_yx, A_yy) at every pixel.
+    from divergence.detector import _commutator_terms
+
+    a_mat = np.array([[0.013, -0.004], [0.007, 0.021]])
+    y, x = np.mgrid[0:40, 0:50].astype(np.float64)
+    flow = np.stack(
+        [a_mat[0, 0] * x + a_mat[0, 1] * y + 0.3, a_mat[1, 0] * x + a_mat[1, 1] * y - 0.2]
+    ).astype(np.float32)
+    want = 1.5**2 * np.array([a_mat[0, 0], a_mat[0, 1] + a_mat[1, 0], a_mat[1, 1]])
+    for window in (1, 21):
+        got = _commutator_terms(flow, 1.5, window)
+        assert got.shape == (3, 40, 50) and got.dtype == np.float32
+        np.testing.assert_allclose(got, want[:, None, None] * np.ones((3, 40, 50)), atol=2e-6)
+    # A flow whose gradient changes: the window mean smooths it (a sine along x).
+    wavy = np.stack([np.sin(x / 3.0), np.zeros_like(x)]).astype(np.float32)
+    raw = _commutator_terms(wavy, 1.0, 1)[0]
+    smooth = _commutator_terms(wavy, 1.0, 21)[0]
+    assert smooth[:, 15:35].std() < 0.2 * raw[:, 15:35].std()
 
 
 def test_fused_accumulation_is_zero_outside_the_region_and_for_flat_frames():
