@@ -42,7 +42,7 @@ to contact is ``1 / (fps max_phi D_phi)`` s over the informative directions with
 (:func:`divergence.hazard.time_to_contact_s`); the hazard levels are times
 (:class:`divergence.hazard.TimeToContactLevels`), or distances at a known speed as in the
 experiments. Under rotation the camera's own turning adds to the image flow but not, to first
-order, to D (design notes Sec. 3; pan and tilt leave about ``2 |omega| r / f``): the time to
+order, to D (docs/design.md §3; pan and tilt leave about ``2 |omega| r / f``): the time to
 contact is that of the translation, whatever the rotation.
 
 The command
