@@ -448,11 +448,12 @@ class Rig(ClosedOnExit):
             stages["checks: arm-in-view frustum test"] += clock() - t2
 
         # 3. Rendering.
-        height, width = self.intrinsics.height, self.intrinsics.width
-        grey = np.empty((n_frames, height, width), dtype=np.float32)
-        rgb = np.empty((n_frames, height, width, 3), dtype=np.uint8)
-        depth = np.empty((n_frames, height, width), dtype=np.float32)
-        segmentation = np.empty((n_frames, height, width), dtype=np.int32)
+        shape = (n_frames, self.intrinsics.height, self.intrinsics.width)
+        images = render is True  # grey and rgb kept; "depth" keeps depth and labels only
+        grey = np.empty(shape, dtype=np.float32) if images else None
+        rgb = np.empty((*shape, 3), dtype=np.uint8) if images else None
+        depth = np.empty(shape, dtype=np.float32) if render else None
+        segmentation = np.empty(shape, dtype=np.int32) if render else None
         render_seconds = 0.0
         frames = range(n_frames if render else 0)
         if render:
@@ -472,19 +473,13 @@ class Rig(ClosedOnExit):
                 depth[k], segmentation[k] = self.renderer.depth(poses[k])
             else:
                 frame = self.renderer.render(poses[k], others_in_view=bool(arm_may_show[k]))
-                grey[k], rgb[k], depth[k], segmentation[k] = (
-                    frame.grey,
-                    frame.rgb,
-                    frame.depth_m,
-                    frame.segmentation,
-                )
+                depth[k], segmentation[k] = frame.depth_m, frame.segmentation
+                if images:
+                    grey[k], rgb[k] = frame.grey, frame.rgb
             render_seconds += time.perf_counter() - render_started
-        if render == "depth":
-            grey = rgb = None
         if render:
             robot_pixels = count_robot_pixels(segmentation)
         else:
-            grey = rgb = depth = segmentation = None
             robot_pixels = np.zeros(n_frames, dtype=np.int64)
 
         self.q = solution.q[-1].copy()
