@@ -1,10 +1,15 @@
-"""Private: the detector's per-frame filtering (Gaussian smoothing and its gradient) in one pass.
+"""Private: the detector's Gaussian filtering of frames, its kernels and its noise gains.
+
+The kernels: :func:`gaussian_kernel` and :func:`gaussian_derivative_kernel` (1-D, radius
+``r = ceil(3 sigma)``), their 2-D products :func:`smoothing_kernel_2d` and
+:func:`gradient_kernel_2d`, and :func:`autocorrelation`, the correlation of white noise filtered by
+a kernel (the detector's error model). :func:`smooth` and :func:`gradients` filter one float32
+frame with OpenCV's ``sepFilter2D`` (the detector's estimate of the global image motion on a few
+quarter-resolution frames, the DIS baseline's flow derivatives).
 
 What: :func:`smooth_and_gradients` gives, for a stack of float32 frames, every frame smoothed
-(what :func:`divergence._moments.smooth` gives) and, for a chosen subset of frames, the smoothed
-gradient (what :func:`divergence._moments.gradients` gives): the same float32 kernels
-(:func:`~divergence._moments.gaussian_kernel`,
-:func:`~divergence._moments.gaussian_derivative_kernel`, radius ``r = ceil(3 sigma)``), the same
+(what :func:`smooth` gives) and, for a chosen subset of frames, the smoothed gradient (what
+:func:`gradients` gives): the same float32 kernels, the same
 ``BORDER_REFLECT_101`` borders, equal to float32 rounding (docs/design.md §4, step 1:
 ``S_k = h * I_k`` and its spatial gradient).
 
@@ -41,10 +46,93 @@ non-finite input the output is non-finite near it, but may be NaN where OpenCV g
 
 from __future__ import annotations
 
+import functools
+
+import cv2
 import numba
 import numpy as np
 
-from divergence import _moments
+
+def gaussian_kernel(sigma_px: float) -> np.ndarray:
+    """The 1-D normalised Gaussian that :func:`smooth` applies (radius ceil(3 sigma))."""
+    radius = max(1, int(np.ceil(3.0 * sigma_px)))
+    i = np.arange(-radius, radius + 1, dtype=np.float64)
+    g = np.exp(-0.5 * (i / sigma_px) ** 2)
+    return g / g.sum()
+
+
+def gaussian_derivative_kernel(sigma_px: float) -> np.ndarray:
+    """1-D derivative-of-Gaussian kernel for correlation, scaled so a unit ramp gives 1 (1 / px).
+
+    Sampled ``-g'`` is used instead of a finite difference after smoothing: its frequency response
+    is ``i k exp(-k^2 sigma^2 / 2)``, the smoothing's response times the exact derivative, so the
+    spatial gradient has the same attenuation as the temporal difference of the smoothed frames.
+    (Scharr after the Gaussian attenuates a wavenumber k by a further ``sin(k) / k``, which made the
+    flow ``-S_t / g`` about 5 % too large at full resolution and 19 % at half resolution.)
+    """
+    radius = max(1, int(np.ceil(3.0 * sigma_px)))
+    i = np.arange(-radius, radius + 1, dtype=np.float64)
+    g = gaussian_kernel(sigma_px)
+    k = i * g
+    return k / (k * i).sum()
+
+
+@functools.lru_cache(maxsize=16)
+def _float32_kernels(sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    # Built once per sigma (read-only): the detector filters every frame with them.
+    g = gaussian_kernel(sigma_px).astype(np.float32)
+    d = gaussian_derivative_kernel(sigma_px).astype(np.float32)
+    g.flags.writeable = False
+    d.flags.writeable = False
+    return g, d
+
+
+def smooth(frame: np.ndarray, sigma_px: float, out: np.ndarray | None = None) -> np.ndarray:
+    """Separable Gaussian smoothing of one float32 frame (border: reflect), into ``out`` if
+    given (float32, the frame's shape)."""
+    g, _ = _float32_kernels(float(sigma_px))
+    return cv2.sepFilter2D(frame, cv2.CV_32F, g, g, dst=out, borderType=cv2.BORDER_REFLECT_101)
+
+
+def gradients(
+    frame: np.ndarray,
+    sigma_px: float,
+    out_x: np.ndarray | None = None,
+    out_y: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(dS/dx, dS/dy) in grey / px of the raw float32 frame smoothed at ``sigma_px`` (into
+    ``out_x``, ``out_y`` if given)."""
+    g, d = _float32_kernels(float(sigma_px))
+    gx = cv2.sepFilter2D(frame, cv2.CV_32F, d, g, dst=out_x, borderType=cv2.BORDER_REFLECT_101)
+    gy = cv2.sepFilter2D(frame, cv2.CV_32F, g, d, dst=out_y, borderType=cv2.BORDER_REFLECT_101)
+    return gx, gy
+
+
+def smoothing_kernel_2d(sigma_px: float) -> np.ndarray:
+    """The 2-D smoothing kernel (outer product of :func:`gaussian_kernel`)."""
+    g = gaussian_kernel(sigma_px)
+    return np.outer(g, g)
+
+
+def gradient_kernel_2d(sigma_px: float) -> np.ndarray:
+    """The 2-D kernel taking a raw frame to dS/dx (rows y, columns x)."""
+    return np.outer(gaussian_kernel(sigma_px), gaussian_derivative_kernel(sigma_px))
+
+
+def _convolve_full(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.zeros((a.shape[0] + b.shape[0] - 1, a.shape[1] + b.shape[1] - 1))
+    for i in range(b.shape[0]):
+        for j in range(b.shape[1]):
+            out[i : i + a.shape[0], j : j + a.shape[1]] += b[i, j] * a
+    return out
+
+
+def autocorrelation(kernel: np.ndarray) -> np.ndarray:
+    """Normalised autocorrelation rho(delta) of white noise filtered by ``kernel`` (rho(0) = 1)."""
+    flipped = kernel[::-1, ::-1]
+    ac = _convolve_full(kernel, flipped)
+    centre = ac[ac.shape[0] // 2, ac.shape[1] // 2]
+    return ac / centre
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -228,11 +316,11 @@ def smooth_and_gradients(
     outputs of the returned shapes (not overlapping ``frames``).
 
     Returns ``(smoothed, gx, gy)``: ``smoothed`` ``(N, H, W)`` float32, ``smoothed[k] ==
-    _moments.smooth(frames[k], sigma_px)``; ``gx``, ``gy`` ``(F, H, W)`` float32 [grey / px],
-    ``(gx[i], gy[i]) == _moments.gradients(frames[gradient_frames[i]], sigma_px)``, all to float32
+    smooth(frames[k], sigma_px)``; ``gx``, ``gy`` ``(F, H, W)`` float32 [grey / px],
+    ``(gx[i], gy[i]) == gradients(frames[gradient_frames[i]], sigma_px)``, all to float32
     rounding (module docstring: the bound). ``rows_first``: return (and take as ``out_*``)
     ``(H, N, W)`` and ``(H, F, W)`` arrays instead, every frame's row y side by side (the layout
-    :func:`divergence._moments.accumulate_blocks` reads row by row), the same values.
+    :func:`divergence._accumulation.accumulate_blocks` reads row by row), the same values.
     """
     if not isinstance(frames, np.ndarray):
         raise ValueError(f"frames must be a 3-D (N, H, W) numpy array, got {type(frames).__name__}")
@@ -248,7 +336,7 @@ def smooth_and_gradients(
         sigma = float("nan")
     if not np.isfinite(sigma) or sigma <= 0.0:
         raise ValueError(f"sigma_px must be a positive finite number of pixels, got {sigma_px!r}")
-    g, d = _moments._float32_kernels(sigma)
+    g, d = _float32_kernels(sigma)
     radius = g.shape[0] // 2
     n_frames, height, width = frames.shape
     if height < 2 * radius + 1 or width < 2 * radius + 1:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from divergence import _moments
+from divergence import _filters
 from divergence.detection import Detection
 from divergence.detector import check_frames, check_intrinsics
 from divergence.hazard import HazardLevels, label_hazard
@@ -83,8 +83,8 @@ def dis_flows(frames: np.ndarray) -> np.ndarray:
 
 def _directional_divergence(flow: np.ndarray, phis: np.ndarray, sigma_px: float) -> np.ndarray:
     """D_phi ``(n_phi, H, W)`` of one flow ``(2, H, W)`` (paper Sec. II formula)."""
-    ux, uy = _moments.gradients(np.ascontiguousarray(flow[0]), sigma_px)
-    vx, vy = _moments.gradients(np.ascontiguousarray(flow[1]), sigma_px)
+    ux, uy = _filters.gradients(np.ascontiguousarray(flow[0]), sigma_px)
+    vx, vy = _filters.gradients(np.ascontiguousarray(flow[1]), sigma_px)
     c = np.cos(phis)[:, None, None]
     s = np.sin(phis)[:, None, None]
     return (c * c * ux + s * s * vy + s * c * (uy + vx)).astype(np.float64)

@@ -55,9 +55,10 @@ Method (docs/design.md §4, with four changes argued and measured below)
    b the slope, that is the same in every frame where the texture moves slowly: brick zooming
    at 0.005 / frame, rms z 0.91 -> 0.65, at 0.015 / frame 1.51 -> 1.04). ``pyramid_level`` > 0 runs
    everything on a pyrDown copy (faster, coarser; not the default, see docs/detector.md). The
-   filtering (:mod:`divergence._filters`), the accumulation and the fit (:mod:`divergence._moments`)
-   run in compiled kernels, each tested against a numpy statement of its definition (speed:
-   docs/detector.md).
+   filtering (:mod:`divergence._filters`), the accumulation (:mod:`divergence._accumulation`), the
+   fit (:mod:`divergence._fit`) and the per-pixel passes (:mod:`divergence._resample`,
+   :mod:`divergence._masks`) run in compiled kernels, each tested against a numpy statement of its
+   definition (speed: docs/detector.md).
 5. Affine across-flow (fine pass). The term ``g_p (e_perp . (s - w))`` of y assumes the across-flow
    is the coarse flow w; what w misses is the across residual ``delta(x)``, and a constant c
    removes only its mean over the window. Its variation across the window, tied to the texture
@@ -225,7 +226,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from divergence import _filters, _moments, noise, photometric
+from divergence import _accumulation, _filters, _fit, _masks, _resample, noise, photometric
 from divergence.detection import Detection
 from divergence.hazard import HazardLevels, label_hazard
 
@@ -356,7 +357,7 @@ def check_frames(frames: object) -> np.ndarray:
     with np.errstate(over="ignore"):  # beyond float32's range: infinite, refused just below
         stack = np.ascontiguousarray(arr, dtype=np.float32)
     # Checked after the conversion: a value beyond float32's range is infinite for the detector.
-    if arr.dtype != np.uint8 and not _moments.all_finite(stack):
+    if arr.dtype != np.uint8 and not _masks.all_finite(stack):
         raise ValueError("frames must be finite, got NaN or infinite pixels (or beyond float32)")
     return stack
 
@@ -408,13 +409,13 @@ def error_model(params: DetectorParams, n_frames: int) -> _ErrorModel:
     (cached: the result is immutable and depends on the parameters and frame count only)."""
     if params.noise_sigma_grey is None:
         raise ValueError("the error model needs a noise std: estimate it first (divergence.noise)")
-    h = _moments.smoothing_kernel_2d(params.smoothing_sigma_px)
-    d = _moments.gradient_kernel_2d(params.smoothing_sigma_px)
+    h = _filters.smoothing_kernel_2d(params.smoothing_sigma_px)
+    d = _filters.gradient_kernel_2d(params.smoothing_sigma_px)
     stencil = STENCILS[temporal_stencil(n_frames)]
     sigma_grad = params.noise_sigma_grey * float(np.sqrt((d**2).sum()))
     sigma_t = params.noise_sigma_grey * float(np.sqrt((h**2).sum() * (stencil**2).sum()))
-    rho_h = _moments.autocorrelation(h)
-    rho_d = _moments.autocorrelation(d)
+    rho_h = _filters.autocorrelation(h)
+    rho_d = _filters.autocorrelation(d)
     # Overlap of the two autocorrelations, aligned on their centres.
     ph = (rho_d.shape[0] - rho_h.shape[0]) // 2
     correlation = float((rho_d[ph : ph + rho_h.shape[0], ph : ph + rho_h.shape[1]] * rho_h).sum())
@@ -524,11 +525,11 @@ def _accumulate(
     ``frame_step``-th central frame, by :func:`divergence._filters.smooth_and_gradients`).
     ``shift``: ``(2, H, W)`` integer px / frame by which frame k+m is sampled at ``x + m shift``
     (exact, no interpolation), and ``flow`` the smooth flow it was rounded from, or both None.
-    Returns the block sums ``(ceil(H / pool), n_phi, 7, ceil(W / pool))`` float64 of
-    :data:`divergence._moments.BLOCK_SUMS` (``g_e^2, g_e y, y^2, n, g_e g_p, g_p^2, g_p y`` with
-    ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t``, module docstring step 3) and the sampling
-    region ``(H, W)`` uint8 (1 where samples can exist: away from the border, shifted samples
-    inside the frame).
+    Returns the block sums ``(ceil(H / pool), n_phi, N_BLOCK_SUMS, ceil(W / pool))`` float64 of
+    :data:`divergence._accumulation.BLOCK_SUMS` (``g_e^2, g_e y, y^2, n, g_e g_p, g_p^2, g_p y``
+    and their offset moments, with ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t``, module
+    docstring step 3) and the sampling region ``(H, W)`` uint8 (1 where samples can exist: away
+    from the border, shifted samples inside the frame).
     """
     n_frames, height, width = raw.shape
     half = temporal_stencil(n_frames) // 2
@@ -536,7 +537,7 @@ def _accumulate(
         shift = np.zeros((2, height, width), dtype=np.int32)
         flow = np.zeros((2, height, width), dtype=np.float32)
     # The shifted samples must be as far from the border as the unshifted ones.
-    region = _moments.sampling_region(shift, margin, half)
+    region = _masks.sampling_region(shift, margin, half)
     frames = np.array(central_frames(n_frames)[::frame_step], dtype=np.int64)
     gradient_frames, own, select, after = selection_frames(frames)
     smoothed, gx, gy = _filters.smooth_and_gradients(
@@ -613,7 +614,7 @@ def _accumulate_filtered(
     # sigma_g / sqrt(2), and the floor is k times the selecting gradient's noise.
     if select_next is not None and np.any(np.asarray(select_next) >= 0):
         gradient_floor = gradient_floor * float(np.sqrt(0.5))
-    return _moments.accumulate_blocks(
+    return _accumulation.accumulate_blocks(
         smoothed,
         gx,
         gy,
@@ -694,7 +695,7 @@ def _fit_directions(
     x = np.arange(grid_w) * float(pool) + (pool - 1) / 2.0 - (width - 1) / 2.0
     y = np.arange(grid_h) * float(pool) + (pool - 1) / 2.0 - (height - 1) / 2.0
     pooled_window = max(5, round(window_px / pool) | 1)
-    fits = _moments.directional_fits(
+    fits = _fit.directional_fits(
         blocks,
         x,
         y,
@@ -703,15 +704,15 @@ def _fit_directions(
         model.correlation,
         model.sigma_t,
         affine_across=affine_across,
-        offset_variance=_moments.POOL2_OFFSET_VARIANCE if pool == 2 else 0.0,
+        offset_variance=_accumulation.POOL2_OFFSET_VARIANCE if pool == 2 else 0.0,
     )
-    out = dict(zip(_moments.DIRECTIONAL_FIT, fits, strict=True))
+    out = dict(zip(_fit.DIRECTIONAL_FIT, fits, strict=True))
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
     # part of the window where samples can exist (away from the border, shifted samples inside)
     # lies within a quarter window of p, so the estimate interpolates and does not extrapolate.
-    support = _moments.block_counts(region, pool)
+    support = _masks.block_counts(region, pool)
     moments = np.stack([support, support * x[None, :], support * y[:, None]], axis=-1)
-    s0, sx, sy = np.moveaxis(_moments.box_sum(moments, pooled_window), -1, 0)
+    s0, sx, sy = np.moveaxis(_fit.box_sum(moments, pooled_window), -1, 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         cx = sx / s0 - x[None, :]
         cy = sy / s0 - y[:, None]
@@ -723,8 +724,8 @@ def _fit_directions(
         return out
     if pool != 2:
         raise ValueError(f"pool must be 1 or 2, got {pool!r}")
-    full = {name: _moments.upsample2(out[name], enough, height, width) for name in outputs}
-    full["enough"] = _moments.nearest2(enough, height, width)  # pixel p lies in block p // 2
+    full = {name: _resample.upsample2(out[name], enough, height, width) for name in outputs}
+    full["enough"] = _resample.nearest2(enough, height, width)  # pixel p lies in block p // 2
     return full
 
 
@@ -758,8 +759,8 @@ def _global_motion_px(
             small = half_res[centre - 1 : centre + 2]
         for _ in range(levels - 1):
             small = [cv2.pyrDown(f) for f in small]
-        prev, mid, nxt = (_moments.smooth(f, params.smoothing_sigma_px) for f in small)
-        gx, gy = _moments.gradients(small[1], params.smoothing_sigma_px)
+        prev, mid, nxt = (_filters.smooth(f, params.smoothing_sigma_px) for f in small)
+        gx, gy = _filters.gradients(small[1], params.smoothing_sigma_px)
         inner = (slice(margin, mid.shape[0] - margin), slice(margin, mid.shape[1] - margin))
         g2 = (gx * gx + gy * gy)[inner]
         st = ((nxt - prev) * 0.5)[inner]
@@ -803,7 +804,7 @@ def _coarse_flow(
     shift = flow = None
     if levels > 1:
         flow = _coarse_flow(coarse, params, model, levels - 1)
-        shift = _moments.rounded_shift(flow)
+        shift = _resample.rounded_shift(flow)
     # A coarse pass only places the shift (the finer pass measures what it leaves), so every
     # other central frame is enough for it.
     margin = _border_margin(params)
@@ -821,7 +822,7 @@ def _coarse_flow(
     fit = _fit_directions(
         blocks, region, params, model, coarse_window, outputs=("a", "a_se"), affine_across=False
     )
-    flow = _moments.flow_from_offsets(
+    flow = _fit.flow_from_offsets(
         fit["a"], fit["a_se"], fit["enough"], params.phis, 3 * coarse_window
     )
     return _upsample_flow(flow, height, width)
@@ -858,8 +859,8 @@ def _measure(
     too_fast = np.zeros((height, width), dtype=bool)
     if params.coarse_to_fine:
         flow = _coarse_flow(stack, params, model, params.coarse_levels, half_res)
-        shift = _moments.rounded_shift(flow)
-        too_fast = _moments.faster_than(flow, params.max_image_motion_px)
+        shift = _resample.rounded_shift(flow)
+        too_fast = _masks.faster_than(flow, params.max_image_motion_px)
     gain_rate = 0.0
     if params.photometric_normalisation:
         if half_res is None:
@@ -875,8 +876,8 @@ def _measure(
             half_res = _pyr_down(stack)
             if params.coarse_to_fine:
                 flow = _coarse_flow(stack, params, model, params.coarse_levels, half_res)
-                shift = _moments.rounded_shift(flow)
-                too_fast = _moments.faster_than(flow, params.max_image_motion_px)
+                shift = _resample.rounded_shift(flow)
+                too_fast = _masks.faster_than(flow, params.max_image_motion_px)
             stack, more, scale = photometric.normalise(
                 stack, half_res, flow, params.smoothing_sigma_px, margin
             )
@@ -1065,7 +1066,7 @@ def detect(
         divergence, stderr = divergence.astype(np.float64), stderr.astype(np.float64)
         too_fast = too_fast[0]
     # Where the data do not suffice there is no estimate (NaN), whatever the fit returned.
-    divergence, stderr, informative = _moments.finish(
+    divergence, stderr, informative = _masks.finish(
         divergence, stderr, enough, too_fast, params.significance, d_caution
     )
     labels = label_hazard(

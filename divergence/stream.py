@@ -10,11 +10,12 @@ to contact of its most dangerous part and the navigation rule's choice
 How the window's sums are kept
 ------------------------------
 The detector's fit needs, per pixel block and direction, sums over the window's central frames
-(k = 2 .. N-3) of seven products of the sample (:data:`divergence._moments.BLOCK_SUMS`). They are
-kept as running sums: when the window moves on, the central frames that enter are accumulated
-with the detector's own per-frame step (:func:`divergence.detector._accumulate_filtered`, the
-kernel :func:`divergence._moments.accumulate_blocks`) and added, those that leave are
-accumulated again and subtracted (float64; each frame's products are float32, as in the batch).
+(k = 2 .. N-3) of seven products of the sample (:data:`divergence._accumulation.BLOCK_SUMS`).
+They are kept as running sums: when the window moves on, the central frames that enter are
+accumulated with the detector's own per-frame step
+(:func:`divergence.detector._accumulate_filtered`, the kernel
+:func:`divergence._accumulation.accumulate_blocks`) and added, those that leave are accumulated
+again and subtracted (float64; each frame's products are float32, as in the batch).
 The frames are smoothed and differentiated once, on arrival, by the batch's filter. The fit,
 the information test and the labels are the batch's functions on these sums.
 
@@ -71,7 +72,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from divergence import _filters, _moments, noise
+from divergence import _filters, _masks, _resample, noise
 from divergence import detector as _det
 from divergence.detection import Detection
 from divergence.detector import DetectorParams
@@ -240,7 +241,7 @@ class StreamingDetector:
             )
         with np.errstate(over="ignore"):
             out = np.ascontiguousarray(arr, dtype=np.float32)
-        if arr.dtype != np.uint8 and not _moments.all_finite(out):
+        if arr.dtype != np.uint8 and not _masks.all_finite(out):
             raise ValueError(f"frame {self._n_pushed} has NaN or infinite pixels")
         return out
 
@@ -312,7 +313,7 @@ class StreamingDetector:
                 pool=2,
                 outputs=("d", "d_se"),
             )
-            d, se, informative = _moments.finish(
+            d, se, informative = _masks.finish(
                 fit["d"],
                 fit["d_se"],
                 fit["enough"],
@@ -371,8 +372,8 @@ class StreamingDetector:
         commutator = None
         if params.coarse_to_fine:
             flow = _det._coarse_flow(stack, params, model, params.coarse_levels, half_res)
-            shift = _moments.rounded_shift(flow)
-            too_fast = _moments.faster_than(flow, params.max_image_motion_px)
+            shift = _resample.rounded_shift(flow)
+            too_fast = _masks.faster_than(flow, params.max_image_motion_px)
             if _det._COMMUTATOR:
                 commutator = _det._commutator_terms(
                     flow, params.smoothing_sigma_px, params.window_px
@@ -402,7 +403,7 @@ class StreamingDetector:
         self._thresholds = thresholds
         self._shift, self._flow, self._too_fast = shift, flow, too_fast
         # As the batch's _accumulate, from the frames filtered on arrival (the same values).
-        self._region = _moments.sampling_region(shift, self._margin, self._half)
+        self._region = _masks.sampling_region(shift, self._margin, self._half)
         central = _det.central_frames(self.window)
         self._sums_central = (first + central.start, first + central.stop - 1)
         self._sums = self._contribution(*self._sums_central)

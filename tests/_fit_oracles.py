@@ -1,4 +1,4 @@
-"""The plain numpy least-squares fits that :func:`divergence._moments.directional_fits` replaces.
+"""The plain numpy least-squares fits that :func:`divergence._fit.directional_fits` replaces.
 
 Test oracles of the compiled fit (tests/test_detector_fast.py): each states the fit directly, a
 normal-equation solve per pixel from window sums, in float64, with no shortcut the kernel takes.
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from divergence import _moments
+from divergence import _fit
 
 
 def windowed_affine_fit(
@@ -17,9 +17,10 @@ def windowed_affine_fit(
     """Per-pixel least squares of ``y_i = g_e,i (a + bx (x - x_p) + by (y - y_p)) + g_p,i c``.
 
     ``sums`` ``(7, H, W)``: the sums over frames per pixel, the first seven of
-    :data:`divergence._moments.BLOCK_SUMS`: ``weight = sum g_e^2``, ``weighted_value = sum g_e y``,
-    ``weighted_square = sum y^2``, ``count``, ``cross = sum g_e g_p``, ``perp_weight = sum g_p^2``,
-    ``perp_value = sum g_p y``; ``x``, ``y`` are the pixel coordinates ``(H, W)``.
+    :data:`divergence._accumulation.BLOCK_SUMS`: ``weight = sum g_e^2``,
+    ``weighted_value = sum g_e y``, ``weighted_square = sum y^2``, ``count``,
+    ``cross = sum g_e g_p``, ``perp_weight = sum g_p^2``, ``perp_value = sum g_p y``; ``x``, ``y``
+    are the pixel coordinates ``(H, W)``.
     (g_e, g_p: the gradient along and across e_phi; y: the brightness change to explain; the
     along-flow is affine over the window, the across-flow c constant.) Because coordinates do not
     change from frame to frame, ``sum_window sum_frames w x^i y^j`` is the window sum of
@@ -34,22 +35,22 @@ def windowed_affine_fit(
     w = weight.astype(np.float64)
     fw = weighted_value.astype(np.float64)
     xw = cross.astype(np.float64)
-    s0 = _moments.box_sum(w, window_px)
-    sx = _moments.box_sum(w * x, window_px)
-    sy = _moments.box_sum(w * y, window_px)
-    sxx = _moments.box_sum(w * (x * x), window_px)
-    sxy = _moments.box_sum(w * (x * y), window_px)
-    syy = _moments.box_sum(w * (y * y), window_px)
-    f0 = _moments.box_sum(fw, window_px)
-    fx = _moments.box_sum(fw * x, window_px)
-    fy = _moments.box_sum(fw * y, window_px)
-    c0 = _moments.box_sum(xw, window_px)
-    cx = _moments.box_sum(xw * x, window_px)
-    cy = _moments.box_sum(xw * y, window_px)
-    pp = _moments.box_sum(perp_weight.astype(np.float64), window_px)
-    hv = _moments.box_sum(perp_value.astype(np.float64), window_px)
-    q = _moments.box_sum(weighted_square.astype(np.float64), window_px)
-    n = _moments.box_sum(count.astype(np.float64), window_px)
+    s0 = _fit.box_sum(w, window_px)
+    sx = _fit.box_sum(w * x, window_px)
+    sy = _fit.box_sum(w * y, window_px)
+    sxx = _fit.box_sum(w * (x * x), window_px)
+    sxy = _fit.box_sum(w * (x * y), window_px)
+    syy = _fit.box_sum(w * (y * y), window_px)
+    f0 = _fit.box_sum(fw, window_px)
+    fx = _fit.box_sum(fw * x, window_px)
+    fy = _fit.box_sum(fw * y, window_px)
+    c0 = _fit.box_sum(xw, window_px)
+    cx = _fit.box_sum(xw * x, window_px)
+    cy = _fit.box_sum(xw * y, window_px)
+    pp = _fit.box_sum(perp_weight.astype(np.float64), window_px)
+    hv = _fit.box_sum(perp_value.astype(np.float64), window_px)
+    q = _fit.box_sum(weighted_square.astype(np.float64), window_px)
+    n = _fit.box_sum(count.astype(np.float64), window_px)
 
     # Moments about the window centre p = (x, y): sum w (x' - x_p)^i (y' - y_p)^j.
     mx = sx - x * s0
@@ -124,14 +125,14 @@ def windowed_fit_affine_across(
     for name, image in (("w", weight), ("k", cross), ("p", perp_weight)):
         for i in range(3):
             for j in range(i, 3):
-                sums[name, i, j] = _moments.box_sum(
+                sums[name, i, j] = _fit.box_sum(
                     image.astype(np.float64) * basis[i] * basis[j], window_px
                 )
     for name, image in (("f", weighted_value), ("h", perp_value)):
         for i in range(3):
-            sums[name, i] = _moments.box_sum(image.astype(np.float64) * basis[i], window_px)
-    q = _moments.box_sum(weighted_square.astype(np.float64), window_px)
-    n = _moments.box_sum(count.astype(np.float64), window_px)
+            sums[name, i] = _fit.box_sum(image.astype(np.float64) * basis[i], window_px)
+    q = _fit.box_sum(weighted_square.astype(np.float64), window_px)
+    n = _fit.box_sum(count.astype(np.float64), window_px)
     out = {k: np.full((height, width), np.nan) for k in ("a", "bx", "by", "m_inv_aa")}
     out.update({k: np.full((height, width), np.nan) for k in ("m_inv_xx", "m_inv_xy", "m_inv_yy")})
     out["rss"] = np.full((height, width), np.nan)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from divergence import _moments
+from divergence import _filters
 from divergence import _synthetic as syn
 from divergence.detector import (
     Detection,
@@ -147,11 +147,11 @@ def test_noise_gains_match_simulated_noise():
     rng = np.random.default_rng(11)
     frames = rng.normal(0.0, 2.0, (5, 400, 400)).astype(np.float32)
     model = error_model(params, n_frames=5)
-    gx, gy = _moments.gradients(frames[2], params.smoothing_sigma_px)
+    gx, gy = _filters.gradients(frames[2], params.smoothing_sigma_px)
     inner = (slice(10, -10), slice(10, -10))
     assert np.std(gx[inner]) == pytest.approx(model.sigma_grad, rel=0.03)
     assert np.std(gy[inner]) == pytest.approx(model.sigma_grad, rel=0.03)
-    s = [_moments.smooth(f, params.smoothing_sigma_px) for f in frames]
+    s = [_filters.smooth(f, params.smoothing_sigma_px) for f in frames]
     st = (8 * (s[3] - s[1]) - (s[4] - s[0])) / 12
     assert np.std(st[inner]) == pytest.approx(model.sigma_t, rel=0.03)
     # Gradient floor = k * sigma_g, and pure-noise magnitudes exceed it with Rayleigh probability.
@@ -171,8 +171,8 @@ def test_correlation_factor_matches_simulation():
     for _ in range(6):
         tex = rng.standard_normal((side, side)).astype(np.float32)
         noise = rng.standard_normal((side, side)).astype(np.float32)
-        g, _ = _moments.gradients(tex, params.smoothing_sigma_px)
-        eps = _moments.smooth(noise, params.smoothing_sigma_px)
+        g, _ = _filters.gradients(tex, params.smoothing_sigma_px)
+        eps = _filters.smooth(noise, params.smoothing_sigma_px)
         inner = (slice(20, -20), slice(20, -20))
         prod = (g * eps)[inner]
         blocks = prod[: (prod.shape[0] // window) * window, : (prod.shape[1] // window) * window]

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from _fit_oracles import windowed_affine_fit, windowed_fit_affine_across
 
-from divergence import _moments
+from divergence import _accumulation, _fit, _masks, _resample
 
 PHIS = np.arange(4) * (np.pi / 4)
 
@@ -50,11 +50,11 @@ def _reference_blocks(
     n_phi = len(phis)
     height, width = region.shape
     grid_h, grid_w = -(-height // pool), -(-width // pool)
-    out = np.zeros((grid_h, n_phi, _moments.N_BLOCK_SUMS, grid_w))
+    out = np.zeros((grid_h, n_phi, _accumulation.N_BLOCK_SUMS, grid_w))
     yy, xx = np.mgrid[0:height, 0:width]
     dx = np.where(xx % 2, 0.5, -0.5) if pool == 2 else np.zeros(xx.shape)
     dy = np.where(yy % 2, 0.5, -0.5) if pool == 2 else np.zeros(yy.shape)
-    names = _moments.BLOCK_SUMS
+    names = _accumulation.BLOCK_SUMS
     stencil = {2: {-2: 1 / 12, -1: -8 / 12, 1: 8 / 12, 2: -1 / 12}, 1: {-1: -0.5, 1: 0.5}}[half]
     for f, k in enumerate(frames):
         a = gx[f if own is None else own[f]].astype(np.float64)
@@ -157,7 +157,7 @@ def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift
     # The kernel's gradients are per central frame; pass the same ones to the reference.
     floor = 3.0
     tol = np.deg2rad(tol_deg)
-    got = _moments.accumulate_blocks(
+    got = _accumulation.accumulate_blocks(
         smoothed,
         gx[: len(frames)],
         gy[: len(frames)],
@@ -188,13 +188,13 @@ def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift
         eiv=sigma_g**2,
     )
     assert got.shape == want.shape
-    assert got.shape == (-(-height // pool), n_phi, _moments.N_BLOCK_SUMS, -(-width // pool))
+    assert got.shape == (-(-height // pool), n_phi, _accumulation.N_BLOCK_SUMS, -(-width // pool))
     # Same samples in the same bins: the counts are exact.
     np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
     tiling = tol_deg >= 90.0 / n_phi  # the bins cover every orientation
     assert want[:, :, 3].sum() > 0.5 * len(frames) * region.sum() * (1 if tiling else 0.2)
     # The products agree to float32 rounding (the kernel sums them in float32 per block row).
-    for i in range(_moments.N_BLOCK_SUMS):
+    for i in range(_accumulation.N_BLOCK_SUMS):
         scale = np.abs(want[:, :, i]).max()
         if pool == 1 and i >= 7:
             np.testing.assert_array_equal(got[:, :, i], 0.0)
@@ -220,7 +220,7 @@ def test_fused_accumulation_selects_by_the_neighbouring_frames_gradients(half, p
     grads = slice(0, len(frames) + 2)
     tol = np.deg2rad(22.5 if n_phi == 4 else 15.0)
     args = (smoothed, gx[grads], gy[grads], frames, half, shift, flow, region)
-    got = _moments.accumulate_blocks(
+    got = _accumulation.accumulate_blocks(
         *args,
         phis,
         3.0,
@@ -239,7 +239,7 @@ def test_fused_accumulation_selects_by_the_neighbouring_frames_gradients(half, p
     # Not the same samples as selecting by the own gradient.
     same = _reference_blocks(*args[:1], gx[1:], gy[1:], *args[3:], tol, 3.0, pool, phis)
     assert not np.array_equal(same[:, :, 3], want[:, :, 3])
-    for i in range(_moments.N_BLOCK_SUMS if pool == 2 else 7):
+    for i in range(_accumulation.N_BLOCK_SUMS if pool == 2 else 7):
         scale = np.abs(want[:, :, i]).max()
         np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
 
@@ -252,12 +252,12 @@ def test_fused_accumulation_adds_the_commutator_to_the_temporal_derivative(half,
     terms = np.random.default_rng(4).normal(0.0, 0.3, (3, height, width)).astype(np.float32)
     args = (smoothed, gx[: len(frames)], gy[: len(frames)], frames, half, shift, flow, region)
     tol = np.deg2rad(22.5)
-    got = _moments.accumulate_blocks(*args, PHIS, 3.0, tol, pool, commutator=terms)
+    got = _accumulation.accumulate_blocks(*args, PHIS, 3.0, tol, pool, commutator=terms)
     want = _reference_blocks(*args, tol, 3.0, pool, commutator=terms)
     plain = _reference_blocks(*args, tol, 3.0, pool)
     np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
     assert not np.allclose(want[:, :, 1], plain[:, :, 1])  # the terms do change y
-    for i in range(_moments.N_BLOCK_SUMS if pool == 2 else 7):
+    for i in range(_accumulation.N_BLOCK_SUMS if pool == 2 else 7):
         scale = np.abs(want[:, :, i]).max()
         np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
 
@@ -288,13 +288,13 @@ def test_fused_accumulation_is_zero_outside_the_region_and_for_flat_frames():
     smoothed, gx, gy, shift, flow, region = _scene(3, 20, 24, 7, 1)
     region[:] = 0
     frames = np.arange(2, 5)
-    got = _moments.accumulate_blocks(
+    got = _accumulation.accumulate_blocks(
         smoothed, gx[:3], gy[:3], frames, 2, shift, flow, region, PHIS, 0.0, 0.4, 2
     )
     assert np.all(got == 0.0)
     region[2:-2, 2:-2] = 1
     zeros = np.zeros_like(gx[:3])
-    got = _moments.accumulate_blocks(
+    got = _accumulation.accumulate_blocks(
         smoothed, zeros, zeros, frames, 2, shift, flow, region, PHIS, 1e-3, 0.4, 2
     )
     assert np.all(got == 0.0)  # no gradient above the floor: no sample
@@ -303,7 +303,7 @@ def test_fused_accumulation_is_zero_outside_the_region_and_for_flat_frames():
 def test_fused_accumulation_rejects_frames_without_stencil_neighbours():
     smoothed, gx, gy, shift, flow, region = _scene(4, 20, 24, 5, 1)
     with pytest.raises(ValueError, match="frames must lie 2 frames inside"):
-        _moments.accumulate_blocks(
+        _accumulation.accumulate_blocks(
             smoothed,
             gx[:2],
             gy[:2],
@@ -321,7 +321,7 @@ def test_fused_accumulation_rejects_frames_without_stencil_neighbours():
 
 def _pad_offsets(blocks):
     # (H, n_phi, 7, W) plain sums -> the layout of BLOCK_SUMS with zero offset moments.
-    out = np.zeros((*blocks.shape[:2], _moments.N_BLOCK_SUMS, blocks.shape[3]))
+    out = np.zeros((*blocks.shape[:2], _accumulation.N_BLOCK_SUMS, blocks.shape[3]))
     out[:, :, :7] = blocks
     return out
 
@@ -348,7 +348,7 @@ def test_directional_fits_follow_the_error_model_from_the_numpy_fit(window):
     y = np.arange(height) * 2.0 + 0.5 - (2 * height - 1) / 2.0
     xx, yy = np.meshgrid(x, y)
     correlation, sigma_t = 4.2, 0.3
-    got = _moments.directional_fits(
+    got = _fit.directional_fits(
         blocks, x, y, window, PHIS, correlation, sigma_t, affine_across=False
     )
     assert got.shape == (5, len(PHIS), height, width)
@@ -365,7 +365,7 @@ def test_directional_fits_follow_the_error_model_from_the_numpy_fit(window):
             "n": fit["n"],
         }
         assert np.isnan(want["d"]).any() and np.isfinite(want["d"]).any()
-        for i, key in enumerate(_moments.DIRECTIONAL_FIT):
+        for i, key in enumerate(_fit.DIRECTIONAL_FIT):
             np.testing.assert_array_equal(np.isnan(got[i, j]), np.isnan(want[key]), err_msg=key)
             np.testing.assert_allclose(got[i, j], want[key], rtol=1e-12, atol=0, err_msg=key)
 
@@ -399,7 +399,7 @@ def test_affine_across_fit_equals_the_six_parameter_least_squares(window):
     y = np.arange(height) * 2.0 + 0.5 - (2 * height - 1) / 2.0
     xx, yy = np.meshgrid(x, y)
     correlation, sigma_t = 4.2, 0.3
-    got = _moments.directional_fits(blocks, x, y, window, PHIS, correlation, sigma_t)
+    got = _fit.directional_fits(blocks, x, y, window, PHIS, correlation, sigma_t)
     for j, phi in enumerate(PHIS):
         fit = windowed_fit_affine_across(plain[:, j].transpose(1, 0, 2), xx, yy, window)
         c, s = np.cos(phi), np.sin(phi)
@@ -432,12 +432,13 @@ def test_pooled_fit_puts_every_sample_at_its_own_position(affine):
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float64)
     dx, dy = np.where(xx % 2, 0.5, -0.5), np.where(yy % 2, 0.5, -0.5)
     gh, gw = height // 2, width // 2
-    blocks = np.zeros((gh, 1, _moments.N_BLOCK_SUMS, gw))
-    for i, name in enumerate(_moments.BLOCK_SUMS):
+    blocks = np.zeros((gh, 1, _accumulation.N_BLOCK_SUMS, gw))
+    for i, name in enumerate(_accumulation.BLOCK_SUMS):
         base, _, kind = name.rpartition("_")
         if kind in ("dx", "dy", "dxdy"):
             src = (
-                pixel[_moments.BLOCK_SUMS.index(base)] * {"dx": dx, "dy": dy, "dxdy": dx * dy}[kind]
+                pixel[_accumulation.BLOCK_SUMS.index(base)]
+                * {"dx": dx, "dy": dy, "dxdy": dx * dy}[kind]
             )
         else:
             src = pixel[i]
@@ -445,7 +446,7 @@ def test_pooled_fit_puts_every_sample_at_its_own_position(affine):
     xc = np.arange(gw) * 2.0 + 0.5
     yc = np.arange(gh) * 2.0 + 0.5
     phi = np.array([np.pi / 4])
-    got = _moments.directional_fits(
+    got = _fit.directional_fits(
         blocks, xc, yc, 7, phi, 1.0, 1e-6, affine_across=affine, offset_variance=0.25
     )
     c, s = np.cos(phi[0]), np.sin(phi[0])
@@ -487,7 +488,7 @@ def test_upsample2_is_bilinear_at_the_block_centres(h, w, height, width):
     rng = np.random.default_rng(13)
     values = rng.normal(size=(3, h, w))
     keep = rng.random((3, h, w)) > 0.3
-    got = _moments.upsample2(values, keep, height, width)
+    got = _resample.upsample2(values, keep, height, width)
 
     def axis_weights(n_blocks, n_pixels):
         centres = 2.0 * np.arange(n_blocks) + 0.5
@@ -509,14 +510,14 @@ def test_upsample2_is_bilinear_at_the_block_centres(h, w, height, width):
     )
     np.testing.assert_allclose(got, opencv, rtol=0, atol=1e-14)
     with pytest.raises(ValueError, match="at most"):
-        _moments.upsample2(values, keep, 2 * h + 1, width)
+        _resample.upsample2(values, keep, 2 * h + 1, width)
 
 
 def test_sampling_region_is_the_definition():
     rng = np.random.default_rng(14)
     height, width, margin, half = 19, 26, 3, 2
     shift = rng.integers(-2, 3, (2, height, width))
-    got = _moments.sampling_region(shift, margin, half)
+    got = _masks.sampling_region(shift, margin, half)
     yy, xx = np.mgrid[0:height, 0:width]
     want = np.ones((height, width), bool)
     for m in range(-half, half + 1):
@@ -525,7 +526,7 @@ def test_sampling_region_is_the_definition():
     assert got.dtype == np.uint8
     np.testing.assert_array_equal(got.astype(bool), want)
     assert 0 < want.sum() < want.size
-    still = _moments.sampling_region(np.zeros_like(shift), margin, half)
+    still = _masks.sampling_region(np.zeros_like(shift), margin, half)
     assert still.sum() == (height - 2 * margin) * (width - 2 * margin)
 
 
@@ -541,9 +542,9 @@ def test_flow_from_offsets_recovers_a_flow_and_fills_the_gaps():
     a_se = rng.uniform(0.5, 2.0, a.shape)
     enough = rng.random(a.shape) > 0.2
     enough[:, :5, :5] = False  # a hole: filled from the neighbourhood
-    got = _moments.flow_from_offsets(a, a_se, enough, PHIS, 15)
+    got = _fit.flow_from_offsets(a, a_se, enough, PHIS, 15)
     np.testing.assert_allclose(got, np.broadcast_to(w[:, None, None], got.shape), atol=1e-12)
-    none = _moments.flow_from_offsets(a, a_se, np.zeros_like(enough), PHIS, 15)
+    none = _fit.flow_from_offsets(a, a_se, np.zeros_like(enough), PHIS, 15)
     assert np.all(none == 0.0)
 
 
@@ -555,7 +556,7 @@ def test_finish_is_the_information_test():
     enough = rng.random(d.shape) > 0.2
     too_fast = rng.random(d.shape[1:]) > 0.8
     z, d_caution = 3.0, 0.004
-    got_d, got_se, informative = _moments.finish(d, se, enough, too_fast, z, d_caution)
+    got_d, got_se, informative = _masks.finish(d, se, enough, too_fast, z, d_caution)
     with np.errstate(invalid="ignore"):
         decided = (np.abs(d) >= z * se) | (np.abs(d) + z * se < d_caution)
     np.testing.assert_array_equal(informative, enough & decided & ~too_fast[None])
@@ -568,27 +569,27 @@ def test_finish_is_the_information_test():
 def test_all_finite(dtype):
     a = np.random.default_rng(17).normal(0.0, 1e30, (3, 4, 5)).astype(dtype)
     a[0, 0, 0] = np.finfo(dtype).max  # the largest finite value is finite
-    assert _moments.all_finite(a)
+    assert _masks.all_finite(a)
     for bad in (np.nan, np.inf, -np.inf):
         b = a.copy()
         b[2, 3, 4] = bad
-        assert not _moments.all_finite(b)
+        assert not _masks.all_finite(b)
 
 
 def test_nearest2_takes_the_block_of_each_pixel():
     mask = np.random.default_rng(18).random((2, 5, 7)) > 0.5
     for height, width in ((10, 14), (9, 13)):
-        got = _moments.nearest2(mask, height, width)
+        got = _resample.nearest2(mask, height, width)
         rows, cols = np.arange(height) // 2, np.arange(width) // 2
         np.testing.assert_array_equal(got, mask[:, rows][:, :, cols])
     with pytest.raises(ValueError, match="at most 10 x 14"):
-        _moments.nearest2(mask, 11, 14)
+        _resample.nearest2(mask, 11, 14)
 
 
 def test_block_counts_sum_each_block_of_the_region():
     region = (np.random.default_rng(19).random((9, 13)) > 0.4).astype(np.uint8)
     for pool in (1, 2, 3):
-        got = _moments.block_counts(region, pool)
+        got = _masks.block_counts(region, pool)
         gh, gw = -(-9 // pool), -(-13 // pool)
         padded = np.zeros((gh * pool, gw * pool))
         padded[:9, :13] = region
@@ -598,26 +599,26 @@ def test_block_counts_sum_each_block_of_the_region():
 def test_rounded_shift_and_faster_than_are_rint_and_hypot():
     flow = np.random.default_rng(20).uniform(-3.0, 3.0, (2, 11, 13)).astype(np.float32)
     flow[0, 0, :4] = [0.5, -0.5, 1.5, -2.5]  # halves round to even, as np.rint
-    shift = _moments.rounded_shift(flow)
+    shift = _resample.rounded_shift(flow)
     assert shift.dtype == np.int32
     np.testing.assert_array_equal(shift, np.rint(flow).astype(np.int32))
     np.testing.assert_array_equal(
-        _moments.faster_than(flow, 2.0), np.hypot(*flow.astype(np.float64)) > 2.0
+        _masks.faster_than(flow, 2.0), np.hypot(*flow.astype(np.float64)) > 2.0
     )
     flow[1, 3, 3] = np.nan
     with pytest.raises(ValueError, match="flow must be finite"):
-        _moments.rounded_shift(flow)
+        _resample.rounded_shift(flow)
 
 
 def test_directional_fits_reject_an_even_window():
-    blocks = np.ones((9, len(PHIS), _moments.N_BLOCK_SUMS, 9))
+    blocks = np.ones((9, len(PHIS), _accumulation.N_BLOCK_SUMS, 9))
     with pytest.raises(ValueError, match="window_px must be a positive odd integer"):
-        _moments.directional_fits(blocks, np.arange(9.0), np.arange(9.0), 4, PHIS, 4.2, 0.3)
+        _fit.directional_fits(blocks, np.arange(9.0), np.arange(9.0), 4, PHIS, 4.2, 0.3)
 
 
 def test_accumulation_pools_one_or_two_pixels():
     smoothed, gx, gy, shift, flow, region = _scene(5, 20, 24, 7, 1)
     with pytest.raises(ValueError, match="pool must be 1 or 2, got 3"):
-        _moments.accumulate_blocks(
+        _accumulation.accumulate_blocks(
             smoothed, gx[:3], gy[:3], np.arange(2, 5), 2, shift, flow, region, PHIS, 1.0, 0.4, 3
         )

@@ -1,7 +1,7 @@
 """The fused smoothing + gradient filter (divergence/_filters.py) against independent answers.
 
-Oracles: OpenCV's ``sepFilter2D`` (the detector's current path, ``_moments.smooth`` and
-``_moments.gradients``); a float64 2-D correlation of the same float32 kernels over a frame
+Oracles: OpenCV's ``sepFilter2D`` (the detector's current path, ``_filters.smooth`` and
+``_filters.gradients``); a float64 2-D correlation of the same float32 kernels over a frame
 padded by ``np.pad(mode="reflect")`` (numpy's "reflect" is OpenCV's BORDER_REFLECT_101), written
 here from the definition; and exact answers: a constant frame has zero gradient, a ramp
 ``p x + q y`` has gradient ``(p, q)`` away from the border, and reflect-101 makes the x
@@ -25,13 +25,13 @@ import cv2
 import numpy as np
 import pytest
 
-from divergence import _filters, _moments
+from divergence import _filters
 
 U32 = 2.0**-24  # unit roundoff of float32
 
 
 def _kernels(sigma):
-    g, d = _moments._float32_kernels(float(sigma))
+    g, d = _filters._float32_kernels(float(sigma))
     return g.astype(np.float64), d.astype(np.float64)
 
 
@@ -46,8 +46,8 @@ def _one_impl_bound(sigma, max_abs, derivative):
 
 def _opencv(frames, sigma, idx):
     cv2.setNumThreads(1)
-    smoothed = np.stack([_moments.smooth(f, sigma) for f in frames])
-    grads = [_moments.gradients(frames[k], sigma) for k in idx]
+    smoothed = np.stack([_filters.smooth(f, sigma) for f in frames])
+    grads = [_filters.gradients(frames[k], sigma) for k in idx]
     h, w = frames.shape[1:]
     gx = np.stack([a for a, _ in grads]) if grads else np.empty((0, h, w), np.float32)
     gy = np.stack([b for _, b in grads]) if grads else np.empty((0, h, w), np.float32)

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import pytest
 
-from divergence import _moments, _synthetic
+from divergence import _masks, _synthetic
 from divergence import detector as det_mod
 from divergence.detector import DetectorParams, detect
 from divergence.hazard import (
@@ -67,7 +67,7 @@ def _held_flow_reference(frames, stream, levels, speed):
         blocks, region, params, model, params.window_px, pool=2, outputs=("d", "d_se")
     )
     d_caution = levels.thresholds_per_frame(speed)[1]
-    d, se, informative = _moments.finish(
+    d, se, informative = _masks.finish(
         fit["d"], fit["d_se"], fit["enough"], stream._too_fast, params.significance, d_caution
     )
     labels = label_hazard(d, speed_m_per_frame=speed, levels=levels, informative=informative)
