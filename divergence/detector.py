@@ -5,7 +5,7 @@ estimates ``D_phi`` (1 / frame) from the flow projected on ``e_phi = (cos phi, s
 pixels whose gradient lies within ``bin_tolerance_deg`` of ``e_phi``, accumulates this sparse data
 over all frames, and labels hazards with the shared rule :func:`divergence.hazard.label_hazard`.
 
-Method (docs/design.md §4, with four changes argued and measured below)
+Method (docs/design.md §4, with the changes argued and measured below)
 -----------------------------------------------------------------------
 1. Each frame ``I_k`` is smoothed, ``S_k = h * I_k`` (Gaussian, ``smoothing_sigma_px``). The spatial
    gradient g is the derivative-of-Gaussian of ``I_k`` (change 1: Scharr after the Gaussian
@@ -124,6 +124,31 @@ Method (docs/design.md §4, with four changes argued and measured below)
    0.856 -> 1.000; full grid, cells missing a target 187 -> 125 of 720. The single frame k-1
    (half the gathers) gave 131, and raised the rms D of a noise-free 2.5 px / frame translation
    by 30 % (the texture at -r only); the pair leaves it within 20 %.
+11. The fine pass's flow from a first fine pass. Three terms of the fine pass use a flow
+   beyond the integer shift: the across-flow ``g_p (e_perp . (s - w))`` (step 3; the affine c of
+   change 5 takes out only the window-affine part of w's error), the errors-in-variables
+   correction (change 6) and the commutator's A (change 8). With w the coarse (half-resolution)
+   flow their error is the coarse flow's own: it linearises the whole motion at half resolution
+   (no shift at its level), with constant across-flow, on every other frame, and its
+   texture-tied error is the same in every frame. Measured (calibration study, 0.5 grey, the
+   coarse flow replaced by the exact one in these terms): stone rolling at 0.5 deg / frame,
+   coverage at 3 stderr 0.983 -> 1.000 (the across term), brick zooming at 0.015 / frame 0.966 ->
+   0.987 (the commutator: the coarse flow's window-averaged gradient has an rms error of 1.0e-3
+   / frame there, 7 % of A; 1.9e-3 on the wall), the integer shift from the exact flow changing
+   nothing. So a first fine pass (:func:`_fine_flow`) runs on the same shift and filtered frames:
+   the fine accumulation of every other central frame (with the coarse flow in these terms),
+   the constant across-flow fit, and its offsets ``a_phi`` combined into a flow per block as in
+   the coarse pass (the data-sufficiency count scaled by the share of frames used, so the same
+   density of samples suffices); the fine pass then takes that flow in all three terms (the
+   shift, hence the sampling region and the samples, are the coarse pass's). Its error, measured
+   against the exact flow: brick zooming at 0.015 / frame, flow rms 0.0185 -> 0.0024 px / frame,
+   A 1.0e-3 -> 1.4e-4 / frame; stone rolling at 0.5 deg / frame, 0.0060 -> 0.0008 px / frame.
+   With the photometric normalisation the last two gain measurements use it too
+   (:mod:`divergence.photometric`: the flow's error reads as a gain), with its commutator. Full
+   calibration grid (720 cells; docs/detector.md): cells missing a target 103 -> 20 (16 with the
+   gain's commutator taking pyrDown's blur into account, :mod:`divergence.photometric`), none
+   that met every target before misses one now. Cost: one more accumulation of half the frames
+   and a constant across-flow fit (docs/detector.md, speed).
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -241,6 +266,10 @@ _PYRDOWN_NOISE_GAIN = 70.0 / 256.0
 # per pass: 1 %/frame -> 0.16 -> 0.025 %/frame after three.
 _PHOTOMETRIC_ITERATIONS = 3
 _COMMUTATOR = True
+# Change 11: the fine pass's flow from a first fine pass (every other central frame).
+_FINE_FLOW = True
+# Photometric normalisation passes along that flow, after the coarse ones.
+_PHOTOMETRIC_FINE_ITERATIONS = 2
 
 
 @dataclass(frozen=True)
@@ -518,11 +547,14 @@ def _accumulate(
     pool: int = 2,
     noise_gradient_sigma: float = 0.0,
     commutator: bool = False,
+    filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
     ``raw``: ``(N, H, W)`` float32 frames (smoothed here, with their gradients at every
     ``frame_step``-th central frame, by :func:`divergence._filters.smooth_and_gradients`).
+    ``filtered``: ``raw`` already filtered by :func:`_filter_all` (rows-first smoothed frames and
+    the gradients of every frame from the first central frame - 1 to the last + 1), or None.
     ``shift``: ``(2, H, W)`` integer px / frame by which frame k+m is sampled at ``x + m shift``
     (exact, no interpolation), and ``flow`` the smooth flow it was rounded from, or both None.
     Returns the block sums ``(ceil(H / pool), n_phi, N_BLOCK_SUMS, ceil(W / pool))`` float64 of
@@ -540,9 +572,14 @@ def _accumulate(
     region = _masks.sampling_region(shift, margin, half)
     frames = np.array(central_frames(n_frames)[::frame_step], dtype=np.int64)
     gradient_frames, own, select, after = selection_frames(frames)
-    smoothed, gx, gy = _filters.smooth_and_gradients(
-        raw, params.smoothing_sigma_px, gradient_frames, rows_first=True
-    )
+    if filtered is None:
+        smoothed, gx, gy = _filters.smooth_and_gradients(
+            raw, params.smoothing_sigma_px, gradient_frames, rows_first=True
+        )
+    else:
+        # Every frame's gradient from the first central frame - 1 on: the indices of
+        # selection_frames (relative to frames[0] - 1, the same first frame) hold.
+        smoothed, gx, gy = filtered
     blocks = _accumulate_filtered(
         smoothed,
         gx,
@@ -564,6 +601,16 @@ def _accumulate(
         select_next=after,
     )
     return blocks, region
+
+
+def _filter_all(raw: np.ndarray, params: DetectorParams):
+    """The smoothed frames and the gradients every :func:`_accumulate` of ``raw`` needs, whatever
+    its ``frame_step`` (rows-first, as :func:`divergence._filters.smooth_and_gradients`)."""
+    frames = np.array(central_frames(raw.shape[0]), dtype=np.int64)
+    gradient_frames = selection_frames(frames)[0]
+    return _filters.smooth_and_gradients(
+        raw, params.smoothing_sigma_px, gradient_frames, rows_first=True
+    )
 
 
 _SELECT_PREVIOUS = True
@@ -678,11 +725,13 @@ def _fit_directions(
     pool: int = 2,
     outputs: tuple[str, ...] = ("d", "d_se", "a", "a_se", "n"),
     affine_across: bool = True,
+    upsample: bool = True,
 ) -> dict[str, np.ndarray]:
     """Windowed fits for every direction: D, its stderr, the offset a and its stderr, counts.
 
     ``outputs``: the names interpolated back to the pixels (with ``enough``), the others are
-    dropped when ``pool`` > 1.
+    dropped when ``pool`` > 1. ``upsample=False``: everything stays on the block grid, with
+    ``window`` the window in blocks.
 
     ``blocks``: the block sums of :func:`_accumulate` over ``pool x pool`` pixel blocks (each
     sample then sits at its block's centre, at most ``(pool - 1) / sqrt(2)`` px from where it was,
@@ -719,8 +768,9 @@ def _fit_directions(
     one_sided = ~(np.hypot(cx, cy) <= window_px / 4.0)
     enough = (out["n"] >= model.min_samples) & np.isfinite(out["d"]) & np.isfinite(out["d_se"])
     enough &= ~one_sided[None]
-    if pool == 1:
+    if pool == 1 or not upsample:
         out["enough"] = enough
+        out["window"] = pooled_window
         return out
     if pool != 2:
         raise ValueError(f"pool must be 1 or 2, got {pool!r}")
@@ -828,6 +878,59 @@ def _coarse_flow(
     return _upsample_flow(flow, height, width)
 
 
+def _fine_flow(
+    stack: np.ndarray,
+    params: DetectorParams,
+    model: _ErrorModel,
+    shift: np.ndarray,
+    flow: np.ndarray,
+    margin: int,
+    pool: int = 2,
+    filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """The flow ``(2, H, W)`` px / frame of a first fine pass (change 11 of the module docstring):
+    the fine accumulation of every other central frame along ``shift`` and the coarse ``flow``,
+    the constant across-flow fit (only the offsets a are used) and the offsets combined per pixel
+    as in the coarse pass. ``stack`` ``(N, H, W)`` float32 at the working level."""
+    _, height, width = stack.shape
+    blocks, region = _accumulate(
+        stack,
+        params,
+        model.gradient_floor,
+        shift,
+        flow,
+        margin,
+        frame_step=2,
+        pool=pool,
+        noise_gradient_sigma=model.sigma_grad,
+        commutator=_COMMUTATOR,
+        filtered=filtered,
+    )
+    # Half the central frames: the data-sufficiency count scaled alike, so that a window has
+    # enough data here where it would with all frames at the same density of samples.
+    central = central_frames(stack.shape[0])
+    used = len(central[::2]) / len(central)
+    fit = _fit_directions(
+        blocks,
+        region,
+        params,
+        replace(model, min_samples=model.min_samples * used),
+        params.window_px,
+        pool=pool,
+        outputs=("a", "a_se"),
+        affine_across=False,
+        upsample=False,
+    )
+    refined = _fit.flow_from_offsets(
+        fit["a"], fit["a_se"], fit["enough"], params.phis, 3 * fit["window"]
+    )
+    if pool == 1:
+        return refined.astype(np.float32)
+    return np.stack(
+        [_resize(f.astype(np.float32), pool, height, width, cv2.INTER_LINEAR) for f in refined]
+    )
+
+
 def _pyr_down(stack: np.ndarray) -> np.ndarray:
     """Every frame of ``(N, H, W)`` reduced once by ``cv2.pyrDown``."""
     first = cv2.pyrDown(stack[0])
@@ -883,6 +986,22 @@ def _measure(
             )
             gains = gains + more
             noise_scale *= scale
+        if params.coarse_to_fine and _FINE_FLOW:
+            # The gain along the fine pass's flow, its commutator taken out (change 11; the
+            # coarse flow's error reads as a gain: divergence.photometric).
+            for _ in range(_PHOTOMETRIC_FINE_ITERATIONS):
+                refined = _fine_flow(stack, params, model, shift, flow, margin, fine_pool)
+                half_res = _pyr_down(stack)
+                stack, more, scale = photometric.normalise(
+                    stack,
+                    half_res,
+                    refined,
+                    params.smoothing_sigma_px,
+                    margin,
+                    commutator=_commutator_terms(refined, 1.0, params.window_px),
+                )
+                gains = gains + more
+                noise_scale *= scale
         gain_rate = float(np.abs(gains[:, 0]).max(initial=0.0))
         if not estimate_noise:
             # Frame k's noise is sigma / G_k: the given value scaled by max 1 / G, an upper bound.
@@ -893,6 +1012,13 @@ def _measure(
         sigma = max(noise.estimate_noise_sigma(stack, flow, margin=margin), 1e-3)
         params = replace(params, noise_sigma_grey=sigma)
         model = error_model(params, n_frames)
+    filtered = None
+    if params.coarse_to_fine and _FINE_FLOW:
+        # Change 11: the across-flow, errors-in-variables and commutator terms take the flow of
+        # a first fine pass; the shift (and so the sampling region) stays the coarse one. Both
+        # passes read the same filtered frames.
+        filtered = _filter_all(stack, params)
+        flow = _fine_flow(stack, params, model, shift, flow, margin, fine_pool, filtered)
     blocks, region = _accumulate(
         stack,
         params,
@@ -903,6 +1029,7 @@ def _measure(
         pool=fine_pool,
         noise_gradient_sigma=model.sigma_grad,
         commutator=_COMMUTATOR and flow is not None,
+        filtered=filtered,
     )
     fit = _fit_directions(
         blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")

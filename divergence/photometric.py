@@ -25,6 +25,24 @@ on every other pixel of every other row.
 This runs at half resolution (the coarse pass's frames): a gain is smooth, and 16 000 samples
 per frame pair estimate g_0 to about ``sigma_t / (128 sqrt(16000))``, 1e-5 at 1 grey level.
 
+What the flow gets wrong enters ``e`` as ``g_m . (w - u)``, and the regression reads the part of
+it that correlates with ``S_m [1, X, Y]`` as a gain: with the coarse flow (the half-resolution
+pass) the wall of the calibration study zooming at 0.005 / frame under a flicker gave a gain bias
+of +4.0e-4 / frame and a vertical ramp of 2e-3 / frame per image width, where none was applied,
+and the exact flow +1.2e-4 and 2.2e-4. The rest is the smoothing's commutator: for a flow with
+gradient A the smoothed frames obey ``S_t + u . grad S = -sigma^2 A : Hess S`` (the detector's
+change 8), so ``e`` also holds ``-sigma^2 A : H_m`` (``H_m`` the mean Hessian of the two samples),
+and ``sum S_m A : H_m`` is not zero (for a zoom, ``A : H = a Laplacian S`` and ``sum S Laplacian S
+= -sum |grad S|^2`` up to the border); at half resolution sigma^2 is the Gaussian's plus
+cv2.pyrDown's binomial (1 / 4 half-resolution px^2: on bark zooming at 0.015 / frame along the
+exact flow, noise-free, the gain read from constant light is 2.8e-4 / frame without the
+commutator, 6.9e-5 with the Gaussian's sigma^2 alone, 1.4e-5 with both). The detector
+therefore ends with two measurements along its fine pass's flow (``flow`` = that flow,
+``commutator`` = its gradient, added back to ``e``): on the wall the bias falls to +1.1e-4 and
+the ramp to 3.3e-4 (exact flow and the commutator: +2.8e-5), on brick zooming at 0.005 / frame
+under a 1 %/frame gain from -1.9e-4 to -1.4e-5, on bark from +5.0e-5 to +1.3e-5 (measured with
+the Gaussian's sigma^2 alone in the commutator).
+
 Normalisation. ``G_k = prod_{j < k} (1 + gamma_j)``, referred to the middle frame (G = 1
 there), and every frame is divided by ``G_k(x)``. The noise of frame k becomes ``sigma_n / G_k``:
 a given noise std is therefore scaled by ``max 1 / G`` (the error model's floor stays an upper
@@ -43,24 +61,42 @@ from divergence import _filters
 
 __all__ = ["estimate_gains", "normalise"]
 
+# [half-resolution px^2] second moment per axis of cv2.pyrDown's 5-tap binomial kernel
+# (variance 1 full-resolution px^2) in half-resolution pixels.
+PYRDOWN_VARIANCE_HALF_PX2 = 0.25
+
 
 def estimate_gains(
-    half_res: np.ndarray, flow_half: np.ndarray, sigma_px: float, margin: int
+    half_res: np.ndarray,
+    flow_half: np.ndarray,
+    sigma_px: float,
+    margin: int,
+    commutator: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per-pair affine gain rates ``(N - 1, 3)``: ``gamma_k = g_0 + g_x X + g_y Y`` between frames k
     and k+1 (module docstring), X, Y about the image centre in units of the image width.
 
     half_res: ``(N, h, w)`` float32 frames (any resolution; the detector passes its half-resolution
     frames). flow_half: ``(2, h, w)`` px / frame at that resolution. margin: px left out at the
-    border (and the shifted samples must stay inside it).
+    border (and the shifted samples must stay inside it; at least 1). commutator: ``(3, h, w)``
+    ``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` of the flow (sigma the smoothing at that resolution, A
+    the flow gradient), or None: ``e`` then gets ``+ sigma^2 A : H_m`` (module docstring).
     """
     n = half_res.shape[0]
+    if int(margin) < 1:
+        raise ValueError(f"margin must be at least 1 px (central differences), got {margin!r}")
     frames = np.arange(n, dtype=np.int64)
     smoothed, gx, gy = _filters.smooth_and_gradients(
         np.ascontiguousarray(half_res, dtype=np.float32), sigma_px, frames
     )
     shift = np.rint(flow_half).astype(np.int64)
     gains = np.zeros((n - 1, 3))
+    use = commutator is not None
+    if use and np.shape(commutator) != (3, *half_res.shape[1:]):
+        raise ValueError(
+            f"commutator must have shape (3, {half_res.shape[1]}, {half_res.shape[2]}), got "
+            f"{np.shape(commutator)}"
+        )
     _gains_kernel(
         smoothed,
         gx,
@@ -68,6 +104,8 @@ def estimate_gains(
         shift,
         np.ascontiguousarray(flow_half, dtype=np.float64),
         int(margin),
+        np.ascontiguousarray(commutator, dtype=np.float64) if use else np.zeros((3, 1, 1)),
+        use,
         gains,
     )
     return gains
@@ -92,8 +130,21 @@ def _solve3(a, b):
     return out
 
 
+@numba.njit(inline="always", error_model="numpy")
+def _hessian_dot(gx, gy, k, y, x, c0, c1, c2):
+    # sigma^2 A : Hess S at (y, x) of frame k, the Hessian by central differences of the
+    # gradients (the detector's fine pass computes it the same way).
+    hxx = 0.5 * (np.float64(gx[k, y, x + 1]) - np.float64(gx[k, y, x - 1]))
+    hyy = 0.5 * (np.float64(gy[k, y + 1, x]) - np.float64(gy[k, y - 1, x]))
+    hxy = 0.25 * (
+        (np.float64(gx[k, y + 1, x]) - np.float64(gx[k, y - 1, x]))
+        + (np.float64(gy[k, y, x + 1]) - np.float64(gy[k, y, x - 1]))
+    )
+    return c0 * hxx + c1 * hxy + c2 * hyy
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _gains_kernel(smoothed, gx, gy, shift, flow, margin, gains):
+def _gains_kernel(smoothed, gx, gy, shift, flow, margin, commutator, use_commutator, gains):
     # Per frame pair k: least squares of e = S_{k+1}(x + s) - S_k(x) + g_m . r on S_m [1, X, Y]
     # over every other pixel of every other row whose shifted sample stays margin px inside;
     # then again without the samples whose residual about that fit exceeds 3 robust standard
@@ -122,6 +173,14 @@ def _gains_kernel(smoothed, gx, gy, shift, flow, margin, gains):
                 gmx = 0.5 * (np.float64(gx[k, y, x]) + np.float64(gx[k + 1, ys, xs]))
                 gmy = 0.5 * (np.float64(gy[k, y, x]) + np.float64(gy[k + 1, ys, xs]))
                 e[count] = s1 - s0 + gmx * (flow[0, y, x] - sx) + gmy * (flow[1, y, x] - sy)
+                if use_commutator:
+                    c0 = commutator[0, y, x]
+                    c1 = commutator[1, y, x]
+                    c2 = commutator[2, y, x]
+                    e[count] += 0.5 * (
+                        _hessian_dot(gx, gy, k, y, x, c0, c1, c2)
+                        + _hessian_dot(gx, gy, k + 1, ys, xs, c0, c1, c2)
+                    )
                 sm = 0.5 * (s0 + s1)
                 d[count, 0] = sm
                 d[count, 1] = sm * cx
@@ -192,14 +251,22 @@ def gain_fields(gains: np.ndarray, height: int, width: int) -> np.ndarray:
 
 
 def normalise(
-    frames: np.ndarray, half_res: np.ndarray, flow: np.ndarray, sigma_px: float, margin: int
+    frames: np.ndarray,
+    half_res: np.ndarray,
+    flow: np.ndarray,
+    sigma_px: float,
+    margin: int,
+    commutator: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Frames divided by their measured gain (module docstring).
 
     frames: ``(N, H, W)`` float32; half_res: the frames reduced once by ``cv2.pyrDown``; flow:
-    ``(2, H, W)`` px / frame at full resolution (the coarse flow). Returns the normalised frames
-    ``(N, H, W)`` float32, the per-pair gain rates ``(N - 1, 3)`` and ``max 1 / G`` (the factor a
-    given noise std must be scaled by).
+    ``(2, H, W)`` px / frame at full resolution (the coarse flow, or the fine pass's flow).
+    commutator: None, or ``(3, H, W)`` ``(A_xx, A_xy + A_yx, A_yy)`` of that flow (its gradient,
+    dimensionless, so the same at any resolution): the regression then takes the smoothing's
+    commutator ``sigma^2 A : Hess S`` out of ``e`` (module docstring). Returns the normalised
+    frames ``(N, H, W)`` float32, the per-pair gain rates ``(N - 1, 3)`` and ``max 1 / G`` (the
+    factor a given noise std must be scaled by).
     """
     _, height, width = frames.shape
     _, h, w = half_res.shape
@@ -208,7 +275,19 @@ def normalise(
     )
     flow_half[0] *= w / width
     flow_half[1] *= h / height
-    gains = estimate_gains(half_res, flow_half, sigma_px, margin)
+    terms = None
+    if commutator is not None:
+        # The half-resolution samples are smoothed twice: by cv2.pyrDown's binomial
+        # [1 4 6 4 1] / 16 (variance 1 px^2 at full resolution, 1 / 4 at half) and by the
+        # Gaussian; the commutator's sigma^2 is the second moment of the two together.
+        s2 = float(sigma_px) ** 2 + PYRDOWN_VARIANCE_HALF_PX2
+        terms = np.stack(
+            [
+                cv2.resize(np.asarray(c, np.float32), (w, h), interpolation=cv2.INTER_AREA) * s2
+                for c in commutator
+            ]
+        )
+    gains = estimate_gains(half_res, flow_half, sigma_px, margin, terms)
     out = np.empty_like(frames, dtype=np.float32)
     worst = _divide_kernel(
         np.ascontiguousarray(frames, dtype=np.float32), gains, (frames.shape[0] - 1) // 2, out

@@ -374,10 +374,6 @@ class StreamingDetector:
             flow = _det._coarse_flow(stack, params, model, params.coarse_levels, half_res)
             shift = _resample.rounded_shift(flow)
             too_fast = _masks.faster_than(flow, params.max_image_motion_px)
-            if _det._COMMUTATOR:
-                commutator = _det._commutator_terms(
-                    flow, params.smoothing_sigma_px, params.window_px
-                )
         else:
             shift = np.zeros((2, *self._shape), dtype=np.int32)
             flow = np.zeros((2, *self._shape), dtype=np.float32)
@@ -388,6 +384,14 @@ class StreamingDetector:
             )
             params = replace(params, noise_sigma_grey=max(sigma, 1e-3))
             model = _det.error_model(params, n)
+        if params.coarse_to_fine:
+            if _det._FINE_FLOW:
+                # As the batch: the flow of a first fine pass on this window (shift kept).
+                flow = _det._fine_flow(stack, params, model, shift, flow, self._margin)
+            if _det._COMMUTATOR:
+                commutator = _det._commutator_terms(
+                    flow, params.smoothing_sigma_px, params.window_px
+                )
         self._params, self._model = params, model
         self._commutator = commutator
         thresholds = _det.derived_thresholds(

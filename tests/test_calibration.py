@@ -110,6 +110,32 @@ def test_calibration_targets_hold_on_the_wall(texture, motion, noise_grey, model
     assert metrics["informative_fraction"] >= 0.1
 
 
+# Where the coarse flow's own error broke the error model (the fine pass's flow from a first
+# fine pass, change 11 of divergence.detector): the stone rolling at 0.5 deg / frame at low noise
+# (the across-flow term), and under a changing light the gain read from that error (brick
+# zooming under a 1 %/frame gain, the wall translating under it).
+FINE_FLOW_SUBSET = [
+    ("stone", cal.Motion("roll", 0.5), 0.5, "none"),
+    ("brick", cal.Motion("zoom", 0.005), 0.5, "gain"),
+    ("wall", cal.Motion("translation", 0.8), 0.5, "gain"),
+]
+
+
+@pytest.mark.parametrize(("texture", "motion", "noise_grey", "light"), FINE_FLOW_SUBSET)
+def test_calibration_targets_hold_where_the_coarse_flow_erred(texture, motion, noise_grey, light):
+    seq = cal.make_sequence(texture, motion, SETTINGS, PHIS)
+    metrics, z = cal.run_cell(
+        seq, motion, noise_grey, SETTINGS, photometric_kind=light, noise_seed=7
+    )
+    assert metrics["n"] == z.size > 50_000
+    assert metrics["coverage_3"] >= 0.99
+    assert metrics["coverage_2"] >= 0.95
+    if motion.name in cal.ZERO_D_MOTIONS:
+        assert metrics["danger_fraction"] <= 0.005
+        assert metrics["caution_fraction"] <= 0.02
+    assert metrics["informative_fraction"] >= 0.4
+
+
 @pytest.mark.parametrize("texture", ["bark", "brick", "stone", "portrait"])
 def test_estimated_noise_is_within_15_percent_of_the_added_noise(texture):
     # Known added noise (Gaussian, then 8-bit rounding: total variance sigma^2 + 1 / 12), from 0.5

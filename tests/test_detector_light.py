@@ -3,10 +3,11 @@ model honest under a changing exposure, flicker and a drifting illumination ramp
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
-from divergence import _synthetic, photometric
+from divergence import _filters, _synthetic, photometric
 from divergence import calibration as cal
 from divergence.detector import DetectorParams, detect
 
@@ -83,3 +84,87 @@ def test_calibration_targets_hold_when_the_light_changes(texture, kind):
             params=DetectorParams(photometric_normalisation=True),
         )
         assert abs(det.thresholds["photometric_gain_rate_max"][0] - 0.01) < 1e-3
+
+
+def _gains_numpy(frames, flow, sigma, margin, commutator):
+    # The regression of the module docstring stated directly: per frame pair, the samples of
+    # every other pixel of every other row whose shifted sample stays inside, e with the
+    # commutator sigma^2 A : H_m added (the Hessian by central differences of the gradients),
+    # least squares on S_m [1, X, Y], then again without residuals beyond 3 robust stds.
+    n, h, w = frames.shape
+    smoothed, gx, gy = _filters.smooth_and_gradients(frames, sigma, np.arange(n))
+    smoothed, gx, gy = (a.astype(np.float64) for a in (smoothed, gx, gy))
+    shift = np.rint(flow).astype(np.int64)
+    ys, xs = np.mgrid[margin : h - margin : 2, margin : w - margin : 2]
+    ys, xs = ys.ravel(), xs.ravel()
+    out = np.zeros((n - 1, 3))
+
+    def hess(k, y, x, c):
+        # c: the coefficients at the sample's unshifted pixel (where the flow is read too).
+        hxx = 0.5 * (gx[k, y, x + 1] - gx[k, y, x - 1])
+        hyy = 0.5 * (gy[k, y + 1, x] - gy[k, y - 1, x])
+        hxy = 0.25 * ((gx[k, y + 1, x] - gx[k, y - 1, x]) + (gy[k, y, x + 1] - gy[k, y, x - 1]))
+        return c[0] * hxx + c[1] * hxy + c[2] * hyy
+
+    for k in range(n - 1):
+        xq, yq = xs + shift[0, ys, xs], ys + shift[1, ys, xs]
+        ok = (xq >= margin) & (xq < w - margin) & (yq >= margin) & (yq < h - margin)
+        y0, x0, y1, x1 = ys[ok], xs[ok], yq[ok], xq[ok]
+        s0, s1 = smoothed[k, y0, x0], smoothed[k + 1, y1, x1]
+        gmx = 0.5 * (gx[k, y0, x0] + gx[k + 1, y1, x1])
+        gmy = 0.5 * (gy[k, y0, x0] + gy[k + 1, y1, x1])
+        e = s1 - s0 + gmx * (flow[0, y0, x0] - (x1 - x0)) + gmy * (flow[1, y0, x0] - (y1 - y0))
+        c = commutator[:, y0, x0]
+        e = e + 0.5 * (hess(k, y0, x0, c) + hess(k + 1, y1, x1, c))
+        sm = 0.5 * (s0 + s1)
+        d = np.stack([sm, sm * (x0 - (w - 1) / 2) / w, sm * (y0 - (h - 1) / 2) / w], axis=1)
+        coef = np.linalg.lstsq(d, e, rcond=None)[0]
+        resid = e - d @ coef
+        keep = np.abs(resid) <= 3.0 * 1.4826 * np.median(np.abs(resid))
+        out[k] = np.linalg.lstsq(d[keep], e[keep], rcond=None)[0]
+    return out
+
+
+def test_gain_kernel_with_the_commutator_is_the_stated_regression():
+    # A texture moving by a smooth non-integer flow, a random smooth commutator field: the
+    # compiled regression equals its numpy statement.
+    rng = np.random.default_rng(8)
+    frames = _static(n=6, h=80, w=100, seed=2)
+    frames = (frames * (1.0 + 0.01 * rng.standard_normal((6, 1, 1)))).astype(np.float32)
+    yy, xx = np.mgrid[0:80, 0:100].astype(np.float64)
+    flow = np.stack([0.7 + 0.004 * (xx - 50), -0.4 + 0.003 * (yy - 40)])
+    commutator = np.stack([0.02 * np.sin(xx / 17.0), 0.01 * np.cos(yy / 11.0), 0.015 + 0 * xx])
+    got = photometric.estimate_gains(frames, flow, 1.0, 5, commutator)
+    want = _gains_numpy(frames, flow, 1.0, 5, commutator)
+    np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-12)
+    # A zero field is no commutator at all.
+    np.testing.assert_array_equal(
+        photometric.estimate_gains(frames, flow, 1.0, 5, np.zeros_like(commutator)),
+        photometric.estimate_gains(frames, flow, 1.0, 5),
+    )
+    with pytest.raises(ValueError, match="commutator must have shape"):
+        photometric.estimate_gains(frames, flow, 1.0, 5, commutator[:, :10])
+    with pytest.raises(ValueError, match="margin must be at least 1"):
+        photometric.estimate_gains(frames, flow, 1.0, 0)
+
+
+def test_gain_of_a_zooming_texture_without_a_light_change_is_zero_with_the_commutator():
+    # A zoom under constant light, noise-free, along its exact flow at half resolution: the
+    # smoothing's commutator (sigma^2 a Laplacian S for a zoom a) reads as a gain unless it is
+    # taken out of the regression; with it the measured gain is at the rounding level.
+    settings = cal.CalibrationSettings()
+    rate = 0.015
+    seq = cal.make_sequence("bark", cal.Motion("zoom", rate), settings, PHIS)
+    half = np.stack([cv2.pyrDown(f) for f in seq.frames])
+    _, h, w = half.shape
+    cx, cy = (seq.k_matrix[0, 2] - 0.5) / 2.0, (seq.k_matrix[1, 2] - 0.5) / 2.0
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    flow = rate * np.stack([xx - cx, yy - cy])
+    plain = photometric.estimate_gains(half, flow, 1.0, 6)
+    # sigma^2 (A_xx, A_xy + A_yx, A_yy) with A = rate I and sigma^2 the Gaussian's (1) plus
+    # pyrDown's (1 / 4, divergence.photometric.normalise).
+    s2 = 1.0 + photometric.PYRDOWN_VARIANCE_HALF_PX2
+    commutator = s2 * np.stack([np.full((h, w), rate), np.zeros((h, w)), np.full((h, w), rate)])
+    taken_out = photometric.estimate_gains(half, flow, 1.0, 6, commutator)
+    assert np.abs(plain[:, 0]).mean() > 2e-4
+    assert np.abs(taken_out[:, 0]).mean() < 0.1 * np.abs(plain[:, 0]).mean()
