@@ -99,8 +99,7 @@ Method (docs/design.md §4, with the changes argued and measured below)
    with A the central differences of the coarse flow and the Hessian the central differences
    of the smoothed gradients. Measured (1 grey level): brick zooming at 0.005 / frame, coverage
    at 3 stderr 0.944 -> 0.986, at 0.015 / frame 0.878 -> 0.946; bark 0.995 -> 0.999. The camera's
-   own blur (pixel area, optics) adds its second moment to sigma^2; the detector does not know
-   it, so that part stays (about 1 / 12 px^2 for area sampling against sigma^2 = 1). A is the
+   own blur adds its second moment to sigma^2 (change 12). A is the
    coarse flow's gradient averaged over the fit's window (the gradient of the window's affine
    flow): per-pixel central differences of the coarse flow carry its texture-tied errors into
    every frame alike (measured, 0.5 grey: brick zooming at 0.015 / frame, coverage at 3 stderr
@@ -149,6 +148,17 @@ Method (docs/design.md §4, with the changes argued and measured below)
    gain's commutator taking pyrDown's blur into account, :mod:`divergence.photometric`), none
    that met every target before misses one now. Cost: one more accumulation of half the frames
    and a constant across-flow fit (docs/detector.md, speed).
+12. The camera pixel's blur in the commutator. The identity of change 8 holds for the whole
+   blur between the scene's image and the smoothed frame, and a camera pixel integrates over
+   its area: a 1 px box, second moment 1 / 12 px^2 per axis, beside the smoothing's sigma^2 = 1
+   (the calibration study's frames are area-averaged, the rig's renderer averages 2 x 2
+   sub-pixels). ``pixel_blur_px2`` (default 1 / 12; 0 for point sampling) is added:
+   ``sigma^2 -> sigma^2 + pixel_blur_px2`` in the commutator (:func:`commutator_sigma_px`; after
+   ``pyramid_level`` pyrDown steps it is carried through their binomial kernels), and in the
+   gain regression (:mod:`divergence.photometric`). Measured: brick zooming at 0.015 / frame,
+   noise-free, rms error of D 1.41e-4 -> 1.13e-4 / frame (bias -2.3e-5 -> -1.2e-5); full
+   calibration grid, cells missing a target 16 -> 12 (brick zooming at 0.015 / frame at 0.5
+   grey: coverage at 3 stderr 0.980 -> 0.991), none newly.
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -268,6 +278,7 @@ _PHOTOMETRIC_ITERATIONS = 3
 _COMMUTATOR = True
 # Change 11: the fine pass's flow from a first fine pass (every other central frame).
 _FINE_FLOW = True
+_FINE_FLOW_STEP = 2
 # Photometric normalisation passes along that flow, after the coarse ones.
 _PHOTOMETRIC_FINE_ITERATIONS = 2
 
@@ -279,6 +290,9 @@ class DetectorParams:
     n_directions: int = 4  # [-] principal directions phi = j pi / n over [0, pi)
     bin_tolerance_deg: float = 22.5  # [deg] max angle between gradient and e_phi (22.5: bins tile)
     smoothing_sigma_px: float = 1.0  # [px] Gaussian pre-smoothing of every frame
+    # [px^2] second moment per axis of the camera's pixel response, the blur the frames come
+    # with (a pixel integrating over its area: a 1 px box, 1 / 12; 0 for point sampling)
+    pixel_blur_px2: float = 1.0 / 12.0
     window_px: int = 21  # [px] side of the square least-squares window (odd)
     # [grey level] per-pixel image noise std the error model assumes; None: estimated from the
     # frames (divergence.noise, reported in Detection.thresholds)
@@ -316,6 +330,11 @@ class DetectorParams:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
+        if not np.isfinite(self.pixel_blur_px2) or not 0.0 <= self.pixel_blur_px2 <= 1.0:
+            raise ValueError(
+                f"pixel_blur_px2 must be between 0 and 1 px^2 (a pixel's own blur), got "
+                f"{self.pixel_blur_px2!r}"
+            )
         if self.bin_tolerance_deg >= 45.0:
             raise ValueError(
                 f"bin_tolerance_deg must be below 45 deg (tan must stay small), got "
@@ -593,7 +612,7 @@ def _accumulate(
         gradient_floor,
         pool,
         noise_gradient_sigma=noise_gradient_sigma,
-        commutator=_commutator_terms(flow, params.smoothing_sigma_px, params.window_px)
+        commutator=_commutator_terms(flow, commutator_sigma_px(params), params.window_px)
         if commutator
         else None,
         gradient_index=own,
@@ -681,6 +700,12 @@ def _accumulate_filtered(
         select_index=select_index,
         select_next=select_next,
     )
+
+
+def commutator_sigma_px(params: DetectorParams) -> float:
+    """The blur whose commutator with the motion the fine pass takes out (change 8): the
+    smoothing's and the camera pixel's together, ``sqrt(sigma^2 + pixel_blur_px2)`` (px)."""
+    return float(np.sqrt(params.smoothing_sigma_px**2 + params.pixel_blur_px2))
 
 
 def _commutator_terms(flow: np.ndarray, sigma_px: float, window_px: int = 1) -> np.ndarray:
@@ -900,7 +925,7 @@ def _fine_flow(
         shift,
         flow,
         margin,
-        frame_step=2,
+        frame_step=_FINE_FLOW_STEP,
         pool=pool,
         noise_gradient_sigma=model.sigma_grad,
         commutator=_COMMUTATOR,
@@ -909,7 +934,7 @@ def _fine_flow(
     # Half the central frames: the data-sufficiency count scaled alike, so that a window has
     # enough data here where it would with all frames at the same density of samples.
     central = central_frames(stack.shape[0])
-    used = len(central[::2]) / len(central)
+    used = len(central[::_FINE_FLOW_STEP]) / len(central)
     fit = _fit_directions(
         blocks,
         region,
@@ -929,6 +954,14 @@ def _fine_flow(
     return np.stack(
         [_resize(f.astype(np.float32), pool, height, width, cv2.INTER_LINEAR) for f in refined]
     )
+
+
+def _pyramid_blur_px2(blur_px2: float, levels: int) -> float:
+    """A frame's blur (px^2 per axis) after ``levels`` cv2.pyrDown steps, in their pixels: each
+    adds its binomial kernel's variance (1 px^2) and halves the lengths."""
+    for _ in range(levels):
+        blur_px2 = (blur_px2 + 1.0) / 4.0
+    return blur_px2
 
 
 def _pyr_down(stack: np.ndarray) -> np.ndarray:
@@ -999,6 +1032,7 @@ def _measure(
                     params.smoothing_sigma_px,
                     margin,
                     commutator=_commutator_terms(refined, 1.0, params.window_px),
+                    pixel_blur_px2=params.pixel_blur_px2,
                 )
                 gains = gains + more
                 noise_scale *= scale
@@ -1130,6 +1164,7 @@ def detect(
             params,
             window_px=max(5, round(params.window_px / scale) | 1),
             max_image_motion_px=params.max_image_motion_px / scale,
+            pixel_blur_px2=_pyramid_blur_px2(params.pixel_blur_px2, params.pyramid_level),
         )
         if params.noise_sigma_grey is not None:
             level_params = replace(

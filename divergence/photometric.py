@@ -257,6 +257,7 @@ def normalise(
     sigma_px: float,
     margin: int,
     commutator: np.ndarray | None = None,
+    pixel_blur_px2: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Frames divided by their measured gain (module docstring).
 
@@ -264,7 +265,9 @@ def normalise(
     ``(2, H, W)`` px / frame at full resolution (the coarse flow, or the fine pass's flow).
     commutator: None, or ``(3, H, W)`` ``(A_xx, A_xy + A_yx, A_yy)`` of that flow (its gradient,
     dimensionless, so the same at any resolution): the regression then takes the smoothing's
-    commutator ``sigma^2 A : Hess S`` out of ``e`` (module docstring). Returns the normalised
+    commutator ``sigma^2 A : Hess S`` out of ``e`` (module docstring). pixel_blur_px2: the
+    blur the full-resolution frames come with (px^2 per axis, the camera pixel's), part of that
+    sigma^2. Returns the normalised
     frames ``(N, H, W)`` float32, the per-pair gain rates ``(N - 1, 3)`` and ``max 1 / G`` (the
     factor a given noise std must be scaled by).
     """
@@ -277,10 +280,10 @@ def normalise(
     flow_half[1] *= h / height
     terms = None
     if commutator is not None:
-        # The half-resolution samples are smoothed twice: by cv2.pyrDown's binomial
-        # [1 4 6 4 1] / 16 (variance 1 px^2 at full resolution, 1 / 4 at half) and by the
-        # Gaussian; the commutator's sigma^2 is the second moment of the two together.
-        s2 = float(sigma_px) ** 2 + PYRDOWN_VARIANCE_HALF_PX2
+        # The half-resolution samples are blurred three times: by the camera's pixel, by
+        # cv2.pyrDown's binomial [1 4 6 4 1] / 16 (variance 1 px^2 at full resolution, 1 / 4 at
+        # half) and by the Gaussian; the commutator's sigma^2 is their second moment together.
+        s2 = float(sigma_px) ** 2 + PYRDOWN_VARIANCE_HALF_PX2 + float(pixel_blur_px2) / 4.0
         terms = np.stack(
             [
                 cv2.resize(np.asarray(c, np.float32), (w, h), interpolation=cv2.INTER_AREA) * s2

@@ -390,7 +390,7 @@ class StreamingDetector:
                 flow = _det._fine_flow(stack, params, model, shift, flow, self._margin)
             if _det._COMMUTATOR:
                 commutator = _det._commutator_terms(
-                    flow, params.smoothing_sigma_px, params.window_px
+                    flow, _det.commutator_sigma_px(params), params.window_px
                 )
         self._params, self._model = params, model
         self._commutator = commutator

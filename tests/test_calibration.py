@@ -136,6 +136,27 @@ def test_calibration_targets_hold_where_the_coarse_flow_erred(texture, motion, n
     assert metrics["informative_fraction"] >= 0.4
 
 
+def test_pixel_blur_in_the_commutator_holds_a_fast_zoom_at_low_noise():
+    # Brick zooming at 0.015 / frame at 0.5 grey levels: the frames are area-sampled (a camera
+    # pixel), whose blur adds to the smoothing's in the commutator (change 8 of
+    # divergence.detector). Without it (pixel_blur_px2=0) the cell misses the coverage target.
+    motion = cal.Motion("zoom", 0.015)
+    seq = cal.make_sequence("brick", motion, SETTINGS, PHIS)
+    covered = {}
+    for blur in (0.0, 1.0 / 12.0):
+        metrics, _ = cal.run_cell(
+            seq,
+            motion,
+            0.5,
+            SETTINGS,
+            params=DetectorParams(pixel_blur_px2=blur),
+            noise_seed=7,
+        )
+        covered[blur] = metrics["coverage_3"]
+        assert metrics["informative_fraction"] >= 0.8
+    assert covered[1.0 / 12.0] >= 0.99 > covered[0.0]
+
+
 @pytest.mark.parametrize("texture", ["bark", "brick", "stone", "portrait"])
 def test_estimated_noise_is_within_15_percent_of_the_added_noise(texture):
     # Known added noise (Gaussian, then 8-bit rounding: total variance sigma^2 + 1 / 12), from 0.5

@@ -168,3 +168,48 @@ def test_gain_of_a_zooming_texture_without_a_light_change_is_zero_with_the_commu
     taken_out = photometric.estimate_gains(half, flow, 1.0, 6, commutator)
     assert np.abs(plain[:, 0]).mean() > 2e-4
     assert np.abs(taken_out[:, 0]).mean() < 0.1 * np.abs(plain[:, 0]).mean()
+
+
+def test_pixel_blur_lowers_the_error_of_a_noise_free_zoom():
+    # Area-sampled frames of a texture zooming at 0.015 / frame, no noise: D = 0.015 exactly.
+    # The commutator with the smoothing and the pixel's own blur (1 / 12 px^2, a 1 px box)
+    # leaves a smaller error than with the smoothing alone.
+    settings = cal.CalibrationSettings()
+    seq = cal.make_sequence("brick", cal.Motion("zoom", 0.015), settings, PHIS)
+    rms = {}
+    for blur in (0.0, 1.0 / 12.0):
+        det = detect(
+            seq.frames,
+            seq.k_matrix,
+            speed_m_per_frame=0.003,
+            params=DetectorParams(noise_sigma_grey=0.3, pixel_blur_px2=blur),
+        )
+        inf = det.informative & seq.scored[None]
+        assert inf.mean() > 0.5
+        rms[blur] = float(np.sqrt(np.mean((det.divergence[inf] - seq.d_true[inf]) ** 2)))
+    assert rms[1.0 / 12.0] < 0.9 * rms[0.0]
+
+
+def test_pyramid_blur_adds_the_binomial_kernel_and_halves_lengths():
+    # A well-sampled Gaussian blob of variance v (px^2 per axis) after cv2.pyrDown has, in the
+    # half-resolution pixels, the variance _pyramid_blur_px2 says: pyrDown's binomial kernel adds
+    # its own (1 px^2) and the lengths halve.
+    from divergence.detector import _pyramid_blur_px2
+
+    v = 6.0
+    y, x = np.mgrid[0:128, 0:128].astype(np.float64)
+    blob = np.exp(-((x - 64.5) ** 2 + (y - 64.5) ** 2) / (2 * v)).astype(np.float32)
+    for levels in (1, 2):
+        small = blob
+        for _ in range(levels):
+            small = cv2.pyrDown(small)
+        xx = np.mgrid[0 : small.shape[0], 0 : small.shape[1]][1].astype(np.float64)
+        w = small.astype(np.float64) / small.sum()
+        mean = (w * xx).sum()
+        measured = (w * (xx - mean) ** 2).sum()
+        assert measured == pytest.approx(_pyramid_blur_px2(v, levels), rel=1e-3)
+    assert _pyramid_blur_px2(0.3, 0) == 0.3
+    with pytest.raises(ValueError, match="pixel_blur_px2"):
+        DetectorParams(pixel_blur_px2=-0.1)
+    with pytest.raises(ValueError, match="pixel_blur_px2"):
+        DetectorParams(pixel_blur_px2=float("nan"))
