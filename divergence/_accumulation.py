@@ -493,3 +493,54 @@ def accumulate_blocks(
         out,
     )
     return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def superblock_sums(blocks, first_offset, has_dxdy, out):
+    """Pool-2 block sums ``(h, n_phi, C, w)`` (BLOCK_SUMS order) into 4 x 4-pixel superblocks
+    ``out`` ``(ceil(h / 2), n_phi, C, ceil(w / 2))`` (zeroed by the caller): plain sums added,
+    offset moments about the superblock's centre, the blocks' centres at ``delta = +-1`` px from
+    it (``sum A dx' = sum (A dx + delta_x A)``, ``sum A dx' dy' = sum (A dx dy + delta_y A dx +
+    delta_x A dy + delta_x delta_y A)``)."""
+    h, n_phi, channels, w = blocks.shape
+    n_plain = first_offset.shape[0]
+    half_w = w // 2
+    for r in range(h):
+        dyv = -1.0 if r % 2 == 0 else 1.0
+        orow = out[r // 2]
+        for j in range(n_phi):
+            src = blocks[r, j]
+            dst = orow[j]
+            for c in range(channels):
+                s_c = src[c]
+                d_c = dst[c]
+                for q in range(half_w):
+                    d_c[q] += s_c[2 * q] + s_c[2 * q + 1]
+                if w % 2:
+                    d_c[half_w] += s_c[w - 1]
+            for i in range(n_plain):
+                first = first_offset[i]
+                if first < 0:
+                    continue
+                plain = src[i]
+                mx = src[first]
+                my = src[first + 1]
+                ox = dst[first]
+                oy = dst[first + 1]
+                for q in range(half_w):
+                    ox[q] += plain[2 * q + 1] - plain[2 * q]
+                for q in range(half_w):
+                    oy[q] += dyv * (plain[2 * q] + plain[2 * q + 1])
+                if w % 2:
+                    ox[half_w] -= plain[w - 1]
+                    oy[half_w] += dyv * plain[w - 1]
+                if has_dxdy[i]:
+                    oxy = dst[first + 2]
+                    for q in range(half_w):
+                        oxy[q] += (
+                            dyv * (mx[2 * q] + mx[2 * q + 1])
+                            + (my[2 * q + 1] - my[2 * q])
+                            + dyv * (plain[2 * q + 1] - plain[2 * q])
+                        )
+                    if w % 2:
+                        oxy[half_w] += dyv * mx[w - 1] - my[w - 1] - dyv * plain[w - 1]

@@ -136,8 +136,11 @@ Method (docs/design.md §4, with the changes argued and measured below)
    / frame there, 7 % of A; 1.9e-3 on the wall), the integer shift from the exact flow changing
    nothing. So a first fine pass (:func:`_fine_flow`) runs on the same shift and filtered frames:
    the fine accumulation of every other central frame (with the coarse flow in these terms),
-   the constant across-flow fit, and its offsets ``a_phi`` combined into a flow per block as in
-   the coarse pass (the data-sufficiency count scaled by the share of frames used, so the same
+   the constant across-flow fit on 4 x 4-pixel superblocks (2 x 2 of the accumulation's blocks,
+   their offset moments moved to the superblock's centre: :func:`_superblocks`; a window of 5
+   superblocks, 20 px; a quarter of the fit's cost, and on the cells below as good or better
+   than the fit on the blocks), and its offsets ``a_phi`` combined into a flow as in the coarse
+   pass (the data-sufficiency count scaled by the share of frames used, so the same
    density of samples suffices); the fine pass then takes that flow in all three terms (the
    shift, hence the sampling region and the samples, are the coarse pass's). Its error, measured
    against the exact flow: brick zooming at 0.015 / frame, flow rms 0.0185 -> 0.0024 px / frame,
@@ -778,7 +781,9 @@ def _fit_directions(
         model.correlation,
         model.sigma_t,
         affine_across=affine_across,
-        offset_variance=_accumulation.POOL2_OFFSET_VARIANCE if pool == 2 else 0.0,
+        offset_variance={2: _accumulation.POOL2_OFFSET_VARIANCE, 4: SUPERBLOCK_OFFSET_VARIANCE}.get(
+            pool, 0.0
+        ),
     )
     out = dict(zip(_fit.DIRECTIONAL_FIT, fits, strict=True))
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
@@ -915,8 +920,10 @@ def _fine_flow(
 ) -> np.ndarray:
     """The flow ``(2, H, W)`` px / frame of a first fine pass (change 11 of the module docstring):
     the fine accumulation of every other central frame along ``shift`` and the coarse ``flow``,
-    the constant across-flow fit (only the offsets a are used) and the offsets combined per pixel
-    as in the coarse pass. ``stack`` ``(N, H, W)`` float32 at the working level."""
+    the constant across-flow fit on 4 x 4-pixel superblocks with ``pool`` 2 (only the offsets a
+    are used) and the offsets combined as in the coarse pass, then interpolated back to the
+    pixels. ``stack`` ``(N, H, W)`` float32 at the working level; ``filtered``: its
+    :func:`_filter_all`, if already made."""
     _, height, width = stack.shape
     blocks, region = _accumulate(
         stack,
@@ -935,13 +942,16 @@ def _fine_flow(
     # enough data here where it would with all frames at the same density of samples.
     central = central_frames(stack.shape[0])
     used = len(central[::_FINE_FLOW_STEP]) / len(central)
+    fit_pool = pool
+    if pool == 2 and _FINE_FLOW_SUPERBLOCKS:
+        blocks, fit_pool = _superblocks(blocks), 4
     fit = _fit_directions(
         blocks,
         region,
         params,
         replace(model, min_samples=model.min_samples * used),
         params.window_px,
-        pool=pool,
+        pool=fit_pool,
         outputs=("a", "a_se"),
         affine_across=False,
         upsample=False,
@@ -949,11 +959,35 @@ def _fine_flow(
     refined = _fit.flow_from_offsets(
         fit["a"], fit["a_se"], fit["enough"], params.phis, 3 * fit["window"]
     )
-    if pool == 1:
+    if fit_pool == 1:
         return refined.astype(np.float32)
     return np.stack(
-        [_resize(f.astype(np.float32), pool, height, width, cv2.INTER_LINEAR) for f in refined]
+        [_resize(f.astype(np.float32), fit_pool, height, width, cv2.INTER_LINEAR) for f in refined]
     )
+
+
+_FINE_FLOW_SUPERBLOCKS = True
+# [px^2] sum dx^2 per sample about a 4 x 4 superblock's centre: the 2 x 2 block's 1 / 4 plus its
+# centre's offset (+-1 px) squared. The cross term 2 (+-1) sum A dx of each block is left out
+# (its sum over a window is the blocks' imbalance, zero on average): the superblocks serve the
+# first fine pass's flow only.
+SUPERBLOCK_OFFSET_VARIANCE = 1.25
+
+
+def _superblocks(blocks: np.ndarray) -> np.ndarray:
+    """2 x 2 blocks of :func:`_accumulate`'s pool-2 block sums ``(h, n_phi, C, w)`` summed into
+    4 x 4-pixel superblocks ``(ceil(h / 2), n_phi, C, ceil(w / 2))``: the plain sums added, the
+    offset moments moved to the superblock's centre (each block's centre is +-1 px from it:
+    ``sum A dx' = sum (A dx + delta_x A)``, and ``sum A dx' dy'`` likewise)."""
+    h, n_phi, channels, w = blocks.shape
+    out = np.zeros((-(-h // 2), n_phi, channels, -(-w // 2)))
+    _accumulation.superblock_sums(
+        np.ascontiguousarray(blocks, dtype=np.float64),
+        _accumulation._FIRST_OFFSET,
+        _accumulation._HAS_DXDY,
+        out,
+    )
+    return out
 
 
 def _pyramid_blur_px2(blur_px2: float, levels: int) -> float:

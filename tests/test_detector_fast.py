@@ -622,3 +622,43 @@ def test_accumulation_pools_one_or_two_pixels():
         _accumulation.accumulate_blocks(
             smoothed, gx[:3], gy[:3], np.arange(2, 5), 2, shift, flow, region, PHIS, 1.0, 0.4, 3
         )
+
+
+def test_superblocks_hold_the_moments_about_their_centres():
+    # Per-pixel sums with 2 x 2 block offset moments, summed into 4 x 4 superblocks: each plain
+    # sum is the sum over the superblock's 16 pixels, and each offset moment the sum of the
+    # quantity times the pixel's offset (dx, dy in -1.5 .. 1.5 px) from the superblock's centre.
+    from divergence.detector import _superblocks
+
+    rng = np.random.default_rng(12)
+    height, width = 28, 36  # pixels; 14 x 18 blocks; 7 x 9 superblocks
+    pixel = rng.standard_normal((7, height, width))
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float64)
+
+    def pooled(size, centre_x, centre_y):
+        dx, dy = xx - centre_x, yy - centre_y
+        out = np.zeros((height // size, 1, _accumulation.N_BLOCK_SUMS, width // size))
+        for i, name in enumerate(_accumulation.BLOCK_SUMS):
+            base, _, kind = name.rpartition("_")
+            if kind in ("dx", "dy", "dxdy"):
+                src = (
+                    pixel[_accumulation.BLOCK_SUMS.index(base)]
+                    * {
+                        "dx": dx,
+                        "dy": dy,
+                        "dxdy": dx * dy,
+                    }[kind]
+                )
+            else:
+                src = pixel[i]
+            out[:, 0, i] = src.reshape(height // size, size, width // size, size).sum(axis=(1, 3))
+        return out
+
+    blocks = pooled(2, (xx // 2) * 2 + 0.5, (yy // 2) * 2 + 0.5)
+    want = pooled(4, (xx // 4) * 4 + 1.5, (yy // 4) * 4 + 1.5)
+    np.testing.assert_allclose(_superblocks(blocks), want, rtol=1e-12, atol=1e-12)
+    # An odd block grid: the last superblock holds the last row and column of blocks alone.
+    odd = _superblocks(blocks[:13, :, :, :17])
+    assert odd.shape == (7, 1, _accumulation.N_BLOCK_SUMS, 9)
+    np.testing.assert_allclose(odd[:6, :, :, :8], want[:6, :, :, :8], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(odd[6, :, 0, :8], blocks[12, :, 0, :16].reshape(1, 8, 2).sum(-1))
