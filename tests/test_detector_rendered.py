@@ -12,7 +12,6 @@ beside the detector's (run with ``-s``); they are not asserted.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 
@@ -21,6 +20,7 @@ from divergence import ground_truth as gt
 from divergence.baseline import detect_dis
 from divergence.detector import central_frames, detect
 from divergence.hazard import Hazard
+from divergence.scoring import interior
 from robots.capture import Rig
 from robots.scene import fig2_scene
 
@@ -28,9 +28,16 @@ pytestmark = pytest.mark.slow
 
 SPEED = 0.003  # [m / frame] forward; the hazard levels of every sequence follow from it
 N_FRAMES = 16
-ROTATION_RAD = np.deg2rad(0.12)  # [rad / frame] 1.25 px / frame at the image centre (f = 597 px)
-ROLL_RAD = np.deg2rad(0.3)  # [rad / frame] 1 px / frame at the corners
+ROTATION_DEG = 0.12  # [deg / frame] 1.25 px / frame at the image centre (f = 597 px)
+ROLL_DEG = 0.3  # [deg / frame] 1 px / frame at the corners
 PARALLEL_SPEED = 0.001  # [m / frame] 1.3 px / frame on the obstacle of scene B (2 px limit)
+SPEEDS = {  # control.trajectories.single_motion's units: m / frame and deg / frame
+    "forward": SPEED,
+    "parallel": PARALLEL_SPEED,
+    "pan": ROTATION_DEG,
+    "tilt": ROTATION_DEG,
+    "roll": ROLL_DEG,
+}
 BOUNDARY_PX = 14  # [px] "away from boundaries": the detector's window radius (10) plus margin
 
 SCENES = {
@@ -42,15 +49,6 @@ SCENES = {
         "motions": ("forward", "roll", "parallel"),
     },
 }
-
-
-def _trajectory(motion: str, start: np.ndarray):
-    if motion == "forward":
-        return trajectories.forward(start, n_frames=N_FRAMES, speed_m_per_frame=SPEED)
-    if motion == "parallel":
-        return trajectories.parallel(start, n_frames=N_FRAMES, speed_m_per_frame=PARALLEL_SPEED)
-    rate = ROLL_RAD if motion == "roll" else ROTATION_RAD
-    return getattr(trajectories, motion)(start, n_frames=N_FRAMES, speed_rad_per_frame=rate)
 
 
 @pytest.fixture(scope="module")
@@ -66,13 +64,18 @@ def captures():
         )
         with Rig(scene) as rig:
             for motion in spec["motions"]:
-                out[(name, motion)] = rig.capture(_trajectory(motion, start))
+                trajectory = trajectories.single_motion(
+                    motion, start, n_frames=N_FRAMES, speed=SPEEDS[motion]
+                )
+                out[(name, motion)] = rig.capture(trajectory)
     return out
 
 
-def _erode(mask: np.ndarray, radius: int) -> np.ndarray:
-    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
-    return cv2.erode(mask.astype(np.uint8), kernel, borderValue=0) > 0
+def _away(mask: np.ndarray) -> np.ndarray:
+    # At least BOUNDARY_PX from any pixel outside ``mask`` and from the image border.
+    inner = np.zeros(mask.shape, bool)
+    inner[BOUNDARY_PX:-BOUNDARY_PX, BOUNDARY_PX:-BOUNDARY_PX] = True
+    return interior(mask, BOUNDARY_PX) & inner
 
 
 def _forward_scores(det, cap, frames) -> dict[str, float]:
@@ -80,8 +83,8 @@ def _forward_scores(det, cap, frames) -> dict[str, float]:
     k = cap.intrinsics.K
     truth = gt.accumulated_divergence(cap.depth_m, k, cap.twists, det.phis, frames=frames)
     seg = cap.segmentation[frames]
-    on = _erode((seg == 1).all(axis=0), BOUNDARY_PX)
-    off = _erode((seg == 0).all(axis=0), BOUNDARY_PX)
+    on = _away((seg == 1).all(axis=0))
+    off = _away((seg == 0).all(axis=0))
     ok = det.informative & on[None] & np.isfinite(truth)
     rel = np.abs(det.divergence[ok] - truth[ok]) / np.abs(truth[ok])
     return {
@@ -138,13 +141,13 @@ def test_parallel_motion_flags_the_flow_discontinuities(captures):
         cap.depth_m, k, cap.twists, width_px=BOUNDARY_PX, frames=frames
     )
     flagged = det.labels >= Hazard.CAUTION
-    interior = ~band & _erode(np.ones(band.shape, bool), BOUNDARY_PX)
+    away = ~band & _away(np.ones(band.shape, bool))
     base = detect_dis(cap.grey, cap.intrinsics, speed_m_per_frame=PARALLEL_SPEED)
     print(
-        f"\nparallel: detector flagged in band {flagged[band].mean():.3f}, interior "
-        f"{flagged[interior].mean():.3f}; DIS band {(base.labels >= 2)[band].mean():.3f}, "
-        f"interior {(base.labels >= 2)[interior].mean():.3f}"
+        f"\nparallel: detector flagged in band {flagged[band].mean():.3f}, away from it "
+        f"{flagged[away].mean():.3f}; DIS band {(base.labels >= 2)[band].mean():.3f}, "
+        f"away {(base.labels >= 2)[away].mean():.3f}"
     )
-    assert band.any() and interior.sum() > 10000
-    assert flagged[interior].mean() < 0.03
-    assert flagged[band].mean() > 5 * max(flagged[interior].mean(), 1e-3)
+    assert band.any() and away.sum() > 10000
+    assert flagged[away].mean() < 0.03
+    assert flagged[band].mean() > 5 * max(flagged[away].mean(), 1e-3)
