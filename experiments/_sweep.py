@@ -12,7 +12,8 @@ cluster could not run the function) is recorded as an error too, with ``lost`` t
 again by the next rerun. One sweep at a time writes a folder (it holds ``OUT/.runs.lock``; a
 second one is refused with a ValueError instead of losing runs).
 
-Where the jobs run (:class:`EngineSettings`, flags from :func:`add_engine_flags`):
+Where the jobs run (:class:`EngineSettings`, flags from :func:`add_engine_flags`; the flags
+``--restart`` and ``--summary-only`` are :func:`add_resume_flags`):
 
 - by default a ``LocalCluster`` of ``--workers`` processes (one thread each) on this machine. Its
   scheduler, nannies and workers listen on 127.0.0.1 only, the dashboards are off and HTTP serves
@@ -139,6 +140,30 @@ def engine_from_args(args) -> EngineSettings:
         tls_cert=args.tls_cert,
         tls_key=args.tls_key,
     )
+
+
+def add_resume_flags(ap, *, summary: str) -> None:
+    """``--restart`` and ``--summary-only``, the sweep commands' flags about ``OUT/runs.jsonl``.
+
+    ``summary``: what ``--summary-only`` writes, e.g. ``"the summary and curves"``. The command
+    refuses the two together (:func:`check_resume_flags`).
+    """
+    g = ap.add_argument_group(f"resuming (OUT/{RUNS_FILE})")
+    g.add_argument(
+        "--restart", action="store_true", help=f"discard OUT/{RUNS_FILE} and run every job again"
+    )
+    g.add_argument(
+        "--summary-only",
+        action="store_true",
+        help=f"run nothing: write {summary} of the runs in OUT/{RUNS_FILE} so far (safe beside a "
+        "running sweep: the file is only read)",
+    )
+
+
+def check_resume_flags(args) -> None:
+    """ValueError when the flags of :func:`add_resume_flags` are both given."""
+    if args.restart and args.summary_only:
+        raise ValueError("--summary-only and --restart exclude each other")
 
 
 @contextlib.contextmanager
@@ -303,6 +328,22 @@ def read_runs(path: Path, *, repair: bool = True) -> list[dict]:
 
         _replace_atomically(path, "".join(line + "\n" for line in lines).encode())
     return records
+
+
+def recorded_runs(out_dir: Path, jobs: Sequence[Job]) -> list[dict]:
+    """The records of ``jobs`` in ``out_dir/runs.jsonl`` so far, in job order (``--summary-only``).
+
+    The file is only read (safe beside a running sweep). Lost runs, and records whose seed,
+    policy or settings are not the job's, are left out; of a key recorded twice, the first.
+    """
+    by_key = {job.key: job for job in jobs}
+    done: dict[str, dict] = {}
+    for r in read_runs(Path(out_dir) / RUNS_FILE, repair=False):
+        job = by_key.get(r["key"])
+        if job is None or r.get("lost") or not _same_job(r, job):
+            continue
+        done.setdefault(r["key"], r)
+    return [done[job.key] for job in jobs if job.key in done]
 
 
 def _append(handle, record: dict) -> None:

@@ -47,8 +47,11 @@ from experiments._sweep import (
     RUNS_FILE,
     Job,
     add_engine_flags,
+    add_resume_flags,
+    check_resume_flags,
     engine_from_args,
     read_runs,
+    recorded_runs,
     run_jobs,
     warm_worker,
 )
@@ -595,15 +598,7 @@ def parser() -> argparse.ArgumentParser:
         help="output folder "
         "(default: results/gap_sweep for --family gap, else results/gap_sweep_full)",
     )
-    ap.add_argument(
-        "--restart", action="store_true", help=f"discard OUT/{RUNS_FILE} and run every job again"
-    )
-    ap.add_argument(
-        "--summary-only",
-        action="store_true",
-        help=f"run nothing: write the summary, figure and README of the runs in OUT/{RUNS_FILE} "
-        "so far (safe beside a running sweep: the file is only read)",
-    )
+    add_resume_flags(ap, summary="the summary, figure and README")
     add_engine_flags(ap)
     return ap
 
@@ -614,6 +609,7 @@ def main(argv: list[str] | None = None) -> int:
         families = _parse_list(args.family, FAMILIES, "--family")
         policies = _parse_list(args.policies, POLICIES, "--policies")
         engine = engine_from_args(args)
+        check_resume_flags(args)
         jobs = sweep_jobs(families, args.runs, args.seed, policies, max_steps=args.max_steps)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
@@ -622,9 +618,6 @@ def main(argv: list[str] | None = None) -> int:
         "results/gap_sweep" if families == ("gap",) else "results/gap_sweep_full"
     )
     if args.summary_only:
-        if args.restart:
-            print("error: --summary-only and --restart exclude each other", file=sys.stderr)
-            return 2
         write_summary(out, jobs, recorded_runs(out, jobs), args, engine)
         return 0
     if args.restart:
@@ -649,25 +642,6 @@ def main(argv: list[str] | None = None) -> int:
     _log_part(out, event="end", at=time.time(), wall_s=time.perf_counter() - started)
     write_summary(out, jobs, records, args, engine)
     return 0
-
-
-def recorded_runs(out: Path, jobs: list[Job]) -> list[dict]:
-    """The records of ``jobs`` in OUT/runs.jsonl so far, in job order (read only; lost runs and
-    runs of other settings left out)."""
-    by_key = {job.key: job for job in jobs}
-    done: dict[str, dict] = {}
-    for r in read_runs(out / RUNS_FILE, repair=False):
-        job = by_key.get(r["key"])
-        if job is None or r.get("lost"):
-            continue
-        if (r["seed"], r["policy"], r["settings"]) != (
-            job.seed,
-            job.policy,
-            json.loads(json.dumps(job.settings)),
-        ):
-            continue
-        done.setdefault(r["key"], r)
-    return [done[job.key] for job in jobs if job.key in done]
 
 
 def write_summary(out: Path, jobs: list[Job], records: list[dict], args, engine) -> dict:

@@ -50,8 +50,10 @@ from experiments._sweep import (
     RUNS_FILE,
     Job,
     add_engine_flags,
+    add_resume_flags,
+    check_resume_flags,
     engine_from_args,
-    read_runs,
+    recorded_runs,
     run_jobs,
     warm_worker,
 )
@@ -493,33 +495,21 @@ def main(argv: list[str] | None = None) -> int:
         default=Path("results/robustness"),
         help="output folder (default: %(default)s)",
     )
-    ap.add_argument(
-        "--restart", action="store_true", help=f"discard OUT/{RUNS_FILE} and run every job again"
-    )
-    ap.add_argument(
-        "--summary-only",
-        action="store_true",
-        help=f"run nothing: write the summary and curves of the runs in OUT/{RUNS_FILE} so far "
-        "(the file is only read)",
-    )
+    add_resume_flags(ap, summary="the summary and curves")
     add_engine_flags(ap)
     args = ap.parse_args(argv)
     try:
         motions = _parse(args.motions, MOTIONS, "--motions")
         axes = _parse(args.axes, AXES, "--axes")
         engine = engine_from_args(args)
+        check_resume_flags(args)
         jobs = robustness_jobs(motions, axes, args.seeds, args.grid)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     started = time.perf_counter()
     if args.summary_only:
-        by_key = {job.key: job for job in jobs}
-        done: dict[str, dict] = {}
-        for r in read_runs(args.out / RUNS_FILE, repair=False):
-            if r["key"] in by_key and not r.get("lost"):
-                done.setdefault(r["key"], r)
-        records = [done[job.key] for job in jobs if job.key in done]
+        records = recorded_runs(args.out, jobs)
     else:
         if args.restart:
             (args.out / RUNS_FILE).unlink(missing_ok=True)

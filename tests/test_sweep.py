@@ -424,3 +424,40 @@ def test_a_second_sweep_on_the_same_folder_is_refused_while_the_first_writes(tmp
     assert not (tmp_path / "runs.jsonl").exists()
     records = run_jobs(noisy_job, _jobs(2), tmp_path, engine=EngineSettings(workers=1))
     assert [summary_key(r) for r in records] == _expected(_jobs(2))
+
+
+def test_summary_only_reads_the_recorded_runs_of_these_jobs_only(tmp_path):
+    jobs = [Job(f"k/{i}", seed=i, policy="p", settings={"v": i}) for i in range(4)]
+    rows = [
+        {"key": "k/0", "seed": 0, "policy": "p", "settings": {"v": 0}, "outcome": "first"},
+        {"key": "k/1", "seed": 1, "policy": "p", "settings": {"v": 1}, "lost": True},
+        {"key": "k/2", "seed": 2, "policy": "p", "settings": {"v": 99}},  # another sweep's
+        {"key": "zz", "seed": 0, "policy": "p", "settings": {}},  # not a job of this sweep
+        {"key": "k/3", "seed": 3, "policy": "p", "settings": {"v": 3}},
+        {"key": "k/0", "seed": 0, "policy": "p", "settings": {"v": 0}, "outcome": "again"},
+    ]
+    path = tmp_path / "runs.jsonl"
+    text = "".join(json.dumps(r) + "\n" for r in rows) + '{"key": "k/1", "se'  # half a line
+    path.write_text(text)
+    got = _sweep.recorded_runs(tmp_path, jobs)
+    assert got == [rows[0], rows[4]]
+    assert path.read_text() == text  # only read: the half line is not cut
+
+
+def test_restart_and_summary_only_exclude_each_other(tmp_path, capsys):
+    import argparse
+
+    from experiments import gap_sweep, robustness
+
+    ap = argparse.ArgumentParser()
+    _sweep.add_resume_flags(ap, summary="the summary")
+    _sweep.check_resume_flags(ap.parse_args(["--restart"]))
+    _sweep.check_resume_flags(ap.parse_args(["--summary-only"]))
+    with pytest.raises(ValueError, match="exclude each other"):
+        _sweep.check_resume_flags(ap.parse_args(["--restart", "--summary-only"]))
+    assert "the summary of the runs in OUT/runs.jsonl" in ap.format_help().replace("\n  ", " ")
+    for command in (gap_sweep, robustness):
+        out = tmp_path / command.__name__
+        assert command.main(["--restart", "--summary-only", "--out", str(out)]) == 2
+        assert "exclude each other" in capsys.readouterr().err
+        assert not out.exists()
