@@ -1,7 +1,7 @@
 """The directional-divergence detector on exact synthetic sequences (no simulator).
 
-Planar scenes under known homographies (tests/_synthetic.py) give the exact answer: approach to a
-fronto-parallel plane has D_phi = v / Z in every direction, image translation and roll have
+Planar scenes under known homographies (divergence/_synthetic.py) give the exact answer: approach
+to a fronto-parallel plane has D_phi = v / Z in every direction, image translation and roll have
 D_phi = 0, perspective pan and tilt have a residual below 2 |omega| r / f (docs/design.md §3).
 """
 
