@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from robots._egl_shadows import set_shadow_map
 from robots._output import captured
 from robots._render_kernels import block_mean_rgb_grey, slab_hits
 from robots.camera import (
@@ -108,32 +109,11 @@ def connect(*, renderer: str = "auto") -> Iterator[int]:
         if use_egl:
             with captured():
                 _EGL_CLIENTS[client_id] = _load_egl(client_id)
-                _settle(client_id)
         yield client_id
     finally:
         _EGL_CLIENTS.pop(client_id, None)
         with captured():
             p.disconnect(physicsClientId=client_id)
-
-
-# Measured: the first two images an EGL client renders differ from every later rendering of the
-# same view (up to 11 grey levels on about 1 % of the pixels, whatever the image size or scene),
-# after which renderings repeat bit for bit. Two throw-away renders at connect time make every
-# image a steady one, so that a frame does not depend on how many images the client made before.
-_SETTLING_RENDERS = 2
-
-
-def _settle(client_id: int) -> None:
-    import pybullet as p
-
-    for _ in range(_SETTLING_RENDERS):
-        p.getCameraImage(
-            8,
-            8,
-            renderer=p.ER_BULLET_HARDWARE_OPENGL,
-            flags=p.ER_NO_SEGMENTATION_MASK,
-            physicsClientId=client_id,
-        )
 
 
 def client_backend(client_id: int) -> str:
@@ -241,6 +221,8 @@ def _load_egl(client_id: int) -> int:
     )
     if plugin < 0:
         raise RuntimeError("PyBullet could not load the EGL renderer plugin")
+    # Its shadow-map pass was most of a frame's cost and drew only artefacts (robots._egl_shadows).
+    set_shadow_map(spec.origin, False)
     return int(plugin)
 
 

@@ -61,7 +61,6 @@ from pathlib import Path
 
 import numba
 import numpy as np
-import scipy.fft
 
 from divergence.files import write_bytes_atomically
 
@@ -180,6 +179,8 @@ def _pink_field(
     spectrum is drawn directly (a complex Gaussian per frequency, which is the transform of white
     noise) on a grid of fast FFT lengths at least ``shape``; the field is cropped from it.
     """
+    import scipy.fft  # here, not at module level: a cached texture never needs it (0.2 s import)
+
     rows, cols = shape
     full = (scipy.fft.next_fast_len(rows, real=True), scipy.fft.next_fast_len(cols, real=True))
     lowest = 1.0 / (largest if largest is not None else max(full))

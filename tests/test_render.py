@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from robots.camera import Intrinsics, look_along_x_pose, project
 from robots.flicker import subpixel_flicker, translate_subpixel
-from robots.render import Frame, Renderer, client_backend, connect
+from robots.render import Frame, Renderer, client_backend, connect, egl_available
 from robots.scene import (
     Background,
     Obstacle,
@@ -443,3 +443,62 @@ def test_the_egl_answer_is_passed_on_and_a_positive_probe_remembered(monkeypatch
         assert record is None or not record.exists()
     finally:
         render.egl_available.cache_clear()
+
+
+def _egl_plugin_path() -> str:
+    import importlib.util
+
+    return importlib.util.find_spec("eglRenderer").origin
+
+
+def test_egl_shadow_pass_is_off_and_switching_it_on_changes_the_images(tmp_path):
+    """The EGL plugin's shadow-map pass is off after connect (robots._egl_shadows); switched on,
+    it darkens the obstacle's edges, and only from the third image after the switch (its map
+    lags), so a view's image would depend on the images made before it."""
+    if not egl_available():
+        pytest.skip("the EGL renderer does not start on this machine")
+    from robots._egl_shadows import set_shadow_map, shadow_map_enabled
+
+    plugin = _egl_plugin_path()
+    with connect(renderer="egl") as client_id:
+        assert shadow_map_enabled(plugin) is False
+        bodies = build_scene(
+            client_id,
+            fig2_scene(camera_start_world_T_camera=START),
+            asset_dir=tmp_path,
+            textures=COARSE,
+        )
+        renderer = Renderer(client_id, Intrinsics.default(), bodies)
+        off = renderer.render(START).rgb
+        try:
+            assert set_shadow_map(plugin, True) and shadow_map_enabled(plugin) is True
+            on = [renderer.render(START).rgb for _ in range(4)]
+        finally:
+            assert set_shadow_map(plugin, False)
+        again = renderer.render(START).rgb
+    assert shadow_map_enabled(plugin) is False
+    np.testing.assert_array_equal(on[0], off)
+    np.testing.assert_array_equal(on[1], off)
+    np.testing.assert_array_equal(on[2], on[3])
+    changed = np.abs(on[3].astype(int) - off).max(axis=-1) > 0
+    assert changed.sum() > 100
+    np.testing.assert_array_equal(again, off)
+
+
+def test_an_egl_client_s_first_image_is_its_steady_image(tmp_path):
+    """Every image of a view is the same from the first one on (with the shadow-map pass, which
+    needs two images to fill its map, the first two differed from the rest)."""
+    if not egl_available():
+        pytest.skip("the EGL renderer does not start on this machine")
+    with connect(renderer="egl") as client_id:
+        bodies = build_scene(
+            client_id,
+            fig2_scene(camera_start_world_T_camera=START),
+            asset_dir=tmp_path,
+            textures=COARSE,
+        )
+        renderer = Renderer(client_id, Intrinsics.default(), bodies)
+        first, second, third = (renderer.render(START) for _ in range(3))
+    np.testing.assert_array_equal(first.rgb, third.rgb)
+    np.testing.assert_array_equal(second.rgb, third.rgb)
+    np.testing.assert_array_equal(first.grey, third.grey)
