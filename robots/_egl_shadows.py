@@ -17,19 +17,22 @@ No PyBullet call reaches the switch: ``getCameraImage(shadow=0)`` and
 unchanged (measured), because the pass is governed by a file-level ``static bool useShadowMap``
 of the renderer compiled into the plugin, initialised to true and read by every
 ``renderScene()``. :func:`set_shadow_map` finds that variable through the plugin's ELF symbol
-table (``pyelftools``), checks that it is the one-byte object it should be and that it holds
-true or false, and writes it in the loaded plugin (found with ``dlopen(RTLD_NOLOAD)`` and
-``dlinfo``). The flag belongs to the loaded plugin, so it is set after every load
-(:func:`robots.render.connect`). If the plugin build has no such symbol, nothing is written, a
-warning says so, and the images keep their shadows.
+table (read with numpy, by the record layouts of <elf.h>), checks that it is the one-byte object
+it should be and that it holds true or false, and writes it in the loaded plugin (found with
+``dlopen(RTLD_NOLOAD)`` and ``dlinfo``). The flag belongs to the loaded plugin, so it is set
+after every load (:func:`robots.render.connect`). If the plugin build has no such symbol,
+nothing is written, a warning says so, and the images keep their shadows.
 """
 
 from __future__ import annotations
 
 import ctypes
 import functools
+import mmap
 import os
 import warnings
+
+import numpy as np
 
 _SYMBOL = "useShadowMap"
 _RTLD_DI_LINKMAP = 2  # <dlfcn.h>: dlinfo request for the object's struct link_map
@@ -40,23 +43,75 @@ class _LinkMap(ctypes.Structure):
     _fields_ = [("l_addr", ctypes.c_size_t), ("l_name", ctypes.c_char_p)]
 
 
+_ELF64_SYM = np.dtype(
+    [
+        ("name", "<u4"),
+        ("info", "u1"),
+        ("other", "u1"),
+        ("shndx", "<u2"),
+        ("value", "<u8"),
+        ("size", "<u8"),
+    ]
+)
+_ELF64_SHDR = np.dtype(
+    [
+        ("name", "<u4"),
+        ("type", "<u4"),
+        ("flags", "<u8"),
+        ("addr", "<u8"),
+        ("offset", "<u8"),
+        ("size", "<u8"),
+        ("link", "<u4"),
+        ("info", "<u4"),
+        ("addralign", "<u8"),
+        ("entsize", "<u8"),
+    ]
+)
+_SHT_SYMTAB = 2
+_STT_OBJECT = 1
+
+
 @functools.lru_cache(maxsize=4)
 def _symbol_offset(plugin_path: str) -> int | None:
-    """st_value of the plugin's one-byte data object ``useShadowMap``, or None if absent."""
-    try:
-        from elftools.elf.elffile import ELFFile
-    except ImportError:  # pragma: no cover - pyelftools is a dependency
+    """st_value of the plugin's one-byte data object ``useShadowMap``, or None if absent.
+
+    Reads the static symbol table (``.symtab``, SHT_SYMTAB) of a 64-bit little-endian ELF file
+    with the layouts of <elf.h>: the section headers at e_shoff, the symbols as Elf64_Sym
+    records, their names in the string table the symbol table's sh_link names.
+    """
+    with (
+        open(plugin_path, "rb") as handle,
+        mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ) as data,
+    ):
+        try:
+            return _find_flag(data)
+        except ValueError:  # a table that runs past the end of the file: not an ELF we know
+            return None
+
+
+def _find_flag(data) -> int | None:
+    if data[:4] != b"\x7fELF" or data[4:6] != b"\x02\x01":  # ELFCLASS64, ELFDATA2LSB
         return None
-    with open(plugin_path, "rb") as handle:
-        elf = ELFFile(handle)
-        symtab = elf.get_section_by_name(".symtab")
-        if symtab is None:
-            return None
-        found = symtab.get_symbol_by_name(_SYMBOL) or []
-        objects = [s for s in found if s["st_info"]["type"] == "STT_OBJECT" and s["st_size"] == 1]
-        if len(objects) != 1:
-            return None
-        return int(objects[0]["st_value"])
+    e_shoff = int.from_bytes(data[0x28:0x30], "little")
+    e_shentsize = int.from_bytes(data[0x3A:0x3C], "little")
+    e_shnum = int.from_bytes(data[0x3C:0x3E], "little")
+    if e_shentsize != _ELF64_SHDR.itemsize or e_shoff + e_shnum * e_shentsize > len(data):
+        return None
+    sections = np.frombuffer(data, _ELF64_SHDR, count=e_shnum, offset=e_shoff)
+    wanted = _SYMBOL.encode() + b"\0"
+    found = []
+    for symtab in sections[sections["type"] == _SHT_SYMTAB]:
+        strtab = sections[int(symtab["link"])]
+        names = data[int(strtab["offset"]) : int(strtab["offset"] + strtab["size"])]
+        count = int(symtab["size"]) // _ELF64_SYM.itemsize
+        symbols = np.frombuffer(data, _ELF64_SYM, count=count, offset=int(symtab["offset"]))
+        candidates = symbols[(symbols["size"] == 1) & ((symbols["info"] & 0xF) == _STT_OBJECT)]
+        found += [
+            int(sym["value"])
+            for sym in candidates
+            if names[int(sym["name"]) : int(sym["name"]) + len(wanted)] == wanted
+        ]
+    return found[0] if len(found) == 1 else None
 
 
 def _flag(plugin_path: str) -> ctypes.c_uint8 | None:

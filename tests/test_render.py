@@ -502,3 +502,19 @@ def test_an_egl_client_s_first_image_is_its_steady_image(tmp_path):
     np.testing.assert_array_equal(first.rgb, third.rgb)
     np.testing.assert_array_equal(second.rgb, third.rgb)
     np.testing.assert_array_equal(first.grey, third.grey)
+
+
+def test_the_shadow_flag_lookup_finds_nothing_in_files_that_lack_it(tmp_path):
+    """Not an ELF file, or an ELF file without the symbol: no offset, so nothing is ever written
+    (the right offset in the plugin is proven by the switch test above changing its images)."""
+    import sys
+
+    from robots._egl_shadows import _symbol_offset
+
+    junk = tmp_path / "junk.so"
+    junk.write_bytes(b"\x7fELF\x02\x01" + bytes(58))  # a 64-bit ELF header, no section table
+    text = tmp_path / "text.so"
+    text.write_bytes(b"not an ELF file at all")
+    assert _symbol_offset(str(junk)) is None
+    assert _symbol_offset(str(text)) is None
+    assert _symbol_offset(sys.executable) is None
