@@ -21,7 +21,8 @@ the information test and the labels are the batch's functions on these sums.
 
 The coarse flow (the integer shift by which frame k+m is sampled, and the smooth flow whose
 across-direction part enters every sample) must be the same for every frame of a window's sums.
-It is held: estimated by the batch's coarse pass on a full window, then kept for ``flow_every``
+It is held: estimated by the batch's coarse pass on a full window (the smooth flow then by its
+first fine pass, :func:`divergence.detector._fine_flow`), then kept for ``flow_every``
 frames (default 4: held longer, a change of motion leaves the shift behind; see FLOW_EVERY).
 When it is re-estimated the window's sums are rebuilt from its frames (filtered on arrival) by
 the batch's accumulation step, so at that window the output is the batch detector's, bit for bit.
