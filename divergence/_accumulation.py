@@ -305,7 +305,8 @@ def _accumulate_blocks_kernel(
         # Errors in variables: y carries -nu . r (nu the gradient noise, r = flow - shift the
         # residual motion), correlated with the regressors g_e, g_p through nu, so that
         # E[sum g_e y] is short of sigma_g^2 sum r_e and E[sum g_p y] of sigma_g^2 sum r_p
-        # (divergence.detector, change 6); added here, count times r, per pixel.
+        # (the errors-in-variables correction of divergence.detector); added here, count times
+        # r, per pixel.
         if noise_grad2 > 0.0:
             eiv = f32(noise_grad2)
             for j in range(n_phi):

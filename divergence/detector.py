@@ -5,109 +5,128 @@ estimates ``D_phi`` (1 / frame) from the flow projected on ``e_phi = (cos phi, s
 pixels whose gradient lies within ``bin_tolerance_deg`` of ``e_phi``, accumulates this sparse data
 over all frames, and labels hazards with the shared rule :func:`divergence.hazard.label_hazard`.
 
-Method (docs/design.md §4, with the changes argued and measured below)
------------------------------------------------------------------------
-1. Each frame ``I_k`` is smoothed, ``S_k = h * I_k`` (Gaussian, ``smoothing_sigma_px``). The spatial
-   gradient g is the derivative-of-Gaussian of ``I_k`` (change 1: Scharr after the Gaussian
-   attenuates wavenumber k by a further ``sin(k) / k``, which made the flow ``-S_t / g`` 5 % too
-   large at full resolution and 19 % at half resolution; the Gaussian derivative has exactly the
-   attenuation of the temporal difference). The temporal derivative ``S_t`` is the 5-frame central
-   stencil ``(8 (S_{k+1} - S_{k-1}) - (S_{k+2} - S_{k-2})) / 12`` at the central frames
-   k = 2 .. N-3 (change 2: for a motion of r px its relative error is ``(k r)^4 / 30`` instead of
-   the 3-frame ``(k r)^2 / 6``; on a translating texture at 1 px / frame the rms error of D fell
-   from 1.2e-3 to 3.3e-4 / frame). With 3 or 4 frames the 3-frame stencil at k = 1 .. N-2 is used.
-   :func:`central_frames` gives the frames, for the ground truth to be accumulated over.
-2. Coarse-to-fine. A first pass of steps 3-4 on the frames reduced once by ``cv2.pyrDown`` gives
-   a local mean flow ``w`` (the per-direction offsets ``a_phi = e_phi . w`` combined by weighted
-   least squares, upsampled). The fine pass samples frame k+m at ``x + m round(w)``: an integer
-   shift, so exact (cv2.remap quantises sub-pixel positions to 1/32 px, which on a static texture
-   with a 0.1 px warp gave D errors of 1e-4 / frame, and a 29 % bias near the focus of expansion);
-   only the residual motion ``u - round(w)``, at most about 0.5 px, is linearised. The coarse pass
-   uses every other central frame (it only places the shift); where its fit has too little data (the
-   border) the flow is filled by normalised convolution over a wider window. With
-   ``coarse_levels`` > 1 the coarse pass is itself shifted by a coarser one, recursively.
-3. Projected flow. In bin phi (gradient within ``bin_tolerance_deg`` of e_phi) brightness
+Method (docs/design.md §4, with the refinements argued and measured below)
+--------------------------------------------------------------------------
+Each refinement of the paper's method has a name, used for it everywhere (docstrings, comments,
+docs/detector.md): the derivative-of-Gaussian gradients and the 5-frame temporal stencil (step
+1), the integer-shift coarse-to-fine (2), the estimated across-flow (3), the accumulated moments
+and the block offset moments (4), the window-affine across-flow (5), the errors-in-variables
+correction (6), the photometric normalisation (7), the smoothing / motion commutator (8), the
+selection by the neighbouring frames' gradient (9), the flow from a first fine pass (10) and the
+camera pixel's blur (11). A measurement "X -> Y" is an ablation: the detector without the
+refinement named against the detector with it, all else equal, on the sequences named (the
+calibration study: ``python -m divergence.calibration [--full]``, docs/detector.md).
+
+1. Derivative-of-Gaussian gradients and the 5-frame temporal stencil. Each frame ``I_k`` is
+   smoothed, ``S_k = h * I_k`` (Gaussian, ``smoothing_sigma_px``). The spatial gradient g is the
+   derivative-of-Gaussian of ``I_k`` (Scharr after the Gaussian attenuates wavenumber k by a
+   further ``sin(k) / k``, which made the flow ``-S_t / g`` 5 % too large at full resolution and
+   19 % at half resolution; the Gaussian derivative has exactly the attenuation of the temporal
+   difference). The temporal derivative ``S_t`` is the 5-frame central stencil
+   ``(8 (S_{k+1} - S_{k-1}) - (S_{k+2} - S_{k-2})) / 12`` at the central frames k = 2 .. N-3 (for
+   a motion of r px its relative error is ``(k r)^4 / 30`` instead of the 3-frame stencil's
+   ``(k r)^2 / 6``; on a translating texture at 1 px / frame the rms error of D is 1.2e-3 / frame
+   with the 3-frame stencil and 3.3e-4 / frame with the 5-frame one). With 3 or 4 frames the
+   3-frame stencil at k = 1 .. N-2 is used. :func:`central_frames` gives the frames, for the
+   ground truth to be accumulated over.
+2. Integer-shift coarse-to-fine. A first pass of steps 3-4 on the frames reduced once by
+   ``cv2.pyrDown`` gives a local mean flow ``w`` (the per-direction offsets ``a_phi = e_phi . w``
+   combined by weighted least squares, upsampled). The fine pass samples frame k+m at
+   ``x + m round(w)``: an integer shift, so exact (cv2.remap quantises sub-pixel positions to
+   1/32 px, which on a static texture with a 0.1 px warp gave D errors of 1e-4 / frame, and a 29 %
+   bias near the focus of expansion); only the residual motion ``u - round(w)``, at most about
+   0.5 px, is linearised. The coarse pass uses every other central frame (it only places the
+   shift); where its fit has too little data (the border) the flow is filled by normalised
+   convolution over a wider window. With ``coarse_levels`` > 1 the coarse pass is itself shifted
+   by a coarser one, recursively.
+3. Estimated across-flow. In bin phi (gradient within ``bin_tolerance_deg`` of e_phi) brightness
    constancy, linearised about the shift, reads ``y = g_e f + g_p c`` with
    ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t`` (s the integer shift), ``f = e_phi . u`` the
    projected flow, g_e and g_p the gradient along and across e_phi, and c the across-flow left
-   after the smooth flow w. Change 3: c is estimated (a constant per window) instead of ignored.
-   Ignoring it leaves the bin error ``c tan(Delta)`` in every sample (Delta the angle between
-   gradient and e_phi; ``|c| tan(delta)`` at worst); it is zero-mean but tied to the texture, so it
-   does not average over frames when the texture moves slowly: a 0.1 px / frame translation gave
-   D errors of 7.7e-4 / frame with it and 1e-5 without. (The normal flow ``sign(n . e) u_n`` of
-   docs/design.md §4 step 3 has the error ``f (cos Delta - 1) + c sin Delta``, a bias of up to
-   ``|flow| sin(delta)``.)
-4. Estimate: least squares of ``y = g_e (a + b_x (x - x_p) + b_y (y - y_p)) + g_p c`` over a
-   ``window_px`` square about each pixel p and over all central frames (change 5: in the fine
-   pass the across-flow is affine too, ``c = c_0 + c_x (x - x_p) + c_y (y - y_p)``, see below) (in
-   flow units this is the fit of ``f`` with weights ``g_e^2``, and the residual is in grey levels,
-   homoscedastic for the noise). ``D_phi = b_x cos phi + b_y sin phi``, the slope of the projected
-   flow along phi, the paper's ``D_phi f = d f_phi / d r_phi``; a, the slope across phi and c are
-   nuisance parameters. Pixel coordinates do not change between frames, so only per-pixel sums over
-   frames of ``g_e^2, g_e g_p, g_p^2, g_e y, g_p y, y^2`` and the count are kept (change 4 relative
-   to a per-frame fit: the moment images are box-filtered once, after the accumulation; the paper's
-   "accumulating this sparse, approximate data over time"). For speed the sums are added over
-   2 x 2 pixel blocks first, the fit runs on the block grid and its results are interpolated
-   back to the pixels. Each block also keeps the moments of its samples' offsets (dx, dy =
-   +-0.5 px) from its centre, ``sum A dx``, ``sum A dy`` (and ``sum A dx dy`` for the weights),
-   so that the window sums of ``A x^i y^j`` are those of every sample at its own position
-   (change 9; placing the samples at the block centre made an error ``b . delta`` per sample,
-   b the slope, that is the same in every frame where the texture moves slowly: brick zooming
-   at 0.005 / frame, rms z 0.91 -> 0.65, at 0.015 / frame 1.51 -> 1.04). ``pyramid_level`` > 0 runs
+   after the smooth flow w. c is estimated (a constant per window), not ignored. Ignoring it
+   leaves the bin error ``c tan(Delta)`` in every sample (Delta the angle between gradient and
+   e_phi; ``|c| tan(delta)`` at worst); it is zero-mean but tied to the texture, so it does not
+   average over frames when the texture moves slowly: a 0.1 px / frame translation gave D errors
+   of 7.7e-4 / frame with c ignored and 1e-5 with c estimated. (The normal flow
+   ``sign(n . e) u_n`` of docs/design.md §4 step 3 has the error ``f (cos Delta - 1) + c sin
+   Delta``, a bias of up to ``|flow| sin(delta)``.)
+4. Estimate: accumulated moments and block offset moments. Least squares of
+   ``y = g_e (a + b_x (x - x_p) + b_y (y - y_p)) + g_p c`` over a ``window_px`` square about each
+   pixel p and over all central frames (in the fine pass the across-flow is affine too, step 5)
+   (in flow units this is the fit of ``f`` with weights ``g_e^2``, and the residual is in grey
+   levels, homoscedastic for the noise). ``D_phi = b_x cos phi + b_y sin phi``, the slope of the
+   projected flow along phi, the paper's ``D_phi f = d f_phi / d r_phi``; a, the slope across phi
+   and c are nuisance parameters. Pixel coordinates do not change between frames, so only
+   per-pixel sums over frames of ``g_e^2, g_e g_p, g_p^2, g_e y, g_p y, y^2`` and the count are
+   kept (the accumulated moments, in place of a fit per frame: the moment images are
+   box-filtered once, after the accumulation; the paper's "accumulating this sparse, approximate
+   data over time"). For speed the sums are added over 2 x 2 pixel blocks first, the fit runs on
+   the block grid and its results are interpolated back to the pixels. Each block also keeps the
+   moments of its samples' offsets (dx, dy = +-0.5 px) from its centre, ``sum A dx``,
+   ``sum A dy`` (and ``sum A dx dy`` for the weights), so that the window sums of ``A x^i y^j``
+   are those of every sample at its own position (the block offset moments; without them, the
+   samples placed at the block centre, each sample has an error ``b . delta``, b the slope, that
+   is the same in every frame where the texture moves slowly: brick zooming at 0.005 / frame, rms
+   z 0.91 without and 0.65 with them, at 0.015 / frame 1.51 and 1.04). ``pyramid_level`` > 0 runs
    everything on a pyrDown copy (faster, coarser; not the default, see docs/detector.md). The
    filtering (:mod:`divergence._filters`), the accumulation (:mod:`divergence._accumulation`), the
    fit (:mod:`divergence._fit`) and the per-pixel passes (:mod:`divergence._resample`,
    :mod:`divergence._masks`) run in compiled kernels, each tested against a numpy statement of its
    definition (speed: docs/detector.md).
-5. Affine across-flow (fine pass). The term ``g_p (e_perp . (s - w))`` of y assumes the across-flow
-   is the coarse flow w; what w misses is the across residual ``delta(x)``, and a constant c
-   removes only its mean over the window. Its variation across the window, tied to the texture
-   through the coarse fit, enters every frame alike, ``g_p (delta(x) - c)``, and leaks into the
-   slope wherever ``sum g_e g_p (x - x_p)^2`` is not zero (edges not aligned with a bin centre).
-   Measured in the calibration study (:mod:`divergence.calibration`, 1 grey level): with w
-   replaced by the exact flow the tails vanished (portrait, roll 0.3 deg / frame: rms z 1.36 ->
-   0.60); with ``c`` affine (two more nuisance parameters, 6 in all; dof ``n - 6``) the coarse w
-   gives the same (0.65). The fit needs no new accumulated sums: the window sums of the block
-   sums ``g_e g_p``, ``g_p^2``, ``g_p y`` times 1, x, y, x^2, x y, y^2 (26 moment images instead of
-   16); the across block is eliminated by its Schur complement. The coarse pass, which only
-   places the shift, keeps the constant c.
-6. Errors in variables. The regressors are the noisy gradient ``g + nu`` (nu: noise, std sigma_g
-   per component), and y holds the shift term ``(g + nu) . s`` while the shifted stencil sees the
-   true ``g . (u - s)``: so ``y = (g + nu)_e f + (g + nu)_p c - nu . r - tau`` exactly (to first
-   order), r = u - s the residual motion, tau the temporal noise. The term ``-nu . r`` correlates
-   with the regressors: ``E[sum g_e y]`` falls short by ``sigma_g^2 sum r_e`` (and the across sum
-   by ``sigma_g^2 sum r_p``), a bias of ``-r sigma_g^2 / g_e^2`` in the flow that varies with the
-   local gradient strength, so it reaches the slope. The accumulation adds ``sigma_g^2 r`` per
-   sample, with r = w - s from the coarse flow. Measured (calibration study, 4 grey levels, D = 0):
-   danger 1.2 -> 0.3 % (brick, translating), 1.9 -> 0.6 % and 2.8 -> 1.2 % (portrait, translating
-   and rolling). What was left came from the gradient floor and the bin, which favoured noise
-   along g (change 10 removes it).
-7. Light that changes (``photometric_normalisation=True``, off by default: it about doubles the
-   detector's time). A gain ``G_k(x)``, affine over the image per frame pair, is measured
-   after the coarse pass from the motion-compensated frame differences and divided out before
-   the fine pass (:mod:`divergence.photometric`, derivation there), three times over (the coarse
-   flow absorbs about 16 % of a brightness change, so each pass leaves a sixth of what it
-   found); a given noise std is scaled by ``max 1 / G``. Measured on the study's D = 0 cells at
-   1 grey level (stone, portrait; +1 %/frame gain, +-2 % flicker at a period of 6 frames, a ramp
-   growing by 1 % of the width per frame): danger 0.1-72 % and caution 0.4-37 % without it,
-   at most 0.01 % and 0.05 % with it, coverage at 3 standard errors 0.996-1.0.
-8. Smoothing and motion do not commute. For a flow with gradient A (locally affine),
-   ``h * (u . grad I) = u . grad S + sigma^2 A : Hess S`` (the Gaussian's
+5. Window-affine across-flow (fine pass). The term ``g_p (e_perp . (s - w))`` of y assumes the
+   across-flow is the coarse flow w; what w misses is the across residual ``delta(x)``, and a
+   constant c removes only its mean over the window. Its variation across the window, tied to the
+   texture through the coarse fit, enters every frame alike, ``g_p (delta(x) - c)``, and leaks
+   into the slope wherever ``sum g_e g_p (x - x_p)^2`` is not zero (edges not aligned with a bin
+   centre). Measured in the calibration study (:mod:`divergence.calibration`, 1 grey level), with
+   a constant c: with w replaced by the exact flow the tails vanished (portrait, roll 0.3 deg /
+   frame: rms z 1.36 with the coarse w, 0.60 with the exact flow); with ``c`` affine (two more
+   nuisance parameters, 6 in all; dof ``n - 6``) the coarse w gives the same (0.65). The fit
+   needs no new accumulated sums: the window sums of the block sums ``g_e g_p``, ``g_p^2``,
+   ``g_p y`` times 1, x, y, x^2, x y, y^2 (26 moment images instead of 16); the across block is
+   eliminated by its Schur complement. The coarse pass, which only places the shift, keeps the
+   constant c.
+6. Errors-in-variables correction. The regressors are the noisy gradient ``g + nu`` (nu: noise,
+   std sigma_g per component), and y holds the shift term ``(g + nu) . s`` while the shifted
+   stencil sees the true ``g . (u - s)``: so ``y = (g + nu)_e f + (g + nu)_p c - nu . r - tau``
+   exactly (to first order), r = u - s the residual motion, tau the temporal noise. The term
+   ``-nu . r`` correlates with the regressors: ``E[sum g_e y]`` falls short by
+   ``sigma_g^2 sum r_e`` (and the across sum by ``sigma_g^2 sum r_p``), a bias of
+   ``-r sigma_g^2 / g_e^2`` in the flow that varies with the local gradient strength, so it
+   reaches the slope. The accumulation adds ``sigma_g^2 r`` per sample, with r = w - s from the
+   coarse flow. Measured (calibration study, 4 grey levels, D = 0), danger without and with the
+   correction: 1.2 -> 0.3 % (brick, translating), 1.9 -> 0.6 % and 2.8 -> 1.2 % (portrait,
+   translating and rolling). What is left with the correction alone comes from the gradient
+   floor and the bin, which favour noise along g (the selection by the neighbouring frames'
+   gradient, step 9, removes it).
+7. Photometric normalisation: light that changes (``photometric_normalisation=True``, off by
+   default: it about doubles the detector's time). A gain ``G_k(x)``, affine over the image per
+   frame pair, is measured after the coarse pass from the motion-compensated frame differences
+   and divided out before the fine pass (:mod:`divergence.photometric`, derivation there), three
+   times over (the coarse flow absorbs about 16 % of a brightness change, so each pass leaves a
+   sixth of what it found); a given noise std is scaled by ``max 1 / G``. Measured on the study's
+   D = 0 cells at 1 grey level (stone, portrait; +1 %/frame gain, +-2 % flicker at a period of 6
+   frames, a ramp growing by 1 % of the width per frame): danger 0.1-72 % and caution 0.4-37 %
+   without it, at most 0.01 % and 0.05 % with it, coverage at 3 standard errors 0.996-1.0.
+8. Smoothing / motion commutator. Smoothing and motion do not commute. For a flow with gradient A
+   (locally affine), ``h * (u . grad I) = u . grad S + sigma^2 A : Hess S`` (the Gaussian's
    ``x h = -sigma^2 grad h``), so the smoothed frames obey
    ``S_t + u . grad S = -sigma^2 A : Hess S``, a term tied to the texture and the same at every
-   frame. The fine pass adds ``sigma^2 A : Hess S`` back to S_t,
-   with A the central differences of the coarse flow and the Hessian the central differences
-   of the smoothed gradients. Measured (1 grey level): brick zooming at 0.005 / frame, coverage
-   at 3 stderr 0.944 -> 0.986, at 0.015 / frame 0.878 -> 0.946; bark 0.995 -> 0.999. The camera's
-   own blur adds its second moment to sigma^2 (change 12). A is the
-   coarse flow's gradient averaged over the fit's window (the gradient of the window's affine
+   frame. The fine pass adds ``sigma^2 A : Hess S`` back to S_t, with A the central differences
+   of the coarse flow and the Hessian the central differences of the smoothed gradients.
+   Measured (1 grey level), coverage at 3 stderr without and with the commutator: brick zooming
+   at 0.005 / frame 0.944 -> 0.986, at 0.015 / frame 0.878 -> 0.946; bark 0.995 -> 0.999. The
+   camera's own blur adds its second moment to sigma^2 (the camera pixel's blur, step 11). A is
+   the coarse flow's gradient averaged over the fit's window (the gradient of the window's affine
    flow): per-pixel central differences of the coarse flow carry its texture-tied errors into
-   every frame alike (measured, 0.5 grey: brick zooming at 0.015 / frame, coverage at 3 stderr
-   0.952 -> 0.966, the exact A gives 0.982; wall rolling at 0.5 deg / frame, 1 grey, 0.978 ->
-   0.992; full calibration grid, cells missing a target 125 -> 103 of 720).
-10. Selection independent of the regressors' noise. Change 6's correction is the expectation
-   of ``sum g_e (nu . r)`` over the noise, ``sigma_g^2 sum r_e``, only if the samples are kept
-   and binned independently of nu. Kept by ``|g + nu| >= g_min`` and binned by the direction of
+   every frame alike (measured, per-pixel A against window-averaged A, 0.5 grey: brick zooming at
+   0.015 / frame, coverage at 3 stderr 0.952 -> 0.966, the exact A gives 0.982; wall rolling at
+   0.5 deg / frame, 1 grey, 0.978 -> 0.992; full calibration grid, cells missing a target 125 ->
+   103 of 720).
+9. Selection by the neighbouring frames' gradient: a selection independent of the regressors'
+   noise. The errors-in-variables correction (step 6) is the expectation of
+   ``sum g_e (nu . r)`` over the noise, ``sigma_g^2 sum r_e``, only if the samples are kept and
+   binned independently of nu. Kept by ``|g + nu| >= g_min`` and binned by the direction of
    ``g + nu``, they are not: where the texture is weak (flat faces) the kept samples are those
    whose noise is large along their gradient, ``E[(g + nu)_e nu_e | kept] >> sigma_g^2``, their
    flow is pulled towards the integer shift, ``f -> e . s``, and the pull changes across a
@@ -118,50 +137,53 @@ Method (docs/design.md §4, with the changes argued and measured below)
    frames) and of the temporal derivative's (a smoothed value and the smoothed gradient at the
    same point are uncorrelated, hence independent for Gaussian noise). The products still use
    frame k's own gradient. The mean of two frames has noise ``sigma_g / sqrt(2)``, so its floor
-   is ``k sigma_g / sqrt(2)`` (the same Rayleigh exceedance). Measured (calibration study): the
-   wall translating at 0.8 px / frame at 4 grey levels, danger 7.5 -> 0 %, coverage at 3 stderr
-   0.856 -> 1.000; full grid, cells missing a target 187 -> 125 of 720. The single frame k-1
-   (half the gathers) gave 131, and raised the rms D of a noise-free 2.5 px / frame translation
-   by 30 % (the texture at -r only); the pair leaves it within 20 %.
-11. The fine pass's flow from a first fine pass. Three terms of the fine pass use a flow
-   beyond the integer shift: the across-flow ``g_p (e_perp . (s - w))`` (step 3; the affine c of
-   change 5 takes out only the window-affine part of w's error), the errors-in-variables
-   correction (change 6) and the commutator's A (change 8). With w the coarse (half-resolution)
-   flow their error is the coarse flow's own: it linearises the whole motion at half resolution
-   (no shift at its level), with constant across-flow, on every other frame, and its
-   texture-tied error is the same in every frame. Measured (calibration study, 0.5 grey, the
-   coarse flow replaced by the exact one in these terms): stone rolling at 0.5 deg / frame,
-   coverage at 3 stderr 0.983 -> 1.000 (the across term), brick zooming at 0.015 / frame 0.966 ->
-   0.987 (the commutator: the coarse flow's window-averaged gradient has an rms error of 1.0e-3
-   / frame there, 7 % of A; 1.9e-3 on the wall), the integer shift from the exact flow changing
-   nothing. So a first fine pass (:func:`_fine_flow`) runs on the same shift and filtered frames:
-   the fine accumulation of every other central frame (with the coarse flow in these terms),
-   the constant across-flow fit on 4 x 4-pixel superblocks (2 x 2 of the accumulation's blocks,
-   their offset moments moved to the superblock's centre: :func:`_superblocks`; a window of 5
-   superblocks, 20 px; a quarter of the fit's cost, and on the cells below as good or better
-   than the fit on the blocks), and its offsets ``a_phi`` combined into a flow as in the coarse
-   pass (the data-sufficiency count scaled by the share of frames used, so the same
-   density of samples suffices); the fine pass then takes that flow in all three terms (the
-   shift, hence the sampling region and the samples, are the coarse pass's). Its error, measured
-   against the exact flow: brick zooming at 0.015 / frame, flow rms 0.0185 -> 0.0024 px / frame,
-   A 1.0e-3 -> 1.4e-4 / frame; stone rolling at 0.5 deg / frame, 0.0060 -> 0.0008 px / frame.
-   With the photometric normalisation the last two gain measurements use it too
-   (:mod:`divergence.photometric`: the flow's error reads as a gain), with its commutator. Full
-   calibration grid (720 cells; docs/detector.md): cells missing a target 103 -> 20 (16 with the
-   gain's commutator taking pyrDown's blur into account, :mod:`divergence.photometric`), none
-   that met every target before misses one now. Cost: one more accumulation of half the frames
-   and a constant across-flow fit (docs/detector.md, speed).
-12. The camera pixel's blur in the commutator. The identity of change 8 holds for the whole
-   blur between the scene's image and the smoothed frame, and a camera pixel integrates over
-   its area: a 1 px box, second moment 1 / 12 px^2 per axis, beside the smoothing's sigma^2 = 1
-   (the calibration study's frames are area-averaged, the rig's renderer averages 2 x 2
-   sub-pixels). ``pixel_blur_px2`` (default 1 / 12; 0 for point sampling) is added:
+   is ``k sigma_g / sqrt(2)`` (the same Rayleigh exceedance). Measured (calibration study),
+   selection by frame k's own gradient against the neighbouring frames': the wall translating at
+   0.8 px / frame at 4 grey levels, danger 7.5 -> 0 %, coverage at 3 stderr 0.856 -> 1.000; full
+   grid, cells missing a target 187 -> 125 of 720 (both with the per-pixel A of step 8). The
+   single frame k-1 (half the gathers) gave 131, and raised the rms D of a noise-free 2.5 px /
+   frame translation by 30 % (the texture at -r only); the pair leaves it within 20 %.
+10. Flow from a first fine pass. Three terms of the fine pass use a flow beyond the integer
+   shift: the across-flow ``g_p (e_perp . (s - w))`` (step 3; the window-affine across-flow of
+   step 5 takes out only the window-affine part of w's error), the errors-in-variables
+   correction (step 6) and the commutator's A (step 8). With w the coarse (half-resolution) flow
+   their error is the coarse flow's own: it linearises the whole motion at half resolution (no
+   shift at its level), with constant across-flow, on every other frame, and its texture-tied
+   error is the same in every frame. Measured (calibration study, 0.5 grey, the coarse flow
+   against the exact one in these terms): stone rolling at 0.5 deg / frame, coverage at 3 stderr
+   0.983 -> 1.000 (the across term), brick zooming at 0.015 / frame 0.966 -> 0.987 (the
+   commutator: the coarse flow's window-averaged gradient has an rms error of 1.0e-3 / frame
+   there, 7 % of A; 1.9e-3 on the wall), the integer shift from the exact flow changing nothing.
+   So a first fine pass (:func:`_fine_flow`) runs on the same shift and filtered frames: the fine
+   accumulation of every other central frame (with the coarse flow in these terms), the constant
+   across-flow fit on 4 x 4-pixel superblocks (2 x 2 of the accumulation's blocks, their offset
+   moments moved to the superblock's centre: :func:`_superblocks`; a window of 5 superblocks,
+   20 px; a quarter of the fit's cost, and on the cells below as good as or better than the fit
+   on the blocks), and its offsets ``a_phi`` combined into a flow as in the coarse pass (the
+   data-sufficiency count scaled by the share of frames used, so the same density of samples
+   suffices); the fine pass then takes that flow in all three terms (the shift, hence the
+   sampling region and the samples, are the coarse pass's). Its error, measured against the
+   exact flow, coarse flow -> first fine pass's flow: brick zooming at 0.015 / frame, flow rms
+   0.0185 -> 0.0024 px / frame, A 1.0e-3 -> 1.4e-4 / frame; stone rolling at 0.5 deg / frame,
+   0.0060 -> 0.0008 px / frame. With the photometric normalisation the last two gain
+   measurements use it too (:mod:`divergence.photometric`: the flow's error reads as a gain),
+   with its commutator. Full calibration grid (720 cells; docs/detector.md), cells missing a
+   target without and with the first fine pass: 103 -> 20 (16 with the gain's commutator taking
+   pyrDown's blur into account, :mod:`divergence.photometric`); no cell that meets every target
+   without it misses one with it. Cost: one more accumulation of half the frames and a constant
+   across-flow fit (docs/detector.md, speed).
+11. The camera pixel's blur in the commutator. The identity of step 8 holds for the whole blur
+   between the scene's image and the smoothed frame, and a camera pixel integrates over its area:
+   a 1 px box, second moment 1 / 12 px^2 per axis, beside the smoothing's sigma^2 = 1 (the
+   calibration study's frames are area-averaged, the rig's renderer averages 2 x 2 sub-pixels).
+   ``pixel_blur_px2`` (default 1 / 12; 0 for point sampling) is added:
    ``sigma^2 -> sigma^2 + pixel_blur_px2`` in the commutator (:func:`commutator_sigma_px`; after
    ``pyramid_level`` pyrDown steps it is carried through their binomial kernels), and in the
-   gain regression (:mod:`divergence.photometric`). Measured: brick zooming at 0.015 / frame,
-   noise-free, rms error of D 1.41e-4 -> 1.13e-4 / frame (bias -2.3e-5 -> -1.2e-5); full
-   calibration grid, cells missing a target 16 -> 12 (brick zooming at 0.015 / frame at 0.5
-   grey: coverage at 3 stderr 0.980 -> 0.991), none newly.
+   gain regression (:mod:`divergence.photometric`). Measured without and with it: brick zooming
+   at 0.015 / frame, noise-free, rms error of D 1.41e-4 -> 1.13e-4 / frame (bias -2.3e-5 ->
+   -1.2e-5); full calibration grid, cells missing a target 16 -> 12 (brick zooming at 0.015 /
+   frame at 0.5 grey: coverage at 3 stderr 0.980 -> 0.991), none that meets every target without
+   it misses one with it.
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -173,10 +195,10 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   ``sigma_g = sigma_n ||d||_2`` and the temporal derivative ``sigma_t = sigma_n ||h||_2 ||c||_2``
   (``||c||_2^2 = 130 / 144`` for the 5-frame stencil, 1 / 2 for the 3-frame one).
 - Gradient floor: ``g_min = gradient_floor_k * sigma_g``. Pure-noise gradient magnitudes are
-Rayleigh
-  with scale sigma_g, so ``P(|g| > g_min) = exp(-k^2 / 2)`` (1.1 % for k = 3): below the floor the
-  orientation, hence the bin, is noise. The floor applies to the gradient that selects (change
-  10: the mean of two frames', noise ``sigma_g / sqrt(2)``), at ``k sigma_g / sqrt(2)``.
+  Rayleigh with scale sigma_g, so ``P(|g| > g_min) = exp(-k^2 / 2)`` (1.1 % for k = 3): below the
+  floor the orientation, hence the bin, is noise. The floor applies to the gradient that
+  selects (the selection by the neighbouring frames' gradient: the mean of two frames', noise
+  ``sigma_g / sqrt(2)``), at ``k sigma_g / sqrt(2)``.
 - Noise unknown (``noise_sigma_grey=None``): sigma_n is estimated from the frames by
   :mod:`divergence.noise` (a motion-compensated 4th temporal difference along the coarse shift,
   robust spread; -2.1 % to +1.7 % of the added noise on the procedural families in every cell of
@@ -209,18 +231,23 @@ Rayleigh
   divergence.calibration``) measures it on sequences with exact D: repeated noise seeds on one
   texture split the error into a part that changes with the noise (0.4 to 0.46 of the stderr:
   the noise model is conservative) and a part tied to the texture (rms 0.7 to 1.7 stderr, tails
-  to 5-8 before change 5). What remains after change 5 (docs/detector.md, calibration): on
-  zooms the texture-tied part grows with the divergence and with the smoothing scale (brick,
-  zoom 0.005 / frame: rms z 1.18, 1.30, 1.76 at sigma 0.7, 1, 1.5 px; 0.02 / frame: 2.07, 2.48,
-  2.58), as the smoothing does not commute with a non-translational motion
+  to 5-8 without the window-affine across-flow). With the window-affine across-flow and without
+  the smoothing / motion commutator and the block offset moments (docs/detector.md,
+  calibration), the texture-tied part on zooms grew with the divergence and with the smoothing
+  scale (brick, zoom 0.005 / frame: rms z 1.18, 1.30, 1.76 at sigma 0.7, 1, 1.5 px; 0.02 /
+  frame: 2.07, 2.48, 2.58), as the smoothing does not commute with a non-translational motion
   (``d/dk (h * I) = -u . grad S - sigma^2 A : Hess S`` for an affine flow with gradient A), and
-  with the 2 x 2 pooling (pool 1: 1.30 -> 1.02); neither is modelled yet.
+  with the 2 x 2 pooling (pool 1: 1.30 -> 1.02). Both are modelled: the commutator (step 8, with
+  the camera pixel's blur, step 11) and the block offset moments (step 4). Not modelled: blur
+  beyond its second moment, the linearisation about the integer shift, and a divergence that
+  changes during the sequence (docs/detector.md, calibration).
 - Data sufficiency: a window and direction is information only with at least
   ``n_min = min_independent_samples * C`` samples (``min_independent_samples`` independent ones),
   and only if the window is not one-sided: the centroid of the part of the window where samples
   can exist (away from the border, shifted samples inside the frame) lies within a quarter window
   of the pixel. The estimate must interpolate its data, not extrapolate it: at the image border
-  the extrapolation gave significant false D on rendered tilts (1.4 % danger, now 0.1 %).
+  the extrapolation gave significant false D on rendered tilts (1.4 % danger, against 0.1 %
+  with the one-sided windows refused).
 - Detectable divergence: a full window of L^2 pixels with fraction p = 2 delta / pi of them in the
   bin, all at the gradient floor, over n_c central frames has
   ``sum w s^2 = g_min^2 p n_c L^2 (L^2 - 1) / 12`` along the slope, so
@@ -279,7 +306,7 @@ _PYRDOWN_NOISE_GAIN = 70.0 / 256.0
 # per pass: 1 %/frame -> 0.16 -> 0.025 %/frame after three.
 _PHOTOMETRIC_ITERATIONS = 3
 _COMMUTATOR = True
-# Change 11: the fine pass's flow from a first fine pass (every other central frame).
+# The flow from a first fine pass: the fine pass's flow (every other central frame).
 _FINE_FLOW = True
 _FINE_FLOW_STEP = 2
 # Photometric normalisation passes along that flow, after the coarse ones.
@@ -641,10 +668,12 @@ _SELECT_PAIR = True
 
 def selection_frames(frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The frames whose gradients the accumulation needs, for the central frames ``frames``:
-    ``(gradient_frames, own, select)``, ``gradient_frames`` every frame from ``frames[0] - 1`` to
-    ``frames[-1]``, ``own[f]`` the index there of frame ``frames[f]`` and ``select[f]`` that of
-    frame ``frames[f] - 1``, whose gradient (at ``x - shift``) selects and bins the sample
-    (change 10 of the module docstring)."""
+    ``(gradient_frames, own, select, after)``, ``gradient_frames`` every frame from
+    ``frames[0] - 1`` to ``frames[-1] + 1``, ``own[f]`` the index there of frame ``frames[f]``,
+    ``select[f]`` that of frame ``frames[f] - 1`` and ``after[f]`` that of frame
+    ``frames[f] + 1``, whose mean gradient (at ``x - shift`` and ``x + shift``) selects and bins
+    the sample (the selection by the neighbouring frames' gradient, step 9 of the module
+    docstring)."""
     frames = np.asarray(frames, dtype=np.int64)
     none = np.full(len(frames), -1)
     if not _SELECT_PREVIOUS:
@@ -706,16 +735,17 @@ def _accumulate_filtered(
 
 
 def commutator_sigma_px(params: DetectorParams) -> float:
-    """The blur whose commutator with the motion the fine pass takes out (change 8): the
-    smoothing's and the camera pixel's together, ``sqrt(sigma^2 + pixel_blur_px2)`` (px)."""
+    """The blur whose commutator with the motion the fine pass takes out (the smoothing /
+    motion commutator, step 8 of the module docstring): the smoothing's and the camera pixel's
+    together, ``sqrt(sigma^2 + pixel_blur_px2)`` (px)."""
     return float(np.sqrt(params.smoothing_sigma_px**2 + params.pixel_blur_px2))
 
 
 def _commutator_terms(flow: np.ndarray, sigma_px: float, window_px: int = 1) -> np.ndarray:
     """``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` ``(3, H, W)`` float32 of the flow ``(2, H, W)``: its
     gradient A by central differences, one-sided at the border, averaged over a ``window_px``
-    square (the fit's window: the gradient of the window's affine flow; change 8 of the module
-    docstring)."""
+    square (the fit's window: the gradient of the window's affine flow; the smoothing / motion
+    commutator, step 8 of the module docstring)."""
     u = np.asarray(flow[0], dtype=np.float32)
     v = np.asarray(flow[1], dtype=np.float32)
     s2 = np.float32(float(sigma_px) ** 2)
@@ -918,7 +948,7 @@ def _fine_flow(
     pool: int = 2,
     filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """The flow ``(2, H, W)`` px / frame of a first fine pass (change 11 of the module docstring):
+    """The flow ``(2, H, W)`` px / frame of a first fine pass (step 10 of the module docstring):
     the fine accumulation of every other central frame along ``shift`` and the coarse ``flow``,
     the constant across-flow fit on 4 x 4-pixel superblocks with ``pool`` 2 (only the offsets a
     are used) and the offsets combined as in the coarse pass, then interpolated back to the
@@ -1054,8 +1084,8 @@ def _measure(
             gains = gains + more
             noise_scale *= scale
         if params.coarse_to_fine and _FINE_FLOW:
-            # The gain along the fine pass's flow, its commutator taken out (change 11; the
-            # coarse flow's error reads as a gain: divergence.photometric).
+            # The gain along the fine pass's flow, its commutator taken out (the flow from a
+            # first fine pass; the coarse flow's error reads as a gain: divergence.photometric).
             for _ in range(_PHOTOMETRIC_FINE_ITERATIONS):
                 refined = _fine_flow(stack, params, model, shift, flow, margin, fine_pool)
                 half_res = _pyr_down(stack)
@@ -1082,9 +1112,9 @@ def _measure(
         model = error_model(params, n_frames)
     filtered = None
     if params.coarse_to_fine and _FINE_FLOW:
-        # Change 11: the across-flow, errors-in-variables and commutator terms take the flow of
-        # a first fine pass; the shift (and so the sampling region) stays the coarse one. Both
-        # passes read the same filtered frames.
+        # The flow from a first fine pass: the across-flow, errors-in-variables and commutator
+        # terms take the flow of a first fine pass; the shift (and so the sampling region) stays
+        # the coarse one. Both passes read the same filtered frames.
         filtered = _filter_all(stack, params)
         flow = _fine_flow(stack, params, model, shift, flow, margin, fine_pool, filtered)
     blocks, region = _accumulate(

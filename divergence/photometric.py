@@ -25,23 +25,23 @@ on every other pixel of every other row.
 This runs at half resolution (the coarse pass's frames): a gain is smooth, and 16 000 samples
 per frame pair estimate g_0 to about ``sigma_t / (128 sqrt(16000))``, 1e-5 at 1 grey level.
 
-What the flow gets wrong enters ``e`` as ``g_m . (w - u)``, and the regression reads the part of
-it that correlates with ``S_m [1, X, Y]`` as a gain: with the coarse flow (the half-resolution
-pass) the wall of the calibration study zooming at 0.005 / frame under a flicker gave a gain bias
-of +4.0e-4 / frame and a vertical ramp of 2e-3 / frame per image width, where none was applied,
-and the exact flow +1.2e-4 and 2.2e-4. The rest is the smoothing's commutator: for a flow with
-gradient A the smoothed frames obey ``S_t + u . grad S = -sigma^2 A : Hess S`` (the detector's
-change 8), so ``e`` also holds ``-sigma^2 A : H_m`` (``H_m`` the mean Hessian of the two samples),
-and ``sum S_m A : H_m`` is not zero (for a zoom, ``A : H = a Laplacian S`` and ``sum S Laplacian S
-= -sum |grad S|^2`` up to the border); at half resolution sigma^2 is the Gaussian's plus
-cv2.pyrDown's binomial (1 / 4 half-resolution px^2: on bark zooming at 0.015 / frame along the
-exact flow, noise-free, the gain read from constant light is 2.8e-4 / frame without the
-commutator, 6.9e-5 with the Gaussian's sigma^2 alone, 1.4e-5 with both). The detector
-therefore ends with two measurements along its fine pass's flow (``flow`` = that flow,
-``commutator`` = its gradient, added back to ``e``): on the wall the bias falls to +1.1e-4 and
-the ramp to 3.3e-4 (exact flow and the commutator: +2.8e-5), on brick zooming at 0.005 / frame
-under a 1 %/frame gain from -1.9e-4 to -1.4e-5, on bark from +5.0e-5 to +1.3e-5 (measured with
-the Gaussian's sigma^2 alone in the commutator).
+What the flow gets wrong enters ``e`` as ``g_m . (w - u)``, and the regression reads the part of it
+that correlates with ``S_m [1, X, Y]`` as a gain: with the coarse flow (the half-resolution pass)
+the wall of the calibration study zooming at 0.005 / frame under a flicker gave a gain bias of
++4.0e-4 / frame and a vertical ramp of 2e-3 / frame per image width, where none was applied, and the
+exact flow +1.2e-4 and 2.2e-4. The rest is the smoothing's commutator: for a flow with gradient A
+the smoothed frames obey ``S_t + u . grad S = -sigma^2 A : Hess S`` (the detector's smoothing /
+motion commutator), so ``e`` also holds ``-sigma^2 A : H_m`` (``H_m`` the mean Hessian of the two
+samples), and ``sum S_m A : H_m`` is not zero (for a zoom, ``A : H = a Laplacian S`` and ``sum S
+Laplacian S = -sum |grad S|^2`` up to the border); at half resolution sigma^2 is the Gaussian's plus
+cv2.pyrDown's binomial (1 / 4 half-resolution px^2: on bark zooming at 0.015 / frame along the exact
+flow, noise-free, the gain read from constant light is 2.8e-4 / frame without the commutator, 6.9e-5
+with the Gaussian's sigma^2 alone, 1.4e-5 with both). The detector therefore ends with two
+measurements along its fine pass's flow (``flow`` = that flow, ``commutator`` = its gradient, added
+back to ``e``): on the wall the bias falls to +1.1e-4 and the ramp to 3.3e-4 (exact flow and the
+commutator: +2.8e-5), on brick zooming at 0.005 / frame under a 1 %/frame gain from -1.9e-4 to
+-1.4e-5, on bark from +5.0e-5 to +1.3e-5 (measured with the Gaussian's sigma^2 alone in the
+commutator).
 
 Normalisation. ``G_k = prod_{j < k} (1 + gamma_j)``, referred to the middle frame (G = 1
 there), and every frame is divided by ``G_k(x)``. The noise of frame k becomes ``sigma_n / G_k``:

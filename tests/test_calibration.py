@@ -111,7 +111,7 @@ def test_calibration_targets_hold_on_the_wall(texture, motion, noise_grey, model
 
 
 # Where the coarse flow's own error broke the error model (the fine pass's flow from a first
-# fine pass, change 11 of divergence.detector): the stone rolling at 0.5 deg / frame at low noise
+# fine pass, in divergence.detector): the stone rolling at 0.5 deg / frame at low noise
 # (the across-flow term), and under a changing light the gain read from that error (brick
 # zooming under a 1 %/frame gain, the wall translating under it).
 FINE_FLOW_SUBSET = [
@@ -138,8 +138,9 @@ def test_calibration_targets_hold_where_the_coarse_flow_erred(texture, motion, n
 
 def test_pixel_blur_in_the_commutator_holds_a_fast_zoom_at_low_noise():
     # Brick zooming at 0.015 / frame at 0.5 grey levels: the frames are area-sampled (a camera
-    # pixel), whose blur adds to the smoothing's in the commutator (change 8 of
-    # divergence.detector). Without it (pixel_blur_px2=0) the cell misses the coverage target.
+    # pixel), whose blur adds to the smoothing's in the commutator (the smoothing /
+    # motion commutator of divergence.detector). Without it (pixel_blur_px2=0) the cell misses
+    # the coverage target.
     motion = cal.Motion("zoom", 0.015)
     seq = cal.make_sequence("brick", motion, SETTINGS, PHIS)
     covered = {}

@@ -396,7 +396,8 @@ def test_pyramid_level_one_keeps_the_layout_and_the_accuracy(tex):
 
 
 def test_selection_frames_index_each_central_frame_and_its_neighbours():
-    # Change 10: the gradients of frames k - 1, k and k + 1 for every central frame k.
+    # The selection by the neighbouring frames' gradient: the gradients of frames k - 1, k and
+    # k + 1 for every central frame k.
     for n_frames, step in ((24, 1), (24, 2), (4, 1)):
         frames = np.array(central_frames(n_frames)[::step])
         grads, own, select, after = selection_frames(frames)
