@@ -14,8 +14,9 @@ and the block offset moments (4), the window-affine across-flow (5), the errors-
 correction (6), the photometric normalisation (7), the smoothing / motion commutator (8), the
 selection by the neighbouring frames' gradient (9), the flow from a first fine pass (10) and the
 camera pixel's blur (11). A measurement "X -> Y" is an ablation: the detector without the
-refinement named against the detector with it, all else equal, on the sequences named (the
-calibration study: ``python -m divergence.calibration [--full]``, docs/detector.md).
+refinement named, then with it, on the sequences named, unless the step says otherwise (an exact
+flow in place of an estimated one, say); the calibration study measures them
+(``python -m divergence.calibration [--full]``, docs/detector.md).
 
 1. Derivative-of-Gaussian gradients and the 5-frame temporal stencil. Each frame ``I_k`` is
    smoothed, ``S_k = h * I_k`` (Gaussian, ``smoothing_sigma_px``). The spatial gradient g is the
