@@ -451,10 +451,11 @@ def _egl_plugin_path() -> str:
     return importlib.util.find_spec("eglRenderer").origin
 
 
-def test_egl_shadow_pass_is_off_and_switching_it_on_changes_the_images(tmp_path):
-    """The EGL plugin's shadow-map pass is off after connect (robots._egl_shadows); switched on,
-    it darkens the obstacle's edges, and only from the third image after the switch (its map
-    lags), so a view's image would depend on the images made before it."""
+def test_egl_shadow_pass_is_off_so_a_client_s_first_image_is_its_steady_image(tmp_path):
+    """The EGL plugin's shadow-map pass is off after connect (robots._egl_shadows), and every
+    image of a view is the same from a client's first one on. Switched on, the pass darkens the
+    obstacle's edges, and only from the third image after the switch (its map lags), so a view's
+    image would depend on the images made before it; switched off, the images are back."""
     if not egl_available():
         pytest.skip("the EGL renderer does not start on this machine")
     from robots._egl_shadows import set_shadow_map, shadow_map_enabled
@@ -469,7 +470,7 @@ def test_egl_shadow_pass_is_off_and_switching_it_on_changes_the_images(tmp_path)
             textures=COARSE,
         )
         renderer = Renderer(client_id, Intrinsics.default(), bodies)
-        off = renderer.render(START).rgb
+        first, second, off = (renderer.render(START) for _ in range(3))
         try:
             assert set_shadow_map(plugin, True) and shadow_map_enabled(plugin) is True
             on = [renderer.render(START).rgb for _ in range(4)]
@@ -477,31 +478,15 @@ def test_egl_shadow_pass_is_off_and_switching_it_on_changes_the_images(tmp_path)
             assert set_shadow_map(plugin, False)
         again = renderer.render(START).rgb
     assert shadow_map_enabled(plugin) is False
-    np.testing.assert_array_equal(on[0], off)
-    np.testing.assert_array_equal(on[1], off)
+    for early in (first, second):
+        np.testing.assert_array_equal(early.rgb, off.rgb)
+        np.testing.assert_array_equal(early.grey, off.grey)
+    np.testing.assert_array_equal(on[0], off.rgb)
+    np.testing.assert_array_equal(on[1], off.rgb)
     np.testing.assert_array_equal(on[2], on[3])
-    changed = np.abs(on[3].astype(int) - off).max(axis=-1) > 0
+    changed = np.abs(on[3].astype(int) - off.rgb).max(axis=-1) > 0
     assert changed.sum() > 100
-    np.testing.assert_array_equal(again, off)
-
-
-def test_an_egl_client_s_first_image_is_its_steady_image(tmp_path):
-    """Every image of a view is the same from the first one on (with the shadow-map pass, which
-    needs two images to fill its map, the first two differed from the rest)."""
-    if not egl_available():
-        pytest.skip("the EGL renderer does not start on this machine")
-    with connect(renderer="egl") as client_id:
-        bodies = build_scene(
-            client_id,
-            fig2_scene(camera_start_world_T_camera=START),
-            asset_dir=tmp_path,
-            textures=COARSE,
-        )
-        renderer = Renderer(client_id, Intrinsics.default(), bodies)
-        first, second, third = (renderer.render(START) for _ in range(3))
-    np.testing.assert_array_equal(first.rgb, third.rgb)
-    np.testing.assert_array_equal(second.rgb, third.rgb)
-    np.testing.assert_array_equal(first.grey, third.grey)
+    np.testing.assert_array_equal(again, off.rgb)
 
 
 def test_the_shadow_flag_lookup_finds_nothing_in_files_that_lack_it(tmp_path):
