@@ -141,6 +141,13 @@ def test_wilson_interval_matches_the_closed_form():
     assert hi == pytest.approx(0.9433, abs=1e-4)
     assert wilson_interval(0, 5)[0] == 0.0
     assert wilson_interval(5, 5)[1] == 1.0
+    # At no success the lower end is exactly 0, at all successes the upper end exactly 1, and the
+    # rate always lies inside (0 of 100 gave a lower end of 3.5e-18 by rounding, above the rate).
+    for n in range(1, 301):
+        for k in range(n + 1):
+            lo, hi = wilson_interval(k, n)
+            assert lo <= k / n <= hi
+        assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0
 
 
 def test_failure_taxonomy():
