@@ -307,8 +307,7 @@ _PYRDOWN_NOISE_GAIN = 70.0 / 256.0
 # per pass: 1 %/frame -> 0.16 -> 0.025 %/frame after three.
 _PHOTOMETRIC_ITERATIONS = 3
 _COMMUTATOR = True
-# The flow from a first fine pass: the fine pass's flow (every other central frame).
-_FINE_FLOW = True
+# The first fine pass (the flow from a first fine pass) uses every other central frame.
 _FINE_FLOW_STEP = 2
 # Photometric normalisation passes along that flow, after the coarse ones.
 _PHOTOMETRIC_FINE_ITERATIONS = 2
@@ -974,7 +973,7 @@ def _fine_flow(
     central = central_frames(stack.shape[0])
     used = len(central[::_FINE_FLOW_STEP]) / len(central)
     fit_pool = pool
-    if pool == 2 and _FINE_FLOW_SUPERBLOCKS:
+    if pool == 2:
         blocks, fit_pool = _superblocks(blocks), 4
     fit = _fit_directions(
         blocks,
@@ -997,7 +996,6 @@ def _fine_flow(
     )
 
 
-_FINE_FLOW_SUPERBLOCKS = True
 # [px^2] sum dx^2 per sample about a 4 x 4 superblock's centre: the 2 x 2 block's 1 / 4 plus its
 # centre's offset (+-1 px) squared. The cross term 2 (+-1) sum A dx of each block is left out
 # (its sum over a window is the blocks' imbalance, zero on average): the superblocks serve the
@@ -1084,7 +1082,7 @@ def _measure(
             )
             gains = gains + more
             noise_scale *= scale
-        if params.coarse_to_fine and _FINE_FLOW:
+        if params.coarse_to_fine:
             # The gain along the fine pass's flow, its commutator taken out (the flow from a
             # first fine pass; the coarse flow's error reads as a gain: divergence.photometric).
             for _ in range(_PHOTOMETRIC_FINE_ITERATIONS):
@@ -1112,7 +1110,7 @@ def _measure(
         params = replace(params, noise_sigma_grey=sigma)
         model = error_model(params, n_frames)
     filtered = None
-    if params.coarse_to_fine and _FINE_FLOW:
+    if params.coarse_to_fine:
         # The flow from a first fine pass: the across-flow, errors-in-variables and commutator
         # terms take the flow of a first fine pass; the shift (and so the sampling region) stays
         # the coarse one. Both passes read the same filtered frames.

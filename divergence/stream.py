@@ -386,9 +386,8 @@ class StreamingDetector:
             params = replace(params, noise_sigma_grey=max(sigma, 1e-3))
             model = _det.error_model(params, n)
         if params.coarse_to_fine:
-            if _det._FINE_FLOW:
-                # As the batch: the flow of a first fine pass on this window (shift kept).
-                flow = _det._fine_flow(stack, params, model, shift, flow, self._margin)
+            # As the batch: the flow of a first fine pass on this window (shift kept).
+            flow = _det._fine_flow(stack, params, model, shift, flow, self._margin)
             if _det._COMMUTATOR:
                 commutator = _det._commutator_terms(
                     flow, _det.commutator_sigma_px(params), params.window_px
