@@ -4,8 +4,8 @@
 integer shift and the flow of the coarse-to-fine step and the sampling region, and sums, per
 direction bin, over the frames and over ``pool x pool`` pixel blocks, the products named in
 :data:`BLOCK_SUMS`: the seven sums the fit needs (``g_e^2, g_e y, y^2, n, g_e g_p, g_p^2, g_p y``)
-and, with pool 2, the moments of the samples' offsets from their block's centre. The work is one
-fused Numba pass (single-threaded, compiled on first use and cached on disk), float32 over one
+and, with pool 2 or 4, the moments of the samples' offsets from their block's centre. The work is
+one fused Numba pass (single-threaded, compiled on first use and cached on disk), float32 over one
 pixel's frames and float64 over the block; tests/test_detector_fast.py checks it against the same
 sums computed pixel by pixel in numpy. The fit of these sums is :mod:`divergence._fit`."""
 
@@ -44,8 +44,13 @@ N_BLOCK_SUMS = len(BLOCK_SUMS)
 # dx dy where it has one), -1 for none.
 _FIRST_OFFSET = np.array([7, 10, -1, -1, 12, 15, 18], dtype=np.int64)
 _HAS_DXDY = np.array([True, False, False, False, True, True, False])
-# Sum over a 2 x 2 block of dx^2 (and of dy^2) per sample: (+-0.5)^2.
-POOL2_OFFSET_VARIANCE = 0.25
+
+
+def offset_variance(pool: int) -> float:
+    """Mean dx^2 (and dy^2) per sample of the offsets from the centre of a full ``pool x pool``
+    block, dx in ``-(pool - 1) / 2 .. (pool - 1) / 2`` px: ``(pool^2 - 1) / 12`` (0.25 for pool 2,
+    1.25 for pool 4, 0 for pool 1)."""
+    return (pool * pool - 1) / 12.0
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -89,6 +94,7 @@ def _accumulate_blocks_kernel(
     n_phi = cos_phi.shape[0]
     height, width = region.shape
     f32 = np.float32
+    f64 = np.float64
     acc = np.zeros((n_phi, 7, width), dtype=f32)
     alpha = np.empty((n_phi, width), dtype=f32)
     beta = np.empty((n_phi, width), dtype=f32)
@@ -99,16 +105,29 @@ def _accumulate_blocks_kernel(
     ge = np.empty(width, dtype=f32)
     gp = np.empty(width, dtype=f32)
     yv = np.empty(width, dtype=f32)
-    # Flat offsets of the samples x + m shift of frame 0 (frame k + m adds (k + m) W), m = -2,
-    # -1, 1, 2 (clamped: outside the region, where they may leave the frame, the samples are
-    # masked out anyway).
-    offsets = np.empty((4, width), dtype=np.uint32)  # unsigned: no wraparound test, vectorises
+    # The shifted samples. The integer shift is constant along runs of a row (segments: it is
+    # a rounded smooth flow), and along a run the samples x + m shift of frame k + m are
+    # contiguous: slices at a fixed offset, loaded as vectors (a per-pixel gather cost about a
+    # quarter of the kernel). A segment's pixels whose samples would leave the frame lie outside
+    # the sampling region (masked out); they are gathered with clamped flat offsets: those of
+    # frame 0 (frame k + m adds (k + m) W), m = -2, -1, 1, 2, in ``offsets``.
+    offsets = np.empty((4, width), dtype=np.uint32)  # unsigned: no wraparound test
     flat = smoothed.reshape(height * n_all * width)
     row_stride = n_all * width
     # The selecting gradient (floor and bin) of frame k - 1 at x - shift, when select_index[f]
     # >= 0: its flat offsets in gx, gy, and the gathered row.
     grad_offsets = np.empty(width, dtype=np.uint32)
     next_offsets = np.empty(width, dtype=np.uint32)
+    # Segment sg: pixels seg_x0 .. seg_x1 - 1, of which seg_lo .. seg_hi - 1 have every sample
+    # inside the frame; seg_d[i] the flat offset of sample m (as in ``offsets``) minus x,
+    # seg_prev and seg_next those of the selecting gradients at x - shift and x + shift.
+    seg_x0 = np.empty(width, dtype=np.int64)
+    seg_x1 = np.empty(width, dtype=np.int64)
+    seg_lo = np.empty(width, dtype=np.int64)
+    seg_hi = np.empty(width, dtype=np.int64)
+    seg_d = np.empty((4, width), dtype=np.int64)
+    seg_prev = np.empty(width, dtype=np.int64)
+    seg_next = np.empty(width, dtype=np.int64)
     flat_gx = gx.reshape(height * n_grad * width)
     flat_gy = gy.reshape(height * n_grad * width)
     grad_stride = n_grad * width
@@ -142,6 +161,29 @@ def _accumulate_blocks_kernel(
             xs = min(max(x + shift[0, y, x], 0), width - 1)
             ys = min(max(y + shift[1, y, x], 0), height - 1)
             next_offsets[x] = ys * grad_stride + xs
+        n_seg = 0
+        x = 0
+        while x < width:
+            sx = shift[0, y, x]
+            sy = shift[1, y, x]
+            x1 = x + 1
+            while x1 < width and shift[0, y, x1] == sx and shift[1, y, x1] == sy:
+                x1 += 1
+            reach = half * abs(sx)
+            lo = max(x, reach)
+            hi = max(min(x1, width - reach), lo)
+            seg_x0[n_seg] = x
+            seg_x1[n_seg] = x1
+            seg_lo[n_seg] = min(lo, x1)
+            seg_hi[n_seg] = min(hi, x1)
+            for i in range(4):
+                m = i - 2 if i < 2 else i - 1
+                ys = min(max(y + m * sy, 0), height - 1)
+                seg_d[i, n_seg] = ys * row_stride + m * sx
+            seg_prev[n_seg] = min(max(y - sy, 0), height - 1) * grad_stride - sx
+            seg_next[n_seg] = min(max(y + sy, 0), height - 1) * grad_stride + sx
+            n_seg += 1
+            x = x1
         for j in range(n_phi):
             c = cf[j]
             s = sf[j]
@@ -160,44 +202,83 @@ def _accumulate_blocks_kernel(
             sa = a
             sb = b
             if select_index[f] >= 0:
-                base_x = flat_gx[select_index[f] * width :]
-                base_y = flat_gy[select_index[f] * width :]
-                for x in range(width):
-                    sel_a[x] = base_x[grad_offsets[x]]
-                for x in range(width):
-                    sel_b[x] = base_y[grad_offsets[x]]
-                if select_next[f] >= 0:
-                    # The mean of frame k - 1's gradient at x - shift and frame k + 1's at
-                    # x + shift: the texture at -r and +r from the sample, its mean at 0.
-                    next_x = flat_gx[select_next[f] * width :]
-                    next_y = flat_gy[select_next[f] * width :]
-                    for x in range(width):
-                        sel_a[x] = (sel_a[x] + next_x[next_offsets[x]]) * f32(0.5)
-                    for x in range(width):
-                        sel_b[x] = (sel_b[x] + next_y[next_offsets[x]]) * f32(0.5)
+                sbase = select_index[f] * width
+                nbase = select_next[f] * width
+                both = select_next[f] >= 0
+                for sg in range(n_seg):
+                    lo = seg_lo[sg]
+                    n = seg_hi[sg] - lo
+                    pa = flat_gx[sbase + seg_prev[sg] + lo : sbase + seg_prev[sg] + lo + n]
+                    pb = flat_gy[sbase + seg_prev[sg] + lo : sbase + seg_prev[sg] + lo + n]
+                    oa = sel_a[lo : lo + n]
+                    ob = sel_b[lo : lo + n]
+                    if both:
+                        na = flat_gx[nbase + seg_next[sg] + lo : nbase + seg_next[sg] + lo + n]
+                        nb = flat_gy[nbase + seg_next[sg] + lo : nbase + seg_next[sg] + lo + n]
+                        for i in range(n):
+                            oa[i] = (pa[i] + na[i]) * f32(0.5)
+                        for i in range(n):
+                            ob[i] = (pb[i] + nb[i]) * f32(0.5)
+                    else:
+                        for i in range(n):
+                            oa[i] = pa[i]
+                        for i in range(n):
+                            ob[i] = pb[i]
+                    # The segment's pixels whose samples would leave the frame (outside the
+                    # sampling region, masked out): gathered with clamped offsets.
+                    for part in range(2):
+                        xa = seg_x0[sg] if part == 0 else seg_hi[sg]
+                        xb = seg_lo[sg] if part == 0 else seg_x1[sg]
+                        for x in range(xa, xb):
+                            va = flat_gx[sbase + grad_offsets[x]]
+                            vb = flat_gy[sbase + grad_offsets[x]]
+                            if both:
+                                va = (va + flat_gx[nbase + next_offsets[x]]) * f32(0.5)
+                                vb = (vb + flat_gy[nbase + next_offsets[x]]) * f32(0.5)
+                            sel_a[x] = va
+                            sel_b[x] = vb
                 sa = sel_a
                 sb = sel_b
             # Temporal derivative, 5-frame (half = 2) or 3-frame stencil, of the shifted frames.
-            if half == 2:
-                s_m2 = flat[(k - 2) * width :]
-                s_m1 = flat[(k - 1) * width :]
-                s_p1 = flat[(k + 1) * width :]
-                s_p2 = flat[(k + 2) * width :]
-                o_m2 = offsets[0]
-                o_m1 = offsets[1]
-                o_p1 = offsets[2]
-                o_p2 = offsets[3]
-                for x in range(width):
-                    t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * c8 - (
-                        s_p2[o_p2[x]] - s_m2[o_m2[x]]
-                    ) * c1
-            else:
-                s_m1 = flat[(k - 1) * width :]
-                s_p1 = flat[(k + 1) * width :]
-                o_m1 = offsets[1]
-                o_p1 = offsets[2]
-                for x in range(width):
-                    t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * f32(0.5)
+            for sg in range(n_seg):
+                lo = seg_lo[sg]
+                n = seg_hi[sg] - lo
+                tt = t[lo : lo + n]
+                if half == 2:
+                    b0 = (k - 2) * width + seg_d[0, sg] + lo
+                    b1 = (k - 1) * width + seg_d[1, sg] + lo
+                    b2 = (k + 1) * width + seg_d[2, sg] + lo
+                    b3 = (k + 2) * width + seg_d[3, sg] + lo
+                    q_m2 = flat[b0 : b0 + n]
+                    q_m1 = flat[b1 : b1 + n]
+                    q_p1 = flat[b2 : b2 + n]
+                    q_p2 = flat[b3 : b3 + n]
+                    for i in range(n):
+                        tt[i] = (q_p1[i] - q_m1[i]) * c8 - (q_p2[i] - q_m2[i]) * c1
+                else:
+                    b1 = (k - 1) * width + seg_d[1, sg] + lo
+                    b2 = (k + 1) * width + seg_d[2, sg] + lo
+                    q_m1 = flat[b1 : b1 + n]
+                    q_p1 = flat[b2 : b2 + n]
+                    for i in range(n):
+                        tt[i] = (q_p1[i] - q_m1[i]) * f32(0.5)
+                for part in range(2):
+                    xa = seg_x0[sg] if part == 0 else seg_hi[sg]
+                    xb = seg_lo[sg] if part == 0 else seg_x1[sg]
+                    for x in range(xa, xb):
+                        if half == 2:
+                            t[x] = (
+                                flat[(k + 1) * width + offsets[2, x]]
+                                - flat[(k - 1) * width + offsets[1, x]]
+                            ) * c8 - (
+                                flat[(k + 2) * width + offsets[3, x]]
+                                - flat[(k - 2) * width + offsets[0, x]]
+                            ) * c1
+                        else:
+                            t[x] = (
+                                flat[(k + 1) * width + offsets[2, x]]
+                                - flat[(k - 1) * width + offsets[1, x]]
+                            ) * f32(0.5)
             if use_commutator:
                 # Smoothing and a non-translational motion do not commute: for an affine flow
                 # with gradient A, d/dk (h * I) = -u . grad S - sigma^2 A : Hess S. The
@@ -330,6 +411,53 @@ def _accumulate_blocks_kernel(
                     for x in range(width):
                         o[x] += np.float64(r[x])
             continue
+        if pool == 4:
+            # Pool 4: as pool 2 below, the offsets dx, dy = -1.5, -0.5, 0.5, 1.5 px.
+            dy = f64(y % 4) - 1.5
+            quad_w = width // 4
+            for j in range(n_phi):
+                for i in range(7):
+                    r = acc[j, i]
+                    o = out[by, j, i]
+                    first = _FIRST_OFFSET[i]
+                    for q in range(quad_w):
+                        o[q] += (
+                            np.float64(r[4 * q])
+                            + np.float64(r[4 * q + 1])
+                            + np.float64(r[4 * q + 2])
+                            + np.float64(r[4 * q + 3])
+                        )
+                    for x in range(4 * quad_w, width):
+                        o[quad_w] += np.float64(r[x])
+                    if first < 0:  # square, n: no offset moments
+                        continue
+                    ox = out[by, j, first]
+                    oy = out[by, j, first + 1]
+                    for q in range(quad_w):
+                        total = (
+                            np.float64(r[4 * q])
+                            + np.float64(r[4 * q + 1])
+                            + np.float64(r[4 * q + 2])
+                            + np.float64(r[4 * q + 3])
+                        )
+                        ox[q] += 0.5 * (
+                            np.float64(r[4 * q + 2]) - np.float64(r[4 * q + 1])
+                        ) + 1.5 * (np.float64(r[4 * q + 3]) - np.float64(r[4 * q]))
+                        oy[q] += dy * total
+                    for x in range(4 * quad_w, width):
+                        ox[quad_w] += (f64(x - 4 * quad_w) - 1.5) * np.float64(r[x])
+                        oy[quad_w] += dy * np.float64(r[x])
+                    if _HAS_DXDY[i]:
+                        # sum A dx dy = dy sum A dx over the row: the row's part of ox, times dy.
+                        oxy = out[by, j, first + 2]
+                        for q in range(quad_w):
+                            oxy[q] += dy * (
+                                0.5 * (np.float64(r[4 * q + 2]) - np.float64(r[4 * q + 1]))
+                                + 1.5 * (np.float64(r[4 * q + 3]) - np.float64(r[4 * q]))
+                            )
+                        for x in range(4 * quad_w, width):
+                            oxy[quad_w] += dy * (f64(x - 4 * quad_w) - 1.5) * np.float64(r[x])
+            continue
         # Pool 2: the plain block sums and the moments of the samples' offsets (dx, dy = +-0.5
         # px) from their block's centre, sum A dx, sum A dy (and sum A dx dy for the weights),
         # in one pass per sum (BLOCK_SUMS order).
@@ -428,8 +556,8 @@ def accumulate_blocks(
     Hessian by central differences of the gradients in x and y (rows y +- 1 must exist wherever
     ``region`` is set); None: no correction.
     """
-    if pool not in (1, 2):
-        raise ValueError(f"pool must be 1 or 2, got {pool!r}")
+    if pool not in (1, 2, 4):
+        raise ValueError(f"pool must be 1, 2 or 4, got {pool!r}")
     f32 = np.float32
     if not rows_first:
         smoothed, gx, gy = (
@@ -494,54 +622,3 @@ def accumulate_blocks(
         out,
     )
     return out
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def superblock_sums(blocks, first_offset, has_dxdy, out):
-    """Pool-2 block sums ``(h, n_phi, C, w)`` (BLOCK_SUMS order) into 4 x 4-pixel superblocks
-    ``out`` ``(ceil(h / 2), n_phi, C, ceil(w / 2))`` (zeroed by the caller): plain sums added,
-    offset moments about the superblock's centre, the blocks' centres at ``delta = +-1`` px from
-    it (``sum A dx' = sum (A dx + delta_x A)``, ``sum A dx' dy' = sum (A dx dy + delta_y A dx +
-    delta_x A dy + delta_x delta_y A)``)."""
-    h, n_phi, channels, w = blocks.shape
-    n_plain = first_offset.shape[0]
-    half_w = w // 2
-    for r in range(h):
-        dyv = -1.0 if r % 2 == 0 else 1.0
-        orow = out[r // 2]
-        for j in range(n_phi):
-            src = blocks[r, j]
-            dst = orow[j]
-            for c in range(channels):
-                s_c = src[c]
-                d_c = dst[c]
-                for q in range(half_w):
-                    d_c[q] += s_c[2 * q] + s_c[2 * q + 1]
-                if w % 2:
-                    d_c[half_w] += s_c[w - 1]
-            for i in range(n_plain):
-                first = first_offset[i]
-                if first < 0:
-                    continue
-                plain = src[i]
-                mx = src[first]
-                my = src[first + 1]
-                ox = dst[first]
-                oy = dst[first + 1]
-                for q in range(half_w):
-                    ox[q] += plain[2 * q + 1] - plain[2 * q]
-                for q in range(half_w):
-                    oy[q] += dyv * (plain[2 * q] + plain[2 * q + 1])
-                if w % 2:
-                    ox[half_w] -= plain[w - 1]
-                    oy[half_w] += dyv * plain[w - 1]
-                if has_dxdy[i]:
-                    oxy = dst[first + 2]
-                    for q in range(half_w):
-                        oxy[q] += (
-                            dyv * (mx[2 * q] + mx[2 * q + 1])
-                            + (my[2 * q + 1] - my[2 * q])
-                            + dyv * (plain[2 * q + 1] - plain[2 * q])
-                        )
-                    if w % 2:
-                        oxy[half_w] += dyv * mx[w - 1] - my[w - 1] - dyv * plain[w - 1]

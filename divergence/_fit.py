@@ -429,9 +429,8 @@ def directional_fits(
     window (p = 6 parameters; the oracle is ``windowed_fit_affine_across`` of
     tests/_fit_oracles.py), else constant (p = 4; ``windowed_affine_fit``). ``offset_variance``:
     ``sum dx^2`` per sample of the offsets from the block centres
-    (:data:`divergence._accumulation.POOL2_OFFSET_VARIANCE` for blocks summed with pool 2, 0 with
-    pool 1): with the offset moments of the block sums every sample then sits at its own
-    position.
+    (:func:`divergence._accumulation.offset_variance` of the pool the blocks were summed with):
+    with the offset moments of the block sums every sample then sits at its own position.
     """
     _check_window(window_px)
     blocks = np.ascontiguousarray(blocks, dtype=np.float64)

@@ -144,35 +144,34 @@ flow in place of an estimated one, say); the calibration study measures them
    grid, cells missing a target 187 -> 125 of 720 (both with the per-pixel A of step 8). The
    single frame k-1 (half the gathers) gave 131, and raised the rms D of a noise-free 2.5 px /
    frame translation by 30 % (the texture at -r only); the pair leaves it within 20 %.
-10. Flow from a first fine pass. Three terms of the fine pass use a flow beyond the integer
-   shift: the across-flow ``g_p (e_perp . (s - w))`` (step 3; the window-affine across-flow of
-   step 5 takes out only the window-affine part of w's error), the errors-in-variables
-   correction (step 6) and the commutator's A (step 8). With w the coarse (half-resolution) flow
-   their error is the coarse flow's own: it linearises the whole motion at half resolution (no
-   shift at its level), with constant across-flow, on every other frame, and its texture-tied
-   error is the same in every frame. Measured (calibration study, 0.5 grey, the coarse flow
-   against the exact one in these terms): stone rolling at 0.5 deg / frame, coverage at 3 stderr
-   0.983 -> 1.000 (the across term), brick zooming at 0.015 / frame 0.966 -> 0.987 (the
-   commutator: the coarse flow's window-averaged gradient has an rms error of 1.0e-3 / frame
-   there, 7 % of A; 1.9e-3 on the wall), the integer shift from the exact flow changing nothing.
-   So a first fine pass (:func:`_fine_flow`) runs on the same shift and filtered frames: the fine
-   accumulation of every other central frame (with the coarse flow in these terms), the constant
-   across-flow fit on 4 x 4-pixel superblocks (2 x 2 of the accumulation's blocks, their offset
-   moments moved to the superblock's centre: :func:`_superblocks`; a window of 5 superblocks,
-   20 px; a quarter of the fit's cost, and on the cells below as good as or better than the fit
-   on the blocks), and its offsets ``a_phi`` combined into a flow as in the coarse pass (the
+10. Flow from a first fine pass. Three terms of the fine pass use a flow beyond the integer shift:
+   the across-flow ``g_p (e_perp . (s - w))`` (step 3; the window-affine across-flow of step 5 takes
+   out only the window-affine part of w's error), the errors-in-variables correction (step 6) and
+   the commutator's A (step 8). With w the coarse (half-resolution) flow their error is the coarse
+   flow's own: it linearises the whole motion at half resolution (no shift at its level), with
+   constant across-flow, on every other frame, and its texture-tied error is the same in every
+   frame. Measured (calibration study, 0.5 grey, the coarse flow against the exact one in these
+   terms): stone rolling at 0.5 deg / frame, coverage at 3 stderr 0.983 -> 1.000 (the across term),
+   brick zooming at 0.015 / frame 0.966 -> 0.987 (the commutator: the coarse flow's window-averaged
+   gradient has an rms error of 1.0e-3 / frame there, 7 % of A; 1.9e-3 on the wall), the integer
+   shift from the exact flow changing nothing. So a first fine pass (:func:`_fine_flow`) runs on the
+   same shift and filtered frames: the fine accumulation of every other central frame (with the
+   coarse flow in these terms), the constant across-flow fit on 4 x 4-pixel blocks (the accumulation
+   pooled by 4, each sample at its own offset from the block's centre; a window of 5 blocks, 20 px;
+   a quarter of the fit's cost, and on the cells below as good as or better than the fit on 2 x 2
+   blocks), and its offsets ``a_phi`` combined into a flow as in the coarse pass (the
    data-sufficiency count scaled by the share of frames used, so the same density of samples
-   suffices); the fine pass then takes that flow in all three terms (the shift, hence the
-   sampling region and the samples, are the coarse pass's). Its error, measured against the
-   exact flow, coarse flow -> first fine pass's flow: brick zooming at 0.015 / frame, flow rms
-   0.0185 -> 0.0024 px / frame, A 1.0e-3 -> 1.4e-4 / frame; stone rolling at 0.5 deg / frame,
-   0.0060 -> 0.0008 px / frame. With the photometric normalisation the last two gain
-   measurements use it too (:mod:`divergence.photometric`: the flow's error reads as a gain),
-   with its commutator. Full calibration grid (720 cells; docs/detector.md), cells missing a
-   target without and with the first fine pass: 103 -> 20 (16 with the gain's commutator taking
-   pyrDown's blur into account, :mod:`divergence.photometric`); no cell that meets every target
-   without it misses one with it. Cost: one more accumulation of half the frames and a constant
-   across-flow fit (docs/detector.md, speed).
+   suffices); the fine pass then takes that flow in all three terms (the shift, hence the sampling
+   region and the samples, are the coarse pass's). Its error, measured against the exact flow,
+   coarse flow -> first fine pass's flow: brick zooming at 0.015 / frame, flow rms 0.0185 -> 0.0024
+   px / frame, A 1.0e-3 -> 1.4e-4 / frame; stone rolling at 0.5 deg / frame, 0.0060 -> 0.0008 px /
+   frame. With the photometric normalisation the last two gain measurements use it too
+   (:mod:`divergence.photometric`: the flow's error reads as a gain), with its commutator. Full
+   calibration grid (720 cells; docs/detector.md), cells missing a target without and with the first
+   fine pass: 103 -> 20 (16 with the gain's commutator taking pyrDown's blur into account,
+   :mod:`divergence.photometric`); no cell that meets every target without it misses one with it.
+   Cost: one more accumulation of half the frames and a constant across-flow fit (docs/detector.md,
+   speed).
 11. The camera pixel's blur in the commutator. The identity of step 8 holds for the whole blur
    between the scene's image and the smoothed frame, and a camera pixel integrates over its area:
    a 1 px box, second moment 1 / 12 px^2 per axis, beside the smoothing's sigma^2 = 1 (the
@@ -811,9 +810,7 @@ def _fit_directions(
         model.correlation,
         model.sigma_t,
         affine_across=affine_across,
-        offset_variance={2: _accumulation.POOL2_OFFSET_VARIANCE, 4: SUPERBLOCK_OFFSET_VARIANCE}.get(
-            pool, 0.0
-        ),
+        offset_variance=_accumulation.offset_variance(pool),
     )
     out = dict(zip(_fit.DIRECTIONAL_FIT, fits, strict=True))
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
@@ -950,11 +947,12 @@ def _fine_flow(
 ) -> np.ndarray:
     """The flow ``(2, H, W)`` px / frame of a first fine pass (step 10 of the module docstring):
     the fine accumulation of every other central frame along ``shift`` and the coarse ``flow``,
-    the constant across-flow fit on 4 x 4-pixel superblocks with ``pool`` 2 (only the offsets a
-    are used) and the offsets combined as in the coarse pass, then interpolated back to the
-    pixels. ``stack`` ``(N, H, W)`` float32 at the working level; ``filtered``: its
-    :func:`_filter_all`, if already made."""
+    the constant across-flow fit on 4 x 4-pixel blocks when the fine pass's ``pool`` is 2 (on its
+    own blocks otherwise; only the offsets a are used) and the offsets combined as in the coarse
+    pass, then interpolated back to the pixels. ``stack`` ``(N, H, W)`` float32 at the working
+    level; ``filtered``: its :func:`_filter_all`, if already made."""
     _, height, width = stack.shape
+    fit_pool = 4 if pool == 2 else pool
     blocks, region = _accumulate(
         stack,
         params,
@@ -963,7 +961,7 @@ def _fine_flow(
         flow,
         margin,
         frame_step=_FINE_FLOW_STEP,
-        pool=pool,
+        pool=fit_pool,
         noise_gradient_sigma=model.sigma_grad,
         commutator=_COMMUTATOR,
         filtered=filtered,
@@ -972,9 +970,6 @@ def _fine_flow(
     # enough data here where it would with all frames at the same density of samples.
     central = central_frames(stack.shape[0])
     used = len(central[::_FINE_FLOW_STEP]) / len(central)
-    fit_pool = pool
-    if pool == 2:
-        blocks, fit_pool = _superblocks(blocks), 4
     fit = _fit_directions(
         blocks,
         region,
@@ -994,29 +989,6 @@ def _fine_flow(
     return np.stack(
         [_resize(f.astype(np.float32), fit_pool, height, width, cv2.INTER_LINEAR) for f in refined]
     )
-
-
-# [px^2] sum dx^2 per sample about a 4 x 4 superblock's centre: the 2 x 2 block's 1 / 4 plus its
-# centre's offset (+-1 px) squared. The cross term 2 (+-1) sum A dx of each block is left out
-# (its sum over a window is the blocks' imbalance, zero on average): the superblocks serve the
-# first fine pass's flow only.
-SUPERBLOCK_OFFSET_VARIANCE = 1.25
-
-
-def _superblocks(blocks: np.ndarray) -> np.ndarray:
-    """2 x 2 blocks of :func:`_accumulate`'s pool-2 block sums ``(h, n_phi, C, w)`` summed into
-    4 x 4-pixel superblocks ``(ceil(h / 2), n_phi, C, ceil(w / 2))``: the plain sums added, the
-    offset moments moved to the superblock's centre (each block's centre is +-1 px from it:
-    ``sum A dx' = sum (A dx + delta_x A)``, and ``sum A dx' dy'`` likewise)."""
-    h, n_phi, channels, w = blocks.shape
-    out = np.zeros((-(-h // 2), n_phi, channels, -(-w // 2)))
-    _accumulation.superblock_sums(
-        np.ascontiguousarray(blocks, dtype=np.float64),
-        _accumulation._FIRST_OFFSET,
-        _accumulation._HAS_DXDY,
-        out,
-    )
-    return out
 
 
 def _pyramid_blur_px2(blur_px2: float, levels: int) -> float:

@@ -39,8 +39,9 @@ def _reference_blocks(
 ):
     """Block sums (grid_h, n_phi, N_BLOCK_SUMS, grid_w) by the definition, in float64; ``eiv``:
     sigma_g^2 of the errors-in-variables terms ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` added per
-    sample to the sums of g_e y and g_p y (r = flow - shift). With pool 2 the offset moments:
-    each product times dx, dy (and dx dy) of the sample from its block's centre (+-0.5 px).
+    sample to the sums of g_e y and g_p y (r = flow - shift). With pool 2 or 4 the offset
+    moments: each product times dx, dy (and dx dy) of the sample from its block's centre (+-0.5
+    px with pool 2, -1.5 .. 1.5 px with pool 4).
     ``own[f]``: the index in gx, gy of frame f's gradient (default f); ``select[f]``: that of the
     gradient which, taken at ``x - shift``, decides the floor and the bin (default: the own);
     ``after[f]``: with it, the mean of that and the gradient ``after[f]`` at ``x + shift``.
@@ -52,8 +53,9 @@ def _reference_blocks(
     grid_h, grid_w = -(-height // pool), -(-width // pool)
     out = np.zeros((grid_h, n_phi, _accumulation.N_BLOCK_SUMS, grid_w))
     yy, xx = np.mgrid[0:height, 0:width]
-    dx = np.where(xx % 2, 0.5, -0.5) if pool == 2 else np.zeros(xx.shape)
-    dy = np.where(yy % 2, 0.5, -0.5) if pool == 2 else np.zeros(yy.shape)
+    # Offsets from the block's nominal centre (a partial block at the edge keeps it).
+    dx = xx % pool - (pool - 1) / 2
+    dy = yy % pool - (pool - 1) / 2
     names = _accumulation.BLOCK_SUMS
     stencil = {2: {-2: 1 / 12, -1: -8 / 12, 1: 8 / 12, 2: -1 / 12}, 1: {-1: -0.5, 1: 0.5}}[half]
     for f, k in enumerate(frames):
@@ -121,12 +123,22 @@ def _reference_blocks(
     return out
 
 
-def _scene(seed, height, width, n_frames, max_shift):
+def _scene(seed, height, width, n_frames, max_shift, runs=False):
+    """Random frames, gradients and shifts; ``runs``: the shift constant along runs of 1-12
+    pixels of each row (as a rounded smooth flow is; the kernel loads such runs as slices),
+    else drawn pixel by pixel."""
     rng = np.random.default_rng(seed)
     smoothed = rng.normal(128.0, 30.0, (n_frames, height, width)).astype(np.float32)
     gx = rng.normal(0.0, 4.0, (n_frames, height, width)).astype(np.float32)
     gy = rng.normal(0.0, 4.0, (n_frames, height, width)).astype(np.float32)
     shift = rng.integers(-max_shift, max_shift + 1, (2, height, width)).astype(np.int32)
+    if runs:
+        for row in range(height):
+            start = 0
+            while start < width:
+                end = start + int(rng.integers(1, 13))
+                shift[:, row, start:end] = shift[:, row, start : start + 1]
+                start = end
     flow = (shift + rng.uniform(-0.5, 0.5, (2, height, width))).astype(np.float32)
     region = np.zeros((height, width), np.uint8)
     region[3 : height - 3, 4 : width - 4] = 1  # the kernel must also read clamped outside it
@@ -134,24 +146,31 @@ def _scene(seed, height, width, n_frames, max_shift):
 
 
 @pytest.mark.parametrize(
-    ("half", "pool", "tol_deg", "max_shift", "n_phi", "sigma_g"),
+    ("half", "pool", "tol_deg", "max_shift", "n_phi", "sigma_g", "runs"),
     [
-        (2, 2, 22.5, 1, 4, 0.0),
-        (2, 2, 22.5, 1, 4, 1.7),
-        (1, 2, 22.5, 0, 4, 0.0),
-        (2, 1, 15.0, 2, 4, 0.9),
-        (1, 1, 10.0, 1, 4, 0.0),
+        (2, 2, 22.5, 1, 4, 0.0, False),
+        (2, 2, 22.5, 1, 4, 1.7, False),
+        (1, 2, 22.5, 0, 4, 0.0, False),
+        (2, 1, 15.0, 2, 4, 0.9, False),
+        (1, 1, 10.0, 1, 4, 0.0, False),
+        (2, 4, 22.5, 1, 4, 1.3, False),
+        # Shifts constant along runs of a row (long slices; samples near the border clamped).
+        (2, 2, 22.5, 2, 4, 0.8, True),
+        (1, 4, 22.5, 1, 4, 0.0, True),
+        (2, 1, 22.5, 2, 4, 0.0, True),
         # Other direction counts take the kernel's general binning loops (4: one fused pass).
-        (2, 2, 15.0, 1, 6, 0.0),
-        (1, 1, 20.0, 1, 3, 1.1),
-        (2, 2, 8.0, 1, 5, 0.0),
+        (2, 2, 15.0, 1, 6, 0.0, False),
+        (1, 1, 20.0, 1, 3, 1.1, False),
+        (2, 2, 8.0, 1, 5, 0.0, False),
     ],
 )
-def test_fused_accumulation_equals_the_definition(half, pool, tol_deg, max_shift, n_phi, sigma_g):
+def test_fused_accumulation_equals_the_definition(
+    half, pool, tol_deg, max_shift, n_phi, sigma_g, runs
+):
     phis = np.arange(n_phi) * (np.pi / n_phi)
     height, width, n_frames = 23, 31, 2 * half + 3  # odd sizes: partial blocks at the edges
     smoothed, gx, gy, shift, flow, region = _scene(
-        7 + half + pool, height, width, n_frames, max_shift
+        7 + half + pool, height, width, n_frames, max_shift, runs
     )
     frames = np.arange(half, n_frames - half)
     # The kernel's gradients are per central frame; pass the same ones to the reference.
@@ -616,49 +635,9 @@ def test_directional_fits_reject_an_even_window():
         _fit.directional_fits(blocks, np.arange(9.0), np.arange(9.0), 4, PHIS, 4.2, 0.3)
 
 
-def test_accumulation_pools_one_or_two_pixels():
+def test_accumulation_pools_one_two_or_four_pixels():
     smoothed, gx, gy, shift, flow, region = _scene(5, 20, 24, 7, 1)
-    with pytest.raises(ValueError, match="pool must be 1 or 2, got 3"):
+    with pytest.raises(ValueError, match="pool must be 1, 2 or 4, got 3"):
         _accumulation.accumulate_blocks(
             smoothed, gx[:3], gy[:3], np.arange(2, 5), 2, shift, flow, region, PHIS, 1.0, 0.4, 3
         )
-
-
-def test_superblocks_hold_the_moments_about_their_centres():
-    # Per-pixel sums with 2 x 2 block offset moments, summed into 4 x 4 superblocks: each plain
-    # sum is the sum over the superblock's 16 pixels, and each offset moment the sum of the
-    # quantity times the pixel's offset (dx, dy in -1.5 .. 1.5 px) from the superblock's centre.
-    from divergence.detector import _superblocks
-
-    rng = np.random.default_rng(12)
-    height, width = 28, 36  # pixels; 14 x 18 blocks; 7 x 9 superblocks
-    pixel = rng.standard_normal((7, height, width))
-    yy, xx = np.mgrid[0:height, 0:width].astype(np.float64)
-
-    def pooled(size, centre_x, centre_y):
-        dx, dy = xx - centre_x, yy - centre_y
-        out = np.zeros((height // size, 1, _accumulation.N_BLOCK_SUMS, width // size))
-        for i, name in enumerate(_accumulation.BLOCK_SUMS):
-            base, _, kind = name.rpartition("_")
-            if kind in ("dx", "dy", "dxdy"):
-                src = (
-                    pixel[_accumulation.BLOCK_SUMS.index(base)]
-                    * {
-                        "dx": dx,
-                        "dy": dy,
-                        "dxdy": dx * dy,
-                    }[kind]
-                )
-            else:
-                src = pixel[i]
-            out[:, 0, i] = src.reshape(height // size, size, width // size, size).sum(axis=(1, 3))
-        return out
-
-    blocks = pooled(2, (xx // 2) * 2 + 0.5, (yy // 2) * 2 + 0.5)
-    want = pooled(4, (xx // 4) * 4 + 1.5, (yy // 4) * 4 + 1.5)
-    np.testing.assert_allclose(_superblocks(blocks), want, rtol=1e-12, atol=1e-12)
-    # An odd block grid: the last superblock holds the last row and column of blocks alone.
-    odd = _superblocks(blocks[:13, :, :, :17])
-    assert odd.shape == (7, 1, _accumulation.N_BLOCK_SUMS, 9)
-    np.testing.assert_allclose(odd[:6, :, :, :8], want[:6, :, :, :8], rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(odd[6, :, 0, :8], blocks[12, :, 0, :16].reshape(1, 8, 2).sum(-1))
