@@ -2,14 +2,16 @@
 
 :func:`directional_fits` turns the per-block sums of
 :func:`divergence._accumulation.accumulate_blocks` into, for every direction, the moment images of
-the window's fit (:data:`AFFINE_MOMENTS` for the affine across-flow), their window sums (4-channel
-``cv2.boxFilter`` passes; :func:`box_sum` is the one-image form) and the closed-form solve of
-every window: D_phi, the offset a, their standard errors and the sample count, in
-:data:`DIRECTIONAL_FIT` order. :func:`flow_from_offsets` solves the per-direction offsets for the
-local mean flow (weighted least squares over the directions). Everything is float64 (the windowed
-sums of ``w x^2`` cancel badly in float32); the moment images and the solves are Numba kernels
-(single-threaded, compiled on first use and cached on disk), which tests/test_detector_fast.py
-checks against the plain numpy fits of tests/_fit_oracles.py."""
+the window's fit (:data:`AFFINE_MOMENTS` for the affine across-flow), their window sums and the
+closed-form solve of every window: D_phi, the offset a, their standard errors and the sample count,
+in :data:`DIRECTIONAL_FIT` order. It is one Numba kernel (single-threaded, compiled on first use and
+cached on disk) that moves down the block rows: each row's moment images are made once and summed
+along the row, and the window sums are kept as running sums over the window's rows, so that the
+moment images never exist as whole images. :func:`box_sum` is a plain window sum (cv2.boxFilter),
+for the data-sufficiency test and the oracles. :func:`flow_from_offsets` solves the per-direction
+offsets for the local mean flow (weighted least squares over the directions). Everything is float64
+(the windowed sums of ``w x^2`` cancel badly in float32); tests/test_detector_fast.py checks the
+kernels against the plain numpy fits of tests/_fit_oracles.py."""
 
 from __future__ import annotations
 
@@ -42,47 +44,80 @@ def _exact_moments(a0, adx, ady, adxdy, xq, yr, v):
     return a0, ax, ay, axx, axy, ayy
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _moment_images_kernel(blocks, j, x, y, v, m):
-    # blocks (H, n_phi, N_BLOCK_SUMS, W) float64, sums in BLOCK_SUMS order (accumulate_blocks'
-    # layout), j the direction; x (W,), y (H,) the block centres; v the per-sample offset
-    # variance (0.25 with pool 2, 0 with pool 1); m (4, H, W, 4): the 16 images whose window
-    # sums the fit needs, four 4-channel images for cv2.boxFilter, every sample at its own
-    # position (the offset moments of BLOCK_SUMS).
-    height = blocks.shape[0]
-    width = blocks.shape[3]
-    for r in range(height):
-        yr = y[r]
-        sums = blocks[r, j]
-        for q in range(width):
-            xq = x[q]
-            w0, wx, wy, wxx, wxy, wyy = _exact_moments(
-                sums[0, q], sums[7, q], sums[8, q], sums[9, q], xq, yr, v
-            )
-            fw = sums[1, q]
-            xw = sums[4, q]
-            m[0, r, q, 0] = w0
-            m[0, r, q, 1] = wx
-            m[0, r, q, 2] = wy
-            m[0, r, q, 3] = wxx
-            m[1, r, q, 0] = wxy
-            m[1, r, q, 1] = wyy
-            m[1, r, q, 2] = fw
-            m[1, r, q, 3] = fw * xq + sums[10, q]
-            m[2, r, q, 0] = fw * yr + sums[11, q]
-            m[2, r, q, 1] = xw
-            m[2, r, q, 2] = xw * xq + sums[12, q]
-            m[2, r, q, 3] = xw * yr + sums[13, q]
-            m[3, r, q, 0] = sums[5, q]
-            m[3, r, q, 1] = sums[6, q]
-            m[3, r, q, 2] = sums[2, q]
-            m[3, r, q, 3] = sums[3, q]
+@numba.njit(inline="always", error_model="numpy")
+def _exact_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
+    # _exact_moments over a block row, channel by channel: dst[first + i, off + q] the i-th
+    # moment of block q (one output row per loop: the loops vectorise).
+    width = x.shape[0]
+    d = dst[first, off : off + width]
+    for q in range(width):
+        d[q] = a0[q]
+    d = dst[first + 1, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * x[q] + adx[q]
+    d = dst[first + 2, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * yr + ady[q]
+    d = dst[first + 3, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * (x[q] * x[q] + v) + 2.0 * x[q] * adx[q]
+    d = dst[first + 4, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * (x[q] * yr) + x[q] * ady[q] + yr * adx[q] + adxdy[q]
+    d = dst[first + 5, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * (yr * yr + v) + 2.0 * yr * ady[q]
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _linear_rows(a0, adx, ady, x, yr, dst, first, off):
+    # A, sum A x, sum A y over a block row (the offset moments adx, ady), as _exact_rows.
+    width = x.shape[0]
+    d = dst[first, off : off + width]
+    for q in range(width):
+        d[q] = a0[q]
+    d = dst[first + 1, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * x[q] + adx[q]
+    d = dst[first + 2, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * yr + ady[q]
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _copy_row(src, dst, channel, off):
+    width = src.shape[0]
+    d = dst[channel, off : off + width]
+    for q in range(width):
+        d[q] = src[q]
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _moment_rows(sums, x, yr, v, affine, dst, off):
+    # The moment images of one block row, ``sums`` (N_BLOCK_SUMS, W) in BLOCK_SUMS order, into
+    # dst[:, off : off + W]: every sample at its own position (the offset moments). The 16 of
+    # the constant across-flow fit, in the order _solve_sums takes them, or the 26 of the
+    # affine one (AFFINE_MOMENTS).
+    _exact_rows(sums[0], sums[7], sums[8], sums[9], x, yr, v, dst, 0, off)
+    _linear_rows(sums[1], sums[10], sums[11], x, yr, dst, 6, off)
+    if affine:
+        _exact_rows(sums[4], sums[12], sums[13], sums[14], x, yr, v, dst, 9, off)
+        _exact_rows(sums[5], sums[15], sums[16], sums[17], x, yr, v, dst, 15, off)
+        _linear_rows(sums[6], sums[18], sums[19], x, yr, dst, 21, off)
+        _copy_row(sums[2], dst, 24, off)
+        _copy_row(sums[3], dst, 25, off)
+    else:
+        _linear_rows(sums[4], sums[12], sums[13], x, yr, dst, 9, off)
+        _copy_row(sums[5], dst, 12, off)
+        _copy_row(sums[6], dst, 13, off)
+        _copy_row(sums[2], dst, 14, off)
+        _copy_row(sums[3], dst, 15, off)
 
 
 @numba.njit(inline="always", error_model="numpy")
 def _solve_sums(s0, sx, sy, sxx, sxy, syy, f0, fx, fy, c0, cx, cy, pp, hv, qq, n, xp, yp):
-    # One window: its 16 window sums (_moment_images_kernel's images, in order) and centre
-    # (xp, yp). Returns windowed_affine_fit's (tests/_fit_oracles.py) a, bx, by, m_inv_aa,
+    # One window: its 16 window sums (_moment_rows' constant across-flow images, in order) and
+    # centre (xp, yp). Returns windowed_affine_fit's (tests/_fit_oracles.py) a, bx, by, m_inv_aa,
     # m_inv_xx, m_inv_xy, m_inv_yy, rss, n (same formulas, same order of operations). Selects,
     # no branches: the loops calling it vectorise.
     mx = sx - xp * s0
@@ -132,106 +167,6 @@ def _nan_max(value, floor):
     return value if (value > floor) | (value != value) else floor
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _planar_kernel(window, planar):
-    # window (G, H, W, 4), the box filters' 4-channel output -> planar (4 G, H, W): channel
-    # 4 g + c, so that the solves read contiguous rows (they vectorise; interleaved they
-    # did not).
-    height, width = window.shape[1:3]
-    for g in range(window.shape[0]):
-        for r in range(height):
-            src = window[g, r]  # (W, 4), in cache for its four channels
-            for c in range(4):
-                dst = planar[4 * g + c, r]
-                for q in range(width):
-                    dst[q] = src[q, c]
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _directional_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
-    # w (16, H, W) planar window sums; out (5, H, W): D = c bx + s by, its stderr, a, its
-    # stderr, n for the direction (c, s): s^2 = max(rss / max(n - 4, 1), sigma_t^2), var =
-    # correlation s^2 (M^-1 entry), the detector's error model (divergence.detector docstring).
-    height, width = out.shape[1:]
-    cc = c * c
-    cs2 = 2.0 * c * s
-    ss = s * s
-    for r in range(height):
-        yp = y[r]
-        w0, w1, w2, w3 = w[0, r], w[1, r], w[2, r], w[3, r]
-        w4, w5, w6, w7 = w[4, r], w[5, r], w[6, r], w[7, r]
-        w8, w9, w10, w11 = w[8, r], w[9, r], w[10, r], w[11, r]
-        w12, w13, w14, w15 = w[12, r], w[13, r], w[14, r], w[15, r]
-        o0, o1, o2, o3, o4 = out[0, r], out[1, r], out[2, r], out[3, r], out[4, r]
-        for q in range(width):
-            a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n = _solve_sums(
-                w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
-                w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
-                x[q], yp,
-            )  # fmt: skip
-            s2 = _nan_max(rss / max(n - 4.0, 1.0), sigma_t2)
-            slope = cc * m_xx + cs2 * m_xy + ss * m_yy
-            var_d = correlation * s2 * slope
-            var_a = correlation * s2 * m_aa
-            o0[q] = c * bx + s * by
-            o1[q] = np.sqrt(_nan_max(var_d, 0.0))
-            o2[q] = a
-            o3[q] = np.sqrt(_nan_max(var_a, 0.0))
-            o4[q] = n
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _moment_images_affine_kernel(blocks, j, x, y, v, m):
-    # As _moment_images_kernel for the affine across-flow: m (7, H, W, 4), the 26 images
-    # (AFFINE_MOMENTS order) whose window sums the fit needs, and two zero channels.
-    height = blocks.shape[0]
-    width = blocks.shape[3]
-    for r in range(height):
-        yr = y[r]
-        sums = blocks[r, j]
-        for q in range(width):
-            xq = x[q]
-            w0, wx, wy, wxx, wxy, wyy = _exact_moments(
-                sums[0, q], sums[7, q], sums[8, q], sums[9, q], xq, yr, v
-            )
-            c0, cx, cy, cxx, cxy, cyy = _exact_moments(
-                sums[4, q], sums[12, q], sums[13, q], sums[14, q], xq, yr, v
-            )
-            p0, px, py, pxx, pxy, pyy = _exact_moments(
-                sums[5, q], sums[15, q], sums[16, q], sums[17, q], xq, yr, v
-            )
-            fw = sums[1, q]
-            pv = sums[6, q]
-            m[0, r, q, 0] = w0
-            m[0, r, q, 1] = wx
-            m[0, r, q, 2] = wy
-            m[0, r, q, 3] = wxx
-            m[1, r, q, 0] = wxy
-            m[1, r, q, 1] = wyy
-            m[1, r, q, 2] = fw
-            m[1, r, q, 3] = fw * xq + sums[10, q]
-            m[2, r, q, 0] = fw * yr + sums[11, q]
-            m[2, r, q, 1] = c0
-            m[2, r, q, 2] = cx
-            m[2, r, q, 3] = cy
-            m[3, r, q, 0] = cxx
-            m[3, r, q, 1] = cxy
-            m[3, r, q, 2] = cyy
-            m[3, r, q, 3] = p0
-            m[4, r, q, 0] = px
-            m[4, r, q, 1] = py
-            m[4, r, q, 2] = pxx
-            m[4, r, q, 3] = pxy
-            m[5, r, q, 0] = pyy
-            m[5, r, q, 1] = pv
-            m[5, r, q, 2] = pv * xq + sums[18, q]
-            m[5, r, q, 3] = pv * yr + sums[19, q]
-            m[6, r, q, 0] = sums[2, q]
-            m[6, r, q, 1] = sums[3, q]
-            m[6, r, q, 2] = 0.0
-            m[6, r, q, 3] = 0.0
-
-
 @numba.njit(inline="always", error_model="numpy")
 def _centred(s0, sx, sy, sxx, sxy, syy, xp, yp):
     # Window sums of A (x - xp)^i (y - yp)^j, i + j <= 2, from those of A x^i y^j.
@@ -243,147 +178,194 @@ def _centred(s0, sx, sy, sxx, sxy, syy, xp, yp):
     return s0, mx, my, mxx, mxy, myy
 
 
+@numba.njit(inline="always", error_model="numpy")
+def _affine_solve_sums(w, q, xp, yp):
+    # One window of the affine across-flow fit, y = g_e (a + b . X) + g_p (c0 + c . X): w (26, W)
+    # the window sums of a row (AFFINE_MOMENTS order), q the window, (xp, yp) its centre. The
+    # across-flow block (c0, cx, cy) is eliminated by its Schur complement, leaving a 3 x 3
+    # system in (a, bx, by). Where the across block is singular (no across gradient in the
+    # window) it falls back to a constant c, and to no c where there is no across gradient at
+    # all. Returns a, bx, by, m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy, rss, n (the oracle:
+    # windowed_fit_affine_across of tests/_fit_oracles.py).
+    e00, e10, e01, e20, e11, e02 = _centred(
+        w[0, q], w[1, q], w[2, q], w[3, q], w[4, q], w[5, q], xp, yp
+    )
+    f0 = w[6, q]
+    f1 = w[7, q] - xp * f0
+    f2 = w[8, q] - yp * f0
+    k00, k10, k01, k20, k11, k02 = _centred(
+        w[9, q], w[10, q], w[11, q], w[12, q], w[13, q], w[14, q], xp, yp
+    )
+    p00, p10, p01, p20, p11, p02 = _centred(
+        w[15, q], w[16, q], w[17, q], w[18, q], w[19, q], w[20, q], xp, yp
+    )
+    h0 = w[21, q]
+    h1 = w[22, q] - xp * h0
+    h2 = w[23, q] - yp * h0
+    qq = w[24, q]
+    n = w[25, q]
+    # Inverse of the across block P (symmetric 3 x 3) by cofactors.
+    q00 = p20 * p02 - p11 * p11
+    q01 = -(p10 * p02 - p11 * p01)
+    q02 = p10 * p11 - p20 * p01
+    q11 = p00 * p02 - p01 * p01
+    q12 = -(p00 * p11 - p10 * p01)
+    q22 = p00 * p20 - p10 * p10
+    det_p = p00 * q00 + p10 * q01 + p01 * q02
+    diag_p = p00 * p20 * p02
+    some = p00 > 1e-12 * max(e00, 1e-300)
+    full = some & (diag_p > 0) & (det_p > 1e-9 * diag_p)
+    # Every value computed, then selected (a conditional division is a branch).
+    inv_p = 1.0 / det_p
+    inv_p = inv_p if full else 0.0
+    inv_p00 = 1.0 / p00
+    inv_p00 = inv_p00 if some else 0.0
+    i00 = q00 * inv_p
+    i00 = i00 if full else inv_p00
+    i01 = q01 * inv_p
+    i02 = q02 * inv_p
+    i11 = q11 * inv_p
+    i12 = q12 * inv_p
+    i22 = q22 * inv_p
+    # T = K P^-1 (K: the along-across block, symmetric in the basis 1, X, Y).
+    t00 = k00 * i00 + k10 * i01 + k01 * i02
+    t01 = k00 * i01 + k10 * i11 + k01 * i12
+    t02 = k00 * i02 + k10 * i12 + k01 * i22
+    t10 = k10 * i00 + k20 * i01 + k11 * i02
+    t11 = k10 * i01 + k20 * i11 + k11 * i12
+    t12 = k10 * i02 + k20 * i12 + k11 * i22
+    t20 = k01 * i00 + k11 * i01 + k02 * i02
+    t21 = k01 * i01 + k11 * i11 + k02 * i12
+    t22 = k01 * i02 + k11 * i12 + k02 * i22
+    # Schur complement A = E - T K and r' = f - T h.
+    a00 = e00 - (t00 * k00 + t01 * k10 + t02 * k01)
+    a01 = e10 - (t00 * k10 + t01 * k20 + t02 * k11)
+    a02 = e01 - (t00 * k01 + t01 * k11 + t02 * k02)
+    a11 = e20 - (t10 * k10 + t11 * k20 + t12 * k11)
+    a12 = e11 - (t10 * k01 + t11 * k11 + t12 * k02)
+    a22 = e02 - (t20 * k01 + t21 * k11 + t22 * k02)
+    b0 = f0 - (t00 * h0 + t01 * h1 + t02 * h2)
+    b1 = f1 - (t10 * h0 + t11 * h1 + t12 * h2)
+    b2 = f2 - (t20 * h0 + t21 * h1 + t22 * h2)
+    m00 = a11 * a22 - a12 * a12
+    m01 = -(a01 * a22 - a12 * a02)
+    m02 = a01 * a12 - a11 * a02
+    m11 = a00 * a22 - a02 * a02
+    m12 = -(a00 * a12 - a01 * a02)
+    m22 = a00 * a11 - a01 * a01
+    det = a00 * m00 + a01 * m01 + a02 * m02
+    scale = a00 * a11 * a22
+    ok = (n >= 6) & (scale > 0) & (det > 1e-9 * scale)
+    inv_det = 1.0 / det
+    inv_det = inv_det if ok else np.nan
+    a = (m00 * b0 + m01 * b1 + m02 * b2) * inv_det
+    bx = (m01 * b0 + m11 * b1 + m12 * b2) * inv_det
+    by = (m02 * b0 + m12 * b1 + m22 * b2) * inv_det
+    # The across parameters: P^-1 (h - K theta).
+    u0 = h0 - (k00 * a + k10 * bx + k01 * by)
+    u1 = h1 - (k10 * a + k20 * bx + k11 * by)
+    u2 = h2 - (k01 * a + k11 * bx + k02 * by)
+    g0 = i00 * u0 + i01 * u1 + i02 * u2
+    g1 = i01 * u0 + i11 * u1 + i12 * u2
+    g2 = i02 * u0 + i12 * u1 + i22 * u2
+    rss = qq - (a * f0 + bx * f1 + by * f2 + g0 * h0 + g1 * h1 + g2 * h2)
+    rss = rss if (rss != rss) else max(rss, 0.0)
+    return a, bx, by, m00 * inv_det, m11 * inv_det, m12 * inv_det, m22 * inv_det, rss, n
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _affine_solve_kernel(w, x, y, c, s, correlation, sigma_t2, out):
-    # w (7, H, W, 4) window sums, channel 4 g + c of AFFINE_MOMENTS; out (5, H, W) as
-    # _directional_solve_kernel, for y = g_e (a + b . X) + g_p (c0 + c . X): the across-flow
-    # block (c0, cx, cy) is eliminated by its Schur complement, leaving a 3 x 3 system in
-    # (a, bx, by); s^2 = max(rss / max(n - 6, 1), sigma_t^2). Where the across block is
-    # singular (no across gradient in the window) it falls back to a constant c, and to no c
-    # where there is no across gradient at all.
-    height, width = out.shape[1:]
-    cc = c * c
-    cs2 = 2.0 * c * s
-    ss = s * s
-    for r in range(height):
-        yp = y[r]
-        # The box filters' interleaved output, read in place (this loop does not vectorise,
-        # so a planar copy would only cost time).
-        v0, v1, v2, v3, v4, v5, v6 = w[0, r], w[1, r], w[2, r], w[3, r], w[4, r], w[5, r], w[6, r]
-        orow = out[:, r, :]
-        for q in range(width):
-            xp = x[q]
-            e00, e10, e01, e20, e11, e02 = _centred(
-                v0[q, 0], v0[q, 1], v0[q, 2], v0[q, 3], v1[q, 0], v1[q, 1], xp, yp
+def _fits_kernel(blocks, x, y, half, cos_phi, sin_phi, v, correlation, sigma_t2, affine, out):
+    # blocks (H, n_phi, N_BLOCK_SUMS, W) float64 in BLOCK_SUMS order; x (W,), y (H,) the block
+    # centres; half: the window's half side in blocks; v the per-sample offset variance; out
+    # (5, n_phi, H, W) in DIRECTIONAL_FIT order. Per direction, one pass down the block rows:
+    # each row's moment images are computed once and summed along the row over the window
+    # (zero outside the image, as cv2.boxFilter with BORDER_CONSTANT), kept in a ring of the
+    # window's rows, and added to the running window sums as the window moves down (the row
+    # leaving it subtracted), so everything stays in cache; then every window of the row is
+    # solved. s^2 = max(rss / max(n - p, 1), sigma_t^2), p = 6 (affine) or 4 parameters, var =
+    # correlation s^2 (M^-1 entry), the detector's error model (divergence.detector docstring).
+    height, n_phi, _, width = blocks.shape
+    n_m = 26 if affine else 16
+    span = 2 * half + 1
+    n_par = 6.0 if affine else 4.0
+    padded = np.zeros((n_m, width + 2 * half))
+    ring = np.zeros((span, n_m, width))
+    window = np.zeros((n_m, width))
+    for j in range(n_phi):
+        c = cos_phi[j]
+        s = sin_phi[j]
+        cc = c * c
+        cs2 = 2.0 * c * s
+        ss = s * s
+        ring[:] = 0.0
+        window[:] = 0.0
+        for r_in in range(height + half):
+            slot = ring[r_in % span]  # the row r_in - span, leaving the window
+            for m in range(n_m):
+                wm = window[m]
+                om = slot[m]
+                for q in range(width):
+                    wm[q] -= om[q]
+            if r_in < height:
+                _moment_rows(blocks[r_in, j], x, y[r_in], v, affine, padded, half)
+                for m in range(n_m):
+                    src = padded[m]
+                    dst = slot[m]
+                    for q in range(width):
+                        dst[q] = src[q]
+                    for u in range(1, span):
+                        for q in range(width):
+                            dst[q] += src[q + u]
+                    wm = window[m]
+                    for q in range(width):
+                        wm[q] += dst[q]
+            r = r_in - half
+            if r < 0:
+                continue
+            yp = y[r]
+            o0, o1, o2, o3, o4 = (
+                out[0, j, r],
+                out[1, j, r],
+                out[2, j, r],
+                out[3, j, r],
+                out[4, j, r],
             )
-            f0 = v1[q, 2]
-            f1 = v1[q, 3] - xp * f0
-            f2 = v2[q, 0] - yp * f0
-            k00, k10, k01, k20, k11, k02 = _centred(
-                v2[q, 1], v2[q, 2], v2[q, 3], v3[q, 0], v3[q, 1], v3[q, 2], xp, yp
-            )
-            p00, p10, p01, p20, p11, p02 = _centred(
-                v3[q, 3], v4[q, 0], v4[q, 1], v4[q, 2], v4[q, 3], v5[q, 0], xp, yp
-            )
-            h0 = v5[q, 1]
-            h1 = v5[q, 2] - xp * h0
-            h2 = v5[q, 3] - yp * h0
-            qq = v6[q, 0]
-            n = v6[q, 1]
-            # Inverse of the across block P (symmetric 3 x 3) by cofactors.
-            q00 = p20 * p02 - p11 * p11
-            q01 = -(p10 * p02 - p11 * p01)
-            q02 = p10 * p11 - p20 * p01
-            q11 = p00 * p02 - p01 * p01
-            q12 = -(p00 * p11 - p10 * p01)
-            q22 = p00 * p20 - p10 * p10
-            det_p = p00 * q00 + p10 * q01 + p01 * q02
-            diag_p = p00 * p20 * p02
-            some = p00 > 1e-12 * max(e00, 1e-300)
-            full = some & (diag_p > 0) & (det_p > 1e-9 * diag_p)
-            # Every value computed, then selected (a conditional division is a branch, and a
-            # branch keeps the loop from vectorising).
-            inv_p = 1.0 / det_p
-            inv_p = inv_p if full else 0.0
-            inv_p00 = 1.0 / p00
-            inv_p00 = inv_p00 if some else 0.0
-            i00 = q00 * inv_p
-            i00 = i00 if full else inv_p00
-            i01 = q01 * inv_p
-            i02 = q02 * inv_p
-            i11 = q11 * inv_p
-            i12 = q12 * inv_p
-            i22 = q22 * inv_p
-            # T = K P^-1 (K: the along-across block, symmetric in the basis 1, X, Y).
-            t00 = k00 * i00 + k10 * i01 + k01 * i02
-            t01 = k00 * i01 + k10 * i11 + k01 * i12
-            t02 = k00 * i02 + k10 * i12 + k01 * i22
-            t10 = k10 * i00 + k20 * i01 + k11 * i02
-            t11 = k10 * i01 + k20 * i11 + k11 * i12
-            t12 = k10 * i02 + k20 * i12 + k11 * i22
-            t20 = k01 * i00 + k11 * i01 + k02 * i02
-            t21 = k01 * i01 + k11 * i11 + k02 * i12
-            t22 = k01 * i02 + k11 * i12 + k02 * i22
-            # Schur complement A = E - T K and r' = f - T h.
-            a00 = e00 - (t00 * k00 + t01 * k10 + t02 * k01)
-            a01 = e10 - (t00 * k10 + t01 * k20 + t02 * k11)
-            a02 = e01 - (t00 * k01 + t01 * k11 + t02 * k02)
-            a11 = e20 - (t10 * k10 + t11 * k20 + t12 * k11)
-            a12 = e11 - (t10 * k01 + t11 * k11 + t12 * k02)
-            a22 = e02 - (t20 * k01 + t21 * k11 + t22 * k02)
-            b0 = f0 - (t00 * h0 + t01 * h1 + t02 * h2)
-            b1 = f1 - (t10 * h0 + t11 * h1 + t12 * h2)
-            b2 = f2 - (t20 * h0 + t21 * h1 + t22 * h2)
-            m00 = a11 * a22 - a12 * a12
-            m01 = -(a01 * a22 - a12 * a02)
-            m02 = a01 * a12 - a11 * a02
-            m11 = a00 * a22 - a02 * a02
-            m12 = -(a00 * a12 - a01 * a02)
-            m22 = a00 * a11 - a01 * a01
-            det = a00 * m00 + a01 * m01 + a02 * m02
-            scale = a00 * a11 * a22
-            ok = (n >= 6) & (scale > 0) & (det > 1e-9 * scale)
-            inv_det = 1.0 / det
-            inv_det = inv_det if ok else np.nan
-            a = (m00 * b0 + m01 * b1 + m02 * b2) * inv_det
-            bx = (m01 * b0 + m11 * b1 + m12 * b2) * inv_det
-            by = (m02 * b0 + m12 * b1 + m22 * b2) * inv_det
-            # The across parameters: P^-1 (h - K theta).
-            u0 = h0 - (k00 * a + k10 * bx + k01 * by)
-            u1 = h1 - (k10 * a + k20 * bx + k11 * by)
-            u2 = h2 - (k01 * a + k11 * bx + k02 * by)
-            g0 = i00 * u0 + i01 * u1 + i02 * u2
-            g1 = i01 * u0 + i11 * u1 + i12 * u2
-            g2 = i02 * u0 + i12 * u1 + i22 * u2
-            rss = qq - (a * f0 + bx * f1 + by * f2 + g0 * h0 + g1 * h1 + g2 * h2)
-            rss = rss if (rss != rss) else max(rss, 0.0)
-            s2 = _nan_max(rss / max(n - 6.0, 1.0), sigma_t2)
-            slope = (cc * m11 + cs2 * m12 + ss * m22) * inv_det
-            var_d = correlation * s2 * slope
-            var_a = correlation * s2 * m00 * inv_det
-            orow[0, q] = c * bx + s * by
-            orow[1, q] = np.sqrt(_nan_max(var_d, 0.0))
-            orow[2, q] = a
-            orow[3, q] = np.sqrt(_nan_max(var_a, 0.0))
-            orow[4, q] = n
+            if affine:
+                for q in range(width):
+                    a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n = _affine_solve_sums(
+                        window, q, x[q], yp
+                    )
+                    s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                    var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                    var_a = correlation * s2 * m_aa
+                    o0[q] = c * bx + s * by
+                    o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+                    o2[q] = a
+                    o3[q] = np.sqrt(_nan_max(var_a, 0.0))
+                    o4[q] = n
+            else:
+                w0, w1, w2, w3 = window[0], window[1], window[2], window[3]
+                w4, w5, w6, w7 = window[4], window[5], window[6], window[7]
+                w8, w9, w10, w11 = window[8], window[9], window[10], window[11]
+                w12, w13, w14, w15 = window[12], window[13], window[14], window[15]
+                for q in range(width):
+                    a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n = _solve_sums(
+                        w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
+                        w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
+                        x[q], yp,
+                    )  # fmt: skip
+                    s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                    var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                    var_a = correlation * s2 * m_aa
+                    o0[q] = c * bx + s * by
+                    o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+                    o2[q] = a
+                    o3[q] = np.sqrt(_nan_max(var_a, 0.0))
+                    o4[q] = n
 
 
-def _window_sums(
-    blocks: np.ndarray, j: int, x, y, window_px: int, moments, window, planar, v: float = 0.0
-):
-    """Window sums ``planar`` (4 G, H, W) of direction j's moment images (``moments``,
-    ``window``: (G, H, W, 4) scratch arrays for the 4-channel box filters; G = 4: the 16 images
-    of the constant across-flow fit, G = 7: the 26 of the affine one, :data:`AFFINE_MOMENTS`)."""
-    groups = moments.shape[0]
-    if groups == 4:
-        _moment_images_kernel(blocks, j, x, y, v, moments)
-    else:
-        _moment_images_affine_kernel(blocks, j, x, y, v, moments)
-    for g in range(groups):
-        cv2.boxFilter(
-            moments[g],
-            cv2.CV_64F,
-            (window_px, window_px),
-            dst=window[g],
-            normalize=False,
-            borderType=cv2.BORDER_CONSTANT,
-        )
-    if groups == 4:
-        _planar_kernel(window, planar)
-
-
-# The 26 moment images of the affine across-flow fit (then two zero channels), in the order of
-# _moment_images_affine_kernel: the per-block sums of BLOCK_SUMS times 1, x, y, x^2, x y, y^2.
+# The 26 moment images of the affine across-flow fit, in the order of _moment_rows: the per-block
+# sums of BLOCK_SUMS times 1, x, y, x^2, x y, y^2.
 AFFINE_MOMENTS = (
     *(f"w{m}" for m in ("", "x", "y", "xx", "xy", "yy")),
     *(f"value{m}" for m in ("", "x", "y")),
@@ -437,26 +419,21 @@ def directional_fits(
     x = np.ascontiguousarray(x, dtype=np.float64)
     y = np.ascontiguousarray(y, dtype=np.float64)
     height, n_phi, _, width = blocks.shape
-    groups = 7 if affine_across else 4
-    moments = np.empty((groups, height, width, 4))
-    window = np.empty_like(moments)
-    planar = np.empty((16, height, width)) if not affine_across else None
-    solve = _affine_solve_kernel if affine_across else _directional_solve_kernel
+    phis = np.asarray(phis, dtype=np.float64)
     out = np.empty((5, n_phi, height, width))
-    one = np.empty((5, height, width))  # C-contiguous: the kernel's rows then vectorise
-    for j, phi in enumerate(np.asarray(phis, dtype=np.float64)):
-        _window_sums(blocks, j, x, y, window_px, moments, window, planar, float(offset_variance))
-        solve(
-            planar if not affine_across else window,
-            x,
-            y,
-            float(np.cos(phi)),
-            float(np.sin(phi)),
-            float(correlation),
-            float(sigma_t) ** 2,
-            one,
-        )
-        out[:, j] = one
+    _fits_kernel(
+        blocks,
+        x,
+        y,
+        window_px // 2,
+        np.cos(phis),
+        np.sin(phis),
+        float(offset_variance),
+        float(correlation),
+        float(sigma_t) ** 2,
+        bool(affine_across),
+        out,
+    )
     return out
 
 

@@ -386,7 +386,10 @@ def test_directional_fits_follow_the_error_model_from_the_numpy_fit(window):
         assert np.isnan(want["d"]).any() and np.isfinite(want["d"]).any()
         for i, key in enumerate(_fit.DIRECTIONAL_FIT):
             np.testing.assert_array_equal(np.isnan(got[i, j]), np.isnan(want[key]), err_msg=key)
-            np.testing.assert_allclose(got[i, j], want[key], rtol=1e-12, atol=0, err_msg=key)
+            # The kernel's window sums run in another order than cv2.boxFilter's (the oracle's):
+            # float64 rounding, amplified by the centring of the moments (|x| up to 20 windows'
+            # half sides here) and the 3 x 3 solve, reaches 1e-11 of D.
+            np.testing.assert_allclose(got[i, j], want[key], rtol=1e-10, atol=0, err_msg=key)
 
 
 def _sample_sums(rng, height, width, n_samples=6):
