@@ -274,7 +274,9 @@ def _affine_solve_sums(w, q, xp, yp):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _fits_kernel(blocks, x, y, half, cos_phi, sin_phi, v, correlation, sigma_t2, affine, out):
+def _fits_kernel(
+    blocks, x, y, half, cos_phi, sin_phi, v, correlation, sigma_t2, affine, want_d, want_a, out
+):
     # blocks (H, n_phi, N_BLOCK_SUMS, W) float64 in BLOCK_SUMS order; x (W,), y (H,) the block
     # centres; half: the window's half side in blocks; v the per-sample offset variance; out
     # (5, n_phi, H, W) in DIRECTIONAL_FIT order. Per direction, one pass down the block rows:
@@ -284,6 +286,9 @@ def _fits_kernel(blocks, x, y, half, cos_phi, sin_phi, v, correlation, sigma_t2,
     # leaving it subtracted), so everything stays in cache; then every window of the row is
     # solved. s^2 = max(rss / max(n - p, 1), sigma_t^2), p = 6 (affine) or 4 parameters, var =
     # correlation s^2 (M^-1 entry), the detector's error model (divergence.detector docstring).
+    # want_d / want_a: D and its stderr / the offset a and its stderr are written (n always);
+    # each pair is its own loop over the row's windows: a loop writing more than three output
+    # rows does not vectorise (measured: 47 ns a window against 14 for the affine solve).
     height, n_phi, _, width = blocks.shape
     n_m = 26 if affine else 16
     span = 2 * half + 1
@@ -331,37 +336,51 @@ def _fits_kernel(blocks, x, y, half, cos_phi, sin_phi, v, correlation, sigma_t2,
                 out[4, j, r],
             )
             if affine:
-                for q in range(width):
-                    a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n = _affine_solve_sums(
-                        window, q, x[q], yp
-                    )
-                    s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
-                    var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
-                    var_a = correlation * s2 * m_aa
-                    o0[q] = c * bx + s * by
-                    o1[q] = np.sqrt(_nan_max(var_d, 0.0))
-                    o2[q] = a
-                    o3[q] = np.sqrt(_nan_max(var_a, 0.0))
-                    o4[q] = n
+                if want_d:
+                    for q in range(width):
+                        _, bx, by, _, m_xx, m_xy, m_yy, rss, n = _affine_solve_sums(
+                            window, q, x[q], yp
+                        )
+                        s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                        var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                        o0[q] = c * bx + s * by
+                        o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+                        o4[q] = n
+                if want_a:
+                    for q in range(width):
+                        a, _, _, m_aa, _, _, _, rss, n = _affine_solve_sums(window, q, x[q], yp)
+                        s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                        o2[q] = a
+                        o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
+                        o4[q] = n
             else:
                 w0, w1, w2, w3 = window[0], window[1], window[2], window[3]
                 w4, w5, w6, w7 = window[4], window[5], window[6], window[7]
                 w8, w9, w10, w11 = window[8], window[9], window[10], window[11]
                 w12, w13, w14, w15 = window[12], window[13], window[14], window[15]
-                for q in range(width):
-                    a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n = _solve_sums(
-                        w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
-                        w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
-                        x[q], yp,
-                    )  # fmt: skip
-                    s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
-                    var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
-                    var_a = correlation * s2 * m_aa
-                    o0[q] = c * bx + s * by
-                    o1[q] = np.sqrt(_nan_max(var_d, 0.0))
-                    o2[q] = a
-                    o3[q] = np.sqrt(_nan_max(var_a, 0.0))
-                    o4[q] = n
+                if want_d:
+                    for q in range(width):
+                        _, bx, by, _, m_xx, m_xy, m_yy, rss, n = _solve_sums(
+                            w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
+                            w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
+                            x[q], yp,
+                        )  # fmt: skip
+                        s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                        var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                        o0[q] = c * bx + s * by
+                        o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+                        o4[q] = n
+                if want_a:
+                    for q in range(width):
+                        a, _, _, m_aa, _, _, _, rss, n = _solve_sums(
+                            w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
+                            w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
+                            x[q], yp,
+                        )  # fmt: skip
+                        s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                        o2[q] = a
+                        o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
+                        o4[q] = n
 
 
 # The 26 moment images of the affine across-flow fit, in the order of _moment_rows: the per-block
@@ -396,6 +415,7 @@ def directional_fits(
     *,
     affine_across: bool = True,
     offset_variance: float = 0.0,
+    solve_for: tuple[str, ...] = ("d", "a"),
 ) -> np.ndarray:
     """Windowed fits of every direction from the block sums, with stderrs.
 
@@ -413,6 +433,8 @@ def directional_fits(
     ``sum dx^2`` per sample of the offsets from the block centres
     (:func:`divergence._accumulation.offset_variance` of the pool the blocks were summed with):
     with the offset moments of the block sums every sample then sits at its own position.
+    ``solve_for``: ``"d"`` (D and its stderr) and / or ``"a"`` (the offset and its stderr); what
+    is not asked for is NaN (the count n is always there).
     """
     _check_window(window_px)
     blocks = np.ascontiguousarray(blocks, dtype=np.float64)
@@ -420,7 +442,14 @@ def directional_fits(
     y = np.ascontiguousarray(y, dtype=np.float64)
     height, n_phi, _, width = blocks.shape
     phis = np.asarray(phis, dtype=np.float64)
+    unknown = set(solve_for) - {"d", "a"}
+    if unknown or not solve_for:
+        raise ValueError(f"solve_for must name 'd' and / or 'a', got {solve_for!r}")
     out = np.empty((5, n_phi, height, width))
+    if "d" not in solve_for:
+        out[0:2] = np.nan
+    if "a" not in solve_for:
+        out[2:4] = np.nan
     _fits_kernel(
         blocks,
         x,
@@ -432,6 +461,8 @@ def directional_fits(
         float(correlation),
         float(sigma_t) ** 2,
         bool(affine_across),
+        "d" in solve_for,
+        "a" in solve_for,
         out,
     )
     return out

@@ -801,6 +801,10 @@ def _fit_directions(
     x = np.arange(grid_w) * float(pool) + (pool - 1) / 2.0 - (width - 1) / 2.0
     y = np.arange(grid_h) * float(pool) + (pool - 1) / 2.0 - (height - 1) / 2.0
     pooled_window = max(5, round(window_px / pool) | 1)
+    # Only what is asked for is solved (D and its stderr, and / or the offset and its stderr).
+    solve_for = tuple(
+        k for k, names in (("d", ("d", "d_se")), ("a", ("a", "a_se"))) if set(names) & set(outputs)
+    ) or ("d", "a")
     fits = _fit.directional_fits(
         blocks,
         x,
@@ -811,6 +815,7 @@ def _fit_directions(
         model.sigma_t,
         affine_across=affine_across,
         offset_variance=_accumulation.offset_variance(pool),
+        solve_for=solve_for,
     )
     out = dict(zip(_fit.DIRECTIONAL_FIT, fits, strict=True))
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
@@ -823,7 +828,9 @@ def _fit_directions(
         cx = sx / s0 - x[None, :]
         cy = sy / s0 - y[:, None]
     one_sided = ~(np.hypot(cx, cy) <= window_px / 4.0)
-    enough = (out["n"] >= model.min_samples) & np.isfinite(out["d"]) & np.isfinite(out["d_se"])
+    # Finite where the window's system is regular (D and a share it: NaN together).
+    key = "d" if "d" in solve_for else "a"
+    enough = (out["n"] >= model.min_samples) & np.isfinite(out[key]) & np.isfinite(out[key + "_se"])
     enough &= ~one_sided[None]
     if pool == 1 or not upsample:
         out["enough"] = enough
