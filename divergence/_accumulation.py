@@ -77,13 +77,14 @@ def _accumulate_blocks_kernel(
     out,
 ):
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
-    # the pixels of one row and writes a single array (LLVM vectorises such loops; loops writing
-    # several arrays, or with data-dependent branches, stay scalar). A sample enters bin j
-    # through a select instead of a branch. Per pixel and bin the seven products of BLOCK_SUMS
-    # are formed from the sample itself, ``y = alpha g_e + beta g_p - S_t`` with the pixel's
-    # shift terms alpha, beta (they do not change between frames), and summed over the frames
-    # in a float32 row buffer ``acc`` (n_phi, 7, W): products of the quantities the fit uses,
-    # so no sum cancels, and the buffer (36 KB at W = 320) stays in the first-level cache. Once
+    # the pixels of one row and writes one to three arrays that are separate allocations (LLVM
+    # vectorises such loops; loops writing more arrays, or views of one array, or with
+    # data-dependent branches, stay scalar). A sample enters bin j through a select instead of
+    # a branch. Per pixel and bin the seven products of BLOCK_SUMS are formed from the sample
+    # itself, ``y = alpha g_e + beta g_p - S_t`` with the pixel's shift terms alpha, beta (they
+    # do not change between frames), and summed over the frames in seven float32 row buffers
+    # ``acc[i]`` (n_phi, W): products of the quantities the fit uses, so no sum cancels, and the
+    # buffers (36 KB at W = 320) stay in the first-level cache. Once
     # per image row it is added, in float64, to the block sums. No integer division in the
     # loops: a division by the runtime ``pool`` per element cost more than all the rest.
     # smoothed (H, N, W), gx and gy (H, F, W): the rows y of every frame side by side, so one
@@ -95,16 +96,21 @@ def _accumulate_blocks_kernel(
     height, width = region.shape
     f32 = np.float32
     f64 = np.float64
-    acc = np.zeros((n_phi, 7, width), dtype=f32)
+    acc = (
+        np.zeros((n_phi, width), dtype=f32),
+        np.zeros((n_phi, width), dtype=f32),
+        np.zeros((n_phi, width), dtype=f32),
+        np.zeros((n_phi, width), dtype=f32),
+        np.zeros((n_phi, width), dtype=f32),
+        np.zeros((n_phi, width), dtype=f32),
+        np.zeros((n_phi, width), dtype=f32),
+    )
     alpha = np.empty((n_phi, width), dtype=f32)
     beta = np.empty((n_phi, width), dtype=f32)
     v = np.empty((n_phi, width), dtype=f32)
     best = np.empty(width, dtype=f32)
     keep = np.empty(width, dtype=f32)
     t = np.empty(width, dtype=f32)
-    ge = np.empty(width, dtype=f32)
-    gp = np.empty(width, dtype=f32)
-    yv = np.empty(width, dtype=f32)
     # The shifted samples. The integer shift is constant along runs of a row (segments: it is
     # a rounded smooth flow), and along a run the samples x + m shift of frame k + m are
     # contiguous: slices at a fixed offset, loaded as vectors (a per-pixel gather cost about a
@@ -146,7 +152,8 @@ def _accumulate_blocks_kernel(
         # 7 times slower: an index that may be negative, to numba, blocks vectorisation.)
         if not reg.any():
             continue
-        acc[:] = 0.0
+        for i in range(7):
+            acc[i][:] = 0.0
         for i in range(4):
             m = i - 2 if i < 2 else i - 1
             for x in range(width):
@@ -352,37 +359,35 @@ def _accumulate_blocks_kernel(
                 c = cf[j]
                 s = sf[j]
                 fj = f32(j)
-                # The sample's g_e, g_p and y in bin j, zero outside it: the sums below then
-                # need no mask.
-                for x in range(width):
-                    ge[x] = c * a[x] + s * b[x] if keep[x] == fj else zero
-                for x in range(width):
-                    gp[x] = c * b[x] - s * a[x] if keep[x] == fj else zero
                 al = alpha[j]
                 be = beta[j]
+                # The sample's g_e, g_p and y in bin j, zero outside it (the sums then need no
+                # mask), formed in each of the three loops (cheaper than storing them).
+                r0 = acc[0][j]
+                r1 = acc[1][j]
+                r2 = acc[2][j]
                 for x in range(width):
-                    yv[x] = al[x] * ge[x] + be[x] * gp[x] - t[x] if keep[x] == fj else zero
-                r = acc[j, 0]
+                    m = keep[x] == fj
+                    gex = c * a[x] + s * b[x] if m else zero
+                    gpx = c * b[x] - s * a[x] if m else zero
+                    yx = al[x] * gex + be[x] * gpx - t[x] if m else zero
+                    r0[x] += gex * gex
+                    r1[x] += gex * yx
+                    r2[x] += yx * yx
+                r4 = acc[4][j]
+                r5 = acc[5][j]
+                r6 = acc[6][j]
                 for x in range(width):
-                    r[x] += ge[x] * ge[x]
-                r = acc[j, 1]
+                    m = keep[x] == fj
+                    gex = c * a[x] + s * b[x] if m else zero
+                    gpx = c * b[x] - s * a[x] if m else zero
+                    yx = al[x] * gex + be[x] * gpx - t[x] if m else zero
+                    r4[x] += gex * gpx
+                    r5[x] += gpx * gpx
+                    r6[x] += gpx * yx
+                r3 = acc[3][j]
                 for x in range(width):
-                    r[x] += ge[x] * yv[x]
-                r = acc[j, 2]
-                for x in range(width):
-                    r[x] += yv[x] * yv[x]
-                r = acc[j, 3]
-                for x in range(width):
-                    r[x] += f32(1.0) if keep[x] == fj else zero
-                r = acc[j, 4]
-                for x in range(width):
-                    r[x] += ge[x] * gp[x]
-                r = acc[j, 5]
-                for x in range(width):
-                    r[x] += gp[x] * gp[x]
-                r = acc[j, 6]
-                for x in range(width):
-                    r[x] += gp[x] * yv[x]
+                    r3[x] += f32(1.0) if keep[x] == fj else zero
         # Errors in variables: y carries -nu . r (nu the gradient noise, r = flow - shift the
         # residual motion), correlated with the regressors g_e, g_p through nu, so that
         # E[sum g_e y] is short of sigma_g^2 sum r_e and E[sum g_p y] of sigma_g^2 sum r_p
@@ -393,20 +398,20 @@ def _accumulate_blocks_kernel(
             for j in range(n_phi):
                 c = cf[j]
                 s = sf[j]
-                cnt = acc[j, 3]
+                cnt = acc[3][j]
                 al = alpha[j]
                 be = beta[j]
-                r = acc[j, 1]
+                r = acc[1][j]
                 for x in range(width):
                     r[x] += eiv * cnt[x] * (c * flow[0, y, x] + s * flow[1, y, x] - al[x])
-                r = acc[j, 6]
+                r = acc[6][j]
                 for x in range(width):
                     r[x] -= eiv * cnt[x] * be[x]
         by = y // pool
         if pool == 1:
             for j in range(n_phi):
                 for i in range(7):
-                    r = acc[j, i]
+                    r = acc[i][j]
                     o = out[by, j, i]
                     for x in range(width):
                         o[x] += np.float64(r[x])
@@ -417,7 +422,7 @@ def _accumulate_blocks_kernel(
             quad_w = width // 4
             for j in range(n_phi):
                 for i in range(7):
-                    r = acc[j, i]
+                    r = acc[i][j]
                     o = out[by, j, i]
                     first = _FIRST_OFFSET[i]
                     for q in range(quad_w):
@@ -465,7 +470,7 @@ def _accumulate_blocks_kernel(
         half_w = width // 2
         for j in range(n_phi):
             for i in range(7):
-                r = acc[j, i]
+                r = acc[i][j]
                 o = out[by, j, i]
                 first = _FIRST_OFFSET[i]
                 if first < 0:  # square, n: no offset moments
