@@ -208,50 +208,18 @@ def _accumulate_blocks_kernel(
             k = frames[f]
             sa = a
             sb = b
-            if select_index[f] >= 0:
+            if select_index[f] >= 0 and select_next[f] >= 0 and half == 2:
+                # The usual case in one loop per segment: the selecting gradients at x -+ shift
+                # and the 5-frame temporal derivative (the same samples' positions).
                 sbase = select_index[f] * width
                 nbase = select_next[f] * width
-                both = select_next[f] >= 0
                 for sg in range(n_seg):
                     lo = seg_lo[sg]
                     n = seg_hi[sg] - lo
                     pa = flat_gx[sbase + seg_prev[sg] + lo : sbase + seg_prev[sg] + lo + n]
                     pb = flat_gy[sbase + seg_prev[sg] + lo : sbase + seg_prev[sg] + lo + n]
-                    oa = sel_a[lo : lo + n]
-                    ob = sel_b[lo : lo + n]
-                    if both:
-                        na = flat_gx[nbase + seg_next[sg] + lo : nbase + seg_next[sg] + lo + n]
-                        nb = flat_gy[nbase + seg_next[sg] + lo : nbase + seg_next[sg] + lo + n]
-                        for i in range(n):
-                            oa[i] = (pa[i] + na[i]) * f32(0.5)
-                        for i in range(n):
-                            ob[i] = (pb[i] + nb[i]) * f32(0.5)
-                    else:
-                        for i in range(n):
-                            oa[i] = pa[i]
-                        for i in range(n):
-                            ob[i] = pb[i]
-                    # The segment's pixels whose samples would leave the frame (outside the
-                    # sampling region, masked out): gathered with clamped offsets.
-                    for part in range(2):
-                        xa = seg_x0[sg] if part == 0 else seg_hi[sg]
-                        xb = seg_lo[sg] if part == 0 else seg_x1[sg]
-                        for x in range(xa, xb):
-                            va = flat_gx[sbase + grad_offsets[x]]
-                            vb = flat_gy[sbase + grad_offsets[x]]
-                            if both:
-                                va = (va + flat_gx[nbase + next_offsets[x]]) * f32(0.5)
-                                vb = (vb + flat_gy[nbase + next_offsets[x]]) * f32(0.5)
-                            sel_a[x] = va
-                            sel_b[x] = vb
-                sa = sel_a
-                sb = sel_b
-            # Temporal derivative, 5-frame (half = 2) or 3-frame stencil, of the shifted frames.
-            for sg in range(n_seg):
-                lo = seg_lo[sg]
-                n = seg_hi[sg] - lo
-                tt = t[lo : lo + n]
-                if half == 2:
+                    na = flat_gx[nbase + seg_next[sg] + lo : nbase + seg_next[sg] + lo + n]
+                    nb = flat_gy[nbase + seg_next[sg] + lo : nbase + seg_next[sg] + lo + n]
                     b0 = (k - 2) * width + seg_d[0, sg] + lo
                     b1 = (k - 1) * width + seg_d[1, sg] + lo
                     b2 = (k + 1) * width + seg_d[2, sg] + lo
@@ -260,20 +228,23 @@ def _accumulate_blocks_kernel(
                     q_m1 = flat[b1 : b1 + n]
                     q_p1 = flat[b2 : b2 + n]
                     q_p2 = flat[b3 : b3 + n]
+                    oa = sel_a[lo : lo + n]
+                    ob = sel_b[lo : lo + n]
+                    tt = t[lo : lo + n]
                     for i in range(n):
+                        oa[i] = (pa[i] + na[i]) * f32(0.5)
+                        ob[i] = (pb[i] + nb[i]) * f32(0.5)
                         tt[i] = (q_p1[i] - q_m1[i]) * c8 - (q_p2[i] - q_m2[i]) * c1
-                else:
-                    b1 = (k - 1) * width + seg_d[1, sg] + lo
-                    b2 = (k + 1) * width + seg_d[2, sg] + lo
-                    q_m1 = flat[b1 : b1 + n]
-                    q_p1 = flat[b2 : b2 + n]
-                    for i in range(n):
-                        tt[i] = (q_p1[i] - q_m1[i]) * f32(0.5)
-                for part in range(2):
-                    xa = seg_x0[sg] if part == 0 else seg_hi[sg]
-                    xb = seg_lo[sg] if part == 0 else seg_x1[sg]
-                    for x in range(xa, xb):
-                        if half == 2:
+                    for part in range(2):
+                        xa = seg_x0[sg] if part == 0 else seg_hi[sg]
+                        xb = seg_lo[sg] if part == 0 else seg_x1[sg]
+                        for x in range(xa, xb):
+                            sel_a[x] = (
+                                flat_gx[sbase + grad_offsets[x]] + flat_gx[nbase + next_offsets[x]]
+                            ) * f32(0.5)
+                            sel_b[x] = (
+                                flat_gy[sbase + grad_offsets[x]] + flat_gy[nbase + next_offsets[x]]
+                            ) * f32(0.5)
                             t[x] = (
                                 flat[(k + 1) * width + offsets[2, x]]
                                 - flat[(k - 1) * width + offsets[1, x]]
@@ -281,11 +252,87 @@ def _accumulate_blocks_kernel(
                                 flat[(k + 2) * width + offsets[3, x]]
                                 - flat[(k - 2) * width + offsets[0, x]]
                             ) * c1
+                sa = sel_a
+                sb = sel_b
+            else:
+                if select_index[f] >= 0:
+                    sbase = select_index[f] * width
+                    nbase = select_next[f] * width
+                    both = select_next[f] >= 0
+                    for sg in range(n_seg):
+                        lo = seg_lo[sg]
+                        n = seg_hi[sg] - lo
+                        pa = flat_gx[sbase + seg_prev[sg] + lo : sbase + seg_prev[sg] + lo + n]
+                        pb = flat_gy[sbase + seg_prev[sg] + lo : sbase + seg_prev[sg] + lo + n]
+                        oa = sel_a[lo : lo + n]
+                        ob = sel_b[lo : lo + n]
+                        if both:
+                            na = flat_gx[nbase + seg_next[sg] + lo : nbase + seg_next[sg] + lo + n]
+                            nb = flat_gy[nbase + seg_next[sg] + lo : nbase + seg_next[sg] + lo + n]
+                            for i in range(n):
+                                oa[i] = (pa[i] + na[i]) * f32(0.5)
+                            for i in range(n):
+                                ob[i] = (pb[i] + nb[i]) * f32(0.5)
                         else:
-                            t[x] = (
-                                flat[(k + 1) * width + offsets[2, x]]
-                                - flat[(k - 1) * width + offsets[1, x]]
-                            ) * f32(0.5)
+                            for i in range(n):
+                                oa[i] = pa[i]
+                            for i in range(n):
+                                ob[i] = pb[i]
+                        # The segment's pixels whose samples would leave the frame (outside the
+                        # sampling region, masked out): gathered with clamped offsets.
+                        for part in range(2):
+                            xa = seg_x0[sg] if part == 0 else seg_hi[sg]
+                            xb = seg_lo[sg] if part == 0 else seg_x1[sg]
+                            for x in range(xa, xb):
+                                va = flat_gx[sbase + grad_offsets[x]]
+                                vb = flat_gy[sbase + grad_offsets[x]]
+                                if both:
+                                    va = (va + flat_gx[nbase + next_offsets[x]]) * f32(0.5)
+                                    vb = (vb + flat_gy[nbase + next_offsets[x]]) * f32(0.5)
+                                sel_a[x] = va
+                                sel_b[x] = vb
+                    sa = sel_a
+                    sb = sel_b
+                # Temporal derivative, 5-frame (half = 2) or 3-frame stencil, of the shifted frames.
+                for sg in range(n_seg):
+                    lo = seg_lo[sg]
+                    n = seg_hi[sg] - lo
+                    tt = t[lo : lo + n]
+                    if half == 2:
+                        b0 = (k - 2) * width + seg_d[0, sg] + lo
+                        b1 = (k - 1) * width + seg_d[1, sg] + lo
+                        b2 = (k + 1) * width + seg_d[2, sg] + lo
+                        b3 = (k + 2) * width + seg_d[3, sg] + lo
+                        q_m2 = flat[b0 : b0 + n]
+                        q_m1 = flat[b1 : b1 + n]
+                        q_p1 = flat[b2 : b2 + n]
+                        q_p2 = flat[b3 : b3 + n]
+                        for i in range(n):
+                            tt[i] = (q_p1[i] - q_m1[i]) * c8 - (q_p2[i] - q_m2[i]) * c1
+                    else:
+                        b1 = (k - 1) * width + seg_d[1, sg] + lo
+                        b2 = (k + 1) * width + seg_d[2, sg] + lo
+                        q_m1 = flat[b1 : b1 + n]
+                        q_p1 = flat[b2 : b2 + n]
+                        for i in range(n):
+                            tt[i] = (q_p1[i] - q_m1[i]) * f32(0.5)
+                    for part in range(2):
+                        xa = seg_x0[sg] if part == 0 else seg_hi[sg]
+                        xb = seg_lo[sg] if part == 0 else seg_x1[sg]
+                        for x in range(xa, xb):
+                            if half == 2:
+                                t[x] = (
+                                    flat[(k + 1) * width + offsets[2, x]]
+                                    - flat[(k - 1) * width + offsets[1, x]]
+                                ) * c8 - (
+                                    flat[(k + 2) * width + offsets[3, x]]
+                                    - flat[(k - 2) * width + offsets[0, x]]
+                                ) * c1
+                            else:
+                                t[x] = (
+                                    flat[(k + 1) * width + offsets[2, x]]
+                                    - flat[(k - 1) * width + offsets[1, x]]
+                                ) * f32(0.5)
             if use_commutator:
                 # Smoothing and a non-translational motion do not commute: for an affine flow
                 # with gradient A, d/dk (h * I) = -u . grad S - sigma^2 A : Hess S. The
