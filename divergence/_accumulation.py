@@ -198,24 +198,33 @@ def _accumulate_blocks_kernel(
                 o_p1 = offsets[2]
                 for x in range(width):
                     t[x] = (s_p1[o_p1[x]] - s_m1[o_m1[x]]) * f32(0.5)
-            if use_commutator:
+            if use_commutator and 2 <= y < height - 2:
                 # Smoothing and a non-translational motion do not commute: for an affine flow
                 # with gradient A, d/dk (h * I) = -u . grad S - sigma^2 A : Hess S. The
-                # stencil's S_t gets sigma^2 A : Hess S back (A from the coarse flow, the
-                # Hessian by central differences of the smoothed gradients).
-                a_up = gx[y + 1, own_index[f]]
-                a_dn = gx[y - 1, own_index[f]]
-                b_up = gy[y + 1, own_index[f]]
-                b_dn = gy[y - 1, own_index[f]]
+                # stencil's S_t gets sigma^2 A : Hess S back (A from the flow given, the
+                # Hessian by 5-point central differences of the smoothed gradients: a 3-point
+                # difference has the response sin(k) / k of the derivative's, 5-point
+                # sin(k) (4 - cos k) / (3 k), about 1 - k^4 / 30).
+                own = own_index[f]
+                a_up = gx[y + 1, own]
+                a_dn = gx[y - 1, own]
+                a_up2 = gx[y + 2, own]
+                a_dn2 = gx[y - 2, own]
+                b_up = gy[y + 1, own]
+                b_dn = gy[y - 1, own]
+                b_up2 = gy[y + 2, own]
+                b_dn2 = gy[y - 2, own]
                 cxx = commutator[0, y]
                 cxy = commutator[1, y]
                 cyy = commutator[2, y]
                 half32 = f32(0.5)
-                quarter = f32(0.25)
-                for x in range(1, width - 1):
-                    hxx = (a[x + 1] - a[x - 1]) * half32
-                    hyy = (b_up[x] - b_dn[x]) * half32
-                    hxy = ((a_up[x] - a_dn[x]) + (b[x + 1] - b[x - 1])) * quarter
+                for x in range(2, width - 2):
+                    hxx = (a[x + 1] - a[x - 1]) * c8 - (a[x + 2] - a[x - 2]) * c1
+                    hyy = (b_up[x] - b_dn[x]) * c8 - (b_up2[x] - b_dn2[x]) * c1
+                    hxy = (
+                        ((a_up[x] - a_dn[x]) + (b[x + 1] - b[x - 1])) * c8
+                        - ((a_up2[x] - a_dn2[x]) + (b[x + 2] - b[x - 2])) * c1
+                    ) * half32
                     t[x] += cxx[x] * hxx + cxy[x] * hxy + cyy[x] * hyy
             # Bin: the direction maximising (g . e_j)^2, the nearest orientation mod pi; ties
             # go to the lowest j (the equality test sees the same float32 values).
@@ -425,8 +434,9 @@ def accumulate_blocks(
     ``r = flow - shift`` (the errors-in-variables correction; 0: none).
     ``commutator``: ``(3, H, W)`` float32 ``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` (A the flow
     gradient, sigma the smoothing): ``S_t`` then gets ``+ sigma^2 A : Hess S`` per sample, the
-    Hessian by central differences of the gradients in x and y (rows y +- 1 must exist wherever
-    ``region`` is set); None: no correction.
+    Hessian by 5-point central differences of the gradients in x and y,
+    ``(8 (a_{+1} - a_{-1}) - (a_{+2} - a_{-2})) / 12`` (rows and columns +- 2 must exist wherever
+    ``region`` is set: none is added within 2 px of the border); None: no correction.
     """
     if pool not in (1, 2):
         raise ValueError(f"pool must be 1 or 2, got {pool!r}")

@@ -136,26 +136,30 @@ def test_calibration_targets_hold_where_the_coarse_flow_erred(texture, motion, n
     assert metrics["informative_fraction"] >= 0.4
 
 
-def test_pixel_blur_in_the_commutator_holds_a_fast_zoom_at_low_noise():
-    # Brick zooming at 0.015 / frame at 0.5 grey levels: the frames are area-sampled (a camera
-    # pixel), whose blur adds to the smoothing's in the commutator (the smoothing /
-    # motion commutator of divergence.detector). Without it (pixel_blur_px2=0) the cell misses
-    # the coverage target.
+def test_pixel_blur_in_the_commutator_takes_out_a_fast_zoom_s_bias():
+    # Brick zooming at 0.015 / frame, noise-free: the frames are area-sampled (a camera pixel),
+    # whose blur (1 / 12 px^2) adds to the smoothing's in the commutator (the smoothing /
+    # motion commutator of divergence.detector). Without it (pixel_blur_px2=0) the commutator
+    # falls short and D is biased low; with it the bias is a fifth of that and the rms error
+    # smaller. (Measured: bias -1.1e-5 -> +1.9e-6 / frame, rms 1.10e-4 -> 0.94e-4.)
     motion = cal.Motion("zoom", 0.015)
     seq = cal.make_sequence("brick", motion, SETTINGS, PHIS)
-    covered = {}
+    clean = np.clip(seq.frames, 0.0, 255.0).astype(np.float32)
+    bias, rms = {}, {}
     for blur in (0.0, 1.0 / 12.0):
-        metrics, _ = cal.run_cell(
-            seq,
-            motion,
-            0.5,
-            SETTINGS,
-            params=DetectorParams(pixel_blur_px2=blur),
-            noise_seed=7,
+        det = detect(
+            clean,
+            seq.k_matrix,
+            speed_m_per_frame=0.003,
+            params=DetectorParams(noise_sigma_grey=0.3, pixel_blur_px2=blur),
         )
-        covered[blur] = metrics["coverage_3"]
-        assert metrics["informative_fraction"] >= 0.8
-    assert covered[1.0 / 12.0] >= 0.99 > covered[0.0]
+        inf = det.informative & seq.scored[None]
+        assert inf.mean() > 0.8 * seq.scored.mean()
+        err = det.divergence[inf] - seq.d_true[inf]
+        bias[blur], rms[blur] = err.mean(), np.sqrt(np.mean(err**2))
+    assert bias[0.0] < -5e-6  # the commutator without the pixel's blur falls short
+    assert abs(bias[1.0 / 12.0]) < 0.3 * abs(bias[0.0])
+    assert rms[1.0 / 12.0] < 0.9 * rms[0.0]
 
 
 @pytest.mark.parametrize("texture", ["bark", "brick", "stone", "portrait"])

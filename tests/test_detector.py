@@ -406,3 +406,53 @@ def test_selection_frames_index_each_central_frame_and_its_neighbours():
         np.testing.assert_array_equal(grads[select], frames - 1)
         np.testing.assert_array_equal(grads[after], frames + 1)
         assert grads.min() >= 0 and grads.max() < n_frames
+
+
+def test_commutator_hessian_is_exact_on_quartic_brightness():
+    # The accumulation adds c : Hess S to the temporal derivative, the Hessian from differences
+    # of the gradient images. For a brightness quartic in x and y the gradients are cubic and
+    # the 5-point central difference is exact (a 3-point one is off by d^3 g / dx^3 / 6), so
+    # with a static scene (S_t = 0), no shift and no flow, y = -(c : Hess S) and the per-pixel
+    # sum of g_e y over the frames is -sum g_e (c : Hess S), known in closed form.
+    from divergence import _accumulation
+
+    height, width, n_frames = 20, 24, 5
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    x, y = (x - 11.3) / 6.0, (y - 9.7) / 6.0  # px / 6: values of order one
+    # S = x^4 / 4 + x^2 y^2 / 2 + y^4 / 8 + 20 x (grey; the linear term keeps g_x in bin 0)
+    gx = (x**3 + x * y**2 + 20.0) / 6.0  # dS / dx in grey / px
+    gy = (x**2 * y + y**3 / 2.0) / 6.0
+    hxx = (3 * x**2 + y**2) / 36.0
+    hxy = (2 * x * y) / 36.0
+    hyy = (x**2 + 1.5 * y**2) / 36.0
+    c = np.stack([np.full_like(x, 0.7), np.full_like(x, -0.4), np.full_like(x, 0.3)])
+    smoothed = np.full((n_frames, height, width), 128.0, dtype=np.float32)
+    frames = np.arange(2, n_frames - 2)
+    g = lambda a: np.repeat(a[None].astype(np.float32), len(frames), axis=0)  # noqa: E731
+    region = np.zeros((height, width), np.uint8)
+    region[2:-2, 2:-2] = 1
+    zeros = np.zeros((2, height, width))
+    blocks = _accumulation.accumulate_blocks(
+        smoothed,
+        g(gx),
+        g(gy),
+        frames,
+        2,
+        zeros.astype(np.int32),
+        zeros.astype(np.float32),
+        region,
+        np.array([0.0, np.pi / 2]),
+        0.0,
+        np.deg2rad(45.0),
+        1,
+        commutator=c.astype(np.float32),
+    )
+    assert np.all(np.abs(gx) > np.abs(gy))  # every sample in bin 0 (g_e = g_x)
+    value = blocks[:, 0, _accumulation.BLOCK_SUMS.index("value")]
+    term = c[0] * hxx + c[1] * hxy + c[2] * hyy
+    want = np.where(region > 0, -len(frames) * gx * term, 0.0)
+    np.testing.assert_allclose(value, want, rtol=0, atol=1e-5 * np.abs(want).max())
+    # The 3-point differences (the Hessian before) miss it by far more than that.
+    three = np.zeros_like(hxx)
+    three[:, 1:-1] = (gx[:, 2:] - gx[:, :-2]) / 2
+    assert np.abs(np.where(region > 0, three - hxx, 0)).max() > 1e-3 * np.abs(hxx).max()

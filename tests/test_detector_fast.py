@@ -18,6 +18,23 @@ from divergence import _accumulation, _fit, _masks, _resample
 PHIS = np.arange(4) * (np.pi / 4)
 
 
+def _d5(q, axis):
+    """The 5-point central difference ``(8 (q_{+1} - q_{-1}) - (q_{+2} - q_{-2})) / 12`` of the
+    2-D array q along ``axis``, zero within 2 of its ends."""
+    n = q.shape[axis]
+    out = np.zeros_like(q)
+
+    def at(m):
+        sl = [slice(None)] * 2
+        sl[axis] = slice(2 + m, n - 2 + m)
+        return q[tuple(sl)]
+
+    inner = [slice(None)] * 2
+    inner[axis] = slice(2, n - 2)
+    out[tuple(inner)] = (8 * (at(1) - at(-1)) - (at(2) - at(-2))) / 12
+    return out
+
+
 def _reference_blocks(
     smoothed,
     gx,
@@ -45,7 +62,7 @@ def _reference_blocks(
     gradient which, taken at ``x - shift``, decides the floor and the bin (default: the own);
     ``after[f]``: with it, the mean of that and the gradient ``after[f]`` at ``x + shift``.
     ``commutator``: ``(3, H, W)`` terms ``(c_xx, c_xy, c_yy)`` added to the temporal derivative
-    times the Hessian of the smoothed frame by central differences of its gradients,
+    times the Hessian of the smoothed frame by 5-point central differences of its gradients,
     ``c_xx d(g_x)/dx + c_xy (d(g_x)/dy + d(g_y)/dx) / 2 + c_yy d(g_y)/dy``."""
     n_phi = len(phis)
     height, width = region.shape
@@ -76,13 +93,14 @@ def _reference_blocks(
             xs = np.clip(xx + m * shift[0], 0, width - 1)
             st += weight * smoothed[k + m][ys, xs].astype(np.float64)
         if commutator is not None:
-            hxx = np.zeros((height, width))
-            hyy = np.zeros((height, width))
-            hxy = np.zeros((height, width))
-            hxx[:, 1:-1] = (a[:, 2:] - a[:, :-2]) / 2
-            hyy[1:-1] = (b[2:] - b[:-2]) / 2
-            hxy[1:-1, 1:-1] = ((a[2:, 1:-1] - a[:-2, 1:-1]) + (b[1:-1, 2:] - b[1:-1, :-2])) / 4
-            st += commutator[0] * hxx + commutator[1] * hxy + commutator[2] * hyy
+            # 5-point central differences, none within 2 px of the border.
+            inside = np.zeros((height, width), dtype=bool)
+            inside[2:-2, 2:-2] = True
+            hxx = _d5(a, 1)
+            hyy = _d5(b, 0)
+            hxy = (_d5(a, 0) + _d5(b, 1)) / 2
+            term = commutator[0] * hxx + commutator[1] * hxy + commutator[2] * hyy
+            st += np.where(inside, term, 0.0)
         theta = np.mod(np.arctan2(sb, sa), np.pi)  # orientation mod pi
         step = np.pi / n_phi
         nearest = np.rint(theta / step)
