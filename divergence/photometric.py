@@ -131,15 +131,21 @@ def _solve3(a, b):
 
 
 @numba.njit(inline="always", error_model="numpy")
+def _d5(a, k, y, x, dy, dx):
+    # The 5-point central difference of a[k] at (y, x) along (dy, dx).
+    return (
+        8.0 * (np.float64(a[k, y + dy, x + dx]) - np.float64(a[k, y - dy, x - dx]))
+        - (np.float64(a[k, y + 2 * dy, x + 2 * dx]) - np.float64(a[k, y - 2 * dy, x - 2 * dx]))
+    ) / 12.0
+
+
+@numba.njit(inline="always", error_model="numpy")
 def _hessian_dot(gx, gy, k, y, x, c0, c1, c2):
-    # sigma^2 A : Hess S at (y, x) of frame k, the Hessian by central differences of the
+    # sigma^2 A : Hess S at (y, x) of frame k, the Hessian by 5-point central differences of the
     # gradients (the detector's fine pass computes it the same way).
-    hxx = 0.5 * (np.float64(gx[k, y, x + 1]) - np.float64(gx[k, y, x - 1]))
-    hyy = 0.5 * (np.float64(gy[k, y + 1, x]) - np.float64(gy[k, y - 1, x]))
-    hxy = 0.25 * (
-        (np.float64(gx[k, y + 1, x]) - np.float64(gx[k, y - 1, x]))
-        + (np.float64(gy[k, y, x + 1]) - np.float64(gy[k, y, x - 1]))
-    )
+    hxx = _d5(gx, k, y, x, 0, 1)
+    hyy = _d5(gy, k, y, x, 1, 0)
+    hxy = 0.5 * (_d5(gx, k, y, x, 1, 0) + _d5(gy, k, y, x, 0, 1))
     return c0 * hxx + c1 * hxy + c2 * hyy
 
 

@@ -162,6 +162,26 @@ def test_pixel_blur_in_the_commutator_takes_out_a_fast_zoom_s_bias():
     assert rms[1.0 / 12.0] < 0.9 * rms[0.0]
 
 
+# Where the commutator's Hessian fell short (3-point differences of the gradients: the
+# response sin(k) / k): the portrait zooming at 0.015 / frame and the wall zooming at 0.005 /
+# frame under the flicker (the gain regression's commutator too), both at 0.5 grey levels;
+# coverage within 3 standard errors 0.990 and 0.987 with the 3-point Hessian.
+HESSIAN_SUBSET = [
+    ("portrait", cal.Motion("zoom", 0.015), "none"),
+    ("wall", cal.Motion("zoom", 0.005), "flicker"),
+]
+
+
+@pytest.mark.parametrize(("texture", "motion", "light"), HESSIAN_SUBSET)
+def test_calibration_targets_hold_with_the_5_point_hessian(texture, motion, light):
+    seq = cal.make_sequence(texture, motion, SETTINGS, PHIS)
+    metrics, z = cal.run_cell(seq, motion, 0.5, SETTINGS, photometric_kind=light, noise_seed=7)
+    assert metrics["n"] == z.size > 150_000
+    assert metrics["coverage_3"] >= 0.99
+    assert metrics["coverage_2"] >= 0.95
+    assert metrics["informative_fraction"] >= 0.8
+
+
 @pytest.mark.parametrize("texture", ["bark", "brick", "stone", "portrait"])
 def test_estimated_noise_is_within_15_percent_of_the_added_noise(texture):
     # Known added noise (Gaussian, then 8-bit rounding: total variance sigma^2 + 1 / 12), from 0.5

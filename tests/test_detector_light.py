@@ -89,8 +89,9 @@ def test_calibration_targets_hold_when_the_light_changes(texture, kind):
 def _gains_numpy(frames, flow, sigma, margin, commutator):
     # The regression of the module docstring stated directly: per frame pair, the samples of
     # every other pixel of every other row whose shifted sample stays inside, e with the
-    # commutator sigma^2 A : H_m added (the Hessian by central differences of the gradients),
-    # least squares on S_m [1, X, Y], then again without residuals beyond 3 robust stds.
+    # commutator sigma^2 A : H_m added (the Hessian by 5-point central differences of the
+    # gradients), least squares on S_m [1, X, Y], then again without residuals beyond 3 robust
+    # stds.
     n, h, w = frames.shape
     smoothed, gx, gy = _filters.smooth_and_gradients(frames, sigma, np.arange(n))
     smoothed, gx, gy = (a.astype(np.float64) for a in (smoothed, gx, gy))
@@ -99,11 +100,18 @@ def _gains_numpy(frames, flow, sigma, margin, commutator):
     ys, xs = ys.ravel(), xs.ravel()
     out = np.zeros((n - 1, 3))
 
+    def d5(a, k, y, x, dy, dx):
+        # The 5-point central difference (8 (a_{+1} - a_{-1}) - (a_{+2} - a_{-2})) / 12.
+        return (
+            8 * (a[k, y + dy, x + dx] - a[k, y - dy, x - dx])
+            - (a[k, y + 2 * dy, x + 2 * dx] - a[k, y - 2 * dy, x - 2 * dx])
+        ) / 12
+
     def hess(k, y, x, c):
         # c: the coefficients at the sample's unshifted pixel (where the flow is read too).
-        hxx = 0.5 * (gx[k, y, x + 1] - gx[k, y, x - 1])
-        hyy = 0.5 * (gy[k, y + 1, x] - gy[k, y - 1, x])
-        hxy = 0.25 * ((gx[k, y + 1, x] - gx[k, y - 1, x]) + (gy[k, y, x + 1] - gy[k, y, x - 1]))
+        hxx = d5(gx, k, y, x, 0, 1)
+        hyy = d5(gy, k, y, x, 1, 0)
+        hxy = 0.5 * (d5(gx, k, y, x, 1, 0) + d5(gy, k, y, x, 0, 1))
         return c[0] * hxx + c[1] * hxy + c[2] * hyy
 
     for k in range(n - 1):
