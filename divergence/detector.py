@@ -204,8 +204,13 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   :mod:`divergence.noise` (a motion-compensated 4th temporal difference along the coarse shift,
   robust spread; -2.1 % to +1.7 % of the added noise on the procedural families in every cell of
   the calibration study, +12 % at worst on the portrait zooming at 0.015 / frame at 0.5 grey),
-  an upper bound (the unshifted difference) serving the coarse pass; the value is reported as
-  ``noise_sigma_grey``.
+  an upper bound (the unshifted difference) serving the first coarse pass; the value is reported
+  as ``noise_sigma_grey``. The coarse pass then runs again with the estimate: on the upper bound
+  its gradient floor is too high, and its flow, which underestimates near the motion limit, let
+  pixels beyond it through (the portrait zooming at 0.015 / frame at 0.5 grey: informative
+  fraction 0.933 against 0.875 with the noise given, the extra pixels moving 2.0-2.5 px / frame,
+  coverage at 3 stderr 0.984; with the coarse pass again 0.877 and 0.993). It costs one coarse
+  pass, only when the noise is estimated.
 - Residual variance: ``s^2 = max(RSS / (n - p), sigma_t^2)`` (p = 6 parameters in the fine pass,
   4 in the coarse one). The residual carries what the noise
   model cannot know a priori (bin error ``|u - w| tan Delta`` times ``g . e``, linearisation error,
@@ -307,6 +312,7 @@ _PYRDOWN_NOISE_GAIN = 70.0 / 256.0
 # per pass: 1 %/frame -> 0.16 -> 0.025 %/frame after three.
 _PHOTOMETRIC_ITERATIONS = 3
 _COMMUTATOR = True
+_COARSE_AGAIN = True
 # The first fine pass (the flow from a first fine pass) uses every other central frame.
 _FINE_FLOW_STEP = 2
 # Photometric normalisation passes along that flow, after the coarse ones.
@@ -1109,6 +1115,12 @@ def _measure(
         sigma = max(noise.estimate_noise_sigma(stack, flow, margin=margin), 1e-3)
         params = replace(params, noise_sigma_grey=sigma)
         model = error_model(params, n_frames)
+        if params.coarse_to_fine and _COARSE_AGAIN:
+            # The coarse pass ran on the provisional upper bound (its gradient floor too high):
+            # again with the estimate, for the shift and the motion limit.
+            flow = _coarse_flow(stack, params, model, params.coarse_levels, half_res)
+            shift = _resample.rounded_shift(flow)
+            too_fast = _masks.faster_than(flow, params.max_image_motion_px)
     filtered = None
     if params.coarse_to_fine:
         # The flow from a first fine pass: the across-flow, errors-in-variables and commutator

@@ -385,6 +385,11 @@ class StreamingDetector:
             )
             params = replace(params, noise_sigma_grey=max(sigma, 1e-3))
             model = _det.error_model(params, n)
+            if params.coarse_to_fine and _det._COARSE_AGAIN:
+                # As the batch: the coarse pass again with the estimate.
+                flow = _det._coarse_flow(stack, params, model, params.coarse_levels, half_res)
+                shift = _resample.rounded_shift(flow)
+                too_fast = _masks.faster_than(flow, params.max_image_motion_px)
         if params.coarse_to_fine:
             # As the batch: the flow of a first fine pass on this window (shift kept).
             flow = _det._fine_flow(stack, params, model, shift, flow, self._margin)

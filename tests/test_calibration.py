@@ -182,6 +182,30 @@ def test_calibration_targets_hold_with_the_5_point_hessian(texture, motion, ligh
     assert metrics["informative_fraction"] >= 0.8
 
 
+def test_coarse_pass_again_with_the_estimated_noise(monkeypatch):
+    # With the noise unknown the coarse pass runs on an upper bound of it (a gradient floor
+    # too high); on the portrait zooming at 0.015 / frame at 0.5 grey levels its flow then let
+    # pixels beyond the motion limit (2 px / frame) through, and the cell missed the coverage
+    # target. Run again with the estimate, the shift and the motion limit are those of the
+    # noise given.
+    from divergence import detector
+
+    motion = cal.Motion("zoom", 0.015)
+    seq = cal.make_sequence("portrait", motion, SETTINGS, PHIS)
+    given, _ = cal.run_cell(seq, motion, 0.5, SETTINGS, noise_seed=7)
+    out = {}
+    for again in (False, True):
+        monkeypatch.setattr(detector, "_COARSE_AGAIN", again)
+        out[again], _ = cal.run_cell(
+            seq, motion, 0.5, SETTINGS, noise_model="estimated", noise_seed=7
+        )
+    assert out[False]["coverage_3"] < 0.99 <= out[True]["coverage_3"]
+    assert out[True]["coverage_2"] >= 0.95
+    # The informative pixels are (nearly) those of the noise given; before, 5 points more.
+    assert abs(out[True]["informative_fraction"] - given["informative_fraction"]) < 0.01
+    assert out[False]["informative_fraction"] > given["informative_fraction"] + 0.03
+
+
 @pytest.mark.parametrize("texture", ["bark", "brick", "stone", "portrait"])
 def test_estimated_noise_is_within_15_percent_of_the_added_noise(texture):
     # Known added noise (Gaussian, then 8-bit rounding: total variance sigma^2 + 1 / 12), from 0.5
