@@ -114,7 +114,18 @@ flow in place of an estimated one, say); the calibration study measures them
    ``x h = -sigma^2 grad h``), so the smoothed frames obey
    ``S_t + u . grad S = -sigma^2 A : Hess S``, a term tied to the texture and the same at every
    frame. The fine pass adds ``sigma^2 A : Hess S`` back to S_t, with A the central differences
-   of the coarse flow and the Hessian the central differences of the smoothed gradients.
+   of the coarse flow and the Hessian the 5-point central differences of the smoothed gradients,
+   ``(8 (g_{+1} - g_{-1}) - (g_{+2} - g_{-2})) / 12``: a 3-point difference ``(g_{+1} - g_{-1}) /
+   2`` has the response ``sin(k) / k`` of the exact derivative's (16 % short at 1 rad / px, where
+   the smoothed gradients' energy lies), the 5-point one ``sin(k) (4 - cos k) / (3 k)``, about
+   ``1 - k^4 / 30`` (3 % at 1 rad / px); it is exact for a brightness quartic in x and y. (For an
+   affine flow and a Gaussian blur the identity above is exact; what the 3-point Hessian missed
+   came back as a shortfall of the commutator. Measured, 3-point -> 5-point, here and in the gain
+   regression of :mod:`divergence.photometric`: coverage at 3 stderr at 0.5 grey, the portrait
+   zooming at 0.015 / frame 0.990 -> 0.993, the wall zooming at 0.005 / frame under the flicker
+   0.986 -> 0.993; noise-free brick zooming at 0.015 / frame, the bias of D without the camera
+   pixel's blur -2.2e-5 -> -1.1e-5 / frame and with it -1.0e-5 -> +1.9e-6; full calibration grid,
+   cells missing a target 10 -> 5 of 720, none that met every target misses one.)
    Measured (1 grey level), coverage at 3 stderr without and with the commutator: brick zooming
    at 0.005 / frame 0.944 -> 0.986, at 0.015 / frame 0.878 -> 0.946; bark 0.995 -> 0.999. The
    camera's own blur adds its second moment to sigma^2 (the camera pixel's blur, step 11). A is
@@ -184,7 +195,12 @@ flow in place of an estimated one, say); the calibration study measures them
    at 0.015 / frame, noise-free, rms error of D 1.41e-4 -> 1.13e-4 / frame (bias -2.3e-5 ->
    -1.2e-5); full calibration grid, cells missing a target 16 -> 12 (brick zooming at 0.015 /
    frame at 0.5 grey: coverage at 3 stderr 0.980 -> 0.991), none that meets every target without
-   it misses one with it.
+   it misses one with it (these with the 3-point Hessian, which the extra blur partly made up
+   for). With the 5-point Hessian of step 8 that cell meets the target either way (0.998
+   without, 0.997 with the pixel's blur, noise seed 7), and the noise-free error of D is least
+   near the derived 1 / 12: brick zooming at 0.015 / frame, rms 1.10e-4, 0.996e-4, 0.943e-4,
+   0.952e-4 / frame at 0, 1 / 24, 1 / 12, 1 / 8 px^2 (bias -1.1e-5, -4.5e-6, +1.9e-6,
+   +8.3e-6), bark 4.66e-5, 4.44e-5, 4.36e-5, 4.45e-5.
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -244,9 +260,18 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   frame: 2.07, 2.48, 2.58), as the smoothing does not commute with a non-translational motion
   (``d/dk (h * I) = -u . grad S - sigma^2 A : Hess S`` for an affine flow with gradient A), and
   with the 2 x 2 pooling (pool 1: 1.30 -> 1.02). Both are modelled: the commutator (step 8, with
-  the camera pixel's blur, step 11) and the block offset moments (step 4). Not modelled: blur
-  beyond its second moment, the linearisation about the integer shift, and a divergence that
-  changes during the sequence (docs/detector.md, calibration).
+  the camera pixel's blur, step 11) and the block offset moments (step 4). Not modelled: the
+  linearisation about the integer shift, blur beyond its second moment (for the Gaussian the
+  commutator is exact for an affine flow; the pixel's box adds a term about ``k^2 / 40`` of its
+  own, which is 1 / 12 of sigma^2), a flow that changes during the sequence, and the sensor's
+  clipping (docs/detector.md, calibration). A flow that changes during the sequence is the
+  approach's: with a constant forward speed the flow at a pixel grows by ``D^2 (x - x_c)`` per
+  frame, while the texture that carries the samples moves across the window, so the window's
+  fit reads the growth in time as a slope in space. Measured on an exact approach to a plane
+  (0.35 m, 3 mm / frame, bark, 1 grey level): coverage at 3 stderr 0.643 and median relative
+  error 6.3 %, against 1.000 and 0.7 % for a zoom at the same mean D whose flow does not change;
+  the exact change of the flow subtracted from the samples' y gives 1.000 and 0.7 % again
+  (docs/detector.md).
 - Data sufficiency: a window and direction is information only with at least
   ``n_min = min_independent_samples * C`` samples (``min_independent_samples`` independent ones),
   and only if the window is not one-sided: the centroid of the part of the window where samples
