@@ -69,6 +69,8 @@ def _accumulate_blocks_kernel(
     noise_grad2,
     commutator,
     use_commutator,
+    clipped,
+    use_clipped,
     out,
 ):
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
@@ -112,6 +114,10 @@ def _accumulate_blocks_kernel(
     flat_gx = gx.reshape(height * n_grad * width)
     flat_gy = gy.reshape(height * n_grad * width)
     grad_stride = n_grad * width
+    # The clipped mask's row for the current frame: the region less the samples whose stencil
+    # touches a pixel near a clipped one (use_clipped), else the region itself.
+    reg_f = np.empty(width, dtype=np.uint8)
+    flat_clip = clipped.reshape(clipped.size)
     sel_a = np.empty(width, dtype=f32)
     sel_b = np.empty(width, dtype=f32)
     cf = cos_phi.astype(f32)
@@ -177,6 +183,22 @@ def _accumulate_blocks_kernel(
                         sel_b[x] = (sel_b[x] + next_y[next_offsets[x]]) * f32(0.5)
                 sa = sel_a
                 sb = sel_b
+            rg = reg
+            if use_clipped:
+                # The sensor clipped: a sample whose stencil's samples (frames k - half .. k +
+                # half at x + m shift) lie near a clipped pixel is not brightness-constancy data.
+                base = y * row_stride + k * width
+                for x in range(width):
+                    reg_f[x] = reg[x] if flat_clip[base + x] == 0 else np.uint8(0)
+                for i in range(4):
+                    m = i - 2 if i < 2 else i - 1
+                    if half == 1 and (m == -2 or m == 2):
+                        continue
+                    cm = flat_clip[(k + m) * width :]
+                    o = offsets[i]
+                    for x in range(width):
+                        reg_f[x] = reg_f[x] if cm[o[x]] == 0 else np.uint8(0)
+                rg = reg_f
             # Temporal derivative, 5-frame (half = 2) or 3-frame stencil, of the shifted frames.
             if half == 2:
                 s_m2 = flat[(k - 2) * width :]
@@ -246,7 +268,7 @@ def _accumulate_blocks_kernel(
                     v3 = p3 * p3
                     bst = max(max(max(v0, v1), v2), v3)
                     mag2 = ax * ax + bx * bx
-                    ok = (reg[x] != 0) & (mag2 >= floor2_32) & (bst >= cos2_32 * mag2)
+                    ok = (rg[x] != 0) & (mag2 >= floor2_32) & (bst >= cos2_32 * mag2)
                     j = f32(3.0)
                     j = f32(2.0) if v2 == bst else j
                     j = f32(1.0) if v1 == bst else j
@@ -268,7 +290,7 @@ def _accumulate_blocks_kernel(
                         best[x] = max(best[x], vj[x])
                 for x in range(width):
                     mag2 = sa[x] * sa[x] + sb[x] * sb[x]
-                    ok = (reg[x] != 0) & (mag2 >= floor2_32) & (best[x] >= cos2_32 * mag2)
+                    ok = (rg[x] != 0) & (mag2 >= floor2_32) & (best[x] >= cos2_32 * mag2)
                     keep[x] = f32(n_phi) if ok else f32(-1.0)
                 for jj in range(n_phi):
                     j = n_phi - 1 - jj
@@ -409,6 +431,7 @@ def accumulate_blocks(
     gradient_index: np.ndarray | None = None,
     select_index: np.ndarray | None = None,
     select_next: np.ndarray | None = None,
+    clipped: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sums over frames and ``pool x pool`` pixel blocks of the brightness-constancy products.
 
@@ -437,6 +460,9 @@ def accumulate_blocks(
     Hessian by 5-point central differences of the gradients in x and y,
     ``(8 (a_{+1} - a_{-1}) - (a_{+2} - a_{-2})) / 12`` (rows and columns +- 2 must exist wherever
     ``region`` is set: none is added within 2 px of the border); None: no correction.
+    ``clipped``: ``(N, H, W)`` uint8 (``(H, N, W)`` with ``rows_first``), 1 at the pixels near a
+    clipped one in each frame: a sample of frame k at x is dropped when frame ``k + m`` is 1 at
+    ``x + m shift`` for any m of the stencil (m = 0 included); None: none is dropped.
     """
     if pool not in (1, 2):
         raise ValueError(f"pool must be 1 or 2, got {pool!r}")
@@ -445,6 +471,13 @@ def accumulate_blocks(
         smoothed, gx, gy = (
             np.ascontiguousarray(np.asarray(a, dtype=f32).transpose(1, 0, 2))
             for a in (smoothed, gx, gy)
+        )
+        if clipped is not None:
+            clipped = np.asarray(clipped).transpose(1, 0, 2)
+    if clipped is not None and np.shape(clipped) != smoothed.shape:
+        raise ValueError(
+            f"clipped must have the smoothed frames' shape {smoothed.shape}, got "
+            f"{np.shape(clipped)}"
         )
     n_all = smoothed.shape[1]
     height, n_grad, width = gx.shape
@@ -501,6 +534,10 @@ def accumulate_blocks(
         if commutator is None
         else np.ascontiguousarray(commutator, dtype=f32),
         commutator is not None,
+        np.zeros((1, 1, 1), dtype=np.uint8)
+        if clipped is None
+        else np.ascontiguousarray(clipped, dtype=np.uint8),
+        clipped is not None,
         out,
     )
     return out

@@ -368,8 +368,13 @@ class DetectorParams:
     # [-] divide out a measured brightness gain per frame, affine over the image
     # (divergence.photometric: exposure changes, flicker, drifting light)
     photometric_normalisation: bool = False
+    # [-] with 8-bit frames, drop the samples whose stencil lies within the filters' radius of a
+    # pixel at 0 or 255 (the sensor clipped there: brightness constancy does not hold)
+    drop_clipped: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.drop_clipped, bool | np.bool_):
+            raise ValueError(f"drop_clipped must be True or False, got {self.drop_clipped!r}")
         if not isinstance(self.n_directions, int | np.integer) or self.n_directions < 2:
             raise ValueError(f"n_directions must be an integer >= 2, got {self.n_directions!r}")
         if self.noise_sigma_grey is not None and (
@@ -431,8 +436,9 @@ class DetectorParams:
 # ----------------------------------------------------------------------------- validation
 
 
-def check_frames(frames: object) -> np.ndarray:
-    """Return frames as a float32 ``(N, H, W)`` array or raise ValueError saying why not."""
+def _frames_array(frames: object) -> np.ndarray:
+    """The frames as one ``(N, H, W)`` array of their own dtype (a sequence stacked), checked
+    for shape and dtype; ValueError saying why not."""
     if isinstance(frames, np.ndarray):
         arr = frames
     else:
@@ -463,12 +469,35 @@ def check_frames(frames: object) -> np.ndarray:
         )
     if arr.dtype != np.uint8 and not np.issubdtype(arr.dtype, np.floating):
         raise ValueError(f"frames must be uint8 or floating point, got dtype {arr.dtype}")
+    return arr
+
+
+def check_frames(frames: object) -> np.ndarray:
+    """Return frames as a float32 ``(N, H, W)`` array or raise ValueError saying why not."""
+    arr = _frames_array(frames)
     with np.errstate(over="ignore"):  # beyond float32's range: infinite, refused just below
         stack = np.ascontiguousarray(arr, dtype=np.float32)
     # Checked after the conversion: a value beyond float32's range is infinite for the detector.
     if arr.dtype != np.uint8 and not _masks.all_finite(stack):
         raise ValueError("frames must be finite, got NaN or infinite pixels (or beyond float32)")
     return stack
+
+
+def clipped_mask(raw: np.ndarray, sigma_px: float, pyramid_level: int = 0) -> np.ndarray | None:
+    """``(H', N, W')`` uint8 (rows-first, at the working level), 1 within the filters' radius
+    ``ceil(3 sigma_px)`` of a pixel the sensor clipped (0 or 255 in 8-bit frames ``raw``
+    ``(N, H, W)``), or None: float frames (no known range) or nothing clipped. A pyrDown level
+    carries a clipped pixel to every output pixel whose 5-tap support holds it."""
+    if raw.dtype != np.uint8:
+        return None
+    mask = ((raw == 0) | (raw == 255)).astype(np.uint8)
+    if not mask.any():
+        return None
+    for _ in range(pyramid_level):
+        mask = np.stack([cv2.dilate(m, np.ones((5, 5), np.uint8))[::2, ::2] for m in mask])
+    radius = max(1, int(np.ceil(3.0 * sigma_px)))
+    box = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    return np.ascontiguousarray(np.stack([cv2.dilate(m, box) for m in mask], axis=1))
 
 
 def check_intrinsics(intrinsics: object, height: int, width: int) -> np.ndarray:
@@ -628,6 +657,7 @@ def _accumulate(
     noise_gradient_sigma: float = 0.0,
     commutator: bool = False,
     filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    clipped: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
@@ -641,7 +671,8 @@ def _accumulate(
     :data:`divergence._accumulation.BLOCK_SUMS` (``g_e^2, g_e y, y^2, n, g_e g_p, g_p^2, g_p y``
     and their offset moments, with ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t``, module
     docstring step 3) and the sampling region ``(H, W)`` uint8 (1 where samples can exist: away
-    from the border, shifted samples inside the frame).
+    from the border, shifted samples inside the frame). ``clipped``: ``(H, N, W)`` uint8, 1 near a
+    clipped pixel (:func:`clipped_mask`), or None.
     """
     n_frames, height, width = raw.shape
     half = temporal_stencil(n_frames) // 2
@@ -679,6 +710,7 @@ def _accumulate(
         gradient_index=own,
         select_index=select,
         select_next=after,
+        clipped=clipped,
     )
     return blocks, region
 
@@ -734,6 +766,7 @@ def _accumulate_filtered(
     gradient_index: np.ndarray | None = None,
     select_index: np.ndarray | None = None,
     select_next: np.ndarray | None = None,
+    clipped: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`_accumulate`'s sums from frames already filtered (rows-first ``(H, N, W)`` smoothed,
     ``(H, F, W)`` gradients at the central frames ``frames``): the per-frame step that
@@ -762,6 +795,7 @@ def _accumulate_filtered(
         gradient_index=gradient_index,
         select_index=select_index,
         select_next=select_next,
+        clipped=clipped,
     )
 
 
@@ -978,6 +1012,7 @@ def _fine_flow(
     margin: int,
     pool: int = 2,
     filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    clipped: np.ndarray | None = None,
 ) -> np.ndarray:
     """The flow ``(2, H, W)`` px / frame of a first fine pass (step 10 of the module docstring):
     the fine accumulation of every other central frame along ``shift`` and the coarse ``flow``,
@@ -998,6 +1033,7 @@ def _fine_flow(
         noise_gradient_sigma=model.sigma_grad,
         commutator=_COMMUTATOR,
         filtered=filtered,
+        clipped=clipped,
     )
     # Half the central frames: the data-sufficiency count scaled alike, so that a window has
     # enough data here where it would with all frames at the same density of samples.
@@ -1074,6 +1110,7 @@ def _measure(
     n_frames: int,
     half_res: np.ndarray | None = None,
     estimate_noise: bool = False,
+    clipped: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float]:
     """Coarse passes, shift, fine pass at the working level: (D, stderr, enough, too_fast, the
     noise std used by the fine pass, the largest measured gain rate |g_0| in 1 / frame, 0 without
@@ -1117,7 +1154,9 @@ def _measure(
             # The gain along the fine pass's flow, its commutator taken out (the flow from a
             # first fine pass; the coarse flow's error reads as a gain: divergence.photometric).
             for _ in range(_PHOTOMETRIC_FINE_ITERATIONS):
-                refined = _fine_flow(stack, params, model, shift, flow, margin, fine_pool)
+                refined = _fine_flow(
+                    stack, params, model, shift, flow, margin, fine_pool, clipped=clipped
+                )
                 half_res = _pyr_down(stack)
                 stack, more, scale = photometric.normalise(
                     stack,
@@ -1152,7 +1191,7 @@ def _measure(
         # terms take the flow of a first fine pass; the shift (and so the sampling region) stays
         # the coarse one. Both passes read the same filtered frames.
         filtered = _filter_all(stack, params)
-        flow = _fine_flow(stack, params, model, shift, flow, margin, fine_pool, filtered)
+        flow = _fine_flow(stack, params, model, shift, flow, margin, fine_pool, filtered, clipped)
     blocks, region = _accumulate(
         stack,
         params,
@@ -1164,6 +1203,7 @@ def _measure(
         noise_gradient_sigma=model.sigma_grad,
         commutator=_COMMUTATOR and flow is not None,
         filtered=filtered,
+        clipped=clipped,
     )
     fit = _fit_directions(
         blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")
@@ -1240,7 +1280,8 @@ def detect(
         raise ValueError(f"params must be a DetectorParams, got {type(params).__name__}")
     if not isinstance(levels, HazardLevels):
         raise ValueError(f"levels must be a HazardLevels, got {type(levels).__name__}")
-    stack = check_frames(frames)
+    raw = _frames_array(frames)
+    stack = check_frames(raw)
     n_frames, height, width = stack.shape
     check_intrinsics(intrinsics, height, width)
     _, d_caution = levels.thresholds_per_frame(speed_m_per_frame)
@@ -1292,8 +1333,13 @@ def detect(
             f"to max_image_motion_px = {params.max_image_motion_px} px / frame (take frames closer "
             "in time or move slower)"
         )
+    clipped = (
+        clipped_mask(raw, params.smoothing_sigma_px, params.pyramid_level)
+        if params.drop_clipped
+        else None
+    )
     divergence, stderr, enough, too_fast, sigma, gain_rate = _measure(
-        work, level_params, n_frames, half_res, estimate_noise=estimate
+        work, level_params, n_frames, half_res, estimate_noise=estimate, clipped=clipped
     )
     level_params = replace(level_params, noise_sigma_grey=sigma)
     thresholds = derived_thresholds(

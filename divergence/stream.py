@@ -224,6 +224,8 @@ class StreamingDetector:
         self._smoothed = np.empty((self._ring, height, width), np.float32)
         self._gx = np.empty((self._ring, height, width), np.float32)
         self._gy = np.empty((self._ring, height, width), np.float32)
+        # Per frame, 1 near a pixel the sensor clipped (detector.clipped_mask), in the same ring.
+        self._clip = np.zeros((self._ring, height, width), np.uint8)
         self._sums: np.ndarray | None = None  # block sums over the central frames below
         self._sums_central: tuple[int, int] | None = None  # (first, last) central frames summed
         self._flow_first: int | None = None  # first frame of the window the flow came from
@@ -254,6 +256,9 @@ class StreamingDetector:
         grey = self._check_frame(frame)
         if self._shape is None:
             self._start(*grey.shape)
+        clip = None
+        if self.params.drop_clipped:
+            clip = _det.clipped_mask(np.asarray(frame)[None], self.params.smoothing_sigma_px)
         i = self._n_pushed
         n = self.window
         self._raw[i % n] = grey
@@ -261,6 +266,7 @@ class StreamingDetector:
         cv2.pyrDown(grey, dst=self._half_res[i % n])
         self._half_res[i % n + n] = self._half_res[i % n]
         r = i % self._ring
+        self._clip[r] = 0 if clip is None else clip[:, 0]
         smoothed, gx, gy = (a[r : r + 1] for a in (self._smoothed, self._gx, self._gy))
         # The batch's filter, frame by frame (each frame is filtered alone there too).
         _filters.smooth_and_gradients(
@@ -392,7 +398,15 @@ class StreamingDetector:
                 too_fast = _masks.faster_than(flow, params.max_image_motion_px)
         if params.coarse_to_fine:
             # As the batch: the flow of a first fine pass on this window (shift kept).
-            flow = _det._fine_flow(stack, params, model, shift, flow, self._margin)
+            flow = _det._fine_flow(
+                stack,
+                params,
+                model,
+                shift,
+                flow,
+                self._margin,
+                clipped=self._clipped(range(first, first + n)),
+            )
             if _det._COMMUTATOR:
                 commutator = _det._commutator_terms(
                     flow, _det.commutator_sigma_px(params), params.window_px
@@ -417,6 +431,12 @@ class StreamingDetector:
         self._sums_central = (first + central.start, first + central.stop - 1)
         self._sums = self._contribution(*self._sums_central)
         self._flow_first = first
+
+    def _clipped(self, frames: range) -> np.ndarray | None:
+        """The clipped masks of stream frames ``frames``, rows-first ``(H, F, W)``, or None
+        where none is set (as the batch's :func:`divergence.detector.clipped_mask`)."""
+        masks = np.stack([self._clip[k % self._ring] for k in frames], axis=1)
+        return masks if masks.any() else None
 
     def _contribution(self, k0: int, k1: int) -> np.ndarray:
         """Block sums of the central frames k0..k1 (stream indices) under the held flow."""
@@ -447,6 +467,7 @@ class StreamingDetector:
             gradient_index=own,
             select_index=select,
             select_next=after,
+            clipped=self._clipped(range(k0 - half, k1 + half + 1)),
         )
 
     def _update_sums(self, first: int) -> None:

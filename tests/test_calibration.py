@@ -187,23 +187,48 @@ def test_coarse_pass_again_with_the_estimated_noise(monkeypatch):
     # too high); on the portrait zooming at 0.015 / frame at 0.5 grey levels its flow then let
     # pixels beyond the motion limit (2 px / frame) through, and the cell missed the coverage
     # target. Run again with the estimate, the shift and the motion limit are those of the
-    # noise given.
+    # noise given. (The clipped samples kept, as before they were dropped: the cause alone.)
     from divergence import detector
 
     motion = cal.Motion("zoom", 0.015)
     seq = cal.make_sequence("portrait", motion, SETTINGS, PHIS)
-    given, _ = cal.run_cell(seq, motion, 0.5, SETTINGS, noise_seed=7)
+    keep = DetectorParams(drop_clipped=False)
+    given, _ = cal.run_cell(seq, motion, 0.5, SETTINGS, params=keep, noise_seed=7)
     out = {}
     for again in (False, True):
         monkeypatch.setattr(detector, "_COARSE_AGAIN", again)
         out[again], _ = cal.run_cell(
-            seq, motion, 0.5, SETTINGS, noise_model="estimated", noise_seed=7
+            seq, motion, 0.5, SETTINGS, noise_model="estimated", params=keep, noise_seed=7
         )
     assert out[False]["coverage_3"] < 0.99 <= out[True]["coverage_3"]
     assert out[True]["coverage_2"] >= 0.95
     # The informative pixels are (nearly) those of the noise given; before, 5 points more.
     assert abs(out[True]["informative_fraction"] - given["informative_fraction"]) < 0.01
     assert out[False]["informative_fraction"] > given["informative_fraction"] + 0.03
+
+
+def test_clipped_samples_dropped_hold_the_portrait_under_a_gain():
+    # The portrait zooming at 0.005 / frame under a 1 %/frame gain, 0.5 grey levels: the gain
+    # takes its highlights past 255 (3 % of the pixels clipped in some frame), where brightness
+    # constancy does not hold. Kept, those samples break the coverage target; dropped
+    # (DetectorParams.drop_clipped, the default for 8-bit frames), the cell meets it, with as
+    # many informative pixels.
+    motion = cal.Motion("zoom", 0.005)
+    seq = cal.make_sequence("portrait", motion, SETTINGS, PHIS)
+    out = {}
+    for drop in (False, True):
+        out[drop], _ = cal.run_cell(
+            seq,
+            motion,
+            0.5,
+            SETTINGS,
+            photometric_kind="gain",
+            params=DetectorParams(drop_clipped=drop),
+            noise_seed=7,
+        )
+    assert out[False]["coverage_3"] < 0.99 <= out[True]["coverage_3"]
+    assert out[True]["coverage_2"] >= 0.95
+    assert out[True]["informative_fraction"] >= out[False]["informative_fraction"] - 0.01
 
 
 @pytest.mark.parametrize("texture", ["bark", "brick", "stone", "portrait"])

@@ -456,3 +456,61 @@ def test_commutator_hessian_is_exact_on_quartic_brightness():
     three = np.zeros_like(hxx)
     three[:, 1:-1] = (gx[:, 2:] - gx[:, :-2]) / 2
     assert np.abs(np.where(region > 0, three - hxx, 0)).max() > 1e-3 * np.abs(hxx).max()
+
+
+def test_clipped_samples_are_those_whose_stencil_touches_the_mask():
+    # A mask constant over the frames: a sample of frame k at x is dropped when the mask is set
+    # at x + m shift for a stencil offset m (m = -2 .. 2), which is the same as a sampling region
+    # without those pixels. Known in closed form; with a mask that is all zero nothing changes.
+    from divergence import _accumulation
+
+    rng = np.random.default_rng(3)
+    n_frames, height, width = 7, 23, 31
+    smoothed = rng.normal(128.0, 30.0, (n_frames, height, width)).astype(np.float32)
+    frames = np.arange(2, n_frames - 2)
+    gx = rng.normal(0.0, 4.0, (len(frames), height, width)).astype(np.float32)
+    gy = rng.normal(0.0, 4.0, (len(frames), height, width)).astype(np.float32)
+    shift = rng.integers(-1, 2, (2, height, width)).astype(np.int32)
+    flow = (shift + rng.uniform(-0.5, 0.5, (2, height, width))).astype(np.float32)
+    region = np.zeros((height, width), np.uint8)
+    region[4:-4, 4:-4] = 1
+    mask = (rng.uniform(size=(height, width)) < 0.05).astype(np.uint8)
+    args = (smoothed, gx, gy, frames, 2, shift, flow, region, np.arange(4) * np.pi / 4, 3.0)
+    tol = np.deg2rad(22.5)
+    got = _accumulation.accumulate_blocks(
+        *args, tol, 2, clipped=np.repeat(mask[None], n_frames, axis=0)
+    )
+    yy, xx = np.mgrid[0:height, 0:width]
+    touched = np.zeros((height, width), bool)
+    for m in range(-2, 3):
+        touched |= mask[
+            np.clip(yy + m * shift[1], 0, height - 1), np.clip(xx + m * shift[0], 0, width - 1)
+        ].astype(bool)
+    assert 0.1 < (touched & (region > 0)).sum() / region.sum() < 0.6
+    fewer = np.where(touched, 0, region).astype(np.uint8)
+    want = _accumulation.accumulate_blocks(*args[:7], fewer, *args[8:], tol, 2)
+    np.testing.assert_array_equal(got, want)
+    none = _accumulation.accumulate_blocks(
+        *args, tol, 2, clipped=np.zeros((n_frames, height, width), np.uint8)
+    )
+    np.testing.assert_array_equal(none, _accumulation.accumulate_blocks(*args, tol, 2))
+    with pytest.raises(ValueError, match="clipped must have"):
+        _accumulation.accumulate_blocks(*args, tol, 2, clipped=mask[None])
+
+
+def test_clipped_mask_marks_the_filters_reach_of_clipped_pixels():
+    from divergence.detector import clipped_mask
+
+    frames = np.full((3, 20, 30), 100, np.uint8)
+    assert clipped_mask(frames, 1.0) is None  # nothing clipped
+    assert clipped_mask(frames.astype(np.float32), 1.0) is None  # float: no known range
+    frames[1, 10, 12] = 255
+    frames[2, 0, 0] = 0
+    mask = clipped_mask(frames, 1.0)
+    assert mask.shape == (20, 3, 30) and mask.dtype == np.uint8  # rows-first
+    want = np.zeros((3, 20, 30), np.uint8)
+    want[1, 7:14, 9:16] = 1  # radius ceil(3 sigma) = 3 about (10, 12)
+    want[2, 0:4, 0:4] = 1
+    np.testing.assert_array_equal(mask.transpose(1, 0, 2), want)
+    with pytest.raises(ValueError, match="drop_clipped"):
+        DetectorParams(drop_clipped=1)

@@ -62,6 +62,9 @@ def _held_flow_reference(frames, stream, levels, speed):
         det_mod._border_margin(params),
         noise_gradient_sigma=model.sigma_grad,
         commutator=det_mod._COMMUTATOR and params.coarse_to_fine,
+        clipped=det_mod.clipped_mask(np.asarray(frames), params.smoothing_sigma_px)
+        if params.drop_clipped
+        else None,
     )
     fit = det_mod._fit_directions(
         blocks, region, params, model, params.window_px, pool=2, outputs=("d", "d_se")
@@ -107,6 +110,15 @@ def test_stream_equals_batch_with_the_noise_estimated_from_the_frames(approach):
     noisy = approach["frames"] + np.random.default_rng(1).normal(0, 1.5, approach["frames"].shape)
     params = DetectorParams(noise_sigma_grey=None)
     _check_stream_equals_batch(noisy.astype(np.float32), approach["K"], 12, 1, 5, params)
+
+
+def test_stream_equals_batch_with_clipped_pixels(approach):
+    # 8-bit frames whose brightest parts the sensor clipped (0 and 255): both drop the samples
+    # near them, the batch from its window's frames, the stream from each frame as it came.
+    frames = np.clip(1.6 * (approach["frames"] - 128.0) + 128.0 + 0.5, 0, 255).astype(np.uint8)
+    clipped = (frames == 0) | (frames == 255)
+    assert 0.005 < clipped.mean() < 0.2
+    _check_stream_equals_batch(frames, approach["K"], 12, 3, 6)
 
 
 @pytest.mark.slow
