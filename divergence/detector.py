@@ -12,10 +12,11 @@ docs/detector.md): the derivative-of-Gaussian gradients and the 5-frame temporal
 1), the integer-shift coarse-to-fine (2), the estimated across-flow (3), the accumulated moments
 and the block offset moments (4), the window-affine across-flow (5), the errors-in-variables
 correction (6), the photometric normalisation (7), the smoothing / motion commutator (8), the
-selection by the neighbouring frames' gradient (9), the flow from a first fine pass (10) and the
-camera pixel's blur (11). A measurement "X -> Y" is an ablation: the detector without the
-refinement named, then with it, on the sequences named, unless the step says otherwise (an exact
-flow in place of an estimated one, say); the calibration study measures them
+selection by the neighbouring frames' gradient (9), the flow from a first fine pass (10), the
+camera pixel's blur (11) and the clipped samples dropped (12). A measurement "X -> Y" is an
+ablation: the detector without the refinement named, then with it, on the sequences named,
+unless the step says otherwise (an exact flow in place of an estimated one, say); the
+calibration study measures them
 (``python -m divergence.calibration [--full]``, docs/detector.md).
 
 1. Derivative-of-Gaussian gradients and the 5-frame temporal stencil. Each frame ``I_k`` is
@@ -202,6 +203,20 @@ flow in place of an estimated one, say); the calibration study measures them
    0.952e-4 / frame at 0, 1 / 24, 1 / 12, 1 / 8 px^2 (bias -1.1e-5, -4.5e-6, +1.9e-6,
    +8.3e-6), bark 4.66e-5, 4.44e-5, 4.36e-5, 4.45e-5.
 
+12. The clipped samples dropped. An 8-bit sensor clips at 0 and 255: there the brightness is not
+   the scene's, brightness constancy does not hold, and no gain normalisation restores it (a
+   1 %/frame gain takes the portrait photograph's highlights past 255: 3.2 % of its pixels
+   clipped in some frame). With 8-bit frames (``drop_clipped``, default on) a sample of frame k
+   at x is dropped when, for a stencil offset m, frame k + m has a clipped pixel within the
+   filters' radius ``ceil(3 sigma)`` of ``x + m s`` (the smoothed value and the gradients there
+   see it; :func:`clipped_mask`); the coarse pass, which only places the shift, keeps them.
+   Float frames have no known range and keep every sample. Measured (calibration study, 0.5
+   grey): the portrait zooming at 0.005 / frame under the gain, coverage at 3 stderr 0.989 ->
+   0.997, at 0.015 / frame without a gain 0.993 -> 0.997; full grid, cells missing a target 4 ->
+   2 of 720, none down by more than 0.0003; the cost: informative pixels on the portrait at 4 grey
+   levels, where the noise itself clips, 2.3 points (median) and 6.4 at worst, at most 0.6 on the
+   procedural families.
+
 Error model and the a-priori thresholds
 ---------------------------------------
 Assumption: each frame carries independent Gaussian noise of ``noise_sigma_grey`` grey levels per
@@ -263,15 +278,15 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   the camera pixel's blur, step 11) and the block offset moments (step 4). Not modelled: the
   linearisation about the integer shift, blur beyond its second moment (for the Gaussian the
   commutator is exact for an affine flow; the pixel's box adds a term about ``k^2 / 40`` of its
-  own, which is 1 / 12 of sigma^2), a flow that changes during the sequence, and the sensor's
-  clipping (docs/detector.md, calibration). A flow that changes during the sequence is the
-  approach's: with a constant forward speed the flow at a pixel grows by ``D^2 (x - x_c)`` per
-  frame, while the texture that carries the samples moves across the window, so the window's
-  fit reads the growth in time as a slope in space. Measured on an exact approach to a plane
-  (0.35 m, 3 mm / frame, bark, 1 grey level): coverage at 3 stderr 0.643 and median relative
-  error 6.3 %, against 1.000 and 0.7 % for a zoom at the same mean D whose flow does not change;
-  the exact change of the flow subtracted from the samples' y gives 1.000 and 0.7 % again
-  (docs/detector.md).
+  own, which is 1 / 12 of sigma^2), a flow that changes during the sequence, and a commutator's
+  A across a motion boundary (docs/detector.md, calibration). A flow that changes during the
+  sequence is the approach's: with a constant forward speed the flow at a pixel grows by
+  ``D^2 (x - x_c)`` per frame, while the texture that carries the samples moves across the
+  window, so the window's fit reads the growth in time as a slope in space. Measured on an
+  exact approach to a plane (0.35 m, 3 mm / frame, bark, 1 grey level): coverage at 3 stderr
+  0.643 and median relative error 6.3 %, against 1.000 and 0.7 % for a zoom at the same mean D
+  whose flow does not change; the exact change of the flow subtracted from the samples' y
+  gives 1.000 and 0.7 % again (docs/detector.md).
 - Data sufficiency: a window and direction is information only with at least
   ``n_min = min_independent_samples * C`` samples (``min_independent_samples`` independent ones),
   and only if the window is not one-sided: the centroid of the part of the window where samples
