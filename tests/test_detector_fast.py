@@ -53,6 +53,7 @@ def _reference_blocks(
     select=None,
     after=None,
     commutator=None,
+    clipped=None,
 ):
     """Block sums (grid_h, n_phi, N_BLOCK_SUMS, grid_w) by the definition, in float64; ``eiv``:
     sigma_g^2 of the errors-in-variables terms ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` added per
@@ -63,7 +64,9 @@ def _reference_blocks(
     ``after[f]``: with it, the mean of that and the gradient ``after[f]`` at ``x + shift``.
     ``commutator``: ``(3, H, W)`` terms ``(c_xx, c_xy, c_yy)`` added to the temporal derivative
     times the Hessian of the smoothed frame by 5-point central differences of its gradients,
-    ``c_xx d(g_x)/dx + c_xy (d(g_x)/dy + d(g_y)/dx) / 2 + c_yy d(g_y)/dy``."""
+    ``c_xx d(g_x)/dx + c_xy (d(g_x)/dy + d(g_y)/dx) / 2 + c_yy d(g_y)/dy``. ``clipped``:
+    ``(N, H, W)``, a sample of frame k at x dropped where frame k + m is set at x + m shift for
+    any m of the stencil, 0 included."""
     n_phi = len(phis)
     height, width = region.shape
     grid_h, grid_w = -(-height // pool), -(-width // pool)
@@ -107,6 +110,11 @@ def _reference_blocks(
         off = np.abs(theta - nearest * step)
         j_of = nearest.astype(int) % n_phi
         keep = (region > 0) & (sa * sa + sb * sb >= floor**2) & (off <= tol_rad + 1e-12)
+        if clipped is not None:
+            for m in range(-half, half + 1):
+                ys = np.clip(yy + m * shift[1], 0, height - 1)
+                xs = np.clip(xx + m * shift[0], 0, width - 1)
+                keep &= clipped[k + m][ys, xs] == 0
         for j, phi in enumerate(phis):
             c, s = np.cos(phi), np.sin(phi)
             sel = keep & (j_of == j)
@@ -275,6 +283,25 @@ def test_fused_accumulation_adds_the_commutator_to_the_temporal_derivative(half,
     plain = _reference_blocks(*args, tol, 3.0, pool)
     np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
     assert not np.allclose(want[:, :, 1], plain[:, :, 1])  # the terms do change y
+    for i in range(_accumulation.N_BLOCK_SUMS if pool == 2 else 7):
+        scale = np.abs(want[:, :, i]).max()
+        np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
+
+
+@pytest.mark.parametrize(("half", "pool"), [(2, 2), (1, 1)])
+def test_fused_accumulation_drops_the_clipped_samples(half, pool):
+    height, width, n_frames = 23, 31, 2 * half + 3
+    smoothed, gx, gy, shift, flow, region = _scene(21 + half, height, width, n_frames, 1)
+    frames = np.arange(half, n_frames - half)
+    rng = np.random.default_rng(5)
+    clipped = (rng.uniform(size=(n_frames, height, width)) < 0.03).astype(np.uint8)
+    args = (smoothed, gx[: len(frames)], gy[: len(frames)], frames, half, shift, flow, region)
+    tol = np.deg2rad(22.5)
+    got = _accumulation.accumulate_blocks(*args, PHIS, 3.0, tol, pool, clipped=clipped)
+    want = _reference_blocks(*args, tol, 3.0, pool, clipped=clipped)
+    plain = _reference_blocks(*args, tol, 3.0, pool)
+    np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
+    assert 0.05 < 1 - want[:, :, 3].sum() / plain[:, :, 3].sum() < 0.5  # some, not all, dropped
     for i in range(_accumulation.N_BLOCK_SUMS if pool == 2 else 7):
         scale = np.abs(want[:, :, i]).max()
         np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
