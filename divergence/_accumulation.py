@@ -74,6 +74,8 @@ def _accumulate_blocks_kernel(
     noise_grad2,
     commutator,
     use_commutator,
+    clipped,
+    use_clipped,
     out,
 ):
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
@@ -137,6 +139,10 @@ def _accumulate_blocks_kernel(
     flat_gx = gx.reshape(height * n_grad * width)
     flat_gy = gy.reshape(height * n_grad * width)
     grad_stride = n_grad * width
+    # The clipped mask's row for the current frame: the region less the samples whose stencil
+    # touches a pixel near a clipped one (use_clipped), else the region itself.
+    reg_f = np.empty(width, dtype=np.uint8)
+    flat_clip = clipped.reshape(clipped.size)
     sel_a = np.empty(width, dtype=f32)
     sel_b = np.empty(width, dtype=f32)
     cf = cos_phi.astype(f32)
@@ -333,24 +339,49 @@ def _accumulate_blocks_kernel(
                                     flat[(k + 1) * width + offsets[2, x]]
                                     - flat[(k - 1) * width + offsets[1, x]]
                                 ) * f32(0.5)
-            if use_commutator:
+            rg = reg
+            if use_clipped:
+                # The sensor clipped: a sample whose stencil's samples (frames k - half .. k +
+                # half at x + m shift) lie near a clipped pixel is not brightness-constancy data.
+                base = y * row_stride + k * width
+                for x in range(width):
+                    reg_f[x] = reg[x] if flat_clip[base + x] == 0 else np.uint8(0)
+                for i in range(4):
+                    m = i - 2 if i < 2 else i - 1
+                    if half == 1 and (m == -2 or m == 2):
+                        continue
+                    cm = flat_clip[(k + m) * width :]
+                    o = offsets[i]
+                    for x in range(width):
+                        reg_f[x] = reg_f[x] if cm[o[x]] == 0 else np.uint8(0)
+                rg = reg_f
+            if use_commutator and 2 <= y < height - 2:
                 # Smoothing and a non-translational motion do not commute: for an affine flow
                 # with gradient A, d/dk (h * I) = -u . grad S - sigma^2 A : Hess S. The
-                # stencil's S_t gets sigma^2 A : Hess S back (A from the coarse flow, the
-                # Hessian by central differences of the smoothed gradients).
-                a_up = gx[y + 1, own_index[f]]
-                a_dn = gx[y - 1, own_index[f]]
-                b_up = gy[y + 1, own_index[f]]
-                b_dn = gy[y - 1, own_index[f]]
+                # stencil's S_t gets sigma^2 A : Hess S back (A from the flow given, the
+                # Hessian by 5-point central differences of the smoothed gradients: a 3-point
+                # difference has the response sin(k) / k of the derivative's, 5-point
+                # sin(k) (4 - cos k) / (3 k), about 1 - k^4 / 30).
+                own = own_index[f]
+                a_up = gx[y + 1, own]
+                a_dn = gx[y - 1, own]
+                a_up2 = gx[y + 2, own]
+                a_dn2 = gx[y - 2, own]
+                b_up = gy[y + 1, own]
+                b_dn = gy[y - 1, own]
+                b_up2 = gy[y + 2, own]
+                b_dn2 = gy[y - 2, own]
                 cxx = commutator[0, y]
                 cxy = commutator[1, y]
                 cyy = commutator[2, y]
                 half32 = f32(0.5)
-                quarter = f32(0.25)
-                for x in range(1, width - 1):
-                    hxx = (a[x + 1] - a[x - 1]) * half32
-                    hyy = (b_up[x] - b_dn[x]) * half32
-                    hxy = ((a_up[x] - a_dn[x]) + (b[x + 1] - b[x - 1])) * quarter
+                for x in range(2, width - 2):
+                    hxx = (a[x + 1] - a[x - 1]) * c8 - (a[x + 2] - a[x - 2]) * c1
+                    hyy = (b_up[x] - b_dn[x]) * c8 - (b_up2[x] - b_dn2[x]) * c1
+                    hxy = (
+                        ((a_up[x] - a_dn[x]) + (b[x + 1] - b[x - 1])) * c8
+                        - ((a_up2[x] - a_dn2[x]) + (b[x + 2] - b[x - 2])) * c1
+                    ) * half32
                     t[x] += cxx[x] * hxx + cxy[x] * hxy + cyy[x] * hyy
             # Bin: the direction maximising (g . e_j)^2, the nearest orientation mod pi; ties
             # go to the lowest j (the equality test sees the same float32 values).
@@ -372,7 +403,7 @@ def _accumulate_blocks_kernel(
                     v3 = p3 * p3
                     bst = max(max(max(v0, v1), v2), v3)
                     mag2 = ax * ax + bx * bx
-                    ok = (reg[x] != 0) & (mag2 >= floor2_32) & (bst >= cos2_32 * mag2)
+                    ok = (rg[x] != 0) & (mag2 >= floor2_32) & (bst >= cos2_32 * mag2)
                     j = f32(3.0)
                     j = f32(2.0) if v2 == bst else j
                     j = f32(1.0) if v1 == bst else j
@@ -394,7 +425,7 @@ def _accumulate_blocks_kernel(
                         best[x] = max(best[x], vj[x])
                 for x in range(width):
                     mag2 = sa[x] * sa[x] + sb[x] * sb[x]
-                    ok = (reg[x] != 0) & (mag2 >= floor2_32) & (best[x] >= cos2_32 * mag2)
+                    ok = (rg[x] != 0) & (mag2 >= floor2_32) & (best[x] >= cos2_32 * mag2)
                     keep[x] = f32(n_phi) if ok else f32(-1.0)
                 for jj in range(n_phi):
                     j = n_phi - 1 - jj
@@ -580,6 +611,7 @@ def accumulate_blocks(
     gradient_index: np.ndarray | None = None,
     select_index: np.ndarray | None = None,
     select_next: np.ndarray | None = None,
+    clipped: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sums over frames and ``pool x pool`` pixel blocks of the brightness-constancy products.
 
@@ -605,8 +637,12 @@ def accumulate_blocks(
     ``r = flow - shift`` (the errors-in-variables correction; 0: none).
     ``commutator``: ``(3, H, W)`` float32 ``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` (A the flow
     gradient, sigma the smoothing): ``S_t`` then gets ``+ sigma^2 A : Hess S`` per sample, the
-    Hessian by central differences of the gradients in x and y (rows y +- 1 must exist wherever
-    ``region`` is set); None: no correction.
+    Hessian by 5-point central differences of the gradients in x and y,
+    ``(8 (a_{+1} - a_{-1}) - (a_{+2} - a_{-2})) / 12`` (rows and columns +- 2 must exist wherever
+    ``region`` is set: none is added within 2 px of the border); None: no correction.
+    ``clipped``: ``(N, H, W)`` uint8 (``(H, N, W)`` with ``rows_first``), 1 at the pixels near a
+    clipped one in each frame: a sample of frame k at x is dropped when frame ``k + m`` is 1 at
+    ``x + m shift`` for any m of the stencil (m = 0 included); None: none is dropped.
     """
     if pool not in (1, 2, 4):
         raise ValueError(f"pool must be 1, 2 or 4, got {pool!r}")
@@ -615,6 +651,13 @@ def accumulate_blocks(
         smoothed, gx, gy = (
             np.ascontiguousarray(np.asarray(a, dtype=f32).transpose(1, 0, 2))
             for a in (smoothed, gx, gy)
+        )
+        if clipped is not None:
+            clipped = np.asarray(clipped).transpose(1, 0, 2)
+    if clipped is not None and np.shape(clipped) != smoothed.shape:
+        raise ValueError(
+            f"clipped must have the smoothed frames' shape {smoothed.shape}, got "
+            f"{np.shape(clipped)}"
         )
     n_all = smoothed.shape[1]
     height, n_grad, width = gx.shape
@@ -671,6 +714,10 @@ def accumulate_blocks(
         if commutator is None
         else np.ascontiguousarray(commutator, dtype=f32),
         commutator is not None,
+        np.zeros((1, 1, 1), dtype=np.uint8)
+        if clipped is None
+        else np.ascontiguousarray(clipped, dtype=np.uint8),
+        clipped is not None,
         out,
     )
     return out

@@ -12,10 +12,11 @@ docs/detector.md): the derivative-of-Gaussian gradients and the 5-frame temporal
 1), the integer-shift coarse-to-fine (2), the estimated across-flow (3), the accumulated moments
 and the block offset moments (4), the window-affine across-flow (5), the errors-in-variables
 correction (6), the photometric normalisation (7), the smoothing / motion commutator (8), the
-selection by the neighbouring frames' gradient (9), the flow from a first fine pass (10) and the
-camera pixel's blur (11). A measurement "X -> Y" is an ablation: the detector without the
-refinement named, then with it, on the sequences named, unless the step says otherwise (an exact
-flow in place of an estimated one, say); the calibration study measures them
+selection by the neighbouring frames' gradient (9), the flow from a first fine pass (10), the
+camera pixel's blur (11) and the clipped samples dropped (12). A measurement "X -> Y" is an
+ablation: the detector without the refinement named, then with it, on the sequences named,
+unless the step says otherwise (an exact flow in place of an estimated one, say); the
+calibration study measures them
 (``python -m divergence.calibration [--full]``, docs/detector.md).
 
 1. Derivative-of-Gaussian gradients and the 5-frame temporal stencil. Each frame ``I_k`` is
@@ -114,7 +115,18 @@ flow in place of an estimated one, say); the calibration study measures them
    ``x h = -sigma^2 grad h``), so the smoothed frames obey
    ``S_t + u . grad S = -sigma^2 A : Hess S``, a term tied to the texture and the same at every
    frame. The fine pass adds ``sigma^2 A : Hess S`` back to S_t, with A the central differences
-   of the coarse flow and the Hessian the central differences of the smoothed gradients.
+   of the coarse flow and the Hessian the 5-point central differences of the smoothed gradients,
+   ``(8 (g_{+1} - g_{-1}) - (g_{+2} - g_{-2})) / 12``: a 3-point difference ``(g_{+1} - g_{-1}) /
+   2`` has the response ``sin(k) / k`` of the exact derivative's (16 % short at 1 rad / px, where
+   the smoothed gradients' energy lies), the 5-point one ``sin(k) (4 - cos k) / (3 k)``, about
+   ``1 - k^4 / 30`` (3 % at 1 rad / px); it is exact for a brightness quartic in x and y. (For an
+   affine flow and a Gaussian blur the identity above is exact; what the 3-point Hessian missed
+   came back as a shortfall of the commutator. Measured, 3-point -> 5-point, here and in the gain
+   regression of :mod:`divergence.photometric`: coverage at 3 stderr at 0.5 grey, the portrait
+   zooming at 0.015 / frame 0.990 -> 0.993, the wall zooming at 0.005 / frame under the flicker
+   0.986 -> 0.993; noise-free brick zooming at 0.015 / frame, the bias of D without the camera
+   pixel's blur -2.2e-5 -> -1.1e-5 / frame and with it -1.0e-5 -> +1.9e-6; full calibration grid,
+   cells missing a target 10 -> 5 of 720, none that met every target misses one.)
    Measured (1 grey level), coverage at 3 stderr without and with the commutator: brick zooming
    at 0.005 / frame 0.944 -> 0.986, at 0.015 / frame 0.878 -> 0.946; bark 0.995 -> 0.999. The
    camera's own blur adds its second moment to sigma^2 (the camera pixel's blur, step 11). A is
@@ -183,7 +195,26 @@ flow in place of an estimated one, say); the calibration study measures them
    at 0.015 / frame, noise-free, rms error of D 1.41e-4 -> 1.13e-4 / frame (bias -2.3e-5 ->
    -1.2e-5); full calibration grid, cells missing a target 16 -> 12 (brick zooming at 0.015 /
    frame at 0.5 grey: coverage at 3 stderr 0.980 -> 0.991), none that meets every target without
-   it misses one with it.
+   it misses one with it (these with the 3-point Hessian, which the extra blur partly made up
+   for). With the 5-point Hessian of step 8 that cell meets the target either way (0.998
+   without, 0.997 with the pixel's blur, noise seed 7), and the noise-free error of D is least
+   near the derived 1 / 12: brick zooming at 0.015 / frame, rms 1.10e-4, 0.996e-4, 0.943e-4,
+   0.952e-4 / frame at 0, 1 / 24, 1 / 12, 1 / 8 px^2 (bias -1.1e-5, -4.5e-6, +1.9e-6,
+   +8.3e-6), bark 4.66e-5, 4.44e-5, 4.36e-5, 4.45e-5.
+
+12. The clipped samples dropped. An 8-bit sensor clips at 0 and 255: there the brightness is not
+   the scene's, brightness constancy does not hold, and no gain normalisation restores it (a
+   1 %/frame gain takes the portrait photograph's highlights past 255: 3.2 % of its pixels
+   clipped in some frame). With 8-bit frames (``drop_clipped``, default on) a sample of frame k
+   at x is dropped when, for a stencil offset m, frame k + m has a clipped pixel within the
+   filters' radius ``ceil(3 sigma)`` of ``x + m s`` (the smoothed value and the gradients there
+   see it; :func:`clipped_mask`); the coarse pass, which only places the shift, keeps them.
+   Float frames have no known range and keep every sample. Measured (calibration study, 0.5
+   grey): the portrait zooming at 0.005 / frame under the gain, coverage at 3 stderr 0.989 ->
+   0.997, at 0.015 / frame without a gain 0.993 -> 0.997; full grid, cells missing a target 4 ->
+   2 of 720, none down by more than 0.0003; the cost: informative pixels on the portrait at 4 grey
+   levels, where the noise itself clips, 2.3 points (median) and 6.4 at worst, at most 0.6 on the
+   procedural families.
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -203,8 +234,13 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   :mod:`divergence.noise` (a motion-compensated 4th temporal difference along the coarse shift,
   robust spread; -2.1 % to +1.7 % of the added noise on the procedural families in every cell of
   the calibration study, +12 % at worst on the portrait zooming at 0.015 / frame at 0.5 grey),
-  an upper bound (the unshifted difference) serving the coarse pass; the value is reported as
-  ``noise_sigma_grey``.
+  an upper bound (the unshifted difference) serving the first coarse pass; the value is reported
+  as ``noise_sigma_grey``. The coarse pass then runs again with the estimate: on the upper bound
+  its gradient floor is too high, and its flow, which underestimates near the motion limit, let
+  pixels beyond it through (the portrait zooming at 0.015 / frame at 0.5 grey: informative
+  fraction 0.933 against 0.875 with the noise given, the extra pixels moving 2.0-2.5 px / frame,
+  coverage at 3 stderr 0.984; with the coarse pass again 0.877 and 0.993). It costs one coarse
+  pass, only when the noise is estimated.
 - Residual variance: ``s^2 = max(RSS / (n - p), sigma_t^2)`` (p = 6 parameters in the fine pass,
   4 in the coarse one). The residual carries what the noise
   model cannot know a priori (bin error ``|u - w| tan Delta`` times ``g . e``, linearisation error,
@@ -238,9 +274,18 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   frame: 2.07, 2.48, 2.58), as the smoothing does not commute with a non-translational motion
   (``d/dk (h * I) = -u . grad S - sigma^2 A : Hess S`` for an affine flow with gradient A), and
   with the 2 x 2 pooling (pool 1: 1.30 -> 1.02). Both are modelled: the commutator (step 8, with
-  the camera pixel's blur, step 11) and the block offset moments (step 4). Not modelled: blur
-  beyond its second moment, the linearisation about the integer shift, and a divergence that
-  changes during the sequence (docs/detector.md, calibration).
+  the camera pixel's blur, step 11) and the block offset moments (step 4). Not modelled: the
+  linearisation about the integer shift, blur beyond its second moment (for the Gaussian the
+  commutator is exact for an affine flow; the pixel's box adds a term about ``k^2 / 40`` of its
+  own, which is 1 / 12 of sigma^2), a flow that changes during the sequence, and a commutator's
+  A across a motion boundary (docs/detector.md, calibration). A flow that changes during the
+  sequence is the approach's: with a constant forward speed the flow at a pixel grows by
+  ``D^2 (x - x_c)`` per frame, while the texture that carries the samples moves across the
+  window, so the window's fit reads the growth in time as a slope in space. Measured on an
+  exact approach to a plane (0.35 m, 3 mm / frame, bark, 1 grey level): coverage at 3 stderr
+  0.643 and median relative error 6.3 %, against 1.000 and 0.7 % for a zoom at the same mean D
+  whose flow does not change; the exact change of the flow subtracted from the samples' y
+  gives 1.000 and 0.7 % again (docs/detector.md).
 - Data sufficiency: a window and direction is information only with at least
   ``n_min = min_independent_samples * C`` samples (``min_independent_samples`` independent ones),
   and only if the window is not one-sided: the centroid of the part of the window where samples
@@ -306,6 +351,7 @@ _PYRDOWN_NOISE_GAIN = 70.0 / 256.0
 # per pass: 1 %/frame -> 0.16 -> 0.025 %/frame after three.
 _PHOTOMETRIC_ITERATIONS = 3
 _COMMUTATOR = True
+_COARSE_AGAIN = True
 # The first fine pass (the flow from a first fine pass) uses every other central frame.
 _FINE_FLOW_STEP = 2
 # Photometric normalisation passes along that flow, after the coarse ones.
@@ -336,8 +382,13 @@ class DetectorParams:
     # [-] divide out a measured brightness gain per frame, affine over the image
     # (divergence.photometric: exposure changes, flicker, drifting light)
     photometric_normalisation: bool = False
+    # [-] with 8-bit frames, drop the samples whose stencil lies within the filters' radius of a
+    # pixel at 0 or 255 (the sensor clipped there: brightness constancy does not hold)
+    drop_clipped: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.drop_clipped, bool | np.bool_):
+            raise ValueError(f"drop_clipped must be True or False, got {self.drop_clipped!r}")
         if not isinstance(self.n_directions, int | np.integer) or self.n_directions < 2:
             raise ValueError(f"n_directions must be an integer >= 2, got {self.n_directions!r}")
         if self.noise_sigma_grey is not None and (
@@ -399,8 +450,9 @@ class DetectorParams:
 # ----------------------------------------------------------------------------- validation
 
 
-def check_frames(frames: object) -> np.ndarray:
-    """Return frames as a float32 ``(N, H, W)`` array or raise ValueError saying why not."""
+def _frames_array(frames: object) -> np.ndarray:
+    """The frames as one ``(N, H, W)`` array of their own dtype (a sequence stacked), checked
+    for shape and dtype; ValueError saying why not."""
     if isinstance(frames, np.ndarray):
         arr = frames
     else:
@@ -431,12 +483,35 @@ def check_frames(frames: object) -> np.ndarray:
         )
     if arr.dtype != np.uint8 and not np.issubdtype(arr.dtype, np.floating):
         raise ValueError(f"frames must be uint8 or floating point, got dtype {arr.dtype}")
+    return arr
+
+
+def check_frames(frames: object) -> np.ndarray:
+    """Return frames as a float32 ``(N, H, W)`` array or raise ValueError saying why not."""
+    arr = _frames_array(frames)
     with np.errstate(over="ignore"):  # beyond float32's range: infinite, refused just below
         stack = np.ascontiguousarray(arr, dtype=np.float32)
     # Checked after the conversion: a value beyond float32's range is infinite for the detector.
     if arr.dtype != np.uint8 and not _masks.all_finite(stack):
         raise ValueError("frames must be finite, got NaN or infinite pixels (or beyond float32)")
     return stack
+
+
+def clipped_mask(raw: np.ndarray, sigma_px: float, pyramid_level: int = 0) -> np.ndarray | None:
+    """``(H', N, W')`` uint8 (rows-first, at the working level), 1 within the filters' radius
+    ``ceil(3 sigma_px)`` of a pixel the sensor clipped (0 or 255 in 8-bit frames ``raw``
+    ``(N, H, W)``), or None: float frames (no known range) or nothing clipped. A pyrDown level
+    carries a clipped pixel to every output pixel whose 5-tap support holds it."""
+    if raw.dtype != np.uint8:
+        return None
+    mask = ((raw == 0) | (raw == 255)).astype(np.uint8)
+    if not mask.any():
+        return None
+    for _ in range(pyramid_level):
+        mask = np.stack([cv2.dilate(m, np.ones((5, 5), np.uint8))[::2, ::2] for m in mask])
+    radius = max(1, int(np.ceil(3.0 * sigma_px)))
+    box = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    return np.ascontiguousarray(np.stack([cv2.dilate(m, box) for m in mask], axis=1))
 
 
 def check_intrinsics(intrinsics: object, height: int, width: int) -> np.ndarray:
@@ -596,6 +671,7 @@ def _accumulate(
     noise_gradient_sigma: float = 0.0,
     commutator: bool = False,
     filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    clipped: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
@@ -609,7 +685,8 @@ def _accumulate(
     :data:`divergence._accumulation.BLOCK_SUMS` (``g_e^2, g_e y, y^2, n, g_e g_p, g_p^2, g_p y``
     and their offset moments, with ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t``, module
     docstring step 3) and the sampling region ``(H, W)`` uint8 (1 where samples can exist: away
-    from the border, shifted samples inside the frame).
+    from the border, shifted samples inside the frame). ``clipped``: ``(H, N, W)`` uint8, 1 near a
+    clipped pixel (:func:`clipped_mask`), or None.
     """
     n_frames, height, width = raw.shape
     half = temporal_stencil(n_frames) // 2
@@ -647,6 +724,7 @@ def _accumulate(
         gradient_index=own,
         select_index=select,
         select_next=after,
+        clipped=clipped,
     )
     return blocks, region
 
@@ -702,6 +780,7 @@ def _accumulate_filtered(
     gradient_index: np.ndarray | None = None,
     select_index: np.ndarray | None = None,
     select_next: np.ndarray | None = None,
+    clipped: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`_accumulate`'s sums from frames already filtered (rows-first ``(H, N, W)`` smoothed,
     ``(H, F, W)`` gradients at the central frames ``frames``): the per-frame step that
@@ -730,6 +809,7 @@ def _accumulate_filtered(
         gradient_index=gradient_index,
         select_index=select_index,
         select_next=select_next,
+        clipped=clipped,
     )
 
 
@@ -951,6 +1031,7 @@ def _fine_flow(
     margin: int,
     pool: int = 2,
     filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    clipped: np.ndarray | None = None,
 ) -> np.ndarray:
     """The flow ``(2, H, W)`` px / frame of a first fine pass (step 10 of the module docstring):
     the fine accumulation of every other central frame along ``shift`` and the coarse ``flow``,
@@ -972,6 +1053,7 @@ def _fine_flow(
         noise_gradient_sigma=model.sigma_grad,
         commutator=_COMMUTATOR,
         filtered=filtered,
+        clipped=clipped,
     )
     # Half the central frames: the data-sufficiency count scaled alike, so that a window has
     # enough data here where it would with all frames at the same density of samples.
@@ -1022,6 +1104,7 @@ def _measure(
     n_frames: int,
     half_res: np.ndarray | None = None,
     estimate_noise: bool = False,
+    clipped: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float]:
     """Coarse passes, shift, fine pass at the working level: (D, stderr, enough, too_fast, the
     noise std used by the fine pass, the largest measured gain rate |g_0| in 1 / frame, 0 without
@@ -1065,7 +1148,9 @@ def _measure(
             # The gain along the fine pass's flow, its commutator taken out (the flow from a
             # first fine pass; the coarse flow's error reads as a gain: divergence.photometric).
             for _ in range(_PHOTOMETRIC_FINE_ITERATIONS):
-                refined = _fine_flow(stack, params, model, shift, flow, margin, fine_pool)
+                refined = _fine_flow(
+                    stack, params, model, shift, flow, margin, fine_pool, clipped=clipped
+                )
                 half_res = _pyr_down(stack)
                 stack, more, scale = photometric.normalise(
                     stack,
@@ -1088,13 +1173,19 @@ def _measure(
         sigma = max(noise.estimate_noise_sigma(stack, flow, margin=margin), 1e-3)
         params = replace(params, noise_sigma_grey=sigma)
         model = error_model(params, n_frames)
+        if params.coarse_to_fine and _COARSE_AGAIN:
+            # The coarse pass ran on the provisional upper bound (its gradient floor too high):
+            # again with the estimate, for the shift and the motion limit.
+            flow = _coarse_flow(stack, params, model, params.coarse_levels, half_res)
+            shift = _resample.rounded_shift(flow)
+            too_fast = _masks.faster_than(flow, params.max_image_motion_px)
     filtered = None
     if params.coarse_to_fine:
         # The flow from a first fine pass: the across-flow, errors-in-variables and commutator
         # terms take the flow of a first fine pass; the shift (and so the sampling region) stays
         # the coarse one. Both passes read the same filtered frames.
         filtered = _filter_all(stack, params)
-        flow = _fine_flow(stack, params, model, shift, flow, margin, fine_pool, filtered)
+        flow = _fine_flow(stack, params, model, shift, flow, margin, fine_pool, filtered, clipped)
     blocks, region = _accumulate(
         stack,
         params,
@@ -1106,6 +1197,7 @@ def _measure(
         noise_gradient_sigma=model.sigma_grad,
         commutator=_COMMUTATOR and flow is not None,
         filtered=filtered,
+        clipped=clipped,
     )
     fit = _fit_directions(
         blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")
@@ -1182,7 +1274,8 @@ def detect(
         raise ValueError(f"params must be a DetectorParams, got {type(params).__name__}")
     if not isinstance(levels, HazardLevels):
         raise ValueError(f"levels must be a HazardLevels, got {type(levels).__name__}")
-    stack = check_frames(frames)
+    raw = _frames_array(frames)
+    stack = check_frames(raw)
     n_frames, height, width = stack.shape
     check_intrinsics(intrinsics, height, width)
     _, d_caution = levels.thresholds_per_frame(speed_m_per_frame)
@@ -1234,8 +1327,13 @@ def detect(
             f"to max_image_motion_px = {params.max_image_motion_px} px / frame (take frames closer "
             "in time or move slower)"
         )
+    clipped = (
+        clipped_mask(raw, params.smoothing_sigma_px, params.pyramid_level)
+        if params.drop_clipped
+        else None
+    )
     divergence, stderr, enough, too_fast, sigma, gain_rate = _measure(
-        work, level_params, n_frames, half_res, estimate_noise=estimate
+        work, level_params, n_frames, half_res, estimate_noise=estimate, clipped=clipped
     )
     level_params = replace(level_params, noise_sigma_grey=sigma)
     thresholds = derived_thresholds(

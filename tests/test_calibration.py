@@ -136,26 +136,99 @@ def test_calibration_targets_hold_where_the_coarse_flow_erred(texture, motion, n
     assert metrics["informative_fraction"] >= 0.4
 
 
-def test_pixel_blur_in_the_commutator_holds_a_fast_zoom_at_low_noise():
-    # Brick zooming at 0.015 / frame at 0.5 grey levels: the frames are area-sampled (a camera
-    # pixel), whose blur adds to the smoothing's in the commutator (the smoothing /
-    # motion commutator of divergence.detector). Without it (pixel_blur_px2=0) the cell misses
-    # the coverage target.
+def test_pixel_blur_in_the_commutator_takes_out_a_fast_zoom_s_bias():
+    # Brick zooming at 0.015 / frame, noise-free: the frames are area-sampled (a camera pixel),
+    # whose blur (1 / 12 px^2) adds to the smoothing's in the commutator (the smoothing /
+    # motion commutator of divergence.detector). Without it (pixel_blur_px2=0) the commutator
+    # falls short and D is biased low; with it the bias is a fifth of that and the rms error
+    # smaller. (Measured: bias -1.1e-5 -> +1.9e-6 / frame, rms 1.10e-4 -> 0.94e-4.)
     motion = cal.Motion("zoom", 0.015)
     seq = cal.make_sequence("brick", motion, SETTINGS, PHIS)
-    covered = {}
+    clean = np.clip(seq.frames, 0.0, 255.0).astype(np.float32)
+    bias, rms = {}, {}
     for blur in (0.0, 1.0 / 12.0):
-        metrics, _ = cal.run_cell(
+        det = detect(
+            clean,
+            seq.k_matrix,
+            speed_m_per_frame=0.003,
+            params=DetectorParams(noise_sigma_grey=0.3, pixel_blur_px2=blur),
+        )
+        inf = det.informative & seq.scored[None]
+        assert inf.mean() > 0.8 * seq.scored.mean()
+        err = det.divergence[inf] - seq.d_true[inf]
+        bias[blur], rms[blur] = err.mean(), np.sqrt(np.mean(err**2))
+    assert bias[0.0] < -5e-6  # the commutator without the pixel's blur falls short
+    assert abs(bias[1.0 / 12.0]) < 0.3 * abs(bias[0.0])
+    assert rms[1.0 / 12.0] < 0.9 * rms[0.0]
+
+
+# Where the commutator's Hessian fell short (3-point differences of the gradients: the
+# response sin(k) / k): the portrait zooming at 0.015 / frame and the wall zooming at 0.005 /
+# frame under the flicker (the gain regression's commutator too), both at 0.5 grey levels;
+# coverage within 3 standard errors 0.990 and 0.987 with the 3-point Hessian.
+HESSIAN_SUBSET = [
+    ("portrait", cal.Motion("zoom", 0.015), "none"),
+    ("wall", cal.Motion("zoom", 0.005), "flicker"),
+]
+
+
+@pytest.mark.parametrize(("texture", "motion", "light"), HESSIAN_SUBSET)
+def test_calibration_targets_hold_with_the_5_point_hessian(texture, motion, light):
+    seq = cal.make_sequence(texture, motion, SETTINGS, PHIS)
+    metrics, z = cal.run_cell(seq, motion, 0.5, SETTINGS, photometric_kind=light, noise_seed=7)
+    assert metrics["n"] == z.size > 150_000
+    assert metrics["coverage_3"] >= 0.99
+    assert metrics["coverage_2"] >= 0.95
+    assert metrics["informative_fraction"] >= 0.8
+
+
+def test_coarse_pass_again_with_the_estimated_noise(monkeypatch):
+    # With the noise unknown the coarse pass runs on an upper bound of it (a gradient floor
+    # too high); on the portrait zooming at 0.015 / frame at 0.5 grey levels its flow then let
+    # pixels beyond the motion limit (2 px / frame) through, and the cell missed the coverage
+    # target. Run again with the estimate, the shift and the motion limit are those of the
+    # noise given. (The clipped samples kept, as before they were dropped: the cause alone.)
+    from divergence import detector
+
+    motion = cal.Motion("zoom", 0.015)
+    seq = cal.make_sequence("portrait", motion, SETTINGS, PHIS)
+    keep = DetectorParams(drop_clipped=False)
+    given, _ = cal.run_cell(seq, motion, 0.5, SETTINGS, params=keep, noise_seed=7)
+    out = {}
+    for again in (False, True):
+        monkeypatch.setattr(detector, "_COARSE_AGAIN", again)
+        out[again], _ = cal.run_cell(
+            seq, motion, 0.5, SETTINGS, noise_model="estimated", params=keep, noise_seed=7
+        )
+    assert out[False]["coverage_3"] < 0.99 <= out[True]["coverage_3"]
+    assert out[True]["coverage_2"] >= 0.95
+    # The informative pixels are (nearly) those of the noise given; before, 5 points more.
+    assert abs(out[True]["informative_fraction"] - given["informative_fraction"]) < 0.01
+    assert out[False]["informative_fraction"] > given["informative_fraction"] + 0.03
+
+
+def test_clipped_samples_dropped_hold_the_portrait_under_a_gain():
+    # The portrait zooming at 0.005 / frame under a 1 %/frame gain, 0.5 grey levels: the gain
+    # takes its highlights past 255 (3 % of the pixels clipped in some frame), where brightness
+    # constancy does not hold. Kept, those samples break the coverage target; dropped
+    # (DetectorParams.drop_clipped, the default for 8-bit frames), the cell meets it, with as
+    # many informative pixels.
+    motion = cal.Motion("zoom", 0.005)
+    seq = cal.make_sequence("portrait", motion, SETTINGS, PHIS)
+    out = {}
+    for drop in (False, True):
+        out[drop], _ = cal.run_cell(
             seq,
             motion,
             0.5,
             SETTINGS,
-            params=DetectorParams(pixel_blur_px2=blur),
+            photometric_kind="gain",
+            params=DetectorParams(drop_clipped=drop),
             noise_seed=7,
         )
-        covered[blur] = metrics["coverage_3"]
-        assert metrics["informative_fraction"] >= 0.8
-    assert covered[1.0 / 12.0] >= 0.99 > covered[0.0]
+    assert out[False]["coverage_3"] < 0.99 <= out[True]["coverage_3"]
+    assert out[True]["coverage_2"] >= 0.95
+    assert out[True]["informative_fraction"] >= out[False]["informative_fraction"] - 0.01
 
 
 @pytest.mark.parametrize("texture", ["bark", "brick", "stone", "portrait"])

@@ -18,6 +18,23 @@ from divergence import _accumulation, _fit, _masks, _resample
 PHIS = np.arange(4) * (np.pi / 4)
 
 
+def _d5(q, axis):
+    """The 5-point central difference ``(8 (q_{+1} - q_{-1}) - (q_{+2} - q_{-2})) / 12`` of the
+    2-D array q along ``axis``, zero within 2 of its ends."""
+    n = q.shape[axis]
+    out = np.zeros_like(q)
+
+    def at(m):
+        sl = [slice(None)] * 2
+        sl[axis] = slice(2 + m, n - 2 + m)
+        return q[tuple(sl)]
+
+    inner = [slice(None)] * 2
+    inner[axis] = slice(2, n - 2)
+    out[tuple(inner)] = (8 * (at(1) - at(-1)) - (at(2) - at(-2))) / 12
+    return out
+
+
 def _reference_blocks(
     smoothed,
     gx,
@@ -36,6 +53,7 @@ def _reference_blocks(
     select=None,
     after=None,
     commutator=None,
+    clipped=None,
 ):
     """Block sums (grid_h, n_phi, N_BLOCK_SUMS, grid_w) by the definition, in float64; ``eiv``:
     sigma_g^2 of the errors-in-variables terms ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` added per
@@ -46,8 +64,10 @@ def _reference_blocks(
     gradient which, taken at ``x - shift``, decides the floor and the bin (default: the own);
     ``after[f]``: with it, the mean of that and the gradient ``after[f]`` at ``x + shift``.
     ``commutator``: ``(3, H, W)`` terms ``(c_xx, c_xy, c_yy)`` added to the temporal derivative
-    times the Hessian of the smoothed frame by central differences of its gradients,
-    ``c_xx d(g_x)/dx + c_xy (d(g_x)/dy + d(g_y)/dx) / 2 + c_yy d(g_y)/dy``."""
+    times the Hessian of the smoothed frame by 5-point central differences of its gradients,
+    ``c_xx d(g_x)/dx + c_xy (d(g_x)/dy + d(g_y)/dx) / 2 + c_yy d(g_y)/dy``. ``clipped``:
+    ``(N, H, W)``, a sample of frame k at x dropped where frame k + m is set at x + m shift for
+    any m of the stencil, 0 included."""
     n_phi = len(phis)
     height, width = region.shape
     grid_h, grid_w = -(-height // pool), -(-width // pool)
@@ -78,19 +98,25 @@ def _reference_blocks(
             xs = np.clip(xx + m * shift[0], 0, width - 1)
             st += weight * smoothed[k + m][ys, xs].astype(np.float64)
         if commutator is not None:
-            hxx = np.zeros((height, width))
-            hyy = np.zeros((height, width))
-            hxy = np.zeros((height, width))
-            hxx[:, 1:-1] = (a[:, 2:] - a[:, :-2]) / 2
-            hyy[1:-1] = (b[2:] - b[:-2]) / 2
-            hxy[1:-1, 1:-1] = ((a[2:, 1:-1] - a[:-2, 1:-1]) + (b[1:-1, 2:] - b[1:-1, :-2])) / 4
-            st += commutator[0] * hxx + commutator[1] * hxy + commutator[2] * hyy
+            # 5-point central differences, none within 2 px of the border.
+            inside = np.zeros((height, width), dtype=bool)
+            inside[2:-2, 2:-2] = True
+            hxx = _d5(a, 1)
+            hyy = _d5(b, 0)
+            hxy = (_d5(a, 0) + _d5(b, 1)) / 2
+            term = commutator[0] * hxx + commutator[1] * hxy + commutator[2] * hyy
+            st += np.where(inside, term, 0.0)
         theta = np.mod(np.arctan2(sb, sa), np.pi)  # orientation mod pi
         step = np.pi / n_phi
         nearest = np.rint(theta / step)
         off = np.abs(theta - nearest * step)
         j_of = nearest.astype(int) % n_phi
         keep = (region > 0) & (sa * sa + sb * sb >= floor**2) & (off <= tol_rad + 1e-12)
+        if clipped is not None:
+            for m in range(-half, half + 1):
+                ys = np.clip(yy + m * shift[1], 0, height - 1)
+                xs = np.clip(xx + m * shift[0], 0, width - 1)
+                keep &= clipped[k + m][ys, xs] == 0
         for j, phi in enumerate(phis):
             c, s = np.cos(phi), np.sin(phi)
             sel = keep & (j_of == j)
@@ -276,6 +302,25 @@ def test_fused_accumulation_adds_the_commutator_to_the_temporal_derivative(half,
     plain = _reference_blocks(*args, tol, 3.0, pool)
     np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
     assert not np.allclose(want[:, :, 1], plain[:, :, 1])  # the terms do change y
+    for i in range(_accumulation.N_BLOCK_SUMS if pool == 2 else 7):
+        scale = np.abs(want[:, :, i]).max()
+        np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
+
+
+@pytest.mark.parametrize(("half", "pool"), [(2, 2), (1, 1)])
+def test_fused_accumulation_drops_the_clipped_samples(half, pool):
+    height, width, n_frames = 23, 31, 2 * half + 3
+    smoothed, gx, gy, shift, flow, region = _scene(21 + half, height, width, n_frames, 1)
+    frames = np.arange(half, n_frames - half)
+    rng = np.random.default_rng(5)
+    clipped = (rng.uniform(size=(n_frames, height, width)) < 0.03).astype(np.uint8)
+    args = (smoothed, gx[: len(frames)], gy[: len(frames)], frames, half, shift, flow, region)
+    tol = np.deg2rad(22.5)
+    got = _accumulation.accumulate_blocks(*args, PHIS, 3.0, tol, pool, clipped=clipped)
+    want = _reference_blocks(*args, tol, 3.0, pool, clipped=clipped)
+    plain = _reference_blocks(*args, tol, 3.0, pool)
+    np.testing.assert_array_equal(got[:, :, 3], want[:, :, 3])
+    assert 0.05 < 1 - want[:, :, 3].sum() / plain[:, :, 3].sum() < 0.5  # some, not all, dropped
     for i in range(_accumulation.N_BLOCK_SUMS if pool == 2 else 7):
         scale = np.abs(want[:, :, i]).max()
         np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=2e-6 * scale)
