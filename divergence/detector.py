@@ -210,12 +210,15 @@ calibration study measures them
    at x is dropped when, for a stencil offset m, frame k + m has a clipped pixel within the
    filters' radius ``ceil(3 sigma)`` of ``x + m s`` (the smoothed value and the gradients there
    see it; :func:`clipped_mask`); the coarse pass, which only places the shift, keeps them.
-   Float frames have no known range and keep every sample. Measured (calibration study, 0.5
-   grey): the portrait zooming at 0.005 / frame under the gain, coverage at 3 stderr 0.989 ->
-   0.997, at 0.015 / frame without a gain 0.993 -> 0.997; full grid, cells missing a target 4 ->
-   2 of 720, none down by more than 0.0003; the cost: informative pixels on the portrait at 4 grey
-   levels, where the noise itself clips, 2.3 points (median) and 6.4 at worst, at most 0.6 on the
-   procedural families.
+   Float frames have no known range and keep every sample, and so does ``pyramid_level`` > 0,
+   whose samples average many pixels (the mask carried through pyrDown's support dropped
+   nearly all samples where clipping is scattered: an approach with 4.4 % of its pixels
+   clipped, informative fraction 0.71 -> 0.03 at level 1, 0.86 -> 0.82 at level 0). Measured
+   (calibration study, 0.5 grey): the portrait zooming at 0.005 / frame under the gain, coverage at
+   3 stderr 0.989 -> 0.997, at 0.015 / frame without a gain 0.993 -> 0.997; full grid, cells missing
+   a target 4 -> 2 of 720, none down by more than 0.0003; the cost: informative pixels on the
+   portrait at 4 grey levels, where the noise itself clips, 2.3 points (median) and 6.4 at worst, at
+   most 0.6 on the procedural families.
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -384,7 +387,8 @@ class DetectorParams:
     # (divergence.photometric: exposure changes, flicker, drifting light)
     photometric_normalisation: bool = False
     # [-] with 8-bit frames, drop the samples whose stencil lies within the filters' radius of a
-    # pixel at 0 or 255 (the sensor clipped there: brightness constancy does not hold)
+    # pixel at 0 or 255 (the sensor clipped there: brightness constancy does not hold); at
+    # pyramid_level 0 only
     drop_clipped: bool = True
 
     def __post_init__(self) -> None:
@@ -498,18 +502,15 @@ def check_frames(frames: object) -> np.ndarray:
     return stack
 
 
-def clipped_mask(raw: np.ndarray, sigma_px: float, pyramid_level: int = 0) -> np.ndarray | None:
-    """``(H', N, W')`` uint8 (rows-first, at the working level), 1 within the filters' radius
-    ``ceil(3 sigma_px)`` of a pixel the sensor clipped (0 or 255 in 8-bit frames ``raw``
-    ``(N, H, W)``), or None: float frames (no known range) or nothing clipped. A pyrDown level
-    carries a clipped pixel to every output pixel whose 5-tap support holds it."""
+def clipped_mask(raw: np.ndarray, sigma_px: float) -> np.ndarray | None:
+    """``(H, N, W)`` uint8 (rows-first), 1 within the filters' radius ``ceil(3 sigma_px)`` of a
+    pixel the sensor clipped (0 or 255 in 8-bit frames ``raw`` ``(N, H, W)``), or None: float
+    frames (no known range) or nothing clipped."""
     if raw.dtype != np.uint8:
         return None
     mask = ((raw == 0) | (raw == 255)).astype(np.uint8)
     if not mask.any():
         return None
-    for _ in range(pyramid_level):
-        mask = np.stack([cv2.dilate(m, np.ones((5, 5), np.uint8))[::2, ::2] for m in mask])
     radius = max(1, int(np.ceil(3.0 * sigma_px)))
     box = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
     return np.ascontiguousarray(np.stack([cv2.dilate(m, box) for m in mask], axis=1))
@@ -1348,9 +1349,12 @@ def detect(
             f"to max_image_motion_px = {params.max_image_motion_px} px / frame (take frames closer "
             "in time or move slower)"
         )
+    # At pyramid_level > 0 a sample averages many pixels and a clipped one's share is diluted;
+    # the mask carried through pyrDown's support dropped most samples where clipping is scattered
+    # (a 4.4 %-clipped approach: informative 0.71 -> 0.03), so it is made at full resolution only.
     clipped = (
-        clipped_mask(raw, params.smoothing_sigma_px, params.pyramid_level)
-        if params.drop_clipped
+        clipped_mask(raw, params.smoothing_sigma_px)
+        if params.drop_clipped and params.pyramid_level == 0
         else None
     )
     divergence, stderr, enough, too_fast, sigma, gain_rate = _measure(

@@ -514,3 +514,26 @@ def test_clipped_mask_marks_the_filters_reach_of_clipped_pixels():
     np.testing.assert_array_equal(mask.transpose(1, 0, 2), want)
     with pytest.raises(ValueError, match="drop_clipped"):
         DetectorParams(drop_clipped=1)
+
+
+def test_clipped_samples_are_dropped_at_full_resolution_only():
+    # 8-bit frames with 4 % of their pixels clipped: at pyramid level 0 fewer samples (fewer
+    # informative directions, another D); at level 1 every sample is kept (the same result as
+    # with drop_clipped off); float frames have no known range (nothing dropped).
+    data = syn.two_plane_approach(n_frames=10, speed_m_per_frame=0.003)
+    frames = np.clip(1.6 * (data["frames"] - 128.0) + 128.0 + 0.5, 0, 255).astype(np.uint8)
+    assert 0.02 < ((frames == 0) | (frames == 255)).mean() < 0.1
+    k = data["K"]
+
+    def run(f, **kw):
+        return detect(f, k, speed_m_per_frame=0.003, params=DetectorParams(**kw))
+
+    kept, dropped = run(frames, drop_clipped=False), run(frames)
+    assert dropped.informative.sum() < kept.informative.sum()
+    assert dropped.informative.sum() > 0.8 * kept.informative.sum()
+    for a, b in (
+        (run(frames, pyramid_level=1), run(frames, pyramid_level=1, drop_clipped=False)),
+        (run(frames.astype(np.float32)), kept),
+    ):
+        np.testing.assert_array_equal(a.divergence, b.divergence)
+        np.testing.assert_array_equal(a.informative, b.informative)
