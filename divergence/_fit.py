@@ -115,6 +115,28 @@ def _moment_rows(sums, x, yr, v, affine, dst, off):
 
 
 @numba.njit(inline="always", error_model="numpy")
+def _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2, enough_n):
+    # The symmetric 3 x 3 system A (a, bx, by) = b by cofactors: (a, bx, by) and the diagonal
+    # and (x, y) entries of A^-1 (aa, xx, xy, yy); NaN where A is singular (det <= 1e-9 of the
+    # diagonal's product) or the window's count is short (not enough_n).
+    m00 = a11 * a22 - a12 * a12
+    m01 = -(a01 * a22 - a12 * a02)
+    m02 = a01 * a12 - a11 * a02
+    m11 = a00 * a22 - a02 * a02
+    m12 = -(a00 * a12 - a01 * a02)
+    m22 = a00 * a11 - a01 * a01
+    det = a00 * m00 + a01 * m01 + a02 * m02
+    scale = a00 * a11 * a22
+    ok = enough_n & (scale > 0) & (det > 1e-9 * scale)
+    inv_det = 1.0 / det
+    inv_det = inv_det if ok else np.nan
+    a = (m00 * b0 + m01 * b1 + m02 * b2) * inv_det
+    bx = (m01 * b0 + m11 * b1 + m12 * b2) * inv_det
+    by = (m02 * b0 + m12 * b1 + m22 * b2) * inv_det
+    return a, bx, by, m00 * inv_det, m11 * inv_det, m12 * inv_det, m22 * inv_det
+
+
+@numba.njit(inline="always", error_model="numpy")
 def _solve_sums(s0, sx, sy, sxx, sxy, syy, f0, fx, fy, c0, cx, cy, pp, hv, qq, n, xp, yp):
     # One window: its 16 window sums (_moment_rows' constant across-flow images, in order) and
     # centre (xp, yp). Returns windowed_affine_fit's (tests/_fit_oracles.py) a, bx, by, m_inv_aa,
@@ -141,24 +163,11 @@ def _solve_sums(s0, sx, sy, sxx, sxy, syy, f0, fx, fy, c0, cx, cy, pp, hv, qq, n
     b0 = f0 - c0 * hv * ip
     b1 = rx - kx * hv * ip
     b2 = ry - ky * hv * ip
-    k00 = a11 * a22 - a12 * a12
-    k01 = -(a01 * a22 - a12 * a02)
-    k02 = a01 * a12 - a11 * a02
-    k11 = a00 * a22 - a02 * a02
-    k12 = -(a00 * a12 - a01 * a02)
-    k22 = a00 * a11 - a01 * a01
-    det = a00 * k00 + a01 * k01 + a02 * k02
-    scale = a00 * a11 * a22
-    ok = (n >= 4) & (scale > 0) & (det > 1e-9 * scale)
-    inv_det = 1.0 / det
-    inv_det = inv_det if ok else np.nan
-    a = (k00 * b0 + k01 * b1 + k02 * b2) * inv_det
-    bx = (k01 * b0 + k11 * b1 + k12 * b2) * inv_det
-    by = (k02 * b0 + k12 * b1 + k22 * b2) * inv_det
+    a, bx, by, m_aa, m_xx, m_xy, m_yy = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2, n >= 4)
     c = (hv - c0 * a - kx * bx - ky * by) * ip
     rss = qq - (a * f0 + bx * rx + by * ry + c * hv)
     rss = rss if (rss != rss) else max(rss, 0.0)  # NaN stays NaN
-    return a, bx, by, k00 * inv_det, k11 * inv_det, k12 * inv_det, k22 * inv_det, rss, n
+    return a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n
 
 
 @numba.njit(inline="always", error_model="numpy")
@@ -247,20 +256,7 @@ def _affine_solve_sums(w, q, xp, yp):
     b0 = f0 - (t00 * h0 + t01 * h1 + t02 * h2)
     b1 = f1 - (t10 * h0 + t11 * h1 + t12 * h2)
     b2 = f2 - (t20 * h0 + t21 * h1 + t22 * h2)
-    m00 = a11 * a22 - a12 * a12
-    m01 = -(a01 * a22 - a12 * a02)
-    m02 = a01 * a12 - a11 * a02
-    m11 = a00 * a22 - a02 * a02
-    m12 = -(a00 * a12 - a01 * a02)
-    m22 = a00 * a11 - a01 * a01
-    det = a00 * m00 + a01 * m01 + a02 * m02
-    scale = a00 * a11 * a22
-    ok = (n >= 6) & (scale > 0) & (det > 1e-9 * scale)
-    inv_det = 1.0 / det
-    inv_det = inv_det if ok else np.nan
-    a = (m00 * b0 + m01 * b1 + m02 * b2) * inv_det
-    bx = (m01 * b0 + m11 * b1 + m12 * b2) * inv_det
-    by = (m02 * b0 + m12 * b1 + m22 * b2) * inv_det
+    a, bx, by, m_aa, m_xx, m_xy, m_yy = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2, n >= 6)
     # The across parameters: P^-1 (h - K theta).
     u0 = h0 - (k00 * a + k10 * bx + k01 * by)
     u1 = h1 - (k10 * a + k20 * bx + k11 * by)
@@ -270,7 +266,7 @@ def _affine_solve_sums(w, q, xp, yp):
     g2 = i02 * u0 + i12 * u1 + i22 * u2
     rss = qq - (a * f0 + bx * f1 + by * f2 + g0 * h0 + g1 * h1 + g2 * h2)
     rss = rss if (rss != rss) else max(rss, 0.0)
-    return a, bx, by, m00 * inv_det, m11 * inv_det, m12 * inv_det, m22 * inv_det, rss, n
+    return a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
