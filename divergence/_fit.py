@@ -269,9 +269,54 @@ def _affine_solve_sums(w, q, xp, yp):
     return a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n
 
 
+# Akaike's penalty per parameter: the window-affine across-flow's two terms are kept where they
+# lower the residual sum of squares by more than 2 x 2 C s^2 (divergence.detector, step 5).
+ACROSS_TEST_PENALTY = 2.0
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _across_test(
+    w, q, xp, yp, correlation, sigma_t2, a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, s2, n
+):
+    # One window of the affine fit (its a, bx, by, M^-1 entries, rss and s^2, from the window
+    # sums w (26, W)): where the two affine across terms lower the residual by at most
+    # 2 ACROSS_TEST_PENALTY C s^2 (and the constant fit exists), the constant across-flow fit of
+    # the same window sums (its 16 are among the affine fit's 26) and its s^2, else the affine.
+    ca, cbx, cby, c_aa, c_xx, c_xy, c_yy, c_rss, _ = _solve_sums(
+        w[0, q], w[1, q], w[2, q], w[3, q], w[4, q], w[5, q], w[6, q], w[7, q],
+        w[8, q], w[9, q], w[10, q], w[11, q], w[15, q], w[21, q], w[24, q], w[25, q],
+        xp, yp,
+    )  # fmt: skip
+    constant = (c_rss - rss <= 2.0 * ACROSS_TEST_PENALTY * correlation * s2) & (c_rss == c_rss)
+    c_s2 = _nan_max(c_rss / max(n - 4.0, 1.0), sigma_t2)
+    return (
+        ca if constant else a,
+        cbx if constant else bx,
+        cby if constant else by,
+        c_aa if constant else m_aa,
+        c_xx if constant else m_xx,
+        c_xy if constant else m_xy,
+        c_yy if constant else m_yy,
+        c_s2 if constant else s2,
+    )
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _fits_kernel(
-    blocks, x, y, half, cos_phi, sin_phi, v, correlation, sigma_t2, affine, want_d, want_a, out
+    blocks,
+    x,
+    y,
+    half,
+    cos_phi,
+    sin_phi,
+    v,
+    correlation,
+    sigma_t2,
+    affine,
+    test,
+    want_d,
+    want_a,
+    out,
 ):
     # blocks (H, n_phi, N_BLOCK_SUMS, W) float64 in BLOCK_SUMS order; x (W,), y (H,) the block
     # centres; half: the window's half side in blocks; v the per-sample offset variance; out
@@ -285,6 +330,9 @@ def _fits_kernel(
     # want_d / want_a: D and its stderr / the offset a and its stderr are written (n always);
     # each pair is its own loop over the row's windows: a loop writing more than three output
     # rows does not vectorise (measured: 47 ns a window against 14 for the affine solve).
+    # test (affine only): per window the affine across-flow's two terms are kept only where
+    # they lower the residual by more than ACROSS_TEST_PENALTY C s^2; elsewhere the constant
+    # across-flow fit of the same window sums (a subset of the affine fit's) is the answer.
     height, n_phi, _, width = blocks.shape
     n_m = 26 if affine else 16
     span = 2 * half + 1
@@ -338,6 +386,11 @@ def _fits_kernel(
                             window, q, x[q], yp
                         )
                         s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                        if test:
+                            _, bx, by, _, m_xx, m_xy, m_yy, s2 = _across_test(
+                                window, q, x[q], yp, correlation, sigma_t2,
+                                0.0, bx, by, 0.0, m_xx, m_xy, m_yy, rss, s2, n,
+                            )  # fmt: skip
                         var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
                         o0[q] = c * bx + s * by
                         o1[q] = np.sqrt(_nan_max(var_d, 0.0))
@@ -346,6 +399,11 @@ def _fits_kernel(
                     for q in range(width):
                         a, _, _, m_aa, _, _, _, rss, n = _affine_solve_sums(window, q, x[q], yp)
                         s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                        if test:
+                            a, _, _, m_aa, _, _, _, s2 = _across_test(
+                                window, q, x[q], yp, correlation, sigma_t2,
+                                a, 0.0, 0.0, m_aa, 0.0, 0.0, 0.0, rss, s2, n,
+                            )  # fmt: skip
                         o2[q] = a
                         o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
                         o4[q] = n
@@ -410,6 +468,7 @@ def directional_fits(
     sigma_t: float,
     *,
     affine_across: bool = True,
+    across_test: bool = False,
     offset_variance: float = 0.0,
     solve_for: tuple[str, ...] = ("d", "a"),
 ) -> np.ndarray:
@@ -425,7 +484,11 @@ def directional_fits(
     with ``s^2 = max(rss / max(n - p, 1), sigma_t^2)`` (C = ``correlation``; divergence.detector's
     error model). NaN where singular. ``affine_across``: the across-flow is affine over the
     window (p = 6 parameters; the oracle is ``windowed_fit_affine_across`` of
-    tests/_fit_oracles.py), else constant (p = 4; ``windowed_affine_fit``). ``offset_variance``:
+    tests/_fit_oracles.py), else constant (p = 4; ``windowed_affine_fit``). ``across_test``
+    (with ``affine_across``): per window the affine across-flow's two terms are kept only where
+    they lower the residual sum of squares by more than ``2 ACROSS_TEST_PENALTY C s^2`` (Akaike's
+    penalty of 2 per parameter, s^2 the affine fit's); elsewhere the results are the constant
+    across-flow fit's (its s^2 with p = 4). ``offset_variance``:
     ``sum dx^2`` per sample of the offsets from the block centres
     (:func:`divergence._accumulation.offset_variance` of the pool the blocks were summed with):
     with the offset moments of the block sums every sample then sits at its own position.
@@ -457,6 +520,7 @@ def directional_fits(
         float(correlation),
         float(sigma_t) ** 2,
         bool(affine_across),
+        bool(across_test) and bool(affine_across),
         "d" in solve_for,
         "a" in solve_for,
         out,

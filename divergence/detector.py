@@ -87,7 +87,19 @@ calibration study measures them
    needs no new accumulated sums: the window sums of the block sums ``g_e g_p``, ``g_p^2``,
    ``g_p y`` times 1, x, y, x^2, x y, y^2 (26 moment images instead of 16); the across block is
    eliminated by its Schur complement. The coarse pass, which only places the shift, keeps the
-   constant c.
+   constant c. The two terms cost precision where the across-flow is constant (dof and a larger
+   standard error: at 4 grey levels the informative fraction fell by up to 8 points), so with
+   ``across_flow_test`` (default) each window keeps them only where they lower the residual sum
+   of squares by more than Akaike's penalty, 2 per parameter, ``rss_4 - rss_6 > 2 x 2 C s^2``
+   (under a constant across-flow the drop is ``C s^2`` times a chi-square of 2 degrees of
+   freedom, the correlation factor C of the error model scaling the samples' noise), and takes
+   the constant across-flow fit of the same window sums elsewhere. Measured (full calibration
+   grid, 720 cells): with the flow from a first fine pass (step 10) the informative fraction at 4
+   grey levels on bark and stone rises by 5-9 points (bark tilting 0.624 -> 0.705, the paper's
+   reconstruction 0.699), the two cells that miss stay the two that miss, and none newly
+   misses; the constant across-flow everywhere gives the same informative fraction but 15 misses
+   (the two layers: the across-flow changes across a motion boundary). With the coarse flow in
+   these terms (before step 10) the same test raised the misses from 103 to 138.
 6. Errors-in-variables correction. The regressors are the noisy gradient ``g + nu`` (nu: noise,
    std sigma_g per component), and y holds the shift term ``(g + nu) . s`` while the shifted
    stencil sees the true ``g . (u - s)``: so ``y = (g + nu)_e f + (g + nu)_p c - nu . r - tau``
@@ -389,10 +401,17 @@ class DetectorParams:
     # pixel at 0 or 255 (the sensor clipped there: brightness constancy does not hold); at
     # pyramid_level 0 only
     drop_clipped: bool = True
+    # [-] the fine fit keeps the window-affine across-flow only where its two terms lower the
+    # residual by more than Akaike's penalty (module docstring, step 5); else the constant one
+    across_flow_test: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.drop_clipped, bool | np.bool_):
             raise ValueError(f"drop_clipped must be True or False, got {self.drop_clipped!r}")
+        if not isinstance(self.across_flow_test, bool | np.bool_):
+            raise ValueError(
+                f"across_flow_test must be True or False, got {self.across_flow_test!r}"
+            )
         if not isinstance(self.n_directions, int | np.integer) or self.n_directions < 2:
             raise ValueError(f"n_directions must be an integer >= 2, got {self.n_directions!r}")
         if self.noise_sigma_grey is not None and (
@@ -867,6 +886,8 @@ def _fit_directions(
 ) -> dict[str, np.ndarray]:
     """Windowed fits for every direction: D, its stderr, the offset a and its stderr, counts.
 
+    ``affine_across``: the fine fit's window-affine across-flow, tested window by window when
+    ``params.across_flow_test`` (module docstring, step 5); else the constant across-flow.
     ``outputs``: the names interpolated back to the pixels (with ``enough``), the others are
     dropped when ``pool`` > 1. ``upsample=False``: everything stays on the block grid, with
     ``window`` the window in blocks.
@@ -895,6 +916,7 @@ def _fit_directions(
         model.correlation,
         model.sigma_t,
         affine_across=affine_across,
+        across_test=affine_across and params.across_flow_test,
         offset_variance=_accumulation.offset_variance(pool),
         solve_for=solve_for,
     )

@@ -187,12 +187,14 @@ def test_coarse_pass_again_with_the_estimated_noise(monkeypatch):
     # too high); on the portrait zooming at 0.015 / frame at 0.5 grey levels its flow then let
     # pixels beyond the motion limit (2 px / frame) through, and the cell missed the coverage
     # target. Run again with the estimate, the shift and the motion limit are those of the
-    # noise given. (The clipped samples kept, as before they were dropped: the cause alone.)
+    # noise given. (The clipped samples kept and the across-flow test off, as before those two
+    # refinements: the cause alone. With the clipped samples kept, the across-flow test alone
+    # takes this cell from 0.993 to 0.987: docs/detector.md.)
     from divergence import detector
 
     motion = cal.Motion("zoom", 0.015)
     seq = cal.make_sequence("portrait", motion, SETTINGS, PHIS)
-    keep = DetectorParams(drop_clipped=False)
+    keep = DetectorParams(drop_clipped=False, across_flow_test=False)
     given, _ = cal.run_cell(seq, motion, 0.5, SETTINGS, params=keep, noise_seed=7)
     out = {}
     for again in (False, True):
@@ -229,6 +231,54 @@ def test_clipped_samples_dropped_hold_the_portrait_under_a_gain():
     assert out[False]["coverage_3"] < 0.99 <= out[True]["coverage_3"]
     assert out[True]["coverage_2"] >= 0.95
     assert out[True]["informative_fraction"] >= out[False]["informative_fraction"] - 0.01
+
+
+@pytest.mark.parametrize(
+    ("texture", "motion", "noise_grey"),
+    [
+        # At 4 grey levels the two affine across terms cost informative pixels where the
+        # across-flow is constant; with the test they return, the coverage held.
+        ("bark", cal.Motion("tilt", 0.1), 4.0),
+        ("stone", cal.Motion("translation", 0.8), 4.0),
+        # A motion boundary: the across-flow changes across it, and the test keeps the terms.
+        ("stone", cal.Motion("layers", 0.01), 0.5),
+    ],
+)
+def test_across_flow_test_keeps_the_affine_terms_where_they_pay(texture, motion, noise_grey):
+    seq = cal.make_sequence(texture, motion, SETTINGS, PHIS)
+    out = {}
+    for test in (False, True):
+        out[test], _ = cal.run_cell(
+            seq,
+            motion,
+            noise_grey,
+            SETTINGS,
+            params=DetectorParams(across_flow_test=test),
+            noise_seed=7,
+        )
+    assert out[True]["coverage_3"] >= 0.99
+    assert out[True]["coverage_2"] >= 0.95
+    if noise_grey >= 4.0:
+        assert out[True]["informative_fraction"] >= out[False]["informative_fraction"] + 0.04
+
+
+def test_across_flow_constant_everywhere_misses_at_a_motion_boundary(monkeypatch):
+    # The counterpart of the test above: without the affine across terms in any window, the
+    # two layers' boundary (where the across-flow changes) breaks the coverage target that the
+    # per-window test holds.
+    from divergence import detector
+
+    motion = cal.Motion("layers", 0.01)
+    seq = cal.make_sequence("stone", motion, SETTINGS, PHIS)
+    fit = detector._fit_directions
+
+    def constant(*args, **kwargs):
+        kwargs["affine_across"] = False
+        return fit(*args, **kwargs)
+
+    monkeypatch.setattr(detector, "_fit_directions", constant)
+    const, _ = cal.run_cell(seq, motion, 0.5, SETTINGS, noise_seed=7)
+    assert const["coverage_3"] < 0.99
 
 
 @pytest.mark.parametrize("texture", ["bark", "brick", "stone", "portrait"])

@@ -297,6 +297,8 @@ def test_bad_speed_and_params_are_rejected():
         DetectorParams(bin_tolerance_deg=50.0)
     with pytest.raises(ValueError, match="noise_sigma_grey"):
         DetectorParams(noise_sigma_grey=float("nan"))
+    with pytest.raises(ValueError, match="across_flow_test must be True or False, got 'yes'"):
+        DetectorParams(across_flow_test="yes")
 
 
 def test_too_fast_motion_is_refused(tex):

@@ -487,6 +487,56 @@ def test_affine_across_fit_equals_the_six_parameter_least_squares(window):
         np.testing.assert_array_equal(got[4, j], fit["n"])
 
 
+@pytest.mark.parametrize("window", [5, 11])
+def test_across_flow_test_picks_the_fit_by_akaike_s_rule(window):
+    # Window by window, the affine across-flow fit where its two terms lower the residual sum of
+    # squares by more than 2 x 2 C s^2 (s^2 its own), else the constant across-flow fit, both
+    # solved by numpy (the oracles); the sums' across-flow part is varied so that both occur.
+    rng = np.random.default_rng(5)
+    height, width = 23, 30
+    blocks = np.stack([_sample_sums(rng, height, width) for _ in PHIS], axis=1)
+    plain = np.ascontiguousarray(blocks.transpose(2, 1, 0, 3))
+    x = np.arange(width) * 2.0 + 0.5 - (2 * width - 1) / 2.0
+    y = np.arange(height) * 2.0 + 0.5 - (2 * height - 1) / 2.0
+    xx, yy = np.meshgrid(x, y)
+    # An across-flow that changes linearly over the right half: the affine terms pay there.
+    ramp = np.where(xx > 0, 0.02 * xx, 0.0)
+    plain[:, :, 6] += plain[:, :, 5] * ramp[:, None]  # sum g_p y += sum g_p^2 c(x)
+    plain[:, :, 2] += plain[:, :, 5] * ramp[:, None] ** 2  # y^2 (no cross term: a bias only)
+    blocks = _pad_offsets(plain)
+    correlation, sigma_t = 4.2, 0.3
+    got = _fit.directional_fits(
+        blocks, x, y, window, PHIS, correlation, sigma_t, across_test=True, solve_for=("d",)
+    )
+    picked = {"affine": 0, "constant": 0}
+    for j, phi in enumerate(PHIS):
+        sums = plain[:, j].transpose(1, 0, 2)
+        six = windowed_fit_affine_across(sums, xx, yy, window)
+        four = windowed_affine_fit(sums, xx, yy, window)
+        c, s = np.cos(phi), np.sin(phi)
+        s2_6 = np.maximum(six["rss"] / np.maximum(six["n"] - 6.0, 1.0), sigma_t**2)
+        s2_4 = np.maximum(four["rss"] / np.maximum(four["n"] - 4.0, 1.0), sigma_t**2)
+        margin = four["rss"] - six["rss"] - 4.0 * correlation * s2_6
+        constant = (margin <= 0) & np.isfinite(four["rss"])
+        clear = np.abs(margin) > 1e-6 * np.abs(four["rss"])  # away from the decision's edge
+        fit = {
+            k: np.where(constant, four[k], six[k])
+            for k in ("bx", "by", "m_inv_xx", "m_inv_xy", "m_inv_yy")
+        }
+        s2 = np.where(constant, s2_4, s2_6)
+        slope = c * c * fit["m_inv_xx"] + 2 * c * s * fit["m_inv_xy"] + s * s * fit["m_inv_yy"]
+        want_d = c * fit["bx"] + s * fit["by"]
+        want_se = np.sqrt(correlation * s2 * slope)
+        ok = np.isfinite(want_d) & clear
+        picked["constant"] += int((constant & ok).sum())
+        picked["affine"] += int((~constant & ok).sum())
+        scale = np.abs(want_d[ok]).max()
+        np.testing.assert_allclose(got[0, j][ok], want_d[ok], rtol=1e-9, atol=1e-9 * scale)
+        np.testing.assert_allclose(got[1, j][ok], want_se[ok], rtol=1e-9)
+        assert np.isnan(got[2, j]).all()  # the offset was not asked for
+    assert picked["constant"] > 50 and picked["affine"] > 50
+
+
 @pytest.mark.parametrize("affine", [True, False])
 def test_pooled_fit_puts_every_sample_at_its_own_position(affine):
     # Per-pixel sums pooled into 2 x 2 blocks with their offset moments: the fit on the block

@@ -16,13 +16,14 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from divergence import _masks, _synthetic
+from divergence import _masks, _resample, _synthetic
 from divergence import detector as det_mod
 from divergence.detector import DetectorParams, detect
 from divergence.hazard import (
@@ -74,7 +75,35 @@ def _held_flow_reference(frames, stream, levels, speed):
         fit["d"], fit["d_se"], fit["enough"], stream._too_fast, params.significance, d_caution
     )
     labels = label_hazard(d, speed_m_per_frame=speed, levels=levels, informative=informative)
-    return d, se, informative, labels
+    # The per-window across-flow test picks one of two fits: where the stream's sums (frames
+    # added and removed) and the batch's differ by rounding at a window whose choice is that
+    # close, it picks the other. What that can change at a pixel: the interpolated block-wise
+    # difference of the two fits, |D_affine - D_constant|.
+    both = []
+    for kwargs in ({}, {"affine_across": False}):  # the affine fit, the constant one
+        alone = det_mod._fit_directions(
+            blocks,
+            region,
+            replace(params, across_flow_test=False),
+            model,
+            params.window_px,
+            pool=2,
+            outputs=("d", "d_se"),
+            upsample=False,
+            **kwargs,
+        )
+        both.append(alone)
+    height, width = region.shape
+    flip = {
+        key: _resample.upsample2(
+            np.nan_to_num(np.abs(both[0][key] - both[1][key])),
+            both[0]["enough"] & both[1]["enough"],
+            height,
+            width,
+        )
+        for key in ("d", "d_se")
+    }
+    return d, se, informative, labels, flip
 
 
 def _assert_same_decisions(got, d, se, informative, labels, levels, speed):
@@ -85,16 +114,28 @@ def _assert_same_decisions(got, d, se, informative, labels, levels, speed):
         mag = np.abs(d)
         tie = (np.abs(mag - z * se) <= tol) | (np.abs(mag + z * se - d_caution) <= tol)
         tie_d = (np.abs(mag - d_danger) <= tol) | (np.abs(mag - d_caution) <= tol)
+        # Where the across-flow test's choice flipped (_assert_close bounds D there), any
+        # decision.
+        moved = np.abs(got.divergence - d) > D_TOL
+        tie |= moved
+        tie_d |= moved
     assert not np.any((got.informative != informative) & ~tie)
     tie_px = (tie | tie_d).any(axis=0)
     assert not np.any((got.labels != labels) & ~tie_px)
     assert (got.informative != informative).sum() <= 1e-4 * informative.size
 
 
-def _assert_close(a, b, tol):
+def _assert_close(a, b, tol, flip=None):
     assert np.array_equal(np.isnan(a), np.isnan(b))
     ok = np.isfinite(a)
-    assert np.max(np.abs(a[ok] - b[ok]), initial=0.0) <= tol
+    if flip is None:
+        assert np.max(np.abs(a[ok] - b[ok]), initial=0.0) <= tol
+        return
+    # Beyond the float tolerance only where the across-flow test's choice can flip: by at most
+    # the two fits' difference there, and at few pixel-directions.
+    off = np.abs(a[ok] - b[ok])
+    assert np.all(off <= tol + flip[ok] * (1 + 1e-6))
+    assert (off > tol).sum() <= 1e-3 * off.size
 
 
 @pytest.mark.parametrize(
@@ -160,9 +201,9 @@ def _check_stream_equals_batch(frames, k_matrix, window, stride, flow_every, par
             np.testing.assert_array_equal(got.stderr, ref.stderr)
             np.testing.assert_array_equal(got.labels, ref.labels)
             assert got.thresholds == ref.thresholds | {"flow_age_frames": (0.0, "frames")}
-        d, se, informative, labels = _held_flow_reference(seq, stream, levels, speed)
-        _assert_close(got.divergence, d, D_TOL)
-        _assert_close(got.stderr, se, D_TOL)
+        d, se, informative, labels, flip = _held_flow_reference(seq, stream, levels, speed)
+        _assert_close(got.divergence, d, D_TOL, flip["d"])
+        _assert_close(got.stderr, se, D_TOL, flip["d_se"])
         # The information test and the labels agree except where the batch's value lies within
         # the float tolerance of a decision boundary (|D| = z se, |D| + z se = D_caution).
         _assert_same_decisions(got, d, se, informative, labels, levels, speed)
