@@ -343,17 +343,43 @@ def _accumulate_blocks_kernel(
             if use_clipped:
                 # The sensor clipped: a sample whose stencil's samples (frames k - half .. k +
                 # half at x + m shift) lie near a clipped pixel is not brightness-constancy data.
+                # Along each segment the stencil's samples are slices, as in the temporal
+                # derivative (gathered per pixel, this mask had cost 2.5 times as much); the
+                # pixels whose samples would leave the frame are gathered.
                 base = y * row_stride + k * width
                 for x in range(width):
                     reg_f[x] = reg[x] if flat_clip[base + x] == 0 else np.uint8(0)
-                for i in range(4):
-                    m = i - 2 if i < 2 else i - 1
-                    if half == 1 and (m == -2 or m == 2):
-                        continue
-                    cm = flat_clip[(k + m) * width :]
-                    o = offsets[i]
-                    for x in range(width):
-                        reg_f[x] = reg_f[x] if cm[o[x]] == 0 else np.uint8(0)
+                zero8 = np.uint8(0)
+                for sg in range(n_seg):
+                    lo = seg_lo[sg]
+                    n = seg_hi[sg] - lo
+                    rf = reg_f[lo : lo + n]
+                    b1 = (k - 1) * width + seg_d[1, sg] + lo
+                    b2 = (k + 1) * width + seg_d[2, sg] + lo
+                    c_m1 = flat_clip[b1 : b1 + n]
+                    c_p1 = flat_clip[b2 : b2 + n]
+                    if half == 2:
+                        b0 = (k - 2) * width + seg_d[0, sg] + lo
+                        b3 = (k + 2) * width + seg_d[3, sg] + lo
+                        c_m2 = flat_clip[b0 : b0 + n]
+                        c_p2 = flat_clip[b3 : b3 + n]
+                        for i in range(n):
+                            hit = (c_m2[i] | c_m1[i] | c_p1[i] | c_p2[i]) != 0
+                            rf[i] = zero8 if hit else rf[i]
+                    else:
+                        for i in range(n):
+                            hit = (c_m1[i] | c_p1[i]) != 0
+                            rf[i] = zero8 if hit else rf[i]
+                    for part in range(2):
+                        xa = seg_x0[sg] if part == 0 else seg_hi[sg]
+                        xb = seg_lo[sg] if part == 0 else seg_x1[sg]
+                        for x in range(xa, xb):
+                            for i in range(4):
+                                m = i - 2 if i < 2 else i - 1
+                                if half == 1 and (m == -2 or m == 2):
+                                    continue
+                                if flat_clip[(k + m) * width + offsets[i, x]] != 0:
+                                    reg_f[x] = zero8
                 rg = reg_f
             if use_commutator and 2 <= y < height - 2:
                 # Smoothing and a non-translational motion do not commute: for an affine flow
