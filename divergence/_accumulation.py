@@ -53,6 +53,34 @@ def offset_variance(pool: int) -> float:
     return (pool * pool - 1) / 12.0
 
 
+@numba.njit(inline="always", error_model="numpy")
+def _gathered_selection(flat_gx, flat_gy, sbase, nbase, both, prev_offset, next_offset):
+    # One pixel's selecting gradient from clamped flat offsets (a pixel whose samples would
+    # leave the frame): frame k - 1's at x - shift, with ``both`` averaged with frame k + 1's
+    # at x + shift (the same float32 operations as the sliced loops).
+    va = flat_gx[sbase + prev_offset]
+    vb = flat_gy[sbase + prev_offset]
+    if both:
+        va = (va + flat_gx[nbase + next_offset]) * np.float32(0.5)
+        vb = (vb + flat_gy[nbase + next_offset]) * np.float32(0.5)
+    return va, vb
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _gathered_stencil(flat, offsets, k, width, half, x, c8, c1):
+    # One pixel's temporal derivative from clamped flat offsets, the 5-frame (half = 2) or
+    # 3-frame stencil (the same float32 operations as the sliced loops).
+    if half == 2:
+        return (
+            flat[(k + 1) * width + offsets[2, x]] - flat[(k - 1) * width + offsets[1, x]]
+        ) * c8 - (
+            flat[(k + 2) * width + offsets[3, x]] - flat[(k - 2) * width + offsets[0, x]]
+        ) * c1
+    return (flat[(k + 1) * width + offsets[2, x]] - flat[(k - 1) * width + offsets[1, x]]) * (
+        np.float32(0.5)
+    )
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _accumulate_blocks_kernel(
     smoothed,
@@ -245,19 +273,11 @@ def _accumulate_blocks_kernel(
                         xa = seg_x0[sg] if part == 0 else seg_hi[sg]
                         xb = seg_lo[sg] if part == 0 else seg_x1[sg]
                         for x in range(xa, xb):
-                            sel_a[x] = (
-                                flat_gx[sbase + grad_offsets[x]] + flat_gx[nbase + next_offsets[x]]
-                            ) * f32(0.5)
-                            sel_b[x] = (
-                                flat_gy[sbase + grad_offsets[x]] + flat_gy[nbase + next_offsets[x]]
-                            ) * f32(0.5)
-                            t[x] = (
-                                flat[(k + 1) * width + offsets[2, x]]
-                                - flat[(k - 1) * width + offsets[1, x]]
-                            ) * c8 - (
-                                flat[(k + 2) * width + offsets[3, x]]
-                                - flat[(k - 2) * width + offsets[0, x]]
-                            ) * c1
+                            sel_a[x], sel_b[x] = _gathered_selection(
+                                flat_gx, flat_gy, sbase, nbase, True, grad_offsets[x],
+                                next_offsets[x],
+                            )  # fmt: skip
+                            t[x] = _gathered_stencil(flat, offsets, k, width, 2, x, c8, c1)
                 sa = sel_a
                 sb = sel_b
             else:
@@ -290,13 +310,10 @@ def _accumulate_blocks_kernel(
                             xa = seg_x0[sg] if part == 0 else seg_hi[sg]
                             xb = seg_lo[sg] if part == 0 else seg_x1[sg]
                             for x in range(xa, xb):
-                                va = flat_gx[sbase + grad_offsets[x]]
-                                vb = flat_gy[sbase + grad_offsets[x]]
-                                if both:
-                                    va = (va + flat_gx[nbase + next_offsets[x]]) * f32(0.5)
-                                    vb = (vb + flat_gy[nbase + next_offsets[x]]) * f32(0.5)
-                                sel_a[x] = va
-                                sel_b[x] = vb
+                                sel_a[x], sel_b[x] = _gathered_selection(
+                                    flat_gx, flat_gy, sbase, nbase, both, grad_offsets[x],
+                                    next_offsets[x],
+                                )  # fmt: skip
                     sa = sel_a
                     sb = sel_b
                 # Temporal derivative, 5-frame (half = 2) or 3-frame stencil, of the shifted frames.
@@ -326,19 +343,7 @@ def _accumulate_blocks_kernel(
                         xa = seg_x0[sg] if part == 0 else seg_hi[sg]
                         xb = seg_lo[sg] if part == 0 else seg_x1[sg]
                         for x in range(xa, xb):
-                            if half == 2:
-                                t[x] = (
-                                    flat[(k + 1) * width + offsets[2, x]]
-                                    - flat[(k - 1) * width + offsets[1, x]]
-                                ) * c8 - (
-                                    flat[(k + 2) * width + offsets[3, x]]
-                                    - flat[(k - 2) * width + offsets[0, x]]
-                                ) * c1
-                            else:
-                                t[x] = (
-                                    flat[(k + 1) * width + offsets[2, x]]
-                                    - flat[(k - 1) * width + offsets[1, x]]
-                                ) * f32(0.5)
+                            t[x] = _gathered_stencil(flat, offsets, k, width, half, x, c8, c1)
             rg = reg
             if use_clipped:
                 # The sensor clipped: a sample whose stencil's samples (frames k - half .. k +

@@ -32,22 +32,10 @@ def box_sum(image: np.ndarray, window_px: int) -> np.ndarray:
 
 
 @numba.njit(inline="always", error_model="numpy")
-def _exact_moments(a0, adx, ady, adxdy, xq, yr, v):
-    # Sums of A x^i y^j (i + j <= 2) over a block's samples at their own positions x = X + dx,
-    # from the block sum a0 and the offset moments (sum A dx, sum A dy, sum A dx dy; sum A dx^2
-    # = sum A dy^2 = v a0).
-    ax = a0 * xq + adx
-    ay = a0 * yr + ady
-    axx = a0 * (xq * xq + v) + 2.0 * xq * adx
-    axy = a0 * (xq * yr) + xq * ady + yr * adx + adxdy
-    ayy = a0 * (yr * yr + v) + 2.0 * yr * ady
-    return a0, ax, ay, axx, axy, ayy
-
-
-@numba.njit(inline="always", error_model="numpy")
-def _exact_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
-    # _exact_moments over a block row, channel by channel: dst[first + i, off + q] the i-th
-    # moment of block q (one output row per loop: the loops vectorise).
+def _linear_rows(a0, adx, ady, x, yr, dst, first, off):
+    # Over a block row, channel by channel: the block sums a0 of A, sum A x and sum A y of its
+    # samples at their own positions x = X + dx (a0 X + sum A dx, a0 Y + sum A dy), into
+    # dst[first + i, off + q] for block q (one output row per loop: the loops vectorise).
     width = x.shape[0]
     d = dst[first, off : off + width]
     for q in range(width):
@@ -58,6 +46,14 @@ def _exact_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
     d = dst[first + 2, off : off + width]
     for q in range(width):
         d[q] = a0[q] * yr + ady[q]
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _exact_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
+    # _linear_rows and the second moments sum A x^2, sum A x y, sum A y^2 (from sum A dx dy and
+    # sum A dx^2 = sum A dy^2 = v a0), into dst[first .. first + 5].
+    _linear_rows(a0, adx, ady, x, yr, dst, first, off)
+    width = x.shape[0]
     d = dst[first + 3, off : off + width]
     for q in range(width):
         d[q] = a0[q] * (x[q] * x[q] + v) + 2.0 * x[q] * adx[q]
@@ -67,21 +63,6 @@ def _exact_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
     d = dst[first + 5, off : off + width]
     for q in range(width):
         d[q] = a0[q] * (yr * yr + v) + 2.0 * yr * ady[q]
-
-
-@numba.njit(inline="always", error_model="numpy")
-def _linear_rows(a0, adx, ady, x, yr, dst, first, off):
-    # A, sum A x, sum A y over a block row (the offset moments adx, ady), as _exact_rows.
-    width = x.shape[0]
-    d = dst[first, off : off + width]
-    for q in range(width):
-        d[q] = a0[q]
-    d = dst[first + 1, off : off + width]
-    for q in range(width):
-        d[q] = a0[q] * x[q] + adx[q]
-    d = dst[first + 2, off : off + width]
-    for q in range(width):
-        d[q] = a0[q] * yr + ady[q]
 
 
 @numba.njit(inline="always", error_model="numpy")
