@@ -96,17 +96,24 @@ def _moment_rows(sums, x, yr, v, affine, dst, off):
 
 
 @numba.njit(inline="always", error_model="numpy")
-def _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2, enough_n):
-    # The symmetric 3 x 3 system A (a, bx, by) = b by cofactors: (a, bx, by) and the diagonal
-    # and (x, y) entries of A^-1 (aa, xx, xy, yy); NaN where A is singular (det <= 1e-9 of the
-    # diagonal's product) or the window's count is short (not enough_n).
+def _cofactors3(a00, a01, a02, a11, a12, a22):
+    # The cofactors (m00, m01, m02, m11, m12, m22) and the determinant of the symmetric 3 x 3
+    # matrix [[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]].
     m00 = a11 * a22 - a12 * a12
     m01 = -(a01 * a22 - a12 * a02)
     m02 = a01 * a12 - a11 * a02
     m11 = a00 * a22 - a02 * a02
     m12 = -(a00 * a12 - a01 * a02)
     m22 = a00 * a11 - a01 * a01
-    det = a00 * m00 + a01 * m01 + a02 * m02
+    return m00, m01, m02, m11, m12, m22, a00 * m00 + a01 * m01 + a02 * m02
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2, enough_n):
+    # The symmetric 3 x 3 system A (a, bx, by) = b by cofactors: (a, bx, by) and the diagonal
+    # and (x, y) entries of A^-1 (aa, xx, xy, yy); NaN where A is singular (det <= 1e-9 of the
+    # diagonal's product) or the window's count is short (not enough_n).
+    m00, m01, m02, m11, m12, m22, det = _cofactors3(a00, a01, a02, a11, a12, a22)
     scale = a00 * a11 * a22
     ok = enough_n & (scale > 0) & (det > 1e-9 * scale)
     inv_det = 1.0 / det
@@ -195,13 +202,7 @@ def _affine_solve_sums(w, q, xp, yp):
     qq = w[24, q]
     n = w[25, q]
     # Inverse of the across block P (symmetric 3 x 3) by cofactors.
-    q00 = p20 * p02 - p11 * p11
-    q01 = -(p10 * p02 - p11 * p01)
-    q02 = p10 * p11 - p20 * p01
-    q11 = p00 * p02 - p01 * p01
-    q12 = -(p00 * p11 - p10 * p01)
-    q22 = p00 * p20 - p10 * p10
-    det_p = p00 * q00 + p10 * q01 + p01 * q02
+    q00, q01, q02, q11, q12, q22, det_p = _cofactors3(p00, p10, p01, p20, p11, p02)
     diag_p = p00 * p20 * p02
     some = p00 > 1e-12 * max(e00, 1e-300)
     full = some & (diag_p > 0) & (det_p > 1e-9 * diag_p)
