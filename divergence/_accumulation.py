@@ -40,10 +40,38 @@ BLOCK_SUMS = (
     "perp_value_dy",
 )
 N_BLOCK_SUMS = len(BLOCK_SUMS)
-# For each plain sum (BLOCK_SUMS[:7]): the index of its first offset moment (dx, then dy, then
-# dx dy where it has one), -1 for none.
-_FIRST_OFFSET = np.array([7, 10, -1, -1, 12, 15, 18], dtype=np.int64)
-_HAS_DXDY = np.array([True, False, False, False, True, True, False])
+# With the samples' times (``tau``, the changing flow's terms of divergence.detector, step 13):
+# the sums weighted by the sample's frame time tau = k - k_ref, and by tau^2, that the fit's two
+# time-slope nuisance parameters need, and the first offset moments of three of them. Appended
+# to BLOCK_SUMS, in this order.
+TIME_SUMS = (
+    "t_w",
+    "t_value",
+    "t_cross",
+    "t_perp_weight",
+    "t_perp_value",
+    "tt_w",
+    "tt_cross",
+    "tt_perp_weight",
+    "t_w_dx",
+    "t_w_dy",
+    "t_cross_dx",
+    "t_cross_dy",
+    "t_perp_weight_dx",
+    "t_perp_weight_dy",
+)
+ALL_SUMS = BLOCK_SUMS + TIME_SUMS
+N_TIME_BLOCK_SUMS = len(ALL_SUMS)
+# The kernel's row buffers: the seven plain sums, then (with tau) sum tau p of g_e^2, g_e y,
+# g_e g_p, g_p^2, g_p y and the count, and sum tau^2 p of g_e^2, g_e g_p, g_p^2. Per row
+# buffer: its index in ALL_SUMS (-1: kept for the errors-in-variables terms only), the index of
+# its first offset moment (dx, then dy, then dx dy where it has one; -1 for none), and whether
+# it has dx dy.
+_OUT_INDEX = np.array([0, 1, 2, 3, 4, 5, 6, 20, 21, 22, 23, 24, -1, 25, 26, 27], dtype=np.int64)
+_FIRST_OFFSET = np.array(
+    [7, 10, -1, -1, 12, 15, 18, 28, -1, 30, 32, -1, -1, -1, -1, -1], dtype=np.int64
+)
+_HAS_DXDY = np.array([True, False, False, False, True, True, False] + [False] * 9)
 
 
 def offset_variance(pool: int) -> float:
@@ -104,6 +132,8 @@ def _accumulate_blocks_kernel(
     use_commutator,
     clipped,
     use_clipped,
+    tau,
+    use_time,
     out,
 ):
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
@@ -135,6 +165,28 @@ def _accumulate_blocks_kernel(
         np.zeros((n_phi, width), dtype=f32),
         np.zeros((n_phi, width), dtype=f32),
     )
+    # With the samples' times: sum tau p (g_e^2, g_e y, g_e g_p, g_p^2, g_p y, count) and sum
+    # tau^2 p (g_e^2, g_e g_p, g_p^2), the row buffers 7 .. 15 (_OUT_INDEX). They are not summed
+    # sample by sample (three more loops per bin): after frame f the plain buffers hold the sums
+    # S_f over frames 0 .. f, and by summation by parts sum_f tau_f p_f = tau_L S_L -
+    # sum_{f < L} (tau_{f+1} - tau_f) S_f (and tau^2 alike), one multiply-add per buffer and
+    # frame.
+    t_width = width if use_time else 1
+    tacc = (
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+    )
+    rows = acc + tacc
+    n_rows = 16 if use_time else 7
+    # The plain buffer each time buffer weights (tau: 0, 1, 4, 5, 6, 3; tau^2: 0, 4, 5).
+    t_source = (0, 1, 4, 5, 6, 3, 0, 4, 5)
     alpha = np.empty((n_phi, width), dtype=f32)
     beta = np.empty((n_phi, width), dtype=f32)
     v = np.empty((n_phi, width), dtype=f32)
@@ -186,8 +238,8 @@ def _accumulate_blocks_kernel(
         # 7 times slower: an index that may be negative, to numba, blocks vectorisation.)
         if not reg.any():
             continue
-        for i in range(7):
-            acc[i][:] = 0.0
+        for i in range(n_rows):
+            rows[i][:] = 0.0
         for i in range(4):
             m = i - 2 if i < 2 else i - 1
             for x in range(width):
@@ -497,6 +549,34 @@ def _accumulate_blocks_kernel(
                 r3 = acc[3][j]
                 for x in range(width):
                     r3[x] += f32(1.0) if keep[x] == fj else zero
+            if use_time and f + 1 < n_frames:
+                # Summation by parts (above): the plain sums so far, weighted by the step of
+                # tau and of tau^2 to the next frame.
+                d1 = tau[f + 1] - tau[f]
+                d2 = tau[f + 1] * tau[f + 1] - tau[f] * tau[f]
+                for j in range(n_phi):
+                    for i in range(3):
+                        src = acc[t_source[6 + i]][j]
+                        p1 = tacc[(0, 2, 3)[i]][j]
+                        p2 = tacc[6 + i][j]
+                        for x in range(width):
+                            p1[x] += d1 * src[x]
+                            p2[x] += d2 * src[x]
+                    for i in (1, 4, 5):
+                        src = acc[t_source[i]][j]
+                        p1 = tacc[i][j]
+                        for x in range(width):
+                            p1[x] += d1 * src[x]
+        if use_time:
+            last = tau[n_frames - 1]
+            last2 = last * last
+            for j in range(n_phi):
+                for i in range(9):
+                    src = acc[t_source[i]][j]
+                    p1 = tacc[i][j]
+                    weight = last if i < 6 else last2
+                    for x in range(width):
+                        p1[x] = weight * src[x] - p1[x]
         # Errors in variables: y carries -nu . r (nu the gradient noise, r = flow - shift the
         # residual motion), correlated with the regressors g_e, g_p through nu, so that
         # E[sum g_e y] is short of sigma_g^2 sum r_e and E[sum g_p y] of sigma_g^2 sum r_p
@@ -516,12 +596,23 @@ def _accumulate_blocks_kernel(
                 r = acc[6][j]
                 for x in range(width):
                     r[x] -= eiv * cnt[x] * be[x]
+                if use_time:
+                    # The same terms weighted by the samples' times: count -> sum tau.
+                    tcnt = tacc[5][j]
+                    r = tacc[1][j]
+                    for x in range(width):
+                        r[x] += eiv * tcnt[x] * (c * flow[0, y, x] + s * flow[1, y, x] - al[x])
+                    r = tacc[4][j]
+                    for x in range(width):
+                        r[x] -= eiv * tcnt[x] * be[x]
         by = y // pool
         if pool == 1:
             for j in range(n_phi):
-                for i in range(7):
-                    r = acc[i][j]
-                    o = out[by, j, i]
+                for i in range(n_rows):
+                    if _OUT_INDEX[i] < 0:
+                        continue
+                    r = rows[i][j]
+                    o = out[by, j, _OUT_INDEX[i]]
                     for x in range(width):
                         o[x] += np.float64(r[x])
             continue
@@ -530,9 +621,11 @@ def _accumulate_blocks_kernel(
             dy = f64(y % 4) - 1.5
             quad_w = width // 4
             for j in range(n_phi):
-                for i in range(7):
-                    r = acc[i][j]
-                    o = out[by, j, i]
+                for i in range(n_rows):
+                    if _OUT_INDEX[i] < 0:
+                        continue
+                    r = rows[i][j]
+                    o = out[by, j, _OUT_INDEX[i]]
                     first = _FIRST_OFFSET[i]
                     for q in range(quad_w):
                         o[q] += (
@@ -578,11 +671,13 @@ def _accumulate_blocks_kernel(
         dy = 0.5 if (y % 2) else -0.5
         half_w = width // 2
         for j in range(n_phi):
-            for i in range(7):
-                r = acc[i][j]
-                o = out[by, j, i]
+            for i in range(n_rows):
+                if _OUT_INDEX[i] < 0:
+                    continue
+                r = rows[i][j]
+                o = out[by, j, _OUT_INDEX[i]]
                 first = _FIRST_OFFSET[i]
-                if first < 0:  # square, n: no offset moments
+                if first < 0:  # no offset moments
                     for q in range(half_w):
                         o[q] += np.float64(r[2 * q]) + np.float64(r[2 * q + 1])
                     if width % 2:
@@ -643,6 +738,7 @@ def accumulate_blocks(
     select_index: np.ndarray | None = None,
     select_next: np.ndarray | None = None,
     clipped: np.ndarray | None = None,
+    tau: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sums over frames and ``pool x pool`` pixel blocks of the brightness-constancy products.
 
@@ -674,6 +770,10 @@ def accumulate_blocks(
     ``clipped``: ``(N, H, W)`` uint8 (``(H, N, W)`` with ``rows_first``), 1 at the pixels near a
     clipped one in each frame: a sample of frame k at x is dropped when frame ``k + m`` is 1 at
     ``x + m shift`` for any m of the stencil (m = 0 included); None: none is dropped.
+    ``tau``: ``(F,)`` the time of each of ``frames`` (frames, from a reference frame: small,
+    the sums are float32 per row), or None. With it the result has :data:`N_TIME_BLOCK_SUMS`
+    sums, :data:`ALL_SUMS`: also the sums of the products weighted by tau and tau^2 named in
+    :data:`TIME_SUMS` (their errors-in-variables terms weighted by tau too).
     """
     if pool not in (1, 2, 4):
         raise ValueError(f"pool must be 1, 2 or 4, got {pool!r}")
@@ -717,7 +817,14 @@ def accumulate_blocks(
     sin_phi[np.abs(sin_phi) < 1e-12] = 0.0
     tiling = bin_tolerance_rad >= np.pi / (2 * len(phis)) - 1e-9
     cos2_delta = 0.0 if tiling else float(np.cos(bin_tolerance_rad) ** 2)
-    out = np.zeros((-(-height // pool), len(phis), N_BLOCK_SUMS, -(-width // pool)))
+    if tau is not None:
+        tau = np.asarray(tau, dtype=np.float64)
+        if tau.shape != (n_used,) or not np.isfinite(tau).all():
+            raise ValueError(
+                f"tau must hold one finite time per frame ({n_used}), got shape {tau.shape}"
+            )
+    n_sums = N_BLOCK_SUMS if tau is None else N_TIME_BLOCK_SUMS
+    out = np.zeros((-(-height // pool), len(phis), n_sums, -(-width // pool)))
     if not 1 <= half <= 2 or frames.min() < half or frames.max() >= n_all - half:
         raise ValueError(
             f"frames must lie {half} frames inside the {n_all} smoothed frames, got "
@@ -749,6 +856,65 @@ def accumulate_blocks(
         if clipped is None
         else np.ascontiguousarray(clipped, dtype=np.uint8),
         clipped is not None,
+        np.zeros(max(n_used, 1), dtype=f32) if tau is None else tau.astype(f32),
+        tau is not None,
         out,
     )
     return out
+
+
+def recentre_times(blocks: np.ndarray, delta: float, *, in_place: bool = False) -> np.ndarray:
+    """The block sums ``(..., N_TIME_BLOCK_SUMS, W)`` of :func:`accumulate_blocks` with the
+    samples' times measured from ``delta`` frames later, ``tau' = tau - delta``: ``sum tau' p =
+    sum tau p - delta sum p`` and ``sum tau'^2 p = sum tau^2 p - 2 delta sum tau p + delta^2
+    sum p`` (the plain sums are unchanged). A new array, or ``blocks`` itself (float64) changed
+    in place."""
+    if not in_place:
+        blocks = np.array(blocks, dtype=np.float64)
+    elif blocks.dtype != np.float64:
+        raise ValueError(f"recentre_times in place needs float64 block sums, got {blocks.dtype}")
+    if blocks.shape[-2] != N_TIME_BLOCK_SUMS:
+        raise ValueError(
+            f"recentre_times needs the block sums with the samples' times ({N_TIME_BLOCK_SUMS} "
+            f"sums), got {blocks.shape[-2]}"
+        )
+    d = float(delta)
+    if d != 0.0:
+        flat = blocks.reshape(-1, N_TIME_BLOCK_SUMS, blocks.shape[-1])
+        _recentre_kernel(flat, d, _RECENTRE_T, _RECENTRE_TT)
+    return blocks
+
+
+# recentre_times' pairs: (sum tau p, sum p) for every sum tau p, and (sum tau^2 p, sum tau p,
+# sum p) for every sum tau^2 p, as indices into ALL_SUMS.
+_RECENTRE_T = np.array(
+    [(ALL_SUMS.index(n), ALL_SUMS.index(n[2:])) for n in TIME_SUMS if n.startswith("t_")],
+    dtype=np.int64,
+)
+_RECENTRE_TT = np.array(
+    [
+        (ALL_SUMS.index(n), ALL_SUMS.index("t_" + n[3:]), ALL_SUMS.index(n[3:]))
+        for n in TIME_SUMS
+        if n.startswith("tt_")
+    ],
+    dtype=np.int64,
+)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _recentre_kernel(blocks, d, t_pairs, tt_triples):
+    # blocks (R, N_TIME_BLOCK_SUMS, W) float64, in place: the tau^2 sums first (they read the
+    # tau sums before those move).
+    for r in range(blocks.shape[0]):
+        row = blocks[r]
+        for i in range(tt_triples.shape[0]):
+            tt = row[tt_triples[i, 0]]
+            t = row[tt_triples[i, 1]]
+            p = row[tt_triples[i, 2]]
+            for q in range(row.shape[1]):
+                tt[q] += -2.0 * d * t[q] + d * d * p[q]
+        for i in range(t_pairs.shape[0]):
+            t = row[t_pairs[i, 0]]
+            p = row[t_pairs[i, 1]]
+            for q in range(row.shape[1]):
+                t[q] -= d * p[q]

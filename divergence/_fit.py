@@ -19,6 +19,8 @@ import cv2
 import numba
 import numpy as np
 
+from divergence import _accumulation
+
 
 def box_sum(image: np.ndarray, window_px: int) -> np.ndarray:
     """Sum over a ``window_px`` square centred on each pixel; outside the image counts as 0."""
@@ -71,6 +73,21 @@ def _copy_row(src, dst, channel, off):
     d = dst[channel, off : off + width]
     for q in range(width):
         d[q] = src[q]
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _time_moment_rows(sums, x, yr, dst, off):
+    # The 14 moment images of the time-slope terms (TIME_MOMENTS, after the affine fit's 26):
+    # sum tau g_e^2, tau g_e g_p, tau g_p^2 times 1, x, y, then sum tau^2 g_e^2, tau^2 g_e g_p,
+    # tau^2 g_p^2, tau g_e y, tau g_p y (``sums`` in divergence._accumulation.ALL_SUMS order).
+    _linear_rows(sums[20], sums[28], sums[29], x, yr, dst, 26, off)
+    _linear_rows(sums[22], sums[30], sums[31], x, yr, dst, 29, off)
+    _linear_rows(sums[23], sums[32], sums[33], x, yr, dst, 32, off)
+    _copy_row(sums[25], dst, 35, off)
+    _copy_row(sums[26], dst, 36, off)
+    _copy_row(sums[27], dst, 37, off)
+    _copy_row(sums[21], dst, 38, off)
+    _copy_row(sums[24], dst, 39, off)
 
 
 @numba.njit(inline="always", error_model="numpy")
@@ -251,6 +268,230 @@ def _affine_solve_sums(w, q, xp, yp):
     return a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n
 
 
+@numba.njit(inline="always", error_model="numpy")
+def _time_columns(w, q, xp, yp):
+    # The time-slope terms' window sums about the centre (TIME_MOMENTS): U's and V's columns
+    # (tau g_e^2, tau g_e g_p and tau g_p^2 times 1, X, Y), the time block and its right-hand
+    # side.
+    uw0 = w[26, q]
+    uc0 = w[29, q]
+    up0 = w[32, q]
+    return (
+        uw0, w[27, q] - xp * uw0, w[28, q] - yp * uw0,
+        uc0, w[30, q] - xp * uc0, w[31, q] - yp * uc0,
+        up0, w[33, q] - xp * up0, w[34, q] - yp * up0,
+        w[35, q], w[36, q], w[37, q], w[38, q], w[39, q],
+    )  # fmt: skip
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _time_slopes_out(
+    a00, a01, a02, a11, a12, a22, b0, b1, b2,
+    v00, v10, v20, v01, v11, v21, c00, c01, c11, r0, r1, tww, enough_n,
+):  # fmt: skip
+    # The 2 x 2 time block eliminated from the system [[A, B], [B', C]] (theta, phi) = (b, r)
+    # that is left once the across block is out: A' = A - B C^-1 B', b' = b - B C^-1 r, the
+    # 3 x 3 solve for theta = (a, bx, by) (its inverse is the (a, bx, by) block of the whole
+    # inverse), and the time slopes phi = C^-1 (r - B' theta). Where C is singular (no spread
+    # of tau) the time slopes are dropped; where only the across-flow's is (no across gradient),
+    # that one. Returns a, bx, by, m_aa, m_xx, m_xy, m_yy, a_t, c_t.
+    det_c = c00 * c11 - c01 * c01
+    prod_c = c00 * c11
+    both = (prod_c > 0) & (det_c > 1e-9 * prod_c)
+    one = (c00 > 1e-12 * max(tww, 1e-300)) & (not both)
+    inv_c = 1.0 / det_c
+    inv_c = inv_c if both else 0.0
+    ci00 = c11 * inv_c
+    ci01 = -c01 * inv_c
+    ci11 = c00 * inv_c
+    only = 1.0 / c00
+    ci00 = only if one else ci00
+    z00 = v00 * ci00 + v01 * ci01
+    z01 = v00 * ci01 + v01 * ci11
+    z10 = v10 * ci00 + v11 * ci01
+    z11 = v10 * ci01 + v11 * ci11
+    z20 = v20 * ci00 + v21 * ci01
+    z21 = v20 * ci01 + v21 * ci11
+    a, bx, by, m_aa, m_xx, m_xy, m_yy = _solve3(
+        a00 - (z00 * v00 + z01 * v01),
+        a01 - (z00 * v10 + z01 * v11),
+        a02 - (z00 * v20 + z01 * v21),
+        a11 - (z10 * v10 + z11 * v11),
+        a12 - (z10 * v20 + z11 * v21),
+        a22 - (z20 * v20 + z21 * v21),
+        b0 - (z00 * r0 + z01 * r1),
+        b1 - (z10 * r0 + z11 * r1),
+        b2 - (z20 * r0 + z21 * r1),
+        enough_n,
+    )
+    s0 = r0 - (v00 * a + v10 * bx + v20 * by)
+    s1 = r1 - (v01 * a + v11 * bx + v21 * by)
+    return a, bx, by, m_aa, m_xx, m_xy, m_yy, ci00 * s0 + ci01 * s1, ci01 * s0 + ci11 * s1
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _affine_pair(w, q, xp, yp):
+    # One window of the affine across-flow fit (40 window sums w: AFFINE_MOMENTS, then
+    # TIME_MOMENTS) without and with the time slopes (divergence.detector, step 13):
+    # y = g_e (a + b . X [+ a_t tau]) + g_p (c0 + c . X [+ c_t tau]). The across block is
+    # eliminated by its Schur complement once (as in _affine_solve_sums), then the time block
+    # (_time_slopes_out). Returns (a, bx, by, m_aa, m_xx, m_xy, m_yy, rss) without, the same
+    # with the time slopes, and n (the oracle: windowed_fit_changing_flow of
+    # tests/_fit_oracles.py; without them, windowed_fit_affine_across).
+    e00, e10, e01, e20, e11, e02 = _centred(
+        w[0, q], w[1, q], w[2, q], w[3, q], w[4, q], w[5, q], xp, yp
+    )
+    f0 = w[6, q]
+    f1 = w[7, q] - xp * f0
+    f2 = w[8, q] - yp * f0
+    k00, k10, k01, k20, k11, k02 = _centred(
+        w[9, q], w[10, q], w[11, q], w[12, q], w[13, q], w[14, q], xp, yp
+    )
+    p00, p10, p01, p20, p11, p02 = _centred(
+        w[15, q], w[16, q], w[17, q], w[18, q], w[19, q], w[20, q], xp, yp
+    )
+    h0 = w[21, q]
+    h1 = w[22, q] - xp * h0
+    h2 = w[23, q] - yp * h0
+    qq = w[24, q]
+    n = w[25, q]
+    uw0, uw1, uw2, uc0, uc1, uc2, up0, up1, up2, tww, twc, tcc, tv, tpv = _time_columns(
+        w, q, xp, yp
+    )
+    q00, q01, q02, q11, q12, q22, det_p = _cofactors3(p00, p10, p01, p20, p11, p02)
+    diag_p = p00 * p20 * p02
+    some = p00 > 1e-12 * max(e00, 1e-300)
+    full = some & (diag_p > 0) & (det_p > 1e-9 * diag_p)
+    inv_p = 1.0 / det_p
+    inv_p = inv_p if full else 0.0
+    inv_p00 = 1.0 / p00
+    inv_p00 = inv_p00 if some else 0.0
+    i00 = q00 * inv_p
+    i00 = i00 if full else inv_p00
+    i01 = q01 * inv_p
+    i02 = q02 * inv_p
+    i11 = q11 * inv_p
+    i12 = q12 * inv_p
+    i22 = q22 * inv_p
+    t00 = k00 * i00 + k10 * i01 + k01 * i02
+    t01 = k00 * i01 + k10 * i11 + k01 * i12
+    t02 = k00 * i02 + k10 * i12 + k01 * i22
+    t10 = k10 * i00 + k20 * i01 + k11 * i02
+    t11 = k10 * i01 + k20 * i11 + k11 * i12
+    t12 = k10 * i02 + k20 * i12 + k11 * i22
+    t20 = k01 * i00 + k11 * i01 + k02 * i02
+    t21 = k01 * i01 + k11 * i11 + k02 * i12
+    t22 = k01 * i02 + k11 * i12 + k02 * i22
+    a00 = e00 - (t00 * k00 + t01 * k10 + t02 * k01)
+    a01 = e10 - (t00 * k10 + t01 * k20 + t02 * k11)
+    a02 = e01 - (t00 * k01 + t01 * k11 + t02 * k02)
+    a11 = e20 - (t10 * k10 + t11 * k20 + t12 * k11)
+    a12 = e11 - (t10 * k01 + t11 * k11 + t12 * k02)
+    a22 = e02 - (t20 * k01 + t21 * k11 + t22 * k02)
+    b0 = f0 - (t00 * h0 + t01 * h1 + t02 * h2)
+    b1 = f1 - (t10 * h0 + t11 * h1 + t12 * h2)
+    b2 = f2 - (t20 * h0 + t21 * h1 + t22 * h2)
+    # Without the time slopes.
+    a, bx, by, m_aa, m_xx, m_xy, m_yy = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2, n >= 6)
+    u0 = h0 - (k00 * a + k10 * bx + k01 * by)
+    u1 = h1 - (k10 * a + k20 * bx + k11 * by)
+    u2 = h2 - (k01 * a + k11 * bx + k02 * by)
+    g0 = i00 * u0 + i01 * u1 + i02 * u2
+    g1 = i01 * u0 + i11 * u1 + i12 * u2
+    g2 = i02 * u0 + i12 * u1 + i22 * u2
+    rss = qq - (a * f0 + bx * f1 + by * f2 + g0 * h0 + g1 * h1 + g2 * h2)
+    rss = rss if (rss != rss) else max(rss, 0.0)
+    # With them: B = U - T V, P^-1 V, C = T_t - V' P^-1 V and r = (tv, tpv) - V' P^-1 h.
+    v00 = uw0 - (t00 * uc0 + t01 * uc1 + t02 * uc2)
+    v10 = uw1 - (t10 * uc0 + t11 * uc1 + t12 * uc2)
+    v20 = uw2 - (t20 * uc0 + t21 * uc1 + t22 * uc2)
+    v01 = uc0 - (t00 * up0 + t01 * up1 + t02 * up2)
+    v11 = uc1 - (t10 * up0 + t11 * up1 + t12 * up2)
+    v21 = uc2 - (t20 * up0 + t21 * up1 + t22 * up2)
+    l00 = i00 * uc0 + i01 * uc1 + i02 * uc2
+    l10 = i01 * uc0 + i11 * uc1 + i12 * uc2
+    l20 = i02 * uc0 + i12 * uc1 + i22 * uc2
+    l01 = i00 * up0 + i01 * up1 + i02 * up2
+    l11 = i01 * up0 + i11 * up1 + i12 * up2
+    l21 = i02 * up0 + i12 * up1 + i22 * up2
+    ta, tbx, tby, t_aa, t_xx, t_xy, t_yy, at, ct = _time_slopes_out(
+        a00, a01, a02, a11, a12, a22, b0, b1, b2, v00, v10, v20, v01, v11, v21,
+        tww - (uc0 * l00 + uc1 * l10 + uc2 * l20),
+        twc - (uc0 * l01 + uc1 * l11 + uc2 * l21),
+        tcc - (up0 * l01 + up1 * l11 + up2 * l21),
+        tv - (l00 * h0 + l10 * h1 + l20 * h2),
+        tpv - (l01 * h0 + l11 * h1 + l21 * h2),
+        tww, n >= 8,
+    )  # fmt: skip
+    # The across parameters P^-1 (h - K' theta - V phi), for the residual.
+    u0 = h0 - (k00 * ta + k10 * tbx + k01 * tby) - (uc0 * at + up0 * ct)
+    u1 = h1 - (k10 * ta + k20 * tbx + k11 * tby) - (uc1 * at + up1 * ct)
+    u2 = h2 - (k01 * ta + k11 * tbx + k02 * tby) - (uc2 * at + up2 * ct)
+    g0 = i00 * u0 + i01 * u1 + i02 * u2
+    g1 = i01 * u0 + i11 * u1 + i12 * u2
+    g2 = i02 * u0 + i12 * u1 + i22 * u2
+    t_rss = qq - (ta * f0 + tbx * f1 + tby * f2 + g0 * h0 + g1 * h1 + g2 * h2 + at * tv + ct * tpv)
+    t_rss = t_rss if (t_rss != t_rss) else max(t_rss, 0.0)
+    return (
+        a, bx, by, m_aa, m_xx, m_xy, m_yy, rss,
+        ta, tbx, tby, t_aa, t_xx, t_xy, t_yy, t_rss, n,
+    )  # fmt: skip
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _constant_pair(w, q, xp, yp):
+    # _affine_pair with the constant across-flow, c0 [+ c_t tau] (its P is the scalar
+    # sum g_p^2): (a, bx, by, m_aa, m_xx, m_xy, m_yy, rss) without and with the time slopes, n.
+    e00, e10, e01, e20, e11, e02 = _centred(
+        w[0, q], w[1, q], w[2, q], w[3, q], w[4, q], w[5, q], xp, yp
+    )
+    f0 = w[6, q]
+    f1 = w[7, q] - xp * f0
+    f2 = w[8, q] - yp * f0
+    k0 = w[9, q]
+    k1 = w[10, q] - xp * k0
+    k2 = w[11, q] - yp * k0
+    pp = w[15, q]
+    h0 = w[21, q]
+    qq = w[24, q]
+    n = w[25, q]
+    uw0, uw1, uw2, uc0, uc1, uc2, up0, _, _, tww, twc, tcc, tv, tpv = _time_columns(w, q, xp, yp)
+    use = pp > 1e-12 * max(e00, 1e-300)
+    ip = 1.0 / pp
+    ip = ip if use else 0.0
+    t0 = k0 * ip
+    t1 = k1 * ip
+    t2 = k2 * ip
+    a00 = e00 - t0 * k0
+    a01 = e10 - t0 * k1
+    a02 = e01 - t0 * k2
+    a11 = e20 - t1 * k1
+    a12 = e11 - t1 * k2
+    a22 = e02 - t2 * k2
+    b0 = f0 - t0 * h0
+    b1 = f1 - t1 * h0
+    b2 = f2 - t2 * h0
+    a, bx, by, m_aa, m_xx, m_xy, m_yy = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2, n >= 4)
+    c = (h0 - k0 * a - k1 * bx - k2 * by) * ip
+    rss = qq - (a * f0 + bx * f1 + by * f2 + c * h0)
+    rss = rss if (rss != rss) else max(rss, 0.0)
+    ta, tbx, tby, t_aa, t_xx, t_xy, t_yy, at, ct = _time_slopes_out(
+        a00, a01, a02, a11, a12, a22, b0, b1, b2,
+        uw0 - t0 * uc0, uw1 - t1 * uc0, uw2 - t2 * uc0,
+        uc0 - t0 * up0, uc1 - t1 * up0, uc2 - t2 * up0,
+        tww - uc0 * uc0 * ip, twc - uc0 * up0 * ip, tcc - up0 * up0 * ip,
+        tv - uc0 * ip * h0, tpv - up0 * ip * h0,
+        tww, n >= 6,
+    )  # fmt: skip
+    c = (h0 - k0 * ta - k1 * tbx - k2 * tby - uc0 * at - up0 * ct) * ip
+    t_rss = qq - (ta * f0 + tbx * f1 + tby * f2 + c * h0 + at * tv + ct * tpv)
+    t_rss = t_rss if (t_rss != t_rss) else max(t_rss, 0.0)
+    return (
+        a, bx, by, m_aa, m_xx, m_xy, m_yy, rss,
+        ta, tbx, tby, t_aa, t_xx, t_xy, t_yy, t_rss, n,
+    )  # fmt: skip
+
+
 # Akaike's penalty per parameter: the window-affine across-flow's two terms are kept where they
 # lower the residual sum of squares by more than 2 x 2 C s^2 (divergence.detector, step 5).
 ACROSS_TEST_PENALTY = 2.0
@@ -258,7 +499,7 @@ ACROSS_TEST_PENALTY = 2.0
 
 @numba.njit(inline="always", error_model="numpy")
 def _across_test(
-    w, q, xp, yp, correlation, sigma_t2, a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, s2, n
+    w, q, xp, yp, correlation, sigma_t2, a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, s2, n, pen
 ):
     # One window of the affine fit (its a, bx, by, M^-1 entries, rss and s^2, from the window
     # sums w (26, W)): where the two affine across terms lower the residual by at most
@@ -269,7 +510,7 @@ def _across_test(
         w[8, q], w[9, q], w[10, q], w[11, q], w[15, q], w[21, q], w[24, q], w[25, q],
         xp, yp,
     )  # fmt: skip
-    constant = (c_rss - rss <= 2.0 * ACROSS_TEST_PENALTY * correlation * s2) & (c_rss == c_rss)
+    constant = (c_rss - rss <= 2.0 * pen * correlation * s2) & (c_rss == c_rss)
     c_s2 = _nan_max(c_rss / max(n - 4.0, 1.0), sigma_t2)
     return (
         ca if constant else a,
@@ -281,6 +522,105 @@ def _across_test(
         c_yy if constant else m_yy,
         c_s2 if constant else s2,
     )
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _challenge(best, unit, current, candidate, pen):
+    # Akaike's choice, one candidate against the current fit: both are (a, bx, by, m_inv_aa,
+    # m_inv_xx, m_inv_xy, m_inv_yy, rss, p); the candidate wins where its score rss / (C s^2) +
+    # pen p (``unit`` = 1 / (C s^2)) is at most ``best`` (ties: the candidate,
+    # the smaller model). Returns the new best score and fit.
+    score = candidate[7] * unit + pen * candidate[8]
+    take = (score <= best) & (candidate[7] == candidate[7])
+    return (
+        score if take else best,
+        (
+            candidate[0] if take else current[0],
+            candidate[1] if take else current[1],
+            candidate[2] if take else current[2],
+            candidate[3] if take else current[3],
+            candidate[4] if take else current[4],
+            candidate[5] if take else current[5],
+            candidate[6] if take else current[6],
+            candidate[7] if take else current[7],
+            candidate[8] if take else current[8],
+        ),
+    )
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _first_choice(first, n, correlation, sigma_t2, pen):
+    # The largest candidate (a, bx, by, m_inv_aa, .., rss, p): its s^2, 1 / (C s^2) and score.
+    s2 = _nan_max(first[7] / max(n - first[8], 1.0), sigma_t2)
+    unit = 1.0 / (correlation * s2)
+    return s2, unit, first[7] * unit + pen * first[8]
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _chosen_fit(fit, s2, p0, n, sigma_t2):
+    # The chosen fit's a, bx, by, m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy, its own s^2 (the
+    # largest candidate's where it is that one) and n.
+    own = s2 if fit[8] == p0 else _nan_max(fit[7] / max(n - fit[8], 1.0), sigma_t2)
+    return fit[0], fit[1], fit[2], fit[3], fit[4], fit[5], fit[6], own, n
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _constant_sums(w, q, xp, yp):
+    # The constant across-flow fit without the time slopes from the window sums w (its 16 are
+    # among the 40): a, bx, by, m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy, rss.
+    a, bx, by, aa, xx, xy, yy, rss, _ = _solve_sums(
+        w[0, q], w[1, q], w[2, q], w[3, q], w[4, q], w[5, q], w[6, q], w[7, q],
+        w[8, q], w[9, q], w[10, q], w[11, q], w[15, q], w[21, q], w[24, q], w[25, q],
+        xp, yp,
+    )  # fmt: skip
+    return a, bx, by, aa, xx, xy, yy, rss
+
+
+# The per-window choice of the fit with the samples' times (divergence.detector, steps 5 and 13),
+# one function per candidate set, so that the loop calling it has no branch and vectorises: the
+# fit of least Akaike score ``rss / (C s^2) + ACROSS_TEST_PENALTY p`` (s^2 the largest
+# candidate's) among the flow changing over the frames (time slopes) or not, with the affine
+# across-flow (_time_choice_affine), with it and the constant one (_time_choice_tested: the
+# across-flow test), or with the constant one (_time_choice_constant). Each returns a, bx, by,
+# m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy, s^2 (the chosen fit's own, with its p parameters) and n.
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _time_choice_affine(w, q, xp, yp, correlation, sigma_t2, pen):
+    a1, bx1, by1, aa1, xx1, xy1, yy1, rss1, a, bx, by, aa, xx, xy, yy, rss, n = _affine_pair(
+        w, q, xp, yp
+    )
+    fit = (a, bx, by, aa, xx, xy, yy, rss, 8.0)
+    s2, unit, best = _first_choice(fit, n, correlation, sigma_t2, pen)
+    best, fit = _challenge(best, unit, fit, (a1, bx1, by1, aa1, xx1, xy1, yy1, rss1, 6.0), pen)
+    return _chosen_fit(fit, s2, 8.0, n, sigma_t2)
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _time_choice_tested(w, q, xp, yp, correlation, sigma_t2, pen):
+    a1, bx1, by1, aa1, xx1, xy1, yy1, rss1, a, bx, by, aa, xx, xy, yy, rss, n = _affine_pair(
+        w, q, xp, yp
+    )
+    a3, bx3, by3, aa3, xx3, xy3, yy3, rss3, a2, bx2, by2, aa2, xx2, xy2, yy2, rss2, _ = (
+        _constant_pair(w, q, xp, yp)
+    )
+    fit = (a, bx, by, aa, xx, xy, yy, rss, 8.0)
+    s2, unit, best = _first_choice(fit, n, correlation, sigma_t2, pen)
+    best, fit = _challenge(best, unit, fit, (a1, bx1, by1, aa1, xx1, xy1, yy1, rss1, 6.0), pen)
+    best, fit = _challenge(best, unit, fit, (a2, bx2, by2, aa2, xx2, xy2, yy2, rss2, 6.0), pen)
+    best, fit = _challenge(best, unit, fit, (a3, bx3, by3, aa3, xx3, xy3, yy3, rss3, 4.0), pen)
+    return _chosen_fit(fit, s2, 8.0, n, sigma_t2)
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _time_choice_constant(w, q, xp, yp, correlation, sigma_t2, pen):
+    a1, bx1, by1, aa1, xx1, xy1, yy1, rss1, a, bx, by, aa, xx, xy, yy, rss, n = _constant_pair(
+        w, q, xp, yp
+    )
+    fit = (a, bx, by, aa, xx, xy, yy, rss, 6.0)
+    s2, unit, best = _first_choice(fit, n, correlation, sigma_t2, pen)
+    best, fit = _challenge(best, unit, fit, (a1, bx1, by1, aa1, xx1, xy1, yy1, rss1, 4.0), pen)
+    return _chosen_fit(fit, s2, 6.0, n, sigma_t2)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -296,6 +636,8 @@ def _fits_kernel(
     sigma_t2,
     affine,
     test,
+    time,
+    pen,
     want_d,
     want_a,
     out,
@@ -315,12 +657,19 @@ def _fits_kernel(
     # test (affine only): per window the affine across-flow's two terms are kept only where
     # they lower the residual by more than ACROSS_TEST_PENALTY C s^2; elsewhere the constant
     # across-flow fit of the same window sums (a subset of the affine fit's) is the answer.
+    # time: the time-slope terms too (40 moment images, _time_choice; p = 8 with the affine
+    # across-flow, 6 with the constant one, the test's alternative).
     height, n_phi, _, width = blocks.shape
-    n_m = 26 if affine else 16
+    n_m = 40 if time else (26 if affine else 16)
     span = 2 * half + 1
-    n_par = 6.0 if affine else 4.0
+    n_par = (8.0 if affine else 6.0) if time else (6.0 if affine else 4.0)
     padded = np.zeros((n_m, width + 2 * half))
     ring = np.zeros((span, n_m, width))
+    # The across-flow test's two loops with the samples' times: the first one's winner and the
+    # residual the second one's candidate must meet.
+    d_row = np.empty(width)
+    var_row = np.empty(width)
+    limit_row = np.empty(width)
     window = np.zeros((n_m, width))
     for j in range(n_phi):
         c = cos_phi[j]
@@ -338,7 +687,9 @@ def _fits_kernel(
                 for q in range(width):
                     wm[q] -= om[q]
             if r_in < height:
-                _moment_rows(blocks[r_in, j], x, y[r_in], v, affine, padded, half)
+                _moment_rows(blocks[r_in, j], x, y[r_in], v, affine or time, padded, half)
+                if time:
+                    _time_moment_rows(blocks[r_in, j], x, y[r_in], padded, half)
                 for m in range(n_m):
                     src = padded[m]
                     dst = slot[m]
@@ -361,7 +712,98 @@ def _fits_kernel(
                 out[3, j, r],
                 out[4, j, r],
             )
-            if affine:
+            if time:
+                # One loop per candidate set, with no branch inside (the loops vectorise).
+                if want_d and affine and test:
+                    # In two loops (one with every candidate did not vectorise; a loop writing
+                    # more than three arrays does not): first the affine across-flow with and
+                    # without the time slopes and the constant across-flow without them, then
+                    # the constant one with them (its own s^2 the only thing it needs but the
+                    # threshold its residual must meet). The least score wins, ties to the
+                    # smaller model: in the order 8, 6 (affine), 6 (constant), 4 parameters, a
+                    # later candidate takes a tie.
+                    for q in range(width):
+                        r = _affine_pair(window, q, x[q], yp)
+                        fit = (r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], 8.0)
+                        s2, unit, best = _first_choice(fit, r[16], correlation, sigma_t2, pen)
+                        best, fit = _challenge(
+                            best,
+                            unit,
+                            fit,
+                            (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], 6.0),
+                            pen,
+                        )
+                        before = best  # the best of the candidates before the constant one's
+                        best, fit = _challenge(
+                            best, unit, fit, (*_constant_sums(window, q, x[q], yp), 4.0), pen
+                        )
+                        _, bx, by, _, m_xx, m_xy, m_yy, s2, n = _chosen_fit(
+                            fit, s2, 8.0, r[16], sigma_t2
+                        )
+                        d_row[q] = c * bx + s * by
+                        var_row[q] = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                        # The constant across-flow with the time slopes (6 parameters) wins
+                        # where rss * unit + 6 pen <= the best before it, and < the 4's score
+                        # where that won (strictly: the score less a relative 2^-52;
+                        # np.nextafter does not vectorise): rss <= (bound - 6 pen) / unit.
+                        below = best - abs(best) * 2.220446049250313e-16
+                        bound = before if fit[8] != 4.0 else below
+                        limit_row[q] = (bound - pen * 6.0) / unit
+                    for q in range(width):
+                        r = _constant_pair(window, q, x[q], yp)
+                        n = r[16]
+                        take = (r[15] <= limit_row[q]) & (r[15] == r[15])
+                        var6 = _nan_max(r[15] / max(n - 6.0, 1.0), sigma_t2) * (
+                            cc * r[12] + cs2 * r[13] + ss * r[14]
+                        )
+                        d = c * r[9] + s * r[10] if take else d_row[q]
+                        var_d = correlation * var6 if take else var_row[q]
+                        o0[q] = d
+                        o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+                        o4[q] = n
+                elif want_d and affine:
+                    for q in range(width):
+                        _, bx, by, _, m_xx, m_xy, m_yy, s2, n = _time_choice_affine(
+                            window, q, x[q], yp, correlation, sigma_t2, pen
+                        )
+                        var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                        o0[q] = c * bx + s * by
+                        o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+                        o4[q] = n
+                elif want_d:
+                    for q in range(width):
+                        _, bx, by, _, m_xx, m_xy, m_yy, s2, n = _time_choice_constant(
+                            window, q, x[q], yp, correlation, sigma_t2, pen
+                        )
+                        var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                        o0[q] = c * bx + s * by
+                        o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+                        o4[q] = n
+                if want_a and affine and test:
+                    for q in range(width):
+                        a, _, _, m_aa, _, _, _, s2, n = _time_choice_tested(
+                            window, q, x[q], yp, correlation, sigma_t2, pen
+                        )
+                        o2[q] = a
+                        o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
+                        o4[q] = n
+                elif want_a and affine:
+                    for q in range(width):
+                        a, _, _, m_aa, _, _, _, s2, n = _time_choice_affine(
+                            window, q, x[q], yp, correlation, sigma_t2, pen
+                        )
+                        o2[q] = a
+                        o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
+                        o4[q] = n
+                elif want_a:
+                    for q in range(width):
+                        a, _, _, m_aa, _, _, _, s2, n = _time_choice_constant(
+                            window, q, x[q], yp, correlation, sigma_t2, pen
+                        )
+                        o2[q] = a
+                        o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
+                        o4[q] = n
+            elif affine:
                 if want_d:
                     for q in range(width):
                         _, bx, by, _, m_xx, m_xy, m_yy, rss, n = _affine_solve_sums(
@@ -371,7 +813,7 @@ def _fits_kernel(
                         if test:
                             _, bx, by, _, m_xx, m_xy, m_yy, s2 = _across_test(
                                 window, q, x[q], yp, correlation, sigma_t2,
-                                0.0, bx, by, 0.0, m_xx, m_xy, m_yy, rss, s2, n,
+                                0.0, bx, by, 0.0, m_xx, m_xy, m_yy, rss, s2, n, pen,
                             )  # fmt: skip
                         var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
                         o0[q] = c * bx + s * by
@@ -384,7 +826,7 @@ def _fits_kernel(
                         if test:
                             a, _, _, m_aa, _, _, _, s2 = _across_test(
                                 window, q, x[q], yp, correlation, sigma_t2,
-                                a, 0.0, 0.0, m_aa, 0.0, 0.0, 0.0, rss, s2, n,
+                                a, 0.0, 0.0, m_aa, 0.0, 0.0, 0.0, rss, s2, n, pen,
                             )  # fmt: skip
                         o2[q] = a
                         o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
@@ -430,6 +872,17 @@ AFFINE_MOMENTS = (
     "square",
     "n",
 )
+# The 14 moment images of the time-slope terms, after AFFINE_MOMENTS (_time_moment_rows).
+TIME_MOMENTS = (
+    *(f"t_w{m}" for m in ("", "x", "y")),
+    *(f"t_cross{m}" for m in ("", "x", "y")),
+    *(f"t_perp_weight{m}" for m in ("", "x", "y")),
+    "tt_w",
+    "tt_cross",
+    "tt_perp_weight",
+    "t_value",
+    "t_perp_value",
+)
 
 
 def _check_window(window_px: int) -> None:
@@ -453,6 +906,8 @@ def directional_fits(
     across_test: bool = False,
     offset_variance: float = 0.0,
     solve_for: tuple[str, ...] = ("d", "a"),
+    changing_flow: bool = False,
+    penalty: float = ACROSS_TEST_PENALTY,
 ) -> np.ndarray:
     """Windowed fits of every direction from the block sums, with stderrs.
 
@@ -468,14 +923,24 @@ def directional_fits(
     window (p = 6 parameters; the oracle is ``windowed_fit_affine_across`` of
     tests/_fit_oracles.py), else constant (p = 4; ``windowed_affine_fit``). ``across_test``
     (with ``affine_across``): per window the affine across-flow's two terms are kept only where
-    they lower the residual sum of squares by more than ``2 ACROSS_TEST_PENALTY C s^2`` (Akaike's
-    penalty of 2 per parameter, s^2 the affine fit's); elsewhere the results are the constant
-    across-flow fit's (its s^2 with p = 4). ``offset_variance``:
+    they lower the residual sum of squares by more than ``2 penalty C s^2`` (Akaike's penalty,
+    ``penalty`` per parameter, 2 by default, s^2 the affine fit's); elsewhere the results are the
+    constant across-flow fit's (its s^2 with p = 4). ``offset_variance``:
     ``sum dx^2`` per sample of the offsets from the block centres
     (:func:`divergence._accumulation.offset_variance` of the pool the blocks were summed with):
     with the offset moments of the block sums every sample then sits at its own position.
     ``solve_for``: ``"d"`` (D and its stderr) and / or ``"a"`` (the offset and its stderr); what
     is not asked for is NaN (the count n is always there).
+    ``changing_flow`` (``blocks`` then hold the :data:`divergence._accumulation.ALL_SUMS`, the
+    samples' times included): the projected flow and the across-flow may each have a time slope,
+    ``a_t tau`` and ``c_t tau``, two more nuisance parameters (p = 8 with the affine across-flow,
+    6 with the constant one; the oracle is ``windowed_fit_changing_flow`` of
+    tests/_fit_oracles.py). Per window the fit of least Akaike score ``rss / (C s^2) + penalty
+    p`` is the answer (s^2 the largest candidate's, ties to the smaller model), among the fits
+    with and without the time slopes, with the affine across-flow (``affine_across``), and with
+    the constant one too where ``across_test`` (only the constant one without
+    ``affine_across``); the chosen fit's own s^2 then gives its standard error. (With
+    ``penalty`` = -1e300 the largest candidate always wins: each fit alone, for tests.)
     """
     _check_window(window_px)
     blocks = np.ascontiguousarray(blocks, dtype=np.float64)
@@ -486,6 +951,11 @@ def directional_fits(
     unknown = set(solve_for) - {"d", "a"}
     if unknown or not solve_for:
         raise ValueError(f"solve_for must name 'd' and / or 'a', got {solve_for!r}")
+    if changing_flow and blocks.shape[2] != _accumulation.N_TIME_BLOCK_SUMS:
+        raise ValueError(
+            f"changing_flow needs the block sums with the samples' times "
+            f"({_accumulation.N_TIME_BLOCK_SUMS} sums), got {blocks.shape[2]}"
+        )
     out = np.empty((5, n_phi, height, width))
     if "d" not in solve_for:
         out[0:2] = np.nan
@@ -503,6 +973,8 @@ def directional_fits(
         float(sigma_t) ** 2,
         bool(affine_across),
         bool(across_test) and bool(affine_across),
+        bool(changing_flow),
+        float(penalty),
         "d" in solve_for,
         "a" in solve_for,
         out,

@@ -404,8 +404,13 @@ class DetectorParams:
     # [-] the fine fit keeps the window-affine across-flow only where its two terms lower the
     # residual by more than Akaike's penalty (module docstring, step 5); else the constant one
     across_flow_test: bool = True
+    # [-] the fine fit lets the projected flow and the across-flow change linearly over the
+    # frames (two more nuisance parameters: an approach's flow grows; module docstring, step 13)
+    changing_flow: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.changing_flow, bool | np.bool_):
+            raise ValueError(f"changing_flow must be True or False, got {self.changing_flow!r}")
         if not isinstance(self.drop_clipped, bool | np.bool_):
             raise ValueError(f"drop_clipped must be True or False, got {self.drop_clipped!r}")
         if not isinstance(self.across_flow_test, bool | np.bool_):
@@ -692,6 +697,7 @@ def _accumulate(
     commutator: bool = False,
     filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     clipped: np.ndarray | None = None,
+    times: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
@@ -706,7 +712,9 @@ def _accumulate(
     and their offset moments, with ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t``, module
     docstring step 3) and the sampling region ``(H, W)`` uint8 (1 where samples can exist: away
     from the border, shifted samples inside the frame). ``clipped``: ``(H, N, W)`` uint8, 1 near a
-    clipped pixel (:func:`clipped_mask`), or None.
+    clipped pixel (:func:`clipped_mask`), or None. ``times``: also the sums weighted by the
+    samples' times ``tau = k - k_mid`` (k_mid the middle of the frames used) and ``tau^2``
+    (:data:`divergence._accumulation.ALL_SUMS`, for the changing flow's terms, step 13).
     """
     n_frames, height, width = raw.shape
     half = temporal_stencil(n_frames) // 2
@@ -745,8 +753,16 @@ def _accumulate(
         select_index=select,
         select_next=after,
         clipped=clipped,
+        tau=frame_times(frames) if times else None,
     )
     return blocks, region
+
+
+def frame_times(frames: np.ndarray) -> np.ndarray:
+    """The samples' times ``tau = k - k_mid`` (frames) of the central frames ``frames``, k_mid
+    their middle: the time-slope terms' origin (step 13 of the module docstring)."""
+    frames = np.asarray(frames, dtype=np.float64)
+    return frames - 0.5 * (frames[0] + frames[-1])
 
 
 def _filter_all(raw: np.ndarray, params: DetectorParams):
@@ -801,11 +817,13 @@ def _accumulate_filtered(
     select_index: np.ndarray | None = None,
     select_next: np.ndarray | None = None,
     clipped: np.ndarray | None = None,
+    tau: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`_accumulate`'s sums from frames already filtered (rows-first ``(H, N, W)`` smoothed,
     ``(H, F, W)`` gradients at the central frames ``frames``): the per-frame step that
     :mod:`divergence.stream` also calls, one frame at a time, for its running sums.
-    ``commutator``: the ``(3, H, W)`` terms of :func:`_commutator_terms`, or None."""
+    ``commutator``: the ``(3, H, W)`` terms of :func:`_commutator_terms`, or None. ``tau``: the
+    samples' times per frame (the sums weighted by them too), or None."""
     # The floor applies to the gradient that selects: the mean of two frames' has noise
     # sigma_g / sqrt(2), and the floor is k times the selecting gradient's noise.
     if select_next is not None and np.any(np.asarray(select_next) >= 0):
@@ -830,6 +848,7 @@ def _accumulate_filtered(
         select_index=select_index,
         select_next=select_next,
         clipped=clipped,
+        tau=tau,
     )
 
 
@@ -883,6 +902,7 @@ def _fit_directions(
     outputs: tuple[str, ...] = ("d", "d_se", "a", "a_se", "n"),
     affine_across: bool = True,
     upsample: bool = True,
+    penalty: float = _fit.ACROSS_TEST_PENALTY,
 ) -> dict[str, np.ndarray]:
     """Windowed fits for every direction: D, its stderr, the offset a and its stderr, counts.
 
@@ -890,7 +910,10 @@ def _fit_directions(
     ``params.across_flow_test`` (module docstring, step 5); else the constant across-flow.
     ``outputs``: the names interpolated back to the pixels (with ``enough``), the others are
     dropped when ``pool`` > 1. ``upsample=False``: everything stays on the block grid, with
-    ``window`` the window in blocks.
+    ``window`` the window in blocks. With the samples' times in ``blocks``
+    (:func:`_accumulate` with ``times``) the fit chooses per window whether the flow changes over
+    the frames (step 13); ``penalty``: Akaike's penalty per parameter of the per-window choices
+    (:func:`divergence._fit.directional_fits`).
 
     ``blocks``: the block sums of :func:`_accumulate` over ``pool x pool`` pixel blocks (each
     sample then sits at its block's centre, at most ``(pool - 1) / sqrt(2)`` px from where it was,
@@ -919,6 +942,8 @@ def _fit_directions(
         across_test=affine_across and params.across_flow_test,
         offset_variance=_accumulation.offset_variance(pool),
         solve_for=solve_for,
+        changing_flow=blocks.shape[2] == _accumulation.N_TIME_BLOCK_SUMS,
+        penalty=penalty,
     )
     out = dict(zip(_fit.DIRECTIONAL_FIT, fits, strict=True))
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
@@ -1221,6 +1246,7 @@ def _measure(
         commutator=_COMMUTATOR and flow is not None,
         filtered=filtered,
         clipped=clipped,
+        times=params.changing_flow,
     )
     fit = _fit_directions(
         blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")

@@ -73,7 +73,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from divergence import _filters, _masks, _resample, noise
+from divergence import _accumulation, _filters, _masks, _resample, noise
 from divergence import detector as _det
 from divergence.detection import Detection
 from divergence.detector import DetectorParams
@@ -429,7 +429,7 @@ class StreamingDetector:
         self._region = _masks.sampling_region(shift, self._margin, self._half)
         central = _det.central_frames(self.window)
         self._sums_central = (first + central.start, first + central.stop - 1)
-        self._sums = self._contribution(*self._sums_central)
+        self._sums = self._contribution(*self._sums_central, _middle(self._sums_central))
         self._flow_first = first
 
     def _clipped(self, frames: range) -> np.ndarray | None:
@@ -438,8 +438,9 @@ class StreamingDetector:
         masks = np.stack([self._clip[k % self._ring] for k in frames], axis=1)
         return masks if masks.any() else None
 
-    def _contribution(self, k0: int, k1: int) -> np.ndarray:
-        """Block sums of the central frames k0..k1 (stream indices) under the held flow."""
+    def _contribution(self, k0: int, k1: int, centre: float) -> np.ndarray:
+        """Block sums of the central frames k0..k1 (stream indices) under the held flow; with
+        the changing flow's terms, the samples' times from frame ``centre`` (stream index)."""
         half = self._half
         idx = [k % self._ring for k in range(k0 - half, k1 + half + 1)]
         smoothed = np.stack([self._smoothed[j] for j in idx], axis=1)  # (H, F + 2 half, W)
@@ -450,6 +451,11 @@ class StreamingDetector:
         grad = [(k0 - half + int(j)) % self._ring for j in gradient_frames]
         gx = np.stack([self._gx[j] for j in grad], axis=1)
         gy = np.stack([self._gy[j] for j in grad], axis=1)
+        # The times from ``centre`` (the window's middle: small, as the kernel's float32 row
+        # sums need).
+        tau = (
+            (k0 - half + frames - centre).astype(np.float64) if self._params.changing_flow else None
+        )
         return _det._accumulate_filtered(
             smoothed,
             gx,
@@ -468,6 +474,7 @@ class StreamingDetector:
             select_index=select,
             select_next=after,
             clipped=self._clipped(range(k0 - half, k1 + half + 1)),
+            tau=tau,
         )
 
     def _update_sums(self, first: int) -> None:
@@ -485,13 +492,22 @@ class StreamingDetector:
             raise AssertionError("the filtered-frame ring lost a frame of the window")
         if leave[0] - self._half < oldest_kept or changed >= len(central):
             # A long gap (windows without information between): rebuild under the held flow.
-            self._sums = self._contribution(*new)
+            self._sums = self._contribution(*new, _middle(new))
             self._sums_central = new
             return
-        self._sums += self._contribution(*enter)
+        # With the changing flow's terms every sum's times are from the window's middle.
+        centre = _middle(new)
+        if self._params.changing_flow:
+            _accumulation.recentre_times(self._sums, centre - _middle(old), in_place=True)
+        self._sums += self._contribution(*enter, centre)
         if leave[1] >= leave[0]:
-            self._sums -= self._contribution(*leave)
+            self._sums -= self._contribution(*leave, centre)
         self._sums_central = new
+
+
+def _middle(frames: tuple[int, int]) -> float:
+    """The middle of the central frames ``frames[0] .. frames[1]`` (stream indices)."""
+    return 0.5 * (frames[0] + frames[1])
 
 
 # ----------------------------------------------------------------------------- command line

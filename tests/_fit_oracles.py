@@ -165,3 +165,105 @@ def windowed_fit_affine_across(
             out["rss"][r, c] = max(q[r, c] - theta @ b, 0.0)
     out["n"] = n
     return out
+
+
+def windowed_fit_changing_flow(
+    sums: np.ndarray,
+    time_sums: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    window_px: int,
+    constant_across: bool = False,
+) -> dict[str, np.ndarray]:
+    """As ``windowed_fit_affine_across`` with the flow changing over the frames: per-pixel least
+    squares of ``y_i = g_e,i (a + bx X_i + by Y_i + a_t tau_i) + g_p,i (c0 + cx X_i + cy Y_i +
+    c_t tau_i)`` over the window (``constant_across``: cx = cy = 0), the 8 x 8 (6 x 6) normal
+    equations built from window sums and solved by ``np.linalg.solve`` pixel by pixel.
+    ``time_sums`` ``(8, H, W)``: per-pixel sums of ``tau g_e^2, tau g_e y, tau g_e g_p,
+    tau g_p^2, tau g_p y, tau^2 g_e^2, tau^2 g_e g_p, tau^2 g_p^2`` (the first eight of
+    :data:`divergence._accumulation.TIME_SUMS`). Returns what ``windowed_fit_affine_across``
+    returns (the (a, bx, by) block of the whole inverse)."""
+    weight, weighted_value, weighted_square, count, cross, perp_weight, perp_value = sums
+    t_w, t_value, t_cross, t_perp, t_perp_value, tt_w, tt_cross, tt_perp = time_sums
+    height, width = weight.shape
+    basis = [np.ones_like(x, dtype=np.float64), x.astype(np.float64), y.astype(np.float64)]
+    n_across = 1 if constant_across else 3
+
+    def box(image):
+        return _fit.box_sum(np.asarray(image, dtype=np.float64), window_px)
+
+    pair = {}
+    for name, image in (("w", weight), ("k", cross), ("p", perp_weight)):
+        for i in range(3):
+            for j in range(3):
+                pair[name, i, j] = box(image * basis[i] * basis[j])
+    single = {}
+    for name, image in (
+        ("f", weighted_value),
+        ("h", perp_value),
+        ("tw", t_w),
+        ("tk", t_cross),
+        ("tp", t_perp),
+    ):
+        for i in range(3):
+            single[name, i] = box(image * basis[i])
+    plain = {
+        name: box(image)
+        for name, image in (
+            ("ttw", tt_w),
+            ("ttk", tt_cross),
+            ("ttp", tt_perp),
+            ("tv", t_value),
+            ("tpv", t_perp_value),
+        )
+    }
+    q = box(weighted_square)
+    n = box(count)
+    keys = ("a", "bx", "by", "m_inv_aa", "m_inv_xx", "m_inv_xy", "m_inv_yy", "rss")
+    out = {k: np.full((height, width), np.nan) for k in keys}
+    n_par = 3 + n_across + 2
+    for r in range(height):
+        for c in range(width):
+            xp, yp = x[r, c], y[r, c]
+            t = np.array([[1.0, 0.0, 0.0], [-xp, 1.0, 0.0], [-yp, 0.0, 1.0]])
+
+            def block(name, rc=(r, c), t=t):
+                raw = np.array([[pair[name, i, j][rc] for j in range(3)] for i in range(3)])
+                return t @ raw @ t.T
+
+            def column(name, rc=(r, c), t=t):
+                return t @ np.array([single[name, i][rc] for i in range(3)])
+
+            e, k, p = block("w"), block("k")[:, :n_across], block("p")[:n_across, :n_across]
+            tw, tk, tp = column("tw"), column("tk"), column("tp")
+            time_along = np.stack([tw, tk], axis=1)  # (3, 2): g_e basis x (g_e tau, g_p tau)
+            time_across = np.stack([tk, tp], axis=1)[:n_across]
+            tt = np.array(
+                [[plain["ttw"][r, c], plain["ttk"][r, c]], [plain["ttk"][r, c], plain["ttp"][r, c]]]
+            )
+            m = np.block(
+                [
+                    [e, k, time_along],
+                    [k.T, p, time_across],
+                    [time_along.T, time_across.T, tt],
+                ]
+            )
+            b = np.concatenate(
+                [
+                    column("f"),
+                    column("h")[:n_across],
+                    [plain["tv"][r, c], plain["tpv"][r, c]],
+                ]
+            )
+            if n[r, c] < n_par or not np.isfinite(m).all() or np.linalg.cond(m) > 1e12:
+                continue
+            inv = np.linalg.inv(m)
+            theta = np.linalg.solve(m, b)
+            out["a"][r, c], out["bx"][r, c], out["by"][r, c] = theta[:3]
+            out["m_inv_aa"][r, c] = inv[0, 0]
+            out["m_inv_xx"][r, c] = inv[1, 1]
+            out["m_inv_xy"][r, c] = inv[1, 2]
+            out["m_inv_yy"][r, c] = inv[2, 2]
+            out["rss"][r, c] = max(q[r, c] - theta @ b, 0.0)
+    out["n"] = n
+    return out

@@ -11,7 +11,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from _fit_oracles import windowed_affine_fit, windowed_fit_affine_across
+from _fit_oracles import (
+    windowed_affine_fit,
+    windowed_fit_affine_across,
+    windowed_fit_changing_flow,
+)
 
 from divergence import _accumulation, _fit, _masks, _resample
 
@@ -54,6 +58,7 @@ def _reference_blocks(
     after=None,
     commutator=None,
     clipped=None,
+    tau=None,
 ):
     """Block sums (grid_h, n_phi, N_BLOCK_SUMS, grid_w) by the definition, in float64; ``eiv``:
     sigma_g^2 of the errors-in-variables terms ``sigma_g^2 r_e`` and ``sigma_g^2 r_p`` added per
@@ -67,16 +72,17 @@ def _reference_blocks(
     times the Hessian of the smoothed frame by 5-point central differences of its gradients,
     ``c_xx d(g_x)/dx + c_xy (d(g_x)/dy + d(g_y)/dx) / 2 + c_yy d(g_y)/dy``. ``clipped``:
     ``(N, H, W)``, a sample of frame k at x dropped where frame k + m is set at x + m shift for
-    any m of the stencil, 0 included."""
+    any m of the stencil, 0 included. ``tau``: ``(F,)`` the samples' times: then also the
+    products times tau and tau^2 of TIME_SUMS (N_TIME_BLOCK_SUMS sums in all)."""
     n_phi = len(phis)
     height, width = region.shape
     grid_h, grid_w = -(-height // pool), -(-width // pool)
-    out = np.zeros((grid_h, n_phi, _accumulation.N_BLOCK_SUMS, grid_w))
+    names = _accumulation.BLOCK_SUMS if tau is None else _accumulation.ALL_SUMS
+    out = np.zeros((grid_h, n_phi, len(names), grid_w))
     yy, xx = np.mgrid[0:height, 0:width]
     # Offsets from the block's nominal centre (a partial block at the edge keeps it).
     dx = xx % pool - (pool - 1) / 2
     dy = yy % pool - (pool - 1) / 2
-    names = _accumulation.BLOCK_SUMS
     stencil = {2: {-2: 1 / 12, -1: -8 / 12, 1: 8 / 12, 2: -1 / 12}, 1: {-1: -0.5, 1: 0.5}}[half]
     for f, k in enumerate(frames):
         a = gx[f if own is None else own[f]].astype(np.float64)
@@ -137,6 +143,11 @@ def _reference_blocks(
                 gp * y + eiv * r_p,
             )
             by_name = dict(zip(names[:7], products, strict=True))
+            if tau is not None:
+                for base in ("w", "value", "cross", "perp_weight", "perp_value"):
+                    by_name["t_" + base] = tau[f] * by_name[base]
+                for base in ("w", "cross", "perp_weight"):
+                    by_name["tt_" + base] = tau[f] ** 2 * by_name[base]
             for i, name in enumerate(names):
                 base, _, offset = name.partition("_d")
                 if not offset:
@@ -739,3 +750,202 @@ def test_accumulation_pools_one_two_or_four_pixels():
         _accumulation.accumulate_blocks(
             smoothed, gx[:3], gy[:3], np.arange(2, 5), 2, shift, flow, region, PHIS, 1.0, 0.4, 3
         )
+
+
+@pytest.mark.parametrize(
+    ("half", "pool", "n_phi", "sigma_g", "step"),
+    [(2, 2, 4, 1.3, 1), (2, 4, 4, 0.0, 2), (1, 1, 4, 0.7, 1), (2, 2, 5, 0.9, 1), (2, 1, 3, 0.0, 2)],
+)
+def test_fused_accumulation_weights_by_the_samples_times(half, pool, n_phi, sigma_g, step):
+    # The changing flow's sums: every product also times the sample's time tau and tau^2 (the
+    # kernel forms them by summation by parts over its running per-frame sums), against the
+    # definition with tau per frame; the plain sums are those without tau, bit for bit.
+    phis = np.arange(n_phi) * (np.pi / n_phi)
+    height, width, n_frames = 23, 31, 2 * half + 9
+    smoothed, gx, gy, shift, flow, region = _scene(11 + pool, height, width, n_frames, 1, True)
+    frames = np.arange(half, n_frames - half)[::step]
+    tau = frames - 0.5 * (frames[0] + frames[-1]) + 0.25  # off-centre: any origin
+    common = (
+        smoothed, gx[: len(frames)], gy[: len(frames)], frames, half, shift, flow, region,
+        phis, 3.0, np.deg2rad(22.5), pool,
+    )  # fmt: skip
+    got = _accumulation.accumulate_blocks(*common, noise_gradient_sigma=sigma_g, tau=tau)
+    plain = _accumulation.accumulate_blocks(*common, noise_gradient_sigma=sigma_g)
+    want = _reference_blocks(*common[:8], np.deg2rad(22.5), 3.0, pool, phis, sigma_g**2, tau=tau)
+    assert got.shape == (*plain.shape[:2], _accumulation.N_TIME_BLOCK_SUMS, plain.shape[3])
+    np.testing.assert_array_equal(got[:, :, : _accumulation.N_BLOCK_SUMS], plain)
+    for i, name in enumerate(_accumulation.ALL_SUMS):
+        scale = np.abs(want[:, :, i]).max()
+        if pool == 1 and name.endswith(("_dx", "_dy", "_dxdy")):
+            np.testing.assert_array_equal(got[:, :, i], 0.0)
+            continue
+        assert scale > 0, name
+        np.testing.assert_allclose(got[:, :, i], want[:, :, i], rtol=0, atol=4e-6 * scale)
+
+
+def test_recentred_times_equal_the_sums_from_another_origin():
+    # Moving the times' origin by delta in float64 (the stream's running sums) against
+    # accumulating with tau - delta directly.
+    smoothed, gx, gy, shift, flow, region = _scene(4, 23, 31, 13, 1, True)
+    frames = np.arange(2, 11)
+    common = (
+        smoothed, gx[:9], gy[:9], frames, 2, shift, flow, region, PHIS, 3.0, np.deg2rad(22.5), 2,
+    )  # fmt: skip
+    tau = frames - 6.0
+    for delta in (-3.5, 2.0):
+        moved = _accumulation.recentre_times(
+            _accumulation.accumulate_blocks(*common, noise_gradient_sigma=1.1, tau=tau), delta
+        )
+        direct = _accumulation.accumulate_blocks(*common, noise_gradient_sigma=1.1, tau=tau - delta)
+        for i in range(_accumulation.N_TIME_BLOCK_SUMS):
+            scale = np.abs(direct[:, :, i]).max()
+            np.testing.assert_allclose(moved[:, :, i], direct[:, :, i], atol=4e-6 * scale)
+    with pytest.raises(ValueError, match="samples' times"):
+        _accumulation.recentre_times(np.zeros((2, 4, _accumulation.N_BLOCK_SUMS, 3)), 1.0)
+
+
+def _timed_sample_sums(rng, height, width, n_samples=9):
+    # Per-pixel sums of samples whose flow and across-flow change over the frames on the lower
+    # half of the rows (not on the upper), with their time-weighted sums (the first eight of
+    # TIME_SUMS).
+    sums = np.zeros((7, height, width))
+    time_sums = np.zeros((8, height, width))
+    change = np.where(np.arange(height)[:, None] >= height // 2, 1.0, 0.0)
+    for f in range(n_samples):
+        tau = f - (n_samples - 1) / 2
+        keep = rng.random((height, width)) < 0.7
+        ge = rng.normal(size=(height, width)) * 10.0 * keep
+        gp = rng.normal(size=(height, width)) * 4.0 * keep
+        flow = 0.3 + 0.02 * tau * change
+        across = 0.1 - 0.01 * tau * change
+        yv = (ge * flow + gp * across + rng.normal(size=ge.shape)) * keep
+        for i, v in enumerate((ge * ge, ge * yv, yv * yv, keep, ge * gp, gp * gp, gp * yv)):
+            sums[i] += v
+        products = (ge * ge, ge * yv, ge * gp, gp * gp, gp * yv)
+        for i, v in enumerate(products):
+            time_sums[i] += tau * v
+        for i, v in enumerate((ge * ge, ge * gp, gp * gp)):
+            time_sums[5 + i] += tau**2 * v
+    sums[:, :8] = 0.0  # empty rows: singular windows
+    time_sums[:, :8] = 0.0
+    return sums, time_sums
+
+
+def _timed_blocks(per_direction):
+    height, width = per_direction[0][0].shape[1:]
+    blocks = np.zeros((height, len(per_direction), _accumulation.N_TIME_BLOCK_SUMS, width))
+    first_time = _accumulation.N_BLOCK_SUMS
+    for j, (sums, time_sums) in enumerate(per_direction):
+        blocks[:, j, :7] = sums.transpose(1, 0, 2)
+        blocks[:, j, first_time : first_time + 8] = time_sums.transpose(1, 0, 2)
+    return blocks
+
+
+def _candidates(sums, time_sums, xx, yy, window, test, affine=True):
+    # The candidate fits of the changing flow's per-window choice, in the kernel's order, each
+    # with its parameter count: the time slopes with the affine (constant) across-flow, then
+    # without; with the across-flow test also the constant across-flow with and without them.
+    fits = []
+    if affine:
+        fits.append((windowed_fit_changing_flow(sums, time_sums, xx, yy, window), 8))
+        fits.append((windowed_fit_affine_across(sums, xx, yy, window), 6))
+    if test or not affine:
+        fits.append(
+            (windowed_fit_changing_flow(sums, time_sums, xx, yy, window, constant_across=True), 6)
+        )
+        fits.append((windowed_affine_fit(sums, xx, yy, window), 4))
+    return fits
+
+
+def _chosen(fits, correlation, sigma_t):
+    # Akaike's choice, window by window: the least rss / (C s^2) + 2 p, s^2 the first (largest)
+    # candidate's, ties to the later (smaller) one; the chosen fit's own s^2; and where no
+    # choice lies within 1e-6 of a decision's edge.
+    first, p0 = fits[0]
+    s2_0 = np.maximum(first["rss"] / np.maximum(first["n"] - p0, 1.0), sigma_t**2)
+    unit = 1.0 / (correlation * s2_0)
+    best = first["rss"] * unit + 2.0 * p0
+    chosen = np.zeros(best.shape, int)
+    clear = np.ones(best.shape, bool)
+    for i, (fit, p) in enumerate(fits[1:], start=1):
+        score = fit["rss"] * unit + 2.0 * p
+        clear &= ~(np.abs(score - best) <= 1e-6 * np.abs(best))
+        take = (score <= best) & np.isfinite(fit["rss"])
+        best = np.where(take, score, best)
+        chosen = np.where(take, i, chosen)
+    keys = ("a", "bx", "by", "rss", "m_inv_aa", "m_inv_xx", "m_inv_xy", "m_inv_yy")
+    out = {k: np.choose(chosen, [f[k] for f, _ in fits]) for k in keys}
+    out["n"] = first["n"]
+    p = np.choose(chosen, [float(p) for _, p in fits])
+    own = np.maximum(out["rss"] / np.maximum(out["n"] - p, 1.0), sigma_t**2)
+    out["s2"] = np.where(chosen == 0, s2_0, own)
+    return out, chosen, clear
+
+
+@pytest.mark.parametrize(
+    ("window", "test", "affine"),
+    [(5, False, True), (7, False, True), (11, True, True), (7, True, True), (7, False, False)],
+)
+def test_changing_flow_fit_chooses_among_the_least_squares_fits_by_akaike_s_rule(
+    window, test, affine
+):
+    # The compiled fit with the samples' times (Schur complements of the across block, then of
+    # the 2 x 2 time block) against the normal equations solved by numpy, pixel by pixel: the 8-
+    # (6-) parameter fit with the time slopes and the 6- (4-) parameter fit without, with the
+    # affine (constant) across-flow; with the across-flow test, the four of both. Window by
+    # window the least Akaike score is the answer; the sums change over the frames on half of
+    # the rows only, so that fits with and without the time slopes are both chosen.
+    rng = np.random.default_rng(21)
+    height, width = 23, 30
+    per_direction = [_timed_sample_sums(rng, height, width) for _ in PHIS]
+    if test:  # an across-flow that changes over the right half: the affine terms pay there
+        for sums, _ in per_direction:
+            ramp = np.where(np.arange(width) > width / 2, 0.04 * np.arange(width), 0.0)
+            sums[6] += sums[5] * ramp
+            sums[2] += sums[5] * ramp**2
+    blocks = _timed_blocks(per_direction)
+    x = np.arange(width) * 2.0 + 0.5 - (2 * width - 1) / 2.0
+    y = np.arange(height) * 2.0 + 0.5 - (2 * height - 1) / 2.0
+    xx, yy = np.meshgrid(x, y)
+    correlation, sigma_t = 4.2, 0.3
+    got = _fit.directional_fits(
+        blocks, x, y, window, PHIS, correlation, sigma_t, affine_across=affine,
+        across_test=test, changing_flow=True,
+    )  # fmt: skip
+    picked = np.zeros(4 if test else 2, int)
+    for j, phi in enumerate(PHIS):
+        fits = _candidates(*per_direction[j], xx, yy, window, test, affine)
+        fit, chosen, clear = _chosen(fits, correlation, sigma_t)
+        c, s = np.cos(phi), np.sin(phi)
+        slope = c * c * fit["m_inv_xx"] + 2 * c * s * fit["m_inv_xy"] + s * s * fit["m_inv_yy"]
+        want = {
+            "d": c * fit["bx"] + s * fit["by"],
+            "d_se": np.sqrt(correlation * fit["s2"] * slope),
+            "a": fit["a"],
+            "a_se": np.sqrt(correlation * fit["s2"] * fit["m_inv_aa"]),
+        }
+        assert np.isnan(want["d"]).any() and np.isfinite(want["d"]).any()
+        for i, key in enumerate(("d", "d_se", "a", "a_se")):
+            np.testing.assert_array_equal(np.isnan(got[i, j]), np.isnan(want[key]), err_msg=key)
+            ok = np.isfinite(want[key]) & clear
+            scale = np.abs(want[key][ok]).max()
+            np.testing.assert_allclose(got[i, j][ok], want[key][ok], rtol=1e-9, atol=1e-9 * scale)
+        np.testing.assert_array_equal(got[4, j], fits[0][0]["n"])
+        decided = np.isfinite(want["d"]) & clear
+        picked += np.bincount(chosen[decided], minlength=len(picked))
+    assert picked[0] > 30 and picked[1] > 30, picked
+    if test:
+        assert picked[2] + picked[3] > 30, picked
+
+
+def test_changing_flow_fit_needs_the_timed_sums():
+    blocks = np.zeros((9, len(PHIS), _accumulation.N_BLOCK_SUMS, 9))
+    x = np.arange(9.0)
+    with pytest.raises(ValueError, match="samples' times"):
+        _fit.directional_fits(blocks, x, x, 5, PHIS, 4.2, 0.3, changing_flow=True)
+    with pytest.raises(ValueError, match="tau must hold one finite time per frame"):
+        smoothed, gx, gy, shift, flow, region = _scene(5, 20, 24, 7, 1)
+        _accumulation.accumulate_blocks(
+            smoothed, gx[:3], gy[:3], np.arange(2, 5), 2, shift, flow, region, PHIS, 1.0, 0.4, 2,
+            tau=np.array([0.0, np.nan, 1.0]),
+        )  # fmt: skip

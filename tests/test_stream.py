@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import pytest
 
-from divergence import _masks, _resample, _synthetic
+from divergence import _accumulation, _masks, _resample, _synthetic
 from divergence import detector as det_mod
 from divergence.detector import DetectorParams, detect
 from divergence.hazard import (
@@ -66,6 +66,7 @@ def _held_flow_reference(frames, stream, levels, speed):
         clipped=det_mod.clipped_mask(np.asarray(frames), params.smoothing_sigma_px)
         if params.drop_clipped
         else None,
+        times=params.changing_flow,
     )
     fit = det_mod._fit_directions(
         blocks, region, params, model, params.window_px, pool=2, outputs=("d", "d_se")
@@ -75,14 +76,21 @@ def _held_flow_reference(frames, stream, levels, speed):
         fit["d"], fit["d_se"], fit["enough"], stream._too_fast, params.significance, d_caution
     )
     labels = label_hazard(d, speed_m_per_frame=speed, levels=levels, informative=informative)
-    # The per-window across-flow test picks one of two fits: where the stream's sums (frames
-    # added and removed) and the batch's differ by rounding at a window whose choice is that
-    # close, it picks the other. What that can change at a pixel: the interpolated block-wise
-    # difference of the two fits, |D_affine - D_constant|.
+    # The per-window choices (the across-flow test, the changing flow's time slopes) pick one of
+    # up to four fits: where the stream's sums (frames added and removed) and the batch's differ
+    # by rounding at a window whose choice is that close, it picks another. What that can change
+    # at a pixel: the interpolated block-wise spread of the candidate fits.
+    plain = np.ascontiguousarray(blocks[:, :, : _accumulation.N_BLOCK_SUMS])
+    candidates = [(plain, {}), (plain, {"affine_across": False})]
+    if params.changing_flow:  # each fit with the time slopes alone (the largest candidate wins)
+        candidates += [
+            (blocks, {"penalty": -1e300}),
+            (blocks, {"affine_across": False, "penalty": -1e300}),
+        ]
     both = []
-    for kwargs in ({}, {"affine_across": False}):  # the affine fit, the constant one
+    for sums, kwargs in candidates:
         alone = det_mod._fit_directions(
-            blocks,
+            sums,
             region,
             replace(params, across_flow_test=False),
             model,
@@ -94,15 +102,13 @@ def _held_flow_reference(frames, stream, levels, speed):
         )
         both.append(alone)
     height, width = region.shape
-    flip = {
-        key: _resample.upsample2(
-            np.nan_to_num(np.abs(both[0][key] - both[1][key])),
-            both[0]["enough"] & both[1]["enough"],
-            height,
-            width,
+    enough = np.logical_and.reduce([fit["enough"] for fit in both])
+    flip = {}
+    for key in ("d", "d_se"):
+        values = np.stack([np.nan_to_num(fit[key]) for fit in both])
+        flip[key] = _resample.upsample2(
+            values.max(axis=0) - values.min(axis=0), enough, height, width
         )
-        for key in ("d", "d_se")
-    }
     return d, se, informative, labels, flip
 
 
