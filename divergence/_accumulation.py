@@ -554,19 +554,18 @@ def _accumulate_blocks_kernel(
                 # tau and of tau^2 to the next frame.
                 d1 = tau[f + 1] - tau[f]
                 d2 = tau[f + 1] * tau[f + 1] - tau[f] * tau[f]
+                # Three loops per bin, each writing three buffers (the vectoriser's limit).
                 for j in range(n_phi):
                     for i in range(3):
-                        src = acc[t_source[6 + i]][j]
+                        src = acc[t_source[6 + i]][j]  # g_e^2, g_e g_p, g_p^2
+                        more = acc[t_source[(1, 4, 5)[i]]][j]  # g_e y, g_p y, count
                         p1 = tacc[(0, 2, 3)[i]][j]
                         p2 = tacc[6 + i][j]
+                        p3 = tacc[(1, 4, 5)[i]][j]
                         for x in range(width):
                             p1[x] += d1 * src[x]
                             p2[x] += d2 * src[x]
-                    for i in (1, 4, 5):
-                        src = acc[t_source[i]][j]
-                        p1 = tacc[i][j]
-                        for x in range(width):
-                            p1[x] += d1 * src[x]
+                            p3[x] += d1 * more[x]
         if use_time:
             last = tau[n_frames - 1]
             last2 = last * last

@@ -13,7 +13,8 @@ docs/detector.md): the derivative-of-Gaussian gradients and the 5-frame temporal
 and the block offset moments (4), the window-affine across-flow (5), the errors-in-variables
 correction (6), the photometric normalisation (7), the smoothing / motion commutator (8), the
 selection by the neighbouring frames' gradient (9), the flow from a first fine pass (10), the
-camera pixel's blur (11) and the clipped samples dropped (12). A measurement "X -> Y" is an
+camera pixel's blur (11), the clipped samples dropped (12) and the changing flow's terms (13). A
+measurement "X -> Y" is an
 ablation: the detector without the refinement named, then with it, on the sequences named,
 unless the step says otherwise (an exact flow in place of an estimated one, say); the
 calibration study measures them
@@ -230,6 +231,42 @@ calibration study measures them
    a target 4 -> 2 of 720, none down by more than 0.0003; the cost: informative pixels on the
    portrait at 4 grey levels, where the noise itself clips, 2.3 points (median) and 6.4 at worst, at
    most 0.6 on the procedural families.
+13. The changing flow's terms (``changing_flow``, default on). The fit of step 4 takes one flow
+   per window for all frames, but an approach's flow grows during the sequence: at a constant
+   forward speed the flow at a pixel grows by ``D^2 (x - x_c)`` per frame, while the texture that
+   carries the samples moves across the window, so the fit read the growth in time as a slope in
+   space (an exact approach to a plane at 0.35 m, 3 mm / frame, bark, 1 grey level: coverage at 3
+   stderr 0.643 and median relative error 6.3 %, against 1.000 and 0.7 % for a zoom at the same
+   mean D, whose flow does not change; the exact change of the flow subtracted from the samples'
+   y gave 1.000 and 0.7 % again). So the fine fit may give the projected flow and the across-flow
+   a time slope each, ``f = a + b . X + a_t tau`` and ``c = c0 (+ c . X) + c_t tau``, with
+   ``tau = k - k_mid`` (:func:`frame_times`): two more nuisance parameters, the 2 x 2 time block
+   eliminated by its Schur complement after the across block, so that the standard error of D
+   is that of the whole fit. The accumulation also sums every product times tau and tau^2
+   (``g_e^2, g_e g_p, g_p^2`` times tau and tau^2, ``g_e y, g_p y`` and the count times tau, with
+   the first offset moments of three of them: 14 more block sums, formed from the running
+   per-frame sums by summation by parts, one multiply-add per sum and frame), and the fit takes 14
+   more moment images. Where the flow does not change the two terms cost precision (at 4 grey
+   levels the informative fraction fell by 2.8 points (median) and up to 11.6 on bark and stone
+   with the terms in every window; full calibration grid), so each window keeps them only where
+   they pay by Akaike's rule, together with the across-flow test of step 5: the fit of least
+   ``rss / (C s^2) + 2 p`` among the fits with and without the time slopes, with the affine and
+   with the constant across-flow (p = 8, 6, 6, 4; s^2 the largest fit's; ties to the smaller
+   model), its own s^2 for its standard error. Measured (1 grey level; the changing flow's terms
+   without -> with): an exact approach to a plane at 0.45 m (the tests' Gaussian texture, 24
+   frames, 8-bit), coverage at 3 stderr 0.764 -> 0.999 and at 2 stderr 0.624 -> 0.980, median
+   relative error 3.0 -> 0.8 % (at 0.35 m 0.671 -> 0.991, 0.517 -> 0.932: D itself changes by a
+   fifth over those frames); the rendered rig's forward run
+   (calibration study, ``--rig``; bark) 0.944 -> 0.998 and 0.886 -> 0.989, median relative error
+   2.0 -> 0.9 %, and at 4 grey levels false caution on the wall 2.7 -> 1.8 %; stone 0.857 ->
+   0.992 and 0.769 -> 0.961, false caution 3.8 -> 0.8 % (at 4 grey levels 5.9 -> 4.2 %, still
+   above the 2 % target). Full calibration grid (its motions' flow does not change): cells
+   missing a target 2 -> 6 of 720, the 4 new ones on coverage at 3 stderr only, 0.9884-0.9894
+   where they had met the target by 0.0002-0.0010 (0.5 and 1 grey levels: the two layers on
+   brick and on the wall, next to the layers' outline, and the wall zooming at 0.005 / frame
+   under the flicker, next to the border); the informative fraction at most 0.5 points lower
+   anywhere. Cost: docs/detector.md, speed. With ``changing_flow=False`` the detector is the
+   one before this step, bit for bit.
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -256,11 +293,11 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   fraction 0.933 against 0.875 with the noise given, the extra pixels moving 2.0-2.5 px / frame,
   coverage at 3 stderr 0.984; with the coarse pass again 0.877 and 0.993). It costs one coarse
   pass, only when the noise is estimated.
-- Residual variance: ``s^2 = max(RSS / (n - p), sigma_t^2)`` (p = 6 parameters in the fine pass,
-  4 in the coarse one). The residual carries what the noise
-  model cannot know a priori (bin error ``|u - w| tan Delta`` times ``g . e``, linearisation error,
-  rendering artefacts); the a-priori noise is a floor, so the detector never claims more precision
-  than the noise allows.
+- Residual variance: ``s^2 = max(RSS / (n - p), sigma_t^2)`` (p the parameters of the fit the
+  window chose in the fine pass, 8, 6 or 4, steps 5 and 13; 4 in the coarse one). The residual
+  carries what the noise model cannot know a priori (bin error ``|u - w| tan Delta`` times
+  ``g . e``, linearisation error, rendering artefacts); the a-priori noise is a floor, so the
+  detector never claims more precision than the noise allows.
 - Correlation factor. Neighbouring samples share noise through h and texture through d, so the
   n samples of a window are not independent. For a sum ``sum_i (g_i . e) eps_i x_i`` with
   ``eps`` smoothed noise and ``g`` the gradient of a white texture, both filtered as above,
@@ -292,15 +329,9 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   the camera pixel's blur, step 11) and the block offset moments (step 4). Not modelled: the
   linearisation about the integer shift, blur beyond its second moment (for the Gaussian the
   commutator is exact for an affine flow; the pixel's box adds a term about ``k^2 / 40`` of its
-  own, which is 1 / 12 of sigma^2), a flow that changes during the sequence, and a commutator's
-  A across a motion boundary (docs/detector.md, calibration). A flow that changes during the
-  sequence is the approach's: with a constant forward speed the flow at a pixel grows by
-  ``D^2 (x - x_c)`` per frame, while the texture that carries the samples moves across the
-  window, so the window's fit reads the growth in time as a slope in space. Measured on an
-  exact approach to a plane (0.35 m, 3 mm / frame, bark, 1 grey level): coverage at 3 stderr
-  0.643 and median relative error 6.3 %, against 1.000 and 0.7 % for a zoom at the same mean D
-  whose flow does not change; the exact change of the flow subtracted from the samples' y
-  gives 1.000 and 0.7 % again (docs/detector.md).
+  own, which is 1 / 12 of sigma^2), a flow whose change over the frames is not linear (a
+  divergence that changes, the flow's slope in time; step 13 models the linear part), and a
+  commutator's A across a motion boundary (docs/detector.md, calibration).
 - Data sufficiency: a window and direction is information only with at least
   ``n_min = min_independent_samples * C`` samples (``min_independent_samples`` independent ones),
   and only if the window is not one-sided: the centroid of the part of the window where samples

@@ -299,6 +299,8 @@ def test_bad_speed_and_params_are_rejected():
         DetectorParams(noise_sigma_grey=float("nan"))
     with pytest.raises(ValueError, match="across_flow_test must be True or False, got 'yes'"):
         DetectorParams(across_flow_test="yes")
+    with pytest.raises(ValueError, match="changing_flow must be True or False, got 1"):
+        DetectorParams(changing_flow=1)
 
 
 def test_too_fast_motion_is_refused(tex):
@@ -539,3 +541,36 @@ def test_clipped_samples_are_dropped_at_full_resolution_only():
     ):
         np.testing.assert_array_equal(a.divergence, b.divergence)
         np.testing.assert_array_equal(a.informative, b.informative)
+
+
+@pytest.mark.parametrize("depth_m", [0.35, 0.45])
+def test_changing_flow_terms_keep_an_approach_s_standard_errors_honest(tex, depth_m):
+    # An approach at a constant speed: the flow at a pixel grows by D^2 (x - x_c) per frame
+    # while the texture moves across the window, and a fit with one flow per window for all
+    # frames reads the growth in time as a slope in space. With the time slopes (the changing
+    # flow's terms, step 13) the errors are within their standard errors as the targets ask;
+    # without them they are not. Truth: the plain mean of D over the central frames.
+    frames = syn.render(
+        syn.approach_homographies(K, N_FRAMES, SPEED, depth_m), tex, WIDTH, HEIGHT, OFFSET
+    )
+    noisy = frames + np.random.default_rng(1).normal(0.0, 1.0, frames.shape)
+    noisy = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    truth = np.mean([SPEED / (depth_m - k * SPEED) for k in central_frames(N_FRAMES)])
+    coverage = {}
+    for changing in (False, True):
+        params = DetectorParams(noise_sigma_grey=float(np.sqrt(1.0 + 1.0 / 12.0)),
+                                changing_flow=changing)  # fmt: skip
+        det = detect(noisy, K, speed_m_per_frame=SPEED, params=params)
+        inside = det.informative[:, INTERIOR[0], INTERIOR[1]]
+        assert inside.mean() > 0.95
+        z = (det.divergence[:, INTERIOR[0], INTERIOR[1]][inside] - truth) / det.stderr[
+            :, INTERIOR[0], INTERIOR[1]
+        ][inside]
+        coverage[changing] = {q: float(np.mean(np.abs(z) <= q)) for q in (2, 3)}
+        rel = np.median(np.abs(det.divergence[:, INTERIOR[0], INTERIOR[1]][inside] - truth))
+        if changing:
+            assert rel / truth < 0.015
+    assert coverage[False][3] < 0.9
+    assert coverage[True][3] >= 0.99
+    if depth_m == 0.45:
+        assert coverage[True][2] >= 0.95

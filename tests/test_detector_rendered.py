@@ -18,7 +18,7 @@ import pytest
 from control import trajectories
 from divergence import ground_truth as gt
 from divergence.baseline import detect_dis
-from divergence.detector import central_frames, detect
+from divergence.detector import DetectorParams, central_frames, detect
 from divergence.hazard import Hazard
 from divergence.scoring import interior
 from robots.capture import Rig
@@ -151,3 +151,33 @@ def test_parallel_motion_flags_the_flow_discontinuities(captures):
     assert band.any() and away.sum() > 10000
     assert flagged[away].mean() < 0.03
     assert flagged[band].mean() > 5 * max(flagged[away].mean(), 1e-3)
+
+
+@pytest.mark.parametrize("scene", ["A", "B"])
+def test_forward_standard_errors_cover_the_ground_truth(captures, scene):
+    # The approach's flow grows during the sequence: with the changing flow's terms (time
+    # slopes chosen per window, step 13 of divergence.detector) the errors against the
+    # accumulated ground truth are within 2 and 3 standard errors as often as the calibration
+    # targets ask (1 grey level of noise, 8-bit), away from depth discontinuities.
+    cap = captures[(scene, "forward")]
+    noisy = cap.grey + np.random.default_rng(3).normal(0.0, 1.0, cap.grey.shape)
+    noisy = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    frames = list(central_frames(cap.n_frames))
+    coverage = {}
+    for changing in (False, True):
+        params = DetectorParams(noise_sigma_grey=float(np.sqrt(1.0 + 1.0 / 12.0)),
+                                changing_flow=changing)  # fmt: skip
+        det = detect(noisy, cap.intrinsics, speed_m_per_frame=SPEED, params=params)
+        truth = gt.accumulated_divergence(
+            cap.depth_m, cap.intrinsics.K, cap.twists, det.phis, frames=frames
+        )
+        edges = np.zeros(truth.shape[1:], bool)
+        for k in frames:
+            edges |= gt.depth_discontinuities(cap.depth_m[k])
+        scored = _away(~edges) & np.isfinite(truth).all(axis=0)
+        ok = det.informative & scored[None]
+        z = np.abs(det.divergence[ok] - truth[ok]) / det.stderr[ok]
+        coverage[changing] = (float(np.mean(z <= 2)), float(np.mean(z <= 3)), int(z.size))
+    print(f"\nforward scene {scene}: (coverage_2, coverage_3, n) without / with {coverage}")
+    assert coverage[True][2] > 50000
+    assert coverage[True][1] >= 0.99 and coverage[True][0] >= 0.95
