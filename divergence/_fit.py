@@ -33,7 +33,7 @@ def box_sum(image: np.ndarray, window_px: int) -> np.ndarray:
     )
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _linear_rows(a0, adx, ady, x, yr, dst, first, off):
     # Over a block row, channel by channel: the block sums a0 of A, sum A x and sum A y of its
     # samples at their own positions x = X + dx (a0 X + sum A dx, a0 Y + sum A dy), into
@@ -50,7 +50,7 @@ def _linear_rows(a0, adx, ady, x, yr, dst, first, off):
         d[q] = a0[q] * yr + ady[q]
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _exact_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
     # _linear_rows and the second moments sum A x^2, sum A x y, sum A y^2 (from sum A dx dy and
     # sum A dx^2 = sum A dy^2 = v a0), into dst[first .. first + 5].
@@ -67,7 +67,7 @@ def _exact_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
         d[q] = a0[q] * (yr * yr + v) + 2.0 * yr * ady[q]
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _copy_row(src, dst, channel, off):
     width = src.shape[0]
     d = dst[channel, off : off + width]
@@ -75,7 +75,7 @@ def _copy_row(src, dst, channel, off):
         d[q] = src[q]
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _time_moment_rows(sums, x, yr, dst, off):
     # The 14 moment images of the time-slope terms (TIME_MOMENTS, after the affine fit's 26):
     # sum tau g_e^2, tau g_e g_p, tau g_p^2 times 1, x, y, then sum tau^2 g_e^2, tau^2 g_e g_p,
@@ -90,7 +90,7 @@ def _time_moment_rows(sums, x, yr, dst, off):
     _copy_row(sums[24], dst, 39, off)
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _moment_rows(sums, x, yr, v, affine, dst, off):
     # The moment images of one block row, ``sums`` (N_BLOCK_SUMS, W) in BLOCK_SUMS order, into
     # dst[:, off : off + W]: every sample at its own position (the offset moments). The 16 of
@@ -112,7 +112,7 @@ def _moment_rows(sums, x, yr, v, affine, dst, off):
         _copy_row(sums[3], dst, 15, off)
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _cofactors3(a00, a01, a02, a11, a12, a22):
     # The cofactors (m00, m01, m02, m11, m12, m22) and the determinant of the symmetric 3 x 3
     # matrix [[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]].
@@ -125,7 +125,7 @@ def _cofactors3(a00, a01, a02, a11, a12, a22):
     return m00, m01, m02, m11, m12, m22, a00 * m00 + a01 * m01 + a02 * m02
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2, enough_n):
     # The symmetric 3 x 3 system A (a, bx, by) = b by cofactors: (a, bx, by) and the diagonal
     # and (x, y) entries of A^-1 (aa, xx, xy, yy); NaN where A is singular (det <= 1e-9 of the
@@ -141,7 +141,7 @@ def _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2, enough_n):
     return a, bx, by, m00 * inv_det, m11 * inv_det, m12 * inv_det, m22 * inv_det
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _solve_sums(s0, sx, sy, sxx, sxy, syy, f0, fx, fy, c0, cx, cy, pp, hv, qq, n, xp, yp):
     # One window: its 16 window sums (_moment_rows' constant across-flow images, in order) and
     # centre (xp, yp). Returns windowed_affine_fit's (tests/_fit_oracles.py) a, bx, by, m_inv_aa,
@@ -175,13 +175,13 @@ def _solve_sums(s0, sx, sy, sxx, sxy, syy, f0, fx, fy, c0, cx, cy, pp, hv, qq, n
     return a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _nan_max(value, floor):
     # np.maximum: NaN propagates (Python's max would return the floor).
     return value if (value > floor) | (value != value) else floor
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _centred(s0, sx, sy, sxx, sxy, syy, xp, yp):
     # Window sums of A (x - xp)^i (y - yp)^j, i + j <= 2, from those of A x^i y^j.
     mx = sx - xp * s0
@@ -192,7 +192,7 @@ def _centred(s0, sx, sy, sxx, sxy, syy, xp, yp):
     return s0, mx, my, mxx, mxy, myy
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _affine_solve_sums(w, q, xp, yp):
     # One window of the affine across-flow fit, y = g_e (a + b . X) + g_p (c0 + c . X): w (26, W)
     # the window sums of a row (AFFINE_MOMENTS order), q the window, (xp, yp) its centre. The
@@ -268,7 +268,7 @@ def _affine_solve_sums(w, q, xp, yp):
     return a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _time_columns(w, q, xp, yp):
     # The time-slope terms' window sums about the centre (TIME_MOMENTS): U's and V's columns
     # (tau g_e^2, tau g_e g_p and tau g_p^2 times 1, X, Y), the time block and its right-hand
@@ -284,7 +284,7 @@ def _time_columns(w, q, xp, yp):
     )  # fmt: skip
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _time_slopes_out(
     a00, a01, a02, a11, a12, a22, b0, b1, b2,
     v00, v10, v20, v01, v11, v21, c00, c01, c11, r0, r1, tww, enough_n,
@@ -329,7 +329,7 @@ def _time_slopes_out(
     return a, bx, by, m_aa, m_xx, m_xy, m_yy, ci00 * s0 + ci01 * s1, ci01 * s0 + ci11 * s1
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _affine_pair(w, q, xp, yp):
     # One window of the affine across-flow fit (40 window sums w: AFFINE_MOMENTS, then
     # TIME_MOMENTS) without and with the time slopes (divergence.detector, step 13):
@@ -438,7 +438,7 @@ def _affine_pair(w, q, xp, yp):
     )  # fmt: skip
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _constant_pair(w, q, xp, yp):
     # _affine_pair with the constant across-flow, c0 [+ c_t tau] (its P is the scalar
     # sum g_p^2): (a, bx, by, m_aa, m_xx, m_xy, m_yy, rss) without and with the time slopes, n.
@@ -497,7 +497,7 @@ def _constant_pair(w, q, xp, yp):
 ACROSS_TEST_PENALTY = 2.0
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _across_test(
     w, q, xp, yp, correlation, sigma_t2, a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, s2, n, pen
 ):
@@ -524,7 +524,7 @@ def _across_test(
     )
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _challenge(best, unit, current, candidate, pen):
     # Akaike's choice, one candidate against the current fit: both are (a, bx, by, m_inv_aa,
     # m_inv_xx, m_inv_xy, m_inv_yy, rss, p); the candidate wins where its score rss / (C s^2) +
@@ -548,7 +548,7 @@ def _challenge(best, unit, current, candidate, pen):
     )
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _first_choice(first, n, correlation, sigma_t2, pen):
     # The largest candidate (a, bx, by, m_inv_aa, .., rss, p): its s^2, 1 / (C s^2) and score.
     s2 = _nan_max(first[7] / max(n - first[8], 1.0), sigma_t2)
@@ -556,7 +556,7 @@ def _first_choice(first, n, correlation, sigma_t2, pen):
     return s2, unit, first[7] * unit + pen * first[8]
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _chosen_fit(fit, s2, p0, n, sigma_t2):
     # The chosen fit's a, bx, by, m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy, its own s^2 (the
     # largest candidate's where it is that one) and n.
@@ -564,7 +564,7 @@ def _chosen_fit(fit, s2, p0, n, sigma_t2):
     return fit[0], fit[1], fit[2], fit[3], fit[4], fit[5], fit[6], own, n
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(forceinline=True, error_model="numpy")
 def _constant_sums(w, q, xp, yp):
     # The constant across-flow fit without the time slopes from the window sums w (its 16 are
     # among the 40): a, bx, by, m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy, rss.
@@ -577,7 +577,9 @@ def _constant_sums(w, q, xp, yp):
 
 
 # The per-window choice of the fit with the samples' times (divergence.detector, steps 5 and 13),
-# one function per candidate set, so that the loop calling it has no branch and vectorises: the
+# one function per candidate set, each compiled once and called (not inlined: inlined at every
+# call site the fit kernel took 90 s to compile; the default path, the affine across-flow, has
+# its own two vectorised loops in the kernel): the
 # fit of least Akaike score ``rss / (C s^2) + ACROSS_TEST_PENALTY p`` (s^2 the largest
 # candidate's) among the flow changing over the frames (time slopes) or not, with the affine
 # across-flow (_time_choice_affine), with it and the constant one (_time_choice_tested: the
@@ -585,7 +587,7 @@ def _constant_sums(w, q, xp, yp):
 # m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy, s^2 (the chosen fit's own, with its p parameters) and n.
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(nogil=True, error_model="numpy")
 def _time_choice_affine(w, q, xp, yp, correlation, sigma_t2, pen):
     a1, bx1, by1, aa1, xx1, xy1, yy1, rss1, a, bx, by, aa, xx, xy, yy, rss, n = _affine_pair(
         w, q, xp, yp
@@ -596,7 +598,7 @@ def _time_choice_affine(w, q, xp, yp, correlation, sigma_t2, pen):
     return _chosen_fit(fit, s2, 8.0, n, sigma_t2)
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(nogil=True, error_model="numpy")
 def _time_choice_tested(w, q, xp, yp, correlation, sigma_t2, pen):
     a1, bx1, by1, aa1, xx1, xy1, yy1, rss1, a, bx, by, aa, xx, xy, yy, rss, n = _affine_pair(
         w, q, xp, yp
@@ -612,7 +614,7 @@ def _time_choice_tested(w, q, xp, yp, correlation, sigma_t2, pen):
     return _chosen_fit(fit, s2, 8.0, n, sigma_t2)
 
 
-@numba.njit(inline="always", error_model="numpy")
+@numba.njit(nogil=True, error_model="numpy")
 def _time_choice_constant(w, q, xp, yp, correlation, sigma_t2, pen):
     a1, bx1, by1, aa1, xx1, xy1, yy1, rss1, a, bx, by, aa, xx, xy, yy, rss, n = _constant_pair(
         w, q, xp, yp
@@ -714,14 +716,14 @@ def _fits_kernel(
             )
             if time:
                 # One loop per candidate set, with no branch inside (the loops vectorise).
-                if want_d and affine and test:
+                if want_d and affine:
                     # In two loops (one with every candidate did not vectorise; a loop writing
                     # more than three arrays does not): first the affine across-flow with and
-                    # without the time slopes and the constant across-flow without them, then
-                    # the constant one with them (its own s^2 the only thing it needs but the
-                    # threshold its residual must meet). The least score wins, ties to the
-                    # smaller model: in the order 8, 6 (affine), 6 (constant), 4 parameters, a
-                    # later candidate takes a tie.
+                    # without the time slopes and (with the across-flow test) the constant
+                    # across-flow without them, then the constant one with them (its own s^2
+                    # the only thing it needs but the threshold its residual must meet). The
+                    # least score wins, ties to the smaller model: in the order 8, 6 (affine),
+                    # 6 (constant), 4 parameters, a later candidate takes a tie.
                     for q in range(width):
                         r = _affine_pair(window, q, x[q], yp)
                         fit = (r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], 8.0)
@@ -734,8 +736,10 @@ def _fits_kernel(
                             pen,
                         )
                         before = best  # the best of the candidates before the constant one's
+                        ca, cbx, cby, caa, cxx, cxy, cyy, crss = _constant_sums(window, q, x[q], yp)
+                        crss = crss if test else np.nan  # no constant candidates without the test
                         best, fit = _challenge(
-                            best, unit, fit, (*_constant_sums(window, q, x[q], yp), 4.0), pen
+                            best, unit, fit, (ca, cbx, cby, caa, cxx, cxy, cyy, crss, 4.0), pen
                         )
                         _, bx, by, _, m_xx, m_xy, m_yy, s2, n = _chosen_fit(
                             fit, s2, 8.0, r[16], sigma_t2
@@ -752,22 +756,13 @@ def _fits_kernel(
                     for q in range(width):
                         r = _constant_pair(window, q, x[q], yp)
                         n = r[16]
-                        take = (r[15] <= limit_row[q]) & (r[15] == r[15])
+                        take = (r[15] <= limit_row[q]) & (r[15] == r[15]) & test
                         var6 = _nan_max(r[15] / max(n - 6.0, 1.0), sigma_t2) * (
                             cc * r[12] + cs2 * r[13] + ss * r[14]
                         )
                         d = c * r[9] + s * r[10] if take else d_row[q]
                         var_d = correlation * var6 if take else var_row[q]
                         o0[q] = d
-                        o1[q] = np.sqrt(_nan_max(var_d, 0.0))
-                        o4[q] = n
-                elif want_d and affine:
-                    for q in range(width):
-                        _, bx, by, _, m_xx, m_xy, m_yy, s2, n = _time_choice_affine(
-                            window, q, x[q], yp, correlation, sigma_t2, pen
-                        )
-                        var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
-                        o0[q] = c * bx + s * by
                         o1[q] = np.sqrt(_nan_max(var_d, 0.0))
                         o4[q] = n
                 elif want_d:
@@ -779,27 +774,20 @@ def _fits_kernel(
                         o0[q] = c * bx + s * by
                         o1[q] = np.sqrt(_nan_max(var_d, 0.0))
                         o4[q] = n
-                if want_a and affine and test:
+                if want_a:
                     for q in range(width):
-                        a, _, _, m_aa, _, _, _, s2, n = _time_choice_tested(
-                            window, q, x[q], yp, correlation, sigma_t2, pen
-                        )
-                        o2[q] = a
-                        o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
-                        o4[q] = n
-                elif want_a and affine:
-                    for q in range(width):
-                        a, _, _, m_aa, _, _, _, s2, n = _time_choice_affine(
-                            window, q, x[q], yp, correlation, sigma_t2, pen
-                        )
-                        o2[q] = a
-                        o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
-                        o4[q] = n
-                elif want_a:
-                    for q in range(width):
-                        a, _, _, m_aa, _, _, _, s2, n = _time_choice_constant(
-                            window, q, x[q], yp, correlation, sigma_t2, pen
-                        )
+                        if affine and test:
+                            a, _, _, m_aa, _, _, _, s2, n = _time_choice_tested(
+                                window, q, x[q], yp, correlation, sigma_t2, pen
+                            )
+                        elif affine:
+                            a, _, _, m_aa, _, _, _, s2, n = _time_choice_affine(
+                                window, q, x[q], yp, correlation, sigma_t2, pen
+                            )
+                        else:
+                            a, _, _, m_aa, _, _, _, s2, n = _time_choice_constant(
+                                window, q, x[q], yp, correlation, sigma_t2, pen
+                            )
                         o2[q] = a
                         o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
                         o4[q] = n

@@ -10,7 +10,10 @@ to contact of its most dangerous part and the navigation rule's choice
 How the window's sums are kept
 ------------------------------
 The detector's fit needs, per pixel block and direction, sums over the window's central frames
-(k = 2 .. N-3) of seven products of the sample (:data:`divergence._accumulation.BLOCK_SUMS`).
+(k = 2 .. N-3) of seven products of the sample (:data:`divergence._accumulation.BLOCK_SUMS`), and
+with the changing flow's terms the same products weighted by the sample's time from the window's
+middle, tau and tau^2 (:data:`divergence._accumulation.TIME_SUMS`; moved to the new middle in
+float64 when the window moves on, :func:`divergence._accumulation.recentre_times`).
 They are kept as running sums: when the window moves on, the central frames that enter are
 accumulated with the detector's own per-frame step
 (:func:`divergence.detector._accumulate_filtered`, the kernel
