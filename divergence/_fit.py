@@ -193,14 +193,15 @@ def _centred(s0, sx, sy, sxx, sxy, syy, xp, yp):
 
 
 @numba.njit(forceinline=True, error_model="numpy")
-def _affine_solve_sums(w, q, xp, yp):
-    # One window of the affine across-flow fit, y = g_e (a + b . X) + g_p (c0 + c . X): w (26, W)
-    # the window sums of a row (AFFINE_MOMENTS order), q the window, (xp, yp) its centre. The
-    # across-flow block (c0, cx, cy) is eliminated by its Schur complement, leaving a 3 x 3
-    # system in (a, bx, by). Where the across block is singular (no across gradient in the
-    # window) it falls back to a constant c, and to no c where there is no across gradient at
-    # all. Returns a, bx, by, m_inv_aa, m_inv_xx, m_inv_xy, m_inv_yy, rss, n (the oracle:
-    # windowed_fit_affine_across of tests/_fit_oracles.py).
+def _across_eliminated(w, q, xp, yp):
+    # One window of the affine across-flow fit, y = g_e (a + b . X) + g_p (c0 + c . X), up to the
+    # 3 x 3 system in (a, bx, by): w the window sums of a row (AFFINE_MOMENTS order first), q the
+    # window, (xp, yp) its centre. The across-flow block (c0, cx, cy) P is eliminated by its
+    # Schur complement. Where P is singular (no across gradient in the window) it falls back to
+    # a constant c, and to no c where there is no across gradient at all. Returns the Schur
+    # complement A and right-hand side b, the along-across block K, P^-1, T = K P^-1, the
+    # centred right-hand sides f and h, the sum of y^2 and the count: what _affine_solve_sums
+    # solves and _affine_pair extends with the time slopes.
     e00, e10, e01, e20, e11, e02 = _centred(
         w[0, q], w[1, q], w[2, q], w[3, q], w[4, q], w[5, q], xp, yp
     )
@@ -216,8 +217,6 @@ def _affine_solve_sums(w, q, xp, yp):
     h0 = w[21, q]
     h1 = w[22, q] - xp * h0
     h2 = w[23, q] - yp * h0
-    qq = w[24, q]
-    n = w[25, q]
     # Inverse of the across block P (symmetric 3 x 3) by cofactors.
     q00, q01, q02, q11, q12, q22, det_p = _cofactors3(p00, p10, p01, p20, p11, p02)
     diag_p = p00 * p20 * p02
@@ -246,23 +245,53 @@ def _affine_solve_sums(w, q, xp, yp):
     t21 = k01 * i01 + k11 * i11 + k02 * i12
     t22 = k01 * i02 + k11 * i12 + k02 * i22
     # Schur complement A = E - T K and r' = f - T h.
-    a00 = e00 - (t00 * k00 + t01 * k10 + t02 * k01)
-    a01 = e10 - (t00 * k10 + t01 * k20 + t02 * k11)
-    a02 = e01 - (t00 * k01 + t01 * k11 + t02 * k02)
-    a11 = e20 - (t10 * k10 + t11 * k20 + t12 * k11)
-    a12 = e11 - (t10 * k01 + t11 * k11 + t12 * k02)
-    a22 = e02 - (t20 * k01 + t21 * k11 + t22 * k02)
-    b0 = f0 - (t00 * h0 + t01 * h1 + t02 * h2)
-    b1 = f1 - (t10 * h0 + t11 * h1 + t12 * h2)
-    b2 = f2 - (t20 * h0 + t21 * h1 + t22 * h2)
+    return (
+        e00 - (t00 * k00 + t01 * k10 + t02 * k01),
+        e10 - (t00 * k10 + t01 * k20 + t02 * k11),
+        e01 - (t00 * k01 + t01 * k11 + t02 * k02),
+        e20 - (t10 * k10 + t11 * k20 + t12 * k11),
+        e11 - (t10 * k01 + t11 * k11 + t12 * k02),
+        e02 - (t20 * k01 + t21 * k11 + t22 * k02),
+        f0 - (t00 * h0 + t01 * h1 + t02 * h2),
+        f1 - (t10 * h0 + t11 * h1 + t12 * h2),
+        f2 - (t20 * h0 + t21 * h1 + t22 * h2),
+        (k00, k10, k01, k20, k11, k02),
+        (i00, i01, i02, i11, i12, i22),
+        (t00, t01, t02, t10, t11, t12, t20, t21, t22),
+        (f0, f1, f2, h0, h1, h2),
+        w[24, q],
+        w[25, q],
+    )
+
+
+@numba.njit(forceinline=True, error_model="numpy")
+def _across_parameters(k, i, h0, h1, h2, a, bx, by, e0, e1, e2):
+    # The across parameters P^-1 (h - K theta - e) of _across_eliminated's K and P^-1 (``k``,
+    # ``i``), for theta = (a, bx, by), the right-hand side h and the other terms e (zero without
+    # the time slopes).
+    k00, k10, k01, k20, k11, k02 = k
+    i00, i01, i02, i11, i12, i22 = i
+    u0 = h0 - (k00 * a + k10 * bx + k01 * by) - e0
+    u1 = h1 - (k10 * a + k20 * bx + k11 * by) - e1
+    u2 = h2 - (k01 * a + k11 * bx + k02 * by) - e2
+    return (
+        i00 * u0 + i01 * u1 + i02 * u2,
+        i01 * u0 + i11 * u1 + i12 * u2,
+        i02 * u0 + i12 * u1 + i22 * u2,
+    )
+
+
+@numba.njit(forceinline=True, error_model="numpy")
+def _affine_solve_sums(w, q, xp, yp):
+    # One window of the affine across-flow fit, y = g_e (a + b . X) + g_p (c0 + c . X): w (26, W)
+    # the window sums of a row (AFFINE_MOMENTS order), q the window, (xp, yp) its centre
+    # (_across_eliminated, then the 3 x 3 solve). Returns a, bx, by, m_inv_aa, m_inv_xx,
+    # m_inv_xy, m_inv_yy, rss, n (the oracle: windowed_fit_affine_across of
+    # tests/_fit_oracles.py).
+    a00, a01, a02, a11, a12, a22, b0, b1, b2, k, i, _, fh, qq, n = _across_eliminated(w, q, xp, yp)
+    f0, f1, f2, h0, h1, h2 = fh
     a, bx, by, m_aa, m_xx, m_xy, m_yy = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2, n >= 6)
-    # The across parameters: P^-1 (h - K theta).
-    u0 = h0 - (k00 * a + k10 * bx + k01 * by)
-    u1 = h1 - (k10 * a + k20 * bx + k11 * by)
-    u2 = h2 - (k01 * a + k11 * bx + k02 * by)
-    g0 = i00 * u0 + i01 * u1 + i02 * u2
-    g1 = i01 * u0 + i11 * u1 + i12 * u2
-    g2 = i02 * u0 + i12 * u1 + i22 * u2
+    g0, g1, g2 = _across_parameters(k, i, h0, h1, h2, a, bx, by, 0.0, 0.0, 0.0)
     rss = qq - (a * f0 + bx * f1 + by * f2 + g0 * h0 + g1 * h1 + g2 * h2)
     rss = rss if (rss != rss) else max(rss, 0.0)
     return a, bx, by, m_aa, m_xx, m_xy, m_yy, rss, n
@@ -338,67 +367,16 @@ def _affine_pair(w, q, xp, yp):
     # (_time_slopes_out). Returns (a, bx, by, m_aa, m_xx, m_xy, m_yy, rss) without, the same
     # with the time slopes, and n (the oracle: windowed_fit_changing_flow of
     # tests/_fit_oracles.py; without them, windowed_fit_affine_across).
-    e00, e10, e01, e20, e11, e02 = _centred(
-        w[0, q], w[1, q], w[2, q], w[3, q], w[4, q], w[5, q], xp, yp
-    )
-    f0 = w[6, q]
-    f1 = w[7, q] - xp * f0
-    f2 = w[8, q] - yp * f0
-    k00, k10, k01, k20, k11, k02 = _centred(
-        w[9, q], w[10, q], w[11, q], w[12, q], w[13, q], w[14, q], xp, yp
-    )
-    p00, p10, p01, p20, p11, p02 = _centred(
-        w[15, q], w[16, q], w[17, q], w[18, q], w[19, q], w[20, q], xp, yp
-    )
-    h0 = w[21, q]
-    h1 = w[22, q] - xp * h0
-    h2 = w[23, q] - yp * h0
-    qq = w[24, q]
-    n = w[25, q]
+    a00, a01, a02, a11, a12, a22, b0, b1, b2, k, i, t, fh, qq, n = _across_eliminated(w, q, xp, yp)
+    i00, i01, i02, i11, i12, i22 = i
+    t00, t01, t02, t10, t11, t12, t20, t21, t22 = t
+    f0, f1, f2, h0, h1, h2 = fh
     uw0, uw1, uw2, uc0, uc1, uc2, up0, up1, up2, tww, twc, tcc, tv, tpv = _time_columns(
         w, q, xp, yp
     )
-    q00, q01, q02, q11, q12, q22, det_p = _cofactors3(p00, p10, p01, p20, p11, p02)
-    diag_p = p00 * p20 * p02
-    some = p00 > 1e-12 * max(e00, 1e-300)
-    full = some & (diag_p > 0) & (det_p > 1e-9 * diag_p)
-    inv_p = 1.0 / det_p
-    inv_p = inv_p if full else 0.0
-    inv_p00 = 1.0 / p00
-    inv_p00 = inv_p00 if some else 0.0
-    i00 = q00 * inv_p
-    i00 = i00 if full else inv_p00
-    i01 = q01 * inv_p
-    i02 = q02 * inv_p
-    i11 = q11 * inv_p
-    i12 = q12 * inv_p
-    i22 = q22 * inv_p
-    t00 = k00 * i00 + k10 * i01 + k01 * i02
-    t01 = k00 * i01 + k10 * i11 + k01 * i12
-    t02 = k00 * i02 + k10 * i12 + k01 * i22
-    t10 = k10 * i00 + k20 * i01 + k11 * i02
-    t11 = k10 * i01 + k20 * i11 + k11 * i12
-    t12 = k10 * i02 + k20 * i12 + k11 * i22
-    t20 = k01 * i00 + k11 * i01 + k02 * i02
-    t21 = k01 * i01 + k11 * i11 + k02 * i12
-    t22 = k01 * i02 + k11 * i12 + k02 * i22
-    a00 = e00 - (t00 * k00 + t01 * k10 + t02 * k01)
-    a01 = e10 - (t00 * k10 + t01 * k20 + t02 * k11)
-    a02 = e01 - (t00 * k01 + t01 * k11 + t02 * k02)
-    a11 = e20 - (t10 * k10 + t11 * k20 + t12 * k11)
-    a12 = e11 - (t10 * k01 + t11 * k11 + t12 * k02)
-    a22 = e02 - (t20 * k01 + t21 * k11 + t22 * k02)
-    b0 = f0 - (t00 * h0 + t01 * h1 + t02 * h2)
-    b1 = f1 - (t10 * h0 + t11 * h1 + t12 * h2)
-    b2 = f2 - (t20 * h0 + t21 * h1 + t22 * h2)
-    # Without the time slopes.
+    # Without the time slopes (as _affine_solve_sums).
     a, bx, by, m_aa, m_xx, m_xy, m_yy = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2, n >= 6)
-    u0 = h0 - (k00 * a + k10 * bx + k01 * by)
-    u1 = h1 - (k10 * a + k20 * bx + k11 * by)
-    u2 = h2 - (k01 * a + k11 * bx + k02 * by)
-    g0 = i00 * u0 + i01 * u1 + i02 * u2
-    g1 = i01 * u0 + i11 * u1 + i12 * u2
-    g2 = i02 * u0 + i12 * u1 + i22 * u2
+    g0, g1, g2 = _across_parameters(k, i, h0, h1, h2, a, bx, by, 0.0, 0.0, 0.0)
     rss = qq - (a * f0 + bx * f1 + by * f2 + g0 * h0 + g1 * h1 + g2 * h2)
     rss = rss if (rss != rss) else max(rss, 0.0)
     # With them: B = U - T V, P^-1 V, C = T_t - V' P^-1 V and r = (tv, tpv) - V' P^-1 h.
@@ -424,12 +402,10 @@ def _affine_pair(w, q, xp, yp):
         tww, n >= 8,
     )  # fmt: skip
     # The across parameters P^-1 (h - K' theta - V phi), for the residual.
-    u0 = h0 - (k00 * ta + k10 * tbx + k01 * tby) - (uc0 * at + up0 * ct)
-    u1 = h1 - (k10 * ta + k20 * tbx + k11 * tby) - (uc1 * at + up1 * ct)
-    u2 = h2 - (k01 * ta + k11 * tbx + k02 * tby) - (uc2 * at + up2 * ct)
-    g0 = i00 * u0 + i01 * u1 + i02 * u2
-    g1 = i01 * u0 + i11 * u1 + i12 * u2
-    g2 = i02 * u0 + i12 * u1 + i22 * u2
+    g0, g1, g2 = _across_parameters(
+        k, i, h0, h1, h2, ta, tbx, tby,
+        uc0 * at + up0 * ct, uc1 * at + up1 * ct, uc2 * at + up2 * ct,
+    )  # fmt: skip
     t_rss = qq - (ta * f0 + tbx * f1 + tby * f2 + g0 * h0 + g1 * h1 + g2 * h2 + at * tv + ct * tpv)
     t_rss = t_rss if (t_rss != t_rss) else max(t_rss, 0.0)
     return (
