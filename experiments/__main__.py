@@ -41,6 +41,10 @@ from experiments._report import OTHER_TEXTURES, TEXTURE_EXPERIMENTS
 SINGLE = ("forward", "parallel", "pan", "tilt", "roll", "pan_forward")
 VIDEO_STEPS = ("forward", "gap_run")  # steps that also write the three-panel video and its GIF
 SWEEP_FLAGS = ("--policies", "detector,dis,straight", "--restart")  # the gap sweep, from scratch
+# Layouts of the gap sweep in `make reproduce`: 8 keep the whole run within its 5 minutes on a
+# 2-core machine (20 took 137-152 s of it alone); the larger sweeps run behind their own flags
+# (docs/sweeps.md).
+SWEEP_RUNS = 8
 
 
 @dataclass(frozen=True)
@@ -146,7 +150,7 @@ def _gap_sweep(runs: int) -> Callable[..., str]:
     return run
 
 
-def steps(*, sweep_runs: int = 20) -> tuple[Step, ...]:
+def steps(*, sweep_runs: int = SWEEP_RUNS) -> tuple[Step, ...]:
     """The pipeline, in the order results/README.md reports it."""
     return (
         Step("theory", _theory),
@@ -250,7 +254,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("what", choices=["all"], help="which experiments to run")
     parser.add_argument("--results", type=Path, default=Path("results"), help="output root folder")
     parser.add_argument(
-        "--sweep-runs", type=int, default=20, help="layouts of the gap sweep (default: %(default)s)"
+        "--sweep-runs",
+        type=int,
+        default=SWEEP_RUNS,
+        help="layouts of the gap sweep (default: %(default)s)",
     )
     parser.add_argument(
         "--jobs",
