@@ -52,15 +52,20 @@ def render(homographies, tex: np.ndarray, width: int, height: int, offset_px: tu
     return np.stack(frames)
 
 
+def scaling_homography(k_matrix, scale):
+    """Scaling by ``scale`` about the principal point (texture pixel -> frame pixel)."""
+    cx, cy = k_matrix[0, 2], k_matrix[1, 2]
+    s = float(scale)
+    return np.array([[s, 0.0, cx * (1 - s)], [0.0, s, cy * (1 - s)], [0.0, 0.0, 1.0]])
+
+
 def approach_homographies(k_matrix, n_frames, speed_m_per_frame, depth_m):
     """Approach along the optical axis to a fronto-parallel plane: scaling about the principal
     point by ``Z0 / (Z0 - k v)``; exact divergence ``v / (Z0 - k v)`` in every direction."""
-    cx, cy = k_matrix[0, 2], k_matrix[1, 2]
-    out = []
-    for k in range(n_frames):
-        s = depth_m / (depth_m - k * speed_m_per_frame)
-        out.append(np.array([[s, 0.0, cx * (1 - s)], [0.0, s, cy * (1 - s)], [0.0, 0.0, 1.0]]))
-    return out
+    return [
+        scaling_homography(k_matrix, depth_m / (depth_m - k * speed_m_per_frame))
+        for k in range(n_frames)
+    ]
 
 
 def rotation_homographies(k_matrix, n_frames, axis, rad_per_frame):

@@ -1,10 +1,11 @@
 """Calibration study of the detector's error model on sequences with an exactly known D_phi.
 
-Every sequence is a texture image under a one-parameter group of homographies, frame k showing
-the texture through ``H_k = expm((k - k_mid) G)`` (texture pixel -> frame pixel, ``k_mid`` the
-middle frame). The image velocity at frame pixel x is then the same at every frame,
-``v(x) = (G x~)_{1,2} - x (G x~)_3`` (x~ = (x, y, 1)), and the directional divergence is exactly
-``D_phi(x) = e_phi^T (dv / dx) e_phi`` (1 / frame), computed here in closed form:
+Every sequence but the approach (below) is a texture image under a one-parameter group of
+homographies, frame k showing the texture through ``H_k = expm((k - k_mid) G)`` (texture pixel ->
+frame pixel, ``k_mid`` the middle frame). The image velocity at frame pixel x is then the same
+at every frame, ``v(x) = (G x~)_{1,2} - x (G x~)_3`` (x~ = (x, y, 1)), and the directional
+divergence is exactly ``D_phi(x) = e_phi^T (dv / dx) e_phi`` (1 / frame), computed here in closed
+form:
 
 - ``translation``: ``G = [[0, 0, t_x], [0, 0, t_y], [0, 0, 0]]``; D = 0.
 - ``roll``: rotation about the optical axis, ``G = K [omega z]_x K^-1``; D = 0 (square pixels).
@@ -15,12 +16,19 @@ middle frame). The image velocity at frame pixel x is then the same at every fra
 - ``layers``: a near textured rectangle zooming at ``a`` over a far texture zooming at ``a / 4``
   (an approach with the far layer 4 times as far); D = a on the near layer, a / 4 on the far one;
   pixels within ``edge_band_px`` of the near layer's outline at any central frame are not scored.
+- ``approach``: a fronto-parallel textured plane approached along the optical axis, ``r`` its
+  depth's change per frame over its depth at the middle frame: frame k shows the texture scaled
+  by ``s_k = 1 / (1 - (k - k_mid) r)`` about the principal point (not a one-parameter group: the
+  flow grows over the frames, as in the paper's forward runs, and so does D, ``D_k = r s_k``).
+  The truth is what the ground truth accumulates (divergence.ground_truth): the mean of ``D_k``
+  over the detector's central frames, in every direction.
 
 Sampling is area integration, as a camera sensor does: the texture is upsampled to
 ``supersample`` times the frame resolution (bicubic), warped there (bilinear), and averaged down
 with ``cv2.resize(..., INTER_AREA)``. Then a photometric change (optional, see ``PHOTOMETRIC``),
-seeded Gaussian noise of ``noise_grey`` grey levels, and 8-bit quantisation (round, clip to
-0..255) are applied; in the cells with a photometric change the detector runs with
+seeded Gaussian noise of ``noise_grey`` grey levels (the seed a function of the cell and
+``--seed``, not of the cell's place in the grid: :func:`cell_noise_seed`), and 8-bit quantisation
+(round, clip to 0..255) are applied; in the cells with a photometric change the detector runs with
 ``photometric_normalisation=True`` (:mod:`divergence.photometric`). The noise the detector is
 told in a ``given`` cell is the total, ``sqrt(noise_grey^2 + 1 / 12)`` (quantisation adds a uniform
 error of variance 1 / 12); in an ``estimated`` cell the detector estimates it from the frames
@@ -50,6 +58,7 @@ import itertools
 import json
 import sys
 import time
+import zlib
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -61,9 +70,11 @@ from divergence.detector import DetectorParams, central_frames, detect
 from divergence.files import write_atomically
 from divergence.hazard import Hazard, HazardLevels
 
-MOTIONS: tuple[str, ...] = ("translation", "roll", "pan", "tilt", "zoom", "layers")
+MOTIONS: tuple[str, ...] = ("translation", "roll", "pan", "tilt", "zoom", "layers", "approach")
 ZERO_D_MOTIONS: tuple[str, ...] = ("translation", "roll")
-CONSTANT_D_MOTIONS: tuple[str, ...] = ("zoom", "layers")
+# Motions whose D is nonzero and the same over the scored pixels (of each layer): the median
+# relative error is reported for them.
+CONSTANT_D_MOTIONS: tuple[str, ...] = ("zoom", "layers", "approach")
 PHOTOMETRIC: tuple[str, ...] = ("none", "gain", "flicker", "gradient")
 NOISE_LEVELS: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
 PORTRAIT = "portrait"
@@ -108,6 +119,7 @@ DEFAULT_RATES: dict[str, tuple[float, ...]] = {
     "tilt": (0.1,),
     "zoom": (0.005, 0.015),
     "layers": (0.01,),
+    "approach": (0.005, 0.01),
 }
 
 
@@ -220,6 +232,30 @@ def true_divergence(g: np.ndarray, phis: np.ndarray, height: int, width: int) ->
     return c * c * j11 + c * s * (j12 + j21) + s * s * j22
 
 
+def approach_scales(rate: float, n_frames: int) -> np.ndarray:
+    """The approach's image scale per frame, ``s_k = 1 / (1 - (k - k_mid) r)``: a fronto-parallel
+    plane at depth ``Z_mid`` at the middle frame, approached at ``r Z_mid`` per frame along the
+    optical axis (the scale is ``Z_mid / Z_k``)."""
+    tau = np.arange(n_frames, dtype=np.float64) - (n_frames - 1) / 2.0
+    return 1.0 / (1.0 - tau * rate)
+
+
+def approach_homographies(rate: float, k_matrix: np.ndarray, n_frames: int) -> list[np.ndarray]:
+    """Frame k of the approach: the texture scaled by :func:`approach_scales` about the principal
+    point (texture pixel -> frame pixel)."""
+    return [_synthetic.scaling_homography(k_matrix, s) for s in approach_scales(rate, n_frames)]
+
+
+def approach_divergence(rate: float, n_frames: int) -> float:
+    """The approach's D (1 / frame, every pixel and direction) accumulated as the ground truth
+    accumulates it (:func:`divergence.ground_truth.accumulated_divergence`): the mean over the
+    detector's central frames of the instantaneous ``D_k = d ln s_k / dk = r s_k``. Unlike the
+    other motions' flow, the approach's changes over the frames: at a pixel it grows by
+    ``r^2 s_k^2 (x - c)`` per frame, and D itself by ``r^2 s_k^2``."""
+    scales = approach_scales(rate, n_frames)
+    return float(np.mean(rate * scales[list(central_frames(n_frames))]))
+
+
 def _render(tex_fine: np.ndarray, homographies, settings: CalibrationSettings) -> np.ndarray:
     """Frames ``(N, H, W)`` float32: frame pixel x shows texture point ``H_k^-1 x + margin``,
     area-integrated over ``supersample^2`` sub-pixels."""
@@ -258,14 +294,20 @@ def make_sequence(
     """The noise-free sequence of one texture under one motion (module docstring)."""
     w, h, m, n = settings.width_px, settings.height_px, settings.margin_px, settings.n_frames
     k_matrix = _synthetic.camera_matrix(w, h, settings.hfov_deg)
-    g = generator(motion, k_matrix)
     mid = (n - 1) / 2.0
-    homographies = [_expm((k - mid) * g) for k in range(n)]
+    if motion.name == "approach":
+        homographies = approach_homographies(motion.rate, k_matrix, n)
+    else:
+        g = generator(motion, k_matrix)
+        homographies = [_expm((k - mid) * g) for k in range(n)]
     shape = (h + 2 * m, w + 2 * m)
     s = settings.supersample
     tex = texture_image(texture, shape, seed=settings.seed, texel_px=settings.texel_px)
     frames = _render(_fine(tex, s), homographies, settings)
-    d_true = true_divergence(g, phis, h, w)
+    if motion.name == "approach":
+        d_true = np.full((len(phis), h, w), approach_divergence(motion.rate, n))
+    else:
+        d_true = true_divergence(g, phis, h, w)
     scored = np.zeros((h, w), dtype=bool)
     b = settings.border_px
     scored[b : h - b, b : w - b] = True
@@ -425,6 +467,17 @@ class Cell:
     noise_model: str = "given"
 
 
+def cell_noise_seed(cell: Cell, settings: CalibrationSettings) -> int:
+    """The seed of a cell's noise: a function of the cell itself (texture, motion, noise level,
+    light, noise model) and ``settings.seed``, not of its place in the grid, so that a cell gives
+    the same result in the default grid, the full one or a subset (``--motion``, ``--texture``)."""
+    name = (
+        f"{texture_label(cell.texture)}|{cell.motion.name}|{cell.motion.rate!r}|"
+        f"{cell.motion.angle_deg!r}|{cell.noise_grey!r}|{cell.photometric}|{cell.noise_model}"
+    )
+    return settings.seed * 2**32 + zlib.crc32(name.encode())
+
+
 def default_grid(textures: list[str], *, full: bool) -> list[Cell]:
     """The cells: with ``full`` every texture x motion x rate x noise x noise model, and the
     photometric changes on translation and zoom at every noise level; otherwise every texture
@@ -469,13 +522,13 @@ def run_study(
     records: list[dict] = []
     z_by_texture: dict[str, list[np.ndarray]] = {}
     cache: dict[tuple[str, Motion], Sequence] = {}
-    for i, cell in enumerate(cells):
+    for cell in cells:
         key = (cell.texture, cell.motion)
         if key not in cache:
             cache.clear()  # cells are ordered so each sequence is used in one run of cells
             cache[key] = make_sequence(cell.texture, cell.motion, settings, phis)
         seq = cache[key]
-        noise_seed = settings.seed * 1000 + i
+        noise_seed = cell_noise_seed(cell, settings)
         metrics, z = run_cell(
             seq,
             cell.motion,

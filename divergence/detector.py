@@ -196,7 +196,16 @@ calibration study measures them
    fine pass: 103 -> 20 (16 with the gain's commutator taking pyrDown's blur into account,
    :mod:`divergence.photometric`); no cell that meets every target without it misses one with it.
    Cost: one more accumulation of half the frames and a constant across-flow fit (docs/detector.md,
-   speed).
+   speed). Only credible offsets enter that flow (:func:`_credible_offsets`): the coarse-to-fine
+   step leaves the fine pass at most the residual motion about the shift s (step 1,
+   :func:`residual_motion_px`), so an offset with ``|a_phi - e_phi . s|`` beyond it by more than
+   ``significance`` of its standard errors is a degenerate window's, and that direction is left
+   out there (the flow then comes from the other directions, or the neighbouring blocks). Found
+   with the study's cells seeded by the cell: brick rolling at 0.5 deg / frame at 4 grey levels
+   had one window at -64 +- 3.8 px / frame where the flow is -0.41, and its flow and gradient in
+   the three terms gave coverage at 3 stderr 0.966 and 2.1 % false danger (0.9997 and none with
+   the check). It leaves out 0-1.2 % of the directions' blocks on the study's sequences, and the
+   outputs are unchanged wherever it leaves out none.
 11. The camera pixel's blur in the commutator. The identity of step 8 holds for the whole blur
    between the scene's image and the smoothed frame, and a camera pixel integrates over its area:
    a 1 px box, second moment 1 / 12 px^2 per axis, beside the smoothing's sigma^2 = 1 (the
@@ -1150,13 +1159,41 @@ def _fine_flow(
         upsample=False,
     )
     refined = _fit.flow_from_offsets(
-        fit["a"], fit["a_se"], fit["enough"], params.phis, 3 * fit["window"]
-    )
+        fit["a"], fit["a_se"], _credible_offsets(fit, shift, params, fit_pool), params.phis,
+        3 * fit["window"],
+    )  # fmt: skip
     if fit_pool == 1:
         return refined.astype(np.float32)
     return np.stack(
         [_resize(f.astype(np.float32), fit_pool, height, width, cv2.INTER_LINEAR) for f in refined]
     )
+
+
+def _credible_offsets(
+    fit: dict[str, np.ndarray], shift: np.ndarray, params: DetectorParams, pool: int
+) -> np.ndarray:
+    """The first fine pass's directions whose offset is credible (step 10 of the module
+    docstring): ``fit["enough"]`` where also ``|a_j - e_j . s| <= residual_motion +
+    significance * stderr(a_j)``, s the integer shift averaged over the ``pool x pool`` block.
+    The coarse-to-fine step leaves the fine pass at most the residual motion
+    (:func:`residual_motion_px`); an offset further from the shift than that and its own
+    standard errors allow is a degenerate window's (measured: -64 +- 3.8 px / frame where the
+    flow was -0.41, a brick rolling at 4 grey levels), and the flow comes from the other
+    directions and the neighbouring blocks instead (:func:`divergence._fit.flow_from_offsets`)."""
+    a, a_se, enough = fit["a"], fit["a_se"], fit["enough"]
+    grid_h, grid_w = a.shape[1:]
+    height, width = shift.shape[1:]
+    padded = np.pad(
+        shift.astype(np.float64),
+        ((0, 0), (0, grid_h * pool - height), (0, grid_w * pool - width)),
+        mode="edge",
+    )
+    mean = padded.reshape(2, grid_h, pool, grid_w, pool).mean(axis=(2, 4))
+    cos_phi, sin_phi = (f(params.phis)[:, None, None] for f in (np.cos, np.sin))
+    along = cos_phi * mean[0] + sin_phi * mean[1]
+    with np.errstate(invalid="ignore"):
+        credible = np.abs(a - along) <= residual_motion_px(params) + params.significance * a_se
+    return enough & credible
 
 
 def _pyramid_blur_px2(blur_px2: float, levels: int) -> float:

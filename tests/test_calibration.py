@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -61,12 +62,61 @@ def test_translation_sequence_moves_the_texture_by_the_rate():
     np.testing.assert_array_equal(seq.d_true, 0.0)
 
 
+def test_approach_truth_is_the_pinhole_divergence_of_a_plane_moving_closer():
+    # A fronto-parallel plane at depth Z_k = Z_mid - (k - k_mid) v, seen by a pinhole camera:
+    # its image scale about the principal point is Z_mid / Z_k, and D (every direction) is the
+    # derivative of the image velocity along the image, here by central differences in k and x.
+    n, rate, z_mid, f, cx = 24, 0.01, 0.4, 300.0, 31.5
+    mid = (n - 1) / 2.0
+    v = rate * z_mid
+
+    def image_x(big_x, k):
+        return f * big_x / (z_mid - (k - mid) * v) + cx
+
+    np.testing.assert_allclose(
+        cal.approach_scales(rate, n),
+        [z_mid / (z_mid - (k - mid) * v) for k in range(n)],
+        rtol=1e-12,
+    )
+    h, dx = 1e-4, 1e-3
+    per_frame = []
+    for k in cal.central_frames(n):
+        vel = [(image_x(big_x, k + h) - image_x(big_x, k - h)) / (2 * h) for big_x in (0.0, dx)]
+        per_frame.append((vel[1] - vel[0]) / (image_x(dx, k) - image_x(0.0, k)))
+    assert cal.approach_divergence(rate, n) == pytest.approx(np.mean(per_frame), rel=1e-6)
+    seq = cal.make_sequence("stone", cal.Motion("approach", rate), SETTINGS, PHIS)
+    np.testing.assert_array_equal(seq.d_true, cal.approach_divergence(rate, SETTINGS.n_frames))
+
+
+def test_approach_sequence_scales_the_texture_about_the_principal_point():
+    # Frame k + 1 is frame k magnified by s_{k+1} / s_k about the principal point (up to the
+    # resampling); the inverse scale does not match it.
+    motion = cal.Motion("approach", 0.01)
+    seq = cal.make_sequence("stone", motion, SETTINGS, PHIS)
+    scales = cal.approach_scales(motion.rate, SETTINGS.n_frames)
+    k = 12
+    cx, cy = seq.k_matrix[0, 2], seq.k_matrix[1, 2]
+    inner = (slice(40, -40), slice(40, -40))
+
+    def mismatch(ratio):
+        m = np.array([[ratio, 0.0, cx * (1 - ratio)], [0.0, ratio, cy * (1 - ratio)]])
+        warped = cv2.warpAffine(seq.frames[k], m, seq.frames[k].shape[::-1], flags=cv2.INTER_CUBIC)
+        return np.abs(warped[inner] - seq.frames[k + 1][inner]).mean()
+
+    ratio = scales[k + 1] / scales[k]
+    assert mismatch(ratio) < 0.25 * mismatch(1.0 / ratio)
+    assert mismatch(ratio) < 0.25 * np.abs(seq.frames[k][inner] - seq.frames[k + 1][inner]).mean()
+
+
 SUBSET = [
     ("bark", cal.Motion("translation", 0.8), 1.0, "given"),
     ("stone", cal.Motion("roll", 0.3), 2.0, "estimated"),
     ("portrait", cal.Motion("roll", 0.3), 1.0, "given"),
     ("portrait", cal.Motion("translation", 0.8), 0.5, "estimated"),
     ("brick", cal.Motion("pan", 0.1), 1.0, "given"),
+    # The approach: its flow and its D grow over the frames (the changing flow's terms).
+    ("wall", cal.Motion("approach", 0.005), 1.0, "given"),
+    ("portrait", cal.Motion("approach", 0.005), 1.0, "estimated"),
 ]
 
 
@@ -343,6 +393,39 @@ def test_study_writes_the_promised_json_and_figure(tmp_path):
     assert {c["texture"] for c in doc["cells"]} == {"stone"}
     assert doc["settings"]["width_px"] == 320
     assert (out / "calibration.png").stat().st_size > 10_000
+
+
+def test_a_degenerate_first_fine_window_does_not_reach_the_fine_pass():
+    # Brick rolling at 0.5 deg / frame at 4 grey levels with this cell's own noise: one window
+    # of the first fine pass gave an offset of -64 +- 3.8 px / frame where the flow was -0.41,
+    # and that flow (and its gradient, in the commutator) reached the fine pass: coverage_3
+    # 0.966 and 2.1 % false danger before such offsets were dropped (_credible_offsets).
+    cell = cal.Cell("brick", cal.Motion("roll", 0.5), 4.0)
+    seq = cal.make_sequence(cell.texture, cell.motion, SETTINGS, PHIS)
+    metrics, _ = cal.run_cell(
+        seq, cell.motion, cell.noise_grey, SETTINGS, noise_seed=cal.cell_noise_seed(cell, SETTINGS)
+    )
+    assert metrics["coverage_3"] >= 0.99
+    assert metrics["coverage_2"] >= 0.95
+    assert metrics["danger_fraction"] <= 0.005
+    assert metrics["caution_fraction"] <= 0.02
+
+
+def test_a_cells_noise_does_not_depend_on_its_place_in_the_grid():
+    # The same cell run alone and after another one: the same record (its noise is seeded by
+    # the cell itself, not by its index); and no two cells of the full grid share a seed.
+    small = cal.CalibrationSettings(width_px=160, height_px=112, n_frames=12, margin_px=32)
+    first = cal.Cell("stone", cal.Motion("roll", 0.3), 1.0)
+    second = cal.Cell("stone", cal.Motion("translation", 0.8), 1.0)
+    alone, _ = cal.run_study([second], small)
+    after, _ = cal.run_study([first, second], small)
+    assert alone[0] == after[1]
+    grid = cal.default_grid(["bark", "stone", "wall", "portrait"], full=True)
+    seeds = {cal.cell_noise_seed(c, SETTINGS) for c in grid}
+    assert len(seeds) == len(grid)
+    assert cal.cell_noise_seed(second, SETTINGS) != cal.cell_noise_seed(
+        second, cal.CalibrationSettings(seed=1)
+    )
 
 
 def test_bad_image_is_a_clear_error(tmp_path):

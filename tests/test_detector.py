@@ -15,10 +15,12 @@ from divergence import _synthetic as syn
 from divergence.detector import (
     Detection,
     DetectorParams,
+    _credible_offsets,
     central_frames,
     derived_thresholds,
     detect,
     error_model,
+    residual_motion_px,
     selection_frames,
 )
 from divergence.hazard import Hazard, HazardLevels
@@ -574,3 +576,31 @@ def test_changing_flow_terms_keep_an_approach_s_standard_errors_honest(tex, dept
     assert coverage[True][3] >= 0.99
     if depth_m == 0.45:
         assert coverage[True][2] >= 0.95
+
+
+def test_first_fine_offsets_further_from_the_shift_than_the_residual_motion_are_dropped():
+    # A first fine offset a_j claims the projected flow e_j . u; the coarse-to-fine step leaves
+    # at most the residual motion about the shift, so |a_j - e_j . s| may exceed it by at most
+    # `significance` standard errors. Shift 1 px / frame along x on the left 4 x 4 blocks and
+    # 2 along x, -1 along y on the right ones (8 x 8 pixels, pool 4: a 2 x 2 block grid).
+    params = DetectorParams()
+    shift = np.zeros((2, 8, 8), dtype=np.int32)
+    shift[0, :, :4] = 1
+    shift[0, :, 4:] = 2
+    shift[1, :, 4:] = -1
+    c, s = np.cos(params.phis), np.sin(params.phis)
+    along = np.empty((4, 2, 2))
+    along[:, :, 0] = c[:, None] * 1.0
+    along[:, :, 1] = (c * 2.0 - s)[:, None]
+    se = np.full((4, 2, 2), 0.1)
+    room = residual_motion_px(params) + params.significance * se
+    a = along + 0.5 * room
+    a[2, 0, 0] = along[2, 0, 0] + room[2, 0, 0] * 1.01  # just beyond: dropped
+    a[1, 1, 1] = along[1, 1, 1] - room[1, 1, 1] * 0.99  # just within: kept
+    a[3, 1, 0] = along[3, 1, 0] - room[3, 1, 0] * 1.5  # beyond, below: dropped
+    enough = np.ones((4, 2, 2), dtype=bool)
+    enough[0, 0, 1] = False  # not enough data: stays out
+    got = _credible_offsets({"a": a, "a_se": se, "enough": enough}, shift, params, 4)
+    want = enough.copy()
+    want[2, 0, 0] = want[3, 1, 0] = False
+    np.testing.assert_array_equal(got, want)
