@@ -275,7 +275,8 @@ def _calibration_section(results: Path) -> list[str]:
         "",
         "Sequences whose D_phi is known exactly (texture images under translation, roll, pan, "
         "tilt,",
-        "zoom and a two-layer scene; seeded noise, 8-bit rounding); z = (D - D_true) / stderr over",
+        "zoom, a two-layer scene and an approach to a plane; seeded noise, 8-bit rounding); "
+        "z = (D - D_true) / stderr over",
         "the informative pixels. Targets per cell: |z| <= 3 for at least "
         f"{targets['coverage_3']:.0%} and |z| <= 2 for at least {targets['coverage_2']:.0%} of the "
         f"samples; where D = 0, danger at most {targets['danger_fraction']:.1%} and caution "
@@ -285,7 +286,9 @@ def _calibration_section(results: Path) -> list[str]:
         f"Default grid ({c['settings'].get('command', '')}): {len(cells)} cells, "
         f"{len(cells) - len(missing)} meet every target; worst coverage within 3 standard errors "
         f"{worst('coverage_3', min)}, within 2 {worst('coverage_2', min)}; worst danger where "
-        f"D = 0 {worst('danger_fraction', max)}, caution {worst('caution_fraction', max)}.",
+        f"D = 0 {worst('danger_fraction', max)}, caution {worst('caution_fraction', max)}. "
+        "The full grid (`--full`: every rate, noise level and noise model; not run here) and "
+        "where its misses come from are in docs/detector.md.",
         "",
     ]
     if missing:
