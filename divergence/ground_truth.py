@@ -665,6 +665,9 @@ def accumulated_divergence(
     ``D_phi(depth_k, velocity_k)``. Why the mean: the detector sums its least-squares moments over
     the frames before solving, so its slope is the moment-weighted mean of the per-frame slopes, and
     the weights (texture energy per frame) are the same from frame to frame of a steady sequence.
+    An approach is not quite steady: the texture is magnified from frame to frame and its energy
+    falls, so the detector's estimate leans to the earlier frames, where D is smaller (measured on
+    an exact approach at D = 0.01 / frame: -0.66 % against this mean; docs/detector.md).
     NaN wherever any used frame has a depth discontinuity.
     """
     z, xi, chosen = _check_sequence(depths, twists, frames)
