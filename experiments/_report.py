@@ -267,8 +267,9 @@ def _calibration_section(results: Path) -> list[str]:
     targets = c["settings"]["targets"]
 
     def worst(key: str, pick) -> str:
+        # Four decimals: a cell at 0.9898 misses the 0.99 target, which three would hide.
         values = [r[key] for r in cells if r.get(key) is not None]
-        return _fmt(pick(values)) if values else "n/a"
+        return f"{pick(values):.4f}" if values else "n/a"
 
     lines = [
         "## Calibration of the error model (python -m divergence.calibration)",
