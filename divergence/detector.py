@@ -204,8 +204,9 @@ calibration study measures them
    with the study's cells seeded by the cell: brick rolling at 0.5 deg / frame at 4 grey levels
    had one window at -64 +- 3.8 px / frame where the flow is -0.41, and its flow and gradient in
    the three terms gave coverage at 3 stderr 0.966 and 2.1 % false danger (0.9997 and none with
-   the check). It leaves out 0-1.2 % of the directions' blocks on the study's sequences, and the
-   outputs are unchanged wherever it leaves out none.
+   the check). It leaves out 0-1.2 % of the directions' blocks on six of the study's sequences
+   (517 of its 816 cells moved, by at most 0.0025 in coverage at 3 stderr but for that one), and
+   the outputs are unchanged wherever it leaves out none.
 11. The camera pixel's blur in the commutator. The identity of step 8 holds for the whole blur
    between the scene's image and the smoothed frame, and a camera pixel integrates over its area:
    a 1 px box, second moment 1 / 12 px^2 per axis, beside the smoothing's sigma^2 = 1 (the
