@@ -297,17 +297,15 @@ def make_sequence(
     mid = (n - 1) / 2.0
     if motion.name == "approach":
         homographies = approach_homographies(motion.rate, k_matrix, n)
+        d_true = np.full((len(phis), h, w), approach_divergence(motion.rate, n))
     else:
         g = generator(motion, k_matrix)
         homographies = [_expm((k - mid) * g) for k in range(n)]
+        d_true = true_divergence(g, phis, h, w)
     shape = (h + 2 * m, w + 2 * m)
     s = settings.supersample
     tex = texture_image(texture, shape, seed=settings.seed, texel_px=settings.texel_px)
     frames = _render(_fine(tex, s), homographies, settings)
-    if motion.name == "approach":
-        d_true = np.full((len(phis), h, w), approach_divergence(motion.rate, n))
-    else:
-        d_true = true_divergence(g, phis, h, w)
     scored = np.zeros((h, w), dtype=bool)
     b = settings.border_px
     scored[b : h - b, b : w - b] = True
