@@ -882,17 +882,18 @@ def recentre_times(blocks: np.ndarray, delta: float, *, in_place: bool = False) 
     d = float(delta)
     if d != 0.0:
         flat = blocks.reshape(-1, N_TIME_BLOCK_SUMS, blocks.shape[-1])
-        _recentre_kernel(flat, d, _RECENTRE_T, _RECENTRE_TT)
+        _recentre_kernel(flat, d, RECENTRE_PAIRS, RECENTRE_TRIPLES)
     return blocks
 
 
 # recentre_times' pairs: (sum tau p, sum p) for every sum tau p, and (sum tau^2 p, sum tau p,
-# sum p) for every sum tau^2 p, as indices into ALL_SUMS.
-_RECENTRE_T = np.array(
+# sum p) for every sum tau^2 p, as indices into ALL_SUMS (also divergence._fit's, to combine
+# two runs of frames).
+RECENTRE_PAIRS = np.array(
     [(ALL_SUMS.index(n), ALL_SUMS.index(n[2:])) for n in TIME_SUMS if n.startswith("t_")],
     dtype=np.int64,
 )
-_RECENTRE_TT = np.array(
+RECENTRE_TRIPLES = np.array(
     [
         (ALL_SUMS.index(n), ALL_SUMS.index("t_" + n[3:]), ALL_SUMS.index(n[3:]))
         for n in TIME_SUMS

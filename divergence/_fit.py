@@ -75,6 +75,66 @@ def _copy_row(src, dst, channel, off):
         d[q] = src[q]
 
 
+@numba.njit(nogil=True, error_model="numpy")
+def _combined_row(a, b, d_a, d_b, time, t_pairs, tt_triples, out):
+    # The block sums of two runs of frames (rows a, b (n_sums, W)) as one: their sum, with the
+    # samples' times moved by d_a and d_b (tau' = tau - d: sum tau' p = sum tau p - d sum p,
+    # sum tau'^2 p = sum tau^2 p - 2 d sum tau p + d^2 sum p; divergence._accumulation's
+    # recentre_times), into out.
+    n_sums, width = a.shape
+    for m in range(n_sums):
+        am = a[m]
+        bm = b[m]
+        om = out[m]
+        for q in range(width):
+            om[q] = am[q] + bm[q]
+    if not time:
+        return
+    for i in range(tt_triples.shape[0]):
+        k, t, p = tt_triples[i, 0], tt_triples[i, 1], tt_triples[i, 2]
+        at, ap, bt, bp = a[t], a[p], b[t], b[p]
+        om = out[k]
+        for q in range(width):
+            om[q] += (d_a * d_a * ap[q] - 2.0 * d_a * at[q]) + (
+                d_b * d_b * bp[q] - 2.0 * d_b * bt[q]
+            )
+    for i in range(t_pairs.shape[0]):
+        k, p = t_pairs[i, 0], t_pairs[i, 1]
+        ap, bp = a[p], b[p]
+        om = out[k]
+        for q in range(width):
+            om[q] -= d_a * ap[q] + d_b * bp[q]
+
+
+def combine_runs(a: np.ndarray, b: np.ndarray, d_a: float, d_b: float) -> np.ndarray:
+    """The block sums ``(H, n_phi, n_sums, W)`` of two runs of frames as those of one: summed,
+    and with the samples' times (:data:`divergence._accumulation.ALL_SUMS`) moved by ``d_a`` and
+    ``d_b`` frames first (``tau' = tau - d``, as
+    :func:`divergence._accumulation.recentre_times`); the same arithmetic as the fit's own
+    combination (:func:`directional_fits` with ``other``)."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"the runs' block sums must have one shape, got {a.shape} and {b.shape}")
+    time = a.shape[2] == _accumulation.N_TIME_BLOCK_SUMS
+    out = np.empty_like(a)
+    _combine_kernel(a, b, float(d_a), float(d_b), time, _TIME_PAIRS, _TIME_TRIPLES, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _combine_kernel(a, b, d_a, d_b, time, t_pairs, tt_triples, out):
+    for r in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            _combined_row(a[r, j], b[r, j], d_a, d_b, time, t_pairs, tt_triples, out[r, j])
+
+
+# The pairs (sum tau p, sum p) and triples (sum tau^2 p, sum tau p, sum p) of ALL_SUMS that a
+# move of the samples' times changes.
+_TIME_PAIRS = _accumulation.RECENTRE_PAIRS
+_TIME_TRIPLES = _accumulation.RECENTRE_TRIPLES
+
+
 @numba.njit(forceinline=True, error_model="numpy")
 def _time_moment_rows(sums, x, yr, dst, off):
     # The 14 moment images of the time-slope terms (TIME_MOMENTS, after the affine fit's 26):
@@ -618,8 +678,16 @@ def _fits_kernel(
     pen,
     want_d,
     want_a,
+    other,
+    d_self,
+    d_other,
+    combine,
+    t_pairs,
+    tt_triples,
     out,
 ):
+    # combine: the fit of blocks and other together (two runs of frames; _combined_row, the
+    # samples' times moved by d_self and d_other), row by row, no combined array.
     # blocks (H, n_phi, N_BLOCK_SUMS, W) float64 in BLOCK_SUMS order; x (W,), y (H,) the block
     # centres; half: the window's half side in blocks; v the per-sample offset variance; out
     # (5, n_phi, H, W) in DIRECTIONAL_FIT order. Per direction, one pass down the block rows:
@@ -649,6 +717,7 @@ def _fits_kernel(
     var_row = np.empty(width)
     limit_row = np.empty(width)
     window = np.zeros((n_m, width))
+    both = np.empty((blocks.shape[2], width) if combine else (1, 1))
     for j in range(n_phi):
         c = cos_phi[j]
         s = sin_phi[j]
@@ -665,9 +734,15 @@ def _fits_kernel(
                 for q in range(width):
                     wm[q] -= om[q]
             if r_in < height:
-                _moment_rows(blocks[r_in, j], x, y[r_in], v, affine or time, padded, half)
+                sums = blocks[r_in, j]
+                if combine:
+                    _combined_row(
+                        sums, other[r_in, j], d_self, d_other, time, t_pairs, tt_triples, both
+                    )
+                    sums = both
+                _moment_rows(sums, x, y[r_in], v, affine or time, padded, half)
                 if time:
-                    _time_moment_rows(blocks[r_in, j], x, y[r_in], padded, half)
+                    _time_moment_rows(sums, x, y[r_in], padded, half)
                 for m in range(n_m):
                     src = padded[m]
                     dst = slot[m]
@@ -872,6 +947,8 @@ def directional_fits(
     solve_for: tuple[str, ...] = ("d", "a"),
     changing_flow: bool = False,
     penalty: float = ACROSS_TEST_PENALTY,
+    other: np.ndarray | None = None,
+    moves: tuple[float, float] = (0.0, 0.0),
 ) -> np.ndarray:
     """Windowed fits of every direction from the block sums, with stderrs.
 
@@ -905,6 +982,9 @@ def directional_fits(
     the constant one too where ``across_test`` (only the constant one without
     ``affine_across``); the chosen fit's own s^2 then gives its standard error. (With
     ``penalty`` = -1e300 the largest candidate always wins: each fit alone, for tests.)
+    ``other``: the block sums of a second run of frames, fitted with ``blocks`` as one (their
+    sum, the samples' times moved by ``moves`` = (d_blocks, d_other) frames first:
+    :func:`combine_runs`, row by row without the combined array).
     """
     _check_window(window_px)
     blocks = np.ascontiguousarray(blocks, dtype=np.float64)
@@ -920,6 +1000,10 @@ def directional_fits(
             f"changing_flow needs the block sums with the samples' times "
             f"({_accumulation.N_TIME_BLOCK_SUMS} sums), got {blocks.shape[2]}"
         )
+    if other is not None:
+        other = np.ascontiguousarray(other, dtype=np.float64)
+        if other.shape != blocks.shape:
+            raise ValueError(f"other must have the blocks' shape {blocks.shape}, got {other.shape}")
     out = np.empty((5, n_phi, height, width))
     if "d" not in solve_for:
         out[0:2] = np.nan
@@ -941,6 +1025,12 @@ def directional_fits(
         float(penalty),
         "d" in solve_for,
         "a" in solve_for,
+        np.zeros((1, 1, 1, 1)) if other is None else other,
+        float(moves[0]),
+        float(moves[1]),
+        other is not None,
+        _TIME_PAIRS,
+        _TIME_TRIPLES,
         out,
     )
     return out

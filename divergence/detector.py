@@ -277,6 +277,36 @@ calibration study measures them
    under the flicker, next to the border); the informative fraction at most 0.5 points lower
    anywhere. Cost: docs/detector.md, speed. With ``changing_flow=False`` the detector is the
    one before this step, bit for bit.
+14. The halves' test (``halves_test``, default on). Step 13 lets the flow change linearly over
+   the frames, but D itself is one number for the whole window, and on an approach it changes:
+   ``D_k = r / (1 - tau r)`` grows by about ``r^2`` per frame, by a tenth over 20 central frames
+   at ``r = 0.01``. The whole window's fit then gives a mean of the ``D_k`` weighted by where
+   the texture's information lies in each frame, while the truth (and what the hazard levels
+   mean) is their plain mean over the central frames. Where the texture moves across the window
+   those weights differ strongly between the first and the second half of the sequence, and the
+   error reaches several standard errors (the wall approached at 0.01 / frame, 0.5 grey levels,
+   the noise given: coverage at 3 stderr 0.91; the plain mean of the two halves' own fits 0.98;
+   their inverse-variance mean 0.92, as bad as the whole window: it is the weighting, not the
+   halves' other terms). So the fine pass sums the two halves of the central frames apart
+   (:func:`window_halves`; the whole window's sums are their sum, their times moved to the
+   window's middle, so the accumulation costs the same), fits the whole window and each half
+   alone, and compares them. If D does not change, the whole window's D, W, is the efficient
+   estimate and the halves' mean ``A = (D_1 + D_2) / 2`` an unbiased one, so W - A has variance
+   ``g^2 = se_A^2 - se_W^2`` (Hausman's test: the efficient estimate is uncorrelated with its
+   difference from any other unbiased one), and its mean B is W's bias. With B^2 estimated by
+   ``max((W - A)^2 - g^2, 0)``, the blend ``lam W + (1 - lam) A`` of least mean square error
+   has ``lam = g^2 / (g^2 + B^2)`` and the error variance ``se_W^2 + (1 - lam)^2 g^2 + lam^2
+   B^2``, the reported stderr (:func:`blend_halves`). Where the halves agree within their
+   errors lam is near 1 and the whole window's precision stays; where they disagree the answer
+   moves to the halves' mean and its stderr. No threshold is involved. Where a half has not
+   enough data, and with fewer than ``2 MIN_HALF_FRAMES`` central frames, the whole window's
+   fit alone. Measured: with D constant (translation, zoom; 1 and 4 grey levels) ``|W - A| / g``
+   stayed within 3 at 99.9 % of the informative pixels, as the test assumes; on the full
+   calibration grid the cells missing a target went from 41 to 20 of 816 (the approach at 0.01 /
+   frame at 0.5 grey levels from 0.907-0.936 within 3 stderr to 0.972-0.999), none new, the
+   informative fraction at most 2.1 points lower in any cell (median 0.1), the median relative
+   error within 0.7 points. Cost: two more fine fits (docs/detector.md, speed). With
+   ``halves_test=False`` the detector is the one before this step, bit for bit.
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -339,9 +369,10 @@ pixel (sigma_n); the scene is rigid and Lambertian over the sequence.
   the camera pixel's blur, step 11) and the block offset moments (step 4). Not modelled: the
   linearisation about the integer shift, blur beyond its second moment (for the Gaussian the
   commutator is exact for an affine flow; the pixel's box adds a term about ``k^2 / 40`` of its
-  own, which is 1 / 12 of sigma^2), a flow whose change over the frames is not linear (a
-  divergence that changes, the flow's slope in time; step 13 models the linear part), and a
-  commutator's A across a motion boundary (docs/detector.md, calibration).
+  own, which is 1 / 12 of sigma^2), a flow whose change over the frames is not linear (step 13
+  models the linear part; a divergence that changes is tested for by step 14, which falls back
+  on the halves of the sequence, within which it changes half as much), and a commutator's A
+  across a motion boundary (docs/detector.md, calibration).
 - Data sufficiency: a window and direction is information only with at least
   ``n_min = min_independent_samples * C`` samples (``min_independent_samples`` independent ones),
   and only if the window is not one-sided: the centroid of the part of the window where samples
@@ -448,10 +479,15 @@ class DetectorParams:
     # [-] the fine fit lets the projected flow and the across-flow change linearly over the
     # frames (two more nuisance parameters: an approach's flow grows; module docstring, step 13)
     changing_flow: bool = True
+    # [-] the fine pass also fits each half of the frames and blends the halves' mean into the
+    # whole window's D where they disagree beyond their errors (D that changes during the
+    # sequence; module docstring, step 14)
+    halves_test: bool = True
 
     def __post_init__(self) -> None:
-        if not isinstance(self.changing_flow, bool | np.bool_):
-            raise ValueError(f"changing_flow must be True or False, got {self.changing_flow!r}")
+        for name in ("changing_flow", "halves_test"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.drop_clipped, bool | np.bool_):
             raise ValueError(f"drop_clipped must be True or False, got {self.drop_clipped!r}")
         if not isinstance(self.across_flow_test, bool | np.bool_):
@@ -682,6 +718,10 @@ def derived_thresholds(
         "divergence_danger": (d_danger, "1 / frame"),
         "divergence_caution": (d_caution, "1 / frame"),
         "max_image_motion": (params.max_image_motion_px, "px / frame"),
+        "halves_test": (
+            float(len(fine_runs(n_frames, params)) == 2),
+            "1 if the whole window's D was tested against its halves'",
+        ),
     }
 
 
@@ -725,6 +765,110 @@ def central_frames(n_frames: int) -> range:
     return range(half, n_frames - half)
 
 
+# The fewest central frames a half of the window may have for the halves' test (step 14): a
+# half's fit may give the flow a time slope (step 13), which three frames determine with one
+# frame to spare.
+MIN_HALF_FRAMES = 3
+
+
+def window_halves(n_frames: int) -> tuple[range, range] | None:
+    """The central frames (:func:`central_frames`) in two consecutive halves, the first the
+    shorter when their number is odd, or None when a half would have fewer than
+    :data:`MIN_HALF_FRAMES` (step 14 of the module docstring)."""
+    central = central_frames(n_frames)
+    first = len(central) // 2
+    if first < MIN_HALF_FRAMES:
+        return None
+    middle = central.start + first
+    return range(central.start, middle), range(middle, central.stop)
+
+
+def fine_runs(n_frames: int, params: DetectorParams) -> tuple[range, ...]:
+    """The runs of central frames whose block sums the fine pass accumulates apart: the two
+    :func:`window_halves` with ``params.halves_test`` (where there are halves), else all the
+    central frames in one."""
+    halves = window_halves(n_frames) if params.halves_test else None
+    return (central_frames(n_frames),) if halves is None else halves
+
+
+def run_middle(run: range) -> float:
+    """The middle of a run of frames, the origin of its samples' times (:func:`frame_times`)."""
+    return 0.5 * (run[0] + run[-1])
+
+
+def time_moves(runs: tuple[range, range]) -> tuple[float, float]:
+    """How far each of two runs' samples' times move (frames) to be measured from the middle of
+    both (``tau' = tau - d``, d the middle of both less the run's own middle)."""
+    middle = 0.5 * (runs[0][0] + runs[-1][-1])
+    return middle - run_middle(runs[0]), middle - run_middle(runs[1])
+
+
+def whole_window_sums(parts: list[np.ndarray], runs: tuple[range, ...]) -> np.ndarray:
+    """The block sums of the whole window from those of its runs (:func:`fine_runs`): their sum,
+    the sums with the samples' times first moved to the window's middle
+    (:func:`divergence._fit.combine_runs`; the fine fit does the same row by row). One run: its
+    own sums."""
+    if len(parts) == 1:
+        return parts[0]
+    return _fit.combine_runs(parts[0], parts[1], *time_moves(runs))
+
+
+def blend_halves(
+    whole: dict[str, np.ndarray], first: dict[str, np.ndarray], second: dict[str, np.ndarray]
+) -> dict[str, np.ndarray]:
+    """D and its stderr from the whole window's fit and its two halves' (step 14 of the module
+    docstring): ``W`` the whole window's D, ``A = (D_1 + D_2) / 2`` the halves' mean,
+    ``g^2 = se_A^2 - se_W^2`` (floored at 0), ``B^2 = max((W - A)^2 - g^2, 0)``,
+    ``lam = g^2 / (g^2 + B^2)`` (1 where both are 0), and D = ``lam W + (1 - lam) A`` with the
+    stderr ``sqrt(se_W^2 + (1 - lam)^2 g^2 + lam^2 B^2)``; the whole window's fit alone where a
+    half has not enough data. The arrays ``d``, ``d_se``, ``enough`` are on one grid; the
+    result has those three, ``enough`` the whole window's."""
+    w, w_se, enough = whole["d"], whole["d_se"], whole["enough"]
+    both = enough & first["enough"] & second["enough"]
+    with np.errstate(invalid="ignore"):
+        mean = np.where(both, 0.5 * (first["d"] + second["d"]), w)
+        mean_var = np.where(both, 0.25 * (first["d_se"] ** 2 + second["d_se"] ** 2), w_se**2)
+        g2 = np.maximum(mean_var - w_se**2, 0.0)
+        b2 = np.maximum((w - mean) ** 2 - g2, 0.0)
+        total = g2 + b2
+        lam = np.where(total > 0.0, g2 / np.where(total > 0.0, total, 1.0), 1.0)
+        d = lam * w + (1.0 - lam) * mean
+        var = w_se**2 + (1.0 - lam) ** 2 * g2 + lam**2 * b2
+    return {
+        "d": np.where(both, d, w),
+        "d_se": np.where(both, np.sqrt(var), w_se),
+        "enough": enough,
+    }
+
+
+def fine_estimate(
+    parts: list[np.ndarray],
+    runs: tuple[range, ...],
+    region: np.ndarray,
+    params: DetectorParams,
+    model: _ErrorModel,
+    pool: int,
+) -> dict[str, np.ndarray]:
+    """The fine pass's D, stderr and ``enough`` at the pixels from the block sums of its
+    :func:`fine_runs` (``parts``, in order): the whole window's fit, and with two halves the
+    blend of :func:`blend_halves` (step 14)."""
+    height, width = region.shape
+
+    def fit(blocks: np.ndarray, **kwargs) -> dict[str, np.ndarray]:
+        return _fit_directions(
+            blocks, region, params, model, params.window_px, pool=pool, outputs=("d", "d_se"),
+            upsample=False, **kwargs,
+        )  # fmt: skip
+
+    if len(parts) == 1:
+        whole = fit(parts[0])
+    else:
+        # The whole window: both halves' sums fitted as one (whole_window_sums, row by row).
+        whole = fit(parts[0], other=parts[1], moves=time_moves(runs))
+        whole = blend_halves(whole, fit(parts[0]), fit(parts[1]))
+    return _to_pixels(whole, ("d", "d_se"), pool, height, width)
+
+
 def _accumulate(
     raw: np.ndarray,
     params: DetectorParams,
@@ -739,6 +883,7 @@ def _accumulate(
     filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     clipped: np.ndarray | None = None,
     times: bool = False,
+    run: range | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
@@ -756,6 +901,8 @@ def _accumulate(
     clipped pixel (:func:`clipped_mask`), or None. ``times``: also the sums weighted by the
     samples' times ``tau = k - k_mid`` (k_mid the middle of the frames used) and ``tau^2``
     (:data:`divergence._accumulation.ALL_SUMS`, for the changing flow's terms, step 13).
+    ``run``: a run of consecutive central frames to sum over instead of all of them (a half of
+    the window, step 14; its times from its own middle).
     """
     n_frames, height, width = raw.shape
     half = temporal_stencil(n_frames) // 2
@@ -764,8 +911,18 @@ def _accumulate(
         flow = np.zeros((2, height, width), dtype=np.float32)
     # The shifted samples must be as far from the border as the unshifted ones.
     region = _masks.sampling_region(shift, margin, half)
-    frames = np.array(central_frames(n_frames)[::frame_step], dtype=np.int64)
+    central = central_frames(n_frames)
+    if run is None:
+        run = central
+    elif run.step != 1 or len(run) == 0 or run.start < central.start or run.stop > central.stop:
+        raise ValueError(f"run must be consecutive central frames of {central}, got {run}")
+    frames = np.array(run[::frame_step], dtype=np.int64)
     gradient_frames, own, select, after = selection_frames(frames)
+    if filtered is not None and run.start != central.start:
+        # _filter_all's gradients begin at the first central frame - 1, the run's later.
+        lag = run.start - central.start
+        own = own + lag
+        select, after = (np.where(i >= 0, i + lag, i) for i in (select, after))
     if filtered is None:
         smoothed, gx, gy = _filters.smooth_and_gradients(
             raw, params.smoothing_sigma_px, gradient_frames, rows_first=True
@@ -944,6 +1101,8 @@ def _fit_directions(
     affine_across: bool = True,
     upsample: bool = True,
     penalty: float = _fit.ACROSS_TEST_PENALTY,
+    other: np.ndarray | None = None,
+    moves: tuple[float, float] = (0.0, 0.0),
 ) -> dict[str, np.ndarray]:
     """Windowed fits for every direction: D, its stderr, the offset a and its stderr, counts.
 
@@ -954,7 +1113,8 @@ def _fit_directions(
     ``window`` the window in blocks. With the samples' times in ``blocks``
     (:func:`_accumulate` with ``times``) the fit chooses per window whether the flow changes over
     the frames (step 13); ``penalty``: Akaike's penalty per parameter of the per-window choices
-    (:func:`divergence._fit.directional_fits`).
+    (:func:`divergence._fit.directional_fits`). ``other``: a second run's block sums, fitted
+    with ``blocks`` as one, the samples' times moved by ``moves`` (:func:`whole_window_sums`).
 
     ``blocks``: the block sums of :func:`_accumulate` over ``pool x pool`` pixel blocks (each
     sample then sits at its block's centre, at most ``(pool - 1) / sqrt(2)`` px from where it was,
@@ -985,6 +1145,8 @@ def _fit_directions(
         solve_for=solve_for,
         changing_flow=blocks.shape[2] == _accumulation.N_TIME_BLOCK_SUMS,
         penalty=penalty,
+        other=other,
+        moves=moves,
     )
     out = dict(zip(_fit.DIRECTIONAL_FIT, fits, strict=True))
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
@@ -1001,13 +1163,24 @@ def _fit_directions(
     key = "d" if "d" in solve_for else "a"
     enough = (out["n"] >= model.min_samples) & np.isfinite(out[key]) & np.isfinite(out[key + "_se"])
     enough &= ~one_sided[None]
+    out["enough"] = enough
     if pool == 1 or not upsample:
-        out["enough"] = enough
         out["window"] = pooled_window
         return out
+    return _to_pixels(out, outputs, pool, height, width)
+
+
+def _to_pixels(
+    out: dict[str, np.ndarray], names: tuple[str, ...], pool: int, height: int, width: int
+) -> dict[str, np.ndarray]:
+    """The block-grid fit ``out`` (``names`` and ``enough``) interpolated back to the ``(H, W)``
+    pixels (pool 2; pool 1 is the pixel grid already)."""
+    if pool == 1:
+        return {name: out[name] for name in (*names, "enough")}
     if pool != 2:
         raise ValueError(f"pool must be 1 or 2, got {pool!r}")
-    full = {name: _resample.upsample2(out[name], enough, height, width) for name in outputs}
+    enough = out["enough"]
+    full = {name: _resample.upsample2(out[name], enough, height, width) for name in names}
     full["enough"] = _resample.nearest2(enough, height, width)  # pixel p lies in block p // 2
     return full
 
@@ -1303,23 +1476,26 @@ def _measure(
         # the coarse one. Both passes read the same filtered frames.
         filtered = _filter_all(stack, params)
         flow = _fine_flow(stack, params, model, shift, flow, margin, fine_pool, filtered, clipped)
-    blocks, region = _accumulate(
-        stack,
-        params,
-        model.gradient_floor,
-        shift,
-        flow,
-        margin,
-        pool=fine_pool,
-        noise_gradient_sigma=model.sigma_grad,
-        commutator=_COMMUTATOR and flow is not None,
-        filtered=filtered,
-        clipped=clipped,
-        times=params.changing_flow,
-    )
-    fit = _fit_directions(
-        blocks, region, params, model, params.window_px, pool=fine_pool, outputs=("d", "d_se")
-    )
+    runs = fine_runs(n_frames, params)
+    parts = []
+    for run in runs:
+        blocks, region = _accumulate(
+            stack,
+            params,
+            model.gradient_floor,
+            shift,
+            flow,
+            margin,
+            pool=fine_pool,
+            noise_gradient_sigma=model.sigma_grad,
+            commutator=_COMMUTATOR and flow is not None,
+            filtered=filtered,
+            clipped=clipped,
+            times=params.changing_flow,
+            run=run,
+        )
+        parts.append(blocks)
+    fit = fine_estimate(parts, runs, region, params, model, fine_pool)
     return (
         fit["d"],
         fit["d_se"],

@@ -229,8 +229,11 @@ class StreamingDetector:
         self._gy = np.empty((self._ring, height, width), np.float32)
         # Per frame, 1 near a pixel the sensor clipped (detector.clipped_mask), in the same ring.
         self._clip = np.zeros((self._ring, height, width), np.uint8)
-        self._sums: np.ndarray | None = None  # block sums over the central frames below
-        self._sums_central: tuple[int, int] | None = None  # (first, last) central frames summed
+        # Block sums per run of the fine pass (detector.fine_runs: the window's halves, or all
+        # its central frames), and the (first, last) central frames each one sums.
+        self._runs = _det.fine_runs(n, self.params)
+        self._sums: list[np.ndarray] = []
+        self._sums_central: list[tuple[int, int]] = []
         self._flow_first: int | None = None  # first frame of the window the flow came from
         self._last_output: int | None = None
 
@@ -314,14 +317,13 @@ class StreamingDetector:
                 self._estimate_flow(first, stack, half_res, motion_params, provisional)
             else:
                 self._update_sums(first)
-            fit = _det._fit_directions(
+            fit = _det.fine_estimate(
                 self._sums,
+                tuple(range(k0, k1 + 1) for k0, k1 in self._sums_central),
                 self._region,
                 self._params,
                 self._model,
-                params.window_px,
-                pool=2,
-                outputs=("d", "d_se"),
+                2,
             )
             d, se, informative = _masks.finish(
                 fit["d"],
@@ -430,9 +432,8 @@ class StreamingDetector:
         self._shift, self._flow, self._too_fast = shift, flow, too_fast
         # As the batch's _accumulate, from the frames filtered on arrival (the same values).
         self._region = _masks.sampling_region(shift, self._margin, self._half)
-        central = _det.central_frames(self.window)
-        self._sums_central = (first + central.start, first + central.stop - 1)
-        self._sums = self._contribution(*self._sums_central, _middle(self._sums_central))
+        self._sums_central = self._runs_at(first)
+        self._sums = [self._contribution(*run, _middle(run)) for run in self._sums_central]
         self._flow_first = first
 
     def _clipped(self, frames: range) -> np.ndarray | None:
@@ -480,12 +481,20 @@ class StreamingDetector:
             tau=tau,
         )
 
+    def _runs_at(self, first: int) -> list[tuple[int, int]]:
+        """The (first, last) stream frames of each fine run of the window from ``first``."""
+        return [(first + run.start, first + run.stop - 1) for run in self._runs]
+
     def _update_sums(self, first: int) -> None:
-        central = _det.central_frames(self.window)
-        new = (first + central.start, first + central.stop - 1)
-        old = self._sums_central
+        for i, new in enumerate(self._runs_at(first)):
+            self._sums[i] = self._moved(self._sums[i], self._sums_central[i], new)
+            self._sums_central[i] = new
+
+    def _moved(self, sums: np.ndarray, old: tuple[int, int], new: tuple[int, int]) -> np.ndarray:
+        """One run's block sums moved from the central frames ``old`` to ``new``: the frames
+        that enter added, those that leave subtracted (a rebuild after a long gap)."""
         if new == old:
-            return
+            return sums
         # Frames entering (after the old last) and leaving (before the new first).
         enter = (max(old[1] + 1, new[0]), new[1])
         leave = (old[0], min(old[1], new[0] - 1))
@@ -493,19 +502,17 @@ class StreamingDetector:
         changed = (enter[1] - enter[0] + 1) + max(0, leave[1] - leave[0] + 1)
         if new[0] - self._half < oldest_kept:
             raise AssertionError("the filtered-frame ring lost a frame of the window")
-        if leave[0] - self._half < oldest_kept or changed >= len(central):
+        if leave[0] - self._half < oldest_kept or changed >= new[1] - new[0] + 1:
             # A long gap (windows without information between): rebuild under the held flow.
-            self._sums = self._contribution(*new, _middle(new))
-            self._sums_central = new
-            return
-        # With the changing flow's terms every sum's times are from the window's middle.
+            return self._contribution(*new, _middle(new))
+        # With the changing flow's terms every sum's times are from the run's middle.
         centre = _middle(new)
         if self._params.changing_flow:
-            _accumulation.recentre_times(self._sums, centre - _middle(old), in_place=True)
-        self._sums += self._contribution(*enter, centre)
+            _accumulation.recentre_times(sums, centre - _middle(old), in_place=True)
+        sums += self._contribution(*enter, centre)
         if leave[1] >= leave[0]:
-            self._sums -= self._contribution(*leave, centre)
-        self._sums_central = new
+            sums -= self._contribution(*leave, centre)
+        return sums
 
 
 def _middle(frames: tuple[int, int]) -> float:

@@ -551,7 +551,8 @@ def test_changing_flow_terms_keep_an_approach_s_standard_errors_honest(tex, dept
     # while the texture moves across the window, and a fit with one flow per window for all
     # frames reads the growth in time as a slope in space. With the time slopes (the changing
     # flow's terms, step 13) the errors are within their standard errors as the targets ask;
-    # without them they are not. Truth: the plain mean of D over the central frames.
+    # without them they are not (step 14, the halves' test, off: it alone would take the
+    # coverage back to about 0.99). Truth: the plain mean of D over the central frames.
     frames = syn.render(
         syn.approach_homographies(K, N_FRAMES, SPEED, depth_m), tex, WIDTH, HEIGHT, OFFSET
     )
@@ -559,9 +560,9 @@ def test_changing_flow_terms_keep_an_approach_s_standard_errors_honest(tex, dept
     noisy = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
     truth = np.mean([SPEED / (depth_m - k * SPEED) for k in central_frames(N_FRAMES)])
     coverage = {}
-    for changing in (False, True):
+    for changing, halves in ((False, False), (True, False), ("default", True)):
         params = DetectorParams(noise_sigma_grey=float(np.sqrt(1.0 + 1.0 / 12.0)),
-                                changing_flow=changing)  # fmt: skip
+                                changing_flow=bool(changing), halves_test=halves)  # fmt: skip
         det = detect(noisy, K, speed_m_per_frame=SPEED, params=params)
         inside = det.informative[:, INTERIOR[0], INTERIOR[1]]
         assert inside.mean() > 0.95
@@ -570,12 +571,19 @@ def test_changing_flow_terms_keep_an_approach_s_standard_errors_honest(tex, dept
         ][inside]
         coverage[changing] = {q: float(np.mean(np.abs(z) <= q)) for q in (2, 3)}
         rel = np.median(np.abs(det.divergence[:, INTERIOR[0], INTERIOR[1]][inside] - truth))
-        if changing:
+        if changing:  # True and "default"
             assert rel / truth < 0.015
     assert coverage[False][3] < 0.9
     assert coverage[True][3] >= 0.99
     if depth_m == 0.45:
         assert coverage[True][2] >= 0.95
+    else:
+        # Nearer, D changes by a fifth over the frames: the whole window's D leans to the frames
+        # where the texture has most information (step 14), within 2 stderr too rarely.
+        assert coverage[True][2] < 0.95
+    # The defaults, the halves' test with the changing flow's terms: both targets at both depths.
+    assert coverage["default"][3] >= 0.99
+    assert coverage["default"][2] >= 0.95
 
 
 def test_first_fine_offsets_further_from_the_shift_than_the_residual_motion_are_dropped():

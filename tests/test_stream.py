@@ -13,6 +13,7 @@ analytic ground truth, and the roll's danger fraction.
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
@@ -54,23 +55,26 @@ def _held_flow_reference(frames, stream, levels, speed):
     n = frames.shape[0]
     model = det_mod.error_model(params, n)
     stack = det_mod.check_frames(frames)
-    blocks, region = det_mod._accumulate(
-        stack,
-        params,
-        model.gradient_floor,
-        stream._shift,
-        stream._flow,
-        det_mod._border_margin(params),
-        noise_gradient_sigma=model.sigma_grad,
-        commutator=det_mod._COMMUTATOR and params.coarse_to_fine,
-        clipped=det_mod.clipped_mask(np.asarray(frames), params.smoothing_sigma_px)
-        if params.drop_clipped
-        else None,
-        times=params.changing_flow,
-    )
-    fit = det_mod._fit_directions(
-        blocks, region, params, model, params.window_px, pool=2, outputs=("d", "d_se")
-    )
+    runs = det_mod.fine_runs(n, params)
+    parts = []
+    for run in runs:
+        blocks, region = det_mod._accumulate(
+            stack,
+            params,
+            model.gradient_floor,
+            stream._shift,
+            stream._flow,
+            det_mod._border_margin(params),
+            noise_gradient_sigma=model.sigma_grad,
+            commutator=det_mod._COMMUTATOR and params.coarse_to_fine,
+            clipped=det_mod.clipped_mask(np.asarray(frames), params.smoothing_sigma_px)
+            if params.drop_clipped
+            else None,
+            times=params.changing_flow,
+            run=run,
+        )
+        parts.append(blocks)
+    fit = det_mod.fine_estimate(parts, runs, region, params, model, 2)
     d_caution = levels.thresholds_per_frame(speed)[1]
     d, se, informative = _masks.finish(
         fit["d"], fit["d_se"], fit["enough"], stream._too_fast, params.significance, d_caution
@@ -79,7 +83,26 @@ def _held_flow_reference(frames, stream, levels, speed):
     # The per-window choices (the across-flow test, the changing flow's time slopes) pick one of
     # up to four fits: where the stream's sums (frames added and removed) and the batch's differ
     # by rounding at a window whose choice is that close, it picks another. What that can change
-    # at a pixel: the interpolated block-wise spread of the candidate fits.
+    # at a pixel: the interpolated block-wise spread of the candidate fits (with the halves,
+    # of the blends of every choice in the whole window and in each half).
+    sums = [det_mod.whole_window_sums(parts, runs)]
+    sums += parts if len(parts) == 2 else []
+    options = [_candidate_fits(blocks, region, params, model) for blocks in sums]
+    if len(parts) == 2:
+        options = [[det_mod.blend_halves(w, a, b) for w, a, b in itertools.product(*options)]]
+    height, width = region.shape
+    enough = np.logical_and.reduce([fit["enough"] for fit in options[0]])
+    flip = {}
+    for key in ("d", "d_se"):
+        values = np.stack([np.nan_to_num(fit[key]) for fit in options[0]])
+        flip[key] = _resample.upsample2(
+            values.max(axis=0) - values.min(axis=0), enough, height, width
+        )
+    return d, se, informative, labels, flip
+
+
+def _candidate_fits(blocks, region, params, model):
+    """Each fit the per-window choices of the fine fit choose from, alone, on the block grid."""
     plain = np.ascontiguousarray(blocks[:, :, : _accumulation.N_BLOCK_SUMS])
     candidates = [(plain, {}), (plain, {"affine_across": False})]
     if params.changing_flow:  # each fit with the time slopes alone (the largest candidate wins)
@@ -87,9 +110,8 @@ def _held_flow_reference(frames, stream, levels, speed):
             (blocks, {"penalty": -1e300}),
             (blocks, {"affine_across": False, "penalty": -1e300}),
         ]
-    both = []
-    for sums, kwargs in candidates:
-        alone = det_mod._fit_directions(
+    return [
+        det_mod._fit_directions(
             sums,
             region,
             replace(params, across_flow_test=False),
@@ -100,16 +122,8 @@ def _held_flow_reference(frames, stream, levels, speed):
             upsample=False,
             **kwargs,
         )
-        both.append(alone)
-    height, width = region.shape
-    enough = np.logical_and.reduce([fit["enough"] for fit in both])
-    flip = {}
-    for key in ("d", "d_se"):
-        values = np.stack([np.nan_to_num(fit[key]) for fit in both])
-        flip[key] = _resample.upsample2(
-            values.max(axis=0) - values.min(axis=0), enough, height, width
-        )
-    return d, se, informative, labels, flip
+        for sums, kwargs in candidates
+    ]
 
 
 def _assert_same_decisions(got, d, se, informative, labels, levels, speed):
