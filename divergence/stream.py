@@ -14,8 +14,11 @@ The detector's fit needs, per pixel block and direction, sums over the window's 
 with the changing flow's terms the same products weighted by the sample's time from the window's
 middle, tau and tau^2 (:data:`divergence._accumulation.TIME_SUMS`; moved to the new middle in
 float64 when the window moves on, :func:`divergence._accumulation.recentre_times`).
-They are kept as running sums: when the window moves on, the central frames that enter are
-accumulated with the detector's own per-frame step
+With the halves' test (step 14 of divergence.detector) the two halves of the central frames
+are summed apart, each with its times from its own middle, and the fit takes both
+(:func:`divergence.detector.fine_estimate`: the whole window's fit of the two together, each
+half's, the blend). They are kept as running sums, one per half: when the window moves on, the
+central frames that enter a half are accumulated with the detector's own per-frame step
 (:func:`divergence.detector._accumulate_filtered`, the kernel
 :func:`divergence._accumulation.accumulate_blocks`) and added, those that leave are accumulated
 again and subtracted (float64; each frame's products are float32, as in the batch).
