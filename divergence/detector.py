@@ -300,12 +300,13 @@ calibration study measures them
    errors lam is near 1 and the whole window's precision stays; where they disagree the answer
    moves to the halves' mean and its stderr. No threshold is involved. Where a half has not
    enough data, and with fewer than ``2 MIN_HALF_FRAMES`` central frames, the whole window's
-   fit alone. Measured: with D constant (translation, zoom; 1 and 4 grey levels) ``|W - A| / g``
-   stayed within 3 at 99.9 % of the informative pixels, as the test assumes; on the full
+   fit alone. Measured: with D constant (translation and zoom at 1 to 4 grey levels, five
+   cells) ``|W - A| / g`` stayed within 3 at 99.7-99.96 % of the pixels where both halves have
+   data, within 2 at 97.5-99.7 % (a Gaussian: 99.7 and 95.4 %), as the test assumes; on the full
    calibration grid the cells missing a target went from 41 to 20 of 816 (the approach at 0.01 /
-   frame at 0.5 grey levels from 0.907-0.936 within 3 stderr to 0.972-0.999), none new, the
-   informative fraction at most 2.1 points lower in any cell (median 0.1), the median relative
-   error within 0.7 points. Cost: two more fine fits (docs/detector.md, speed). With
+   frame at 0.5 grey levels from 0.907-0.936 within 3 stderr to 0.974-0.999), none new, the
+   informative fraction at most 2.8 points lower in any cell (median 0.1), the median relative
+   error within 0.8 points. Cost: two more fine fits (docs/detector.md, speed). With
    ``halves_test=False`` the detector is the one before this step, bit for bit.
 
 Error model and the a-priori thresholds
