@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import mmap
 import os
 import warnings
 
@@ -79,14 +78,15 @@ def _symbol_offset(plugin_path: str) -> int | None:
     with the layouts of <elf.h>: the section headers at e_shoff, the symbols as Elf64_Sym
     records, their names in the string table the symbol table's sh_link names.
     """
-    with (
-        open(plugin_path, "rb") as handle,
-        mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ) as data,
-    ):
-        try:
-            return _find_flag(data)
-        except ValueError:  # a table that runs past the end of the file: not an ELF we know
-            return None
+    # The file's bytes, not a memory map: numpy arrays over an mmap hold it open, and closing it
+    # raises BufferError while any survives. One did in a Dask worker, whose profiler keeps
+    # references to the frames it samples (and so to _find_flag's arrays) after they return.
+    with open(plugin_path, "rb") as handle:
+        data = handle.read()
+    try:
+        return _find_flag(data)
+    except ValueError:  # a table that runs past the end of the file: not an ELF we know
+        return None
 
 
 def _find_flag(data) -> int | None:

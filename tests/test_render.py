@@ -503,3 +503,31 @@ def test_the_shadow_flag_lookup_finds_nothing_in_files_that_lack_it(tmp_path):
     assert _symbol_offset(str(junk)) is None
     assert _symbol_offset(str(text)) is None
     assert _symbol_offset(sys.executable) is None
+
+
+def test_the_shadow_flag_lookup_survives_a_profiler_that_keeps_its_frames():
+    """A sampling profiler (a Dask worker's) keeps references to the frames it sees, and so to
+    the lookup's arrays after it returns: over a memory map of the plugin that made closing the
+    map raise BufferError (a sweep's first job on a worker failed so). The lookup reads the
+    file's bytes and gives the same offset with every frame kept."""
+    import importlib.util
+    import sys
+
+    from robots._egl_shadows import _symbol_offset
+
+    plugin = importlib.util.find_spec("eglRenderer").origin
+    plain = _symbol_offset.__wrapped__(plugin)
+    kept = []
+
+    def keep(frame, event, arg):
+        if event == "call":
+            kept.append(frame)
+
+    sys.setprofile(keep)
+    try:
+        profiled = _symbol_offset.__wrapped__(plugin)
+    finally:
+        sys.setprofile(None)
+    assert any(frame.f_code.co_name == "_find_flag" for frame in kept)  # its arrays kept alive
+    assert profiled == plain
+    assert plain is not None
