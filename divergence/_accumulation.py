@@ -136,6 +136,7 @@ def _accumulate_blocks_kernel(
     use_clipped,
     tau,
     use_time,
+    negate,
     out,
 ):
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
@@ -606,6 +607,13 @@ def _accumulate_blocks_kernel(
                     r = tacc[4][j]
                     for x in range(width):
                         r[x] -= eiv * tcnt[x] * be[x]
+        if negate:
+            # Subtracted from ``out``: the row's sums negated (exactly) before they are added.
+            for i in range(n_rows):
+                for j in range(n_phi):
+                    r = rows[i][j]
+                    for x in range(width):
+                        r[x] = -r[x]
         by = y // pool
         if pool == 1:
             for j in range(n_phi):
@@ -740,6 +748,8 @@ def accumulate_blocks(
     select_next: np.ndarray | None = None,
     clipped: np.ndarray | None = None,
     tau: np.ndarray | None = None,
+    out: np.ndarray | None = None,
+    subtract: bool = False,
 ) -> np.ndarray:
     """Sums over frames and ``pool x pool`` pixel blocks of the brightness-constancy products.
 
@@ -775,6 +785,9 @@ def accumulate_blocks(
     the sums are float32 per row), or None. With it the result has :data:`N_TIME_BLOCK_SUMS`
     sums, :data:`ALL_SUMS`: also the sums of the products weighted by tau and tau^2 named in
     :data:`TIME_SUMS` (their errors-in-variables terms weighted by tau too).
+    ``out``: block sums of this shape (float64, C-contiguous) to add the sums to, in place, and
+    return (running sums: :mod:`divergence.stream`), or None for new ones; ``subtract``: subtract
+    them instead (each image row's float32 sums negated, exactly, then added).
     """
     if pool not in (1, 2, 4):
         raise ValueError(f"pool must be 1, 2 or 4, got {pool!r}")
@@ -825,7 +838,22 @@ def accumulate_blocks(
                 f"tau must hold one finite time per frame ({n_used}), got shape {tau.shape}"
             )
     n_sums = N_BLOCK_SUMS if tau is None else N_TIME_BLOCK_SUMS
-    out = np.zeros((-(-height // pool), len(phis), n_sums, -(-width // pool)))
+    shape = (-(-height // pool), len(phis), n_sums, -(-width // pool))
+    if out is None:
+        if subtract:
+            raise ValueError("subtract needs the running sums to subtract from (out)")
+        out = np.zeros(shape)
+    elif (
+        not isinstance(out, np.ndarray)
+        or out.shape != shape
+        or out.dtype != np.float64
+        or not out.flags.c_contiguous
+        or not out.flags.writeable
+    ):
+        raise ValueError(
+            f"out must be writeable C-contiguous float64 block sums of shape {shape}, got "
+            f"{getattr(out, 'dtype', type(out).__name__)} of shape {np.shape(out)}"
+        )
     if not 1 <= half <= 2 or frames.min() < half or frames.max() >= n_all - half:
         raise ValueError(
             f"frames must lie {half} frames inside the {n_all} smoothed frames, got "
@@ -859,6 +887,7 @@ def accumulate_blocks(
         clipped is not None,
         np.zeros(max(n_used, 1), dtype=f32) if tau is None else tau.astype(f32),
         tau is not None,
+        bool(subtract),
         out,
     )
     return out

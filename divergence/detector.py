@@ -1017,12 +1017,16 @@ def _accumulate_filtered(
     select_next: np.ndarray | None = None,
     clipped: np.ndarray | None = None,
     tau: np.ndarray | None = None,
+    out: np.ndarray | None = None,
+    subtract: bool = False,
 ) -> np.ndarray:
     """:func:`_accumulate`'s sums from frames already filtered (rows-first ``(H, N, W)`` smoothed,
     ``(H, F, W)`` gradients at the central frames ``frames``): the per-frame step that
     :mod:`divergence.stream` also calls, one frame at a time, for its running sums.
     ``commutator``: the ``(3, H, W)`` terms of :func:`_commutator_terms`, or None. ``tau``: the
-    samples' times per frame (the sums weighted by them too), or None."""
+    samples' times per frame (the sums weighted by them too), or None. ``out``, ``subtract``:
+    running sums to add the sums to, or subtract them from, in place
+    (:func:`divergence._accumulation.accumulate_blocks`)."""
     # The floor applies to the gradient that selects: the mean of two frames' has noise
     # sigma_g / sqrt(2), and the floor is k times the selecting gradient's noise.
     if select_next is not None and np.any(np.asarray(select_next) >= 0):
@@ -1048,6 +1052,8 @@ def _accumulate_filtered(
         select_next=select_next,
         clipped=clipped,
         tau=tau,
+        out=out,
+        subtract=subtract,
     )
 
 

@@ -21,7 +21,8 @@ half's, the blend). They are kept as running sums, one per half: when the window
 central frames that enter a half are accumulated with the detector's own per-frame step
 (:func:`divergence.detector._accumulate_filtered`, the kernel
 :func:`divergence._accumulation.accumulate_blocks`) and added, those that leave are accumulated
-again and subtracted (float64; each frame's products are float32, as in the batch).
+again and subtracted, both in place (the kernel adds each image row's sums to the running sums,
+negated for a frame that leaves; float64, each frame's products float32, as in the batch).
 The frames are smoothed and differentiated once, on arrival, by the batch's filter. The fit,
 the information test and the labels are the batch's functions on these sums.
 
@@ -445,9 +446,17 @@ class StreamingDetector:
         masks = np.stack([self._clip[k % self._ring] for k in frames], axis=1)
         return masks if masks.any() else None
 
-    def _contribution(self, k0: int, k1: int, centre: float) -> np.ndarray:
+    def _contribution(
+        self,
+        k0: int,
+        k1: int,
+        centre: float,
+        into: np.ndarray | None = None,
+        subtract: bool = False,
+    ) -> np.ndarray:
         """Block sums of the central frames k0..k1 (stream indices) under the held flow; with
-        the changing flow's terms, the samples' times from frame ``centre`` (stream index)."""
+        the changing flow's terms, the samples' times from frame ``centre`` (stream index).
+        ``into``: running sums to add them to (``subtract``: to subtract them from), in place."""
         half = self._half
         idx = [k % self._ring for k in range(k0 - half, k1 + half + 1)]
         smoothed = np.stack([self._smoothed[j] for j in idx], axis=1)  # (H, F + 2 half, W)
@@ -482,6 +491,8 @@ class StreamingDetector:
             select_next=after,
             clipped=self._clipped(range(k0 - half, k1 + half + 1)),
             tau=tau,
+            out=into,
+            subtract=subtract,
         )
 
     def _runs_at(self, first: int) -> list[tuple[int, int]]:
@@ -512,9 +523,10 @@ class StreamingDetector:
         centre = _middle(new)
         if self._params.changing_flow:
             _accumulation.recentre_times(sums, centre - _middle(old), in_place=True)
-        sums += self._contribution(*enter, centre)
+        # Added and subtracted in place, image row by image row (no array per frame).
+        self._contribution(*enter, centre, into=sums)
         if leave[1] >= leave[0]:
-            sums -= self._contribution(*leave, centre)
+            self._contribution(*leave, centre, into=sums, subtract=True)
         return sums
 
 

@@ -804,6 +804,46 @@ def test_recentred_times_equal_the_sums_from_another_origin():
         _accumulation.recentre_times(np.zeros((2, 4, _accumulation.N_BLOCK_SUMS, 3)), 1.0)
 
 
+@pytest.mark.parametrize(("pool", "timed"), [(2, True), (4, False), (1, True)])
+def test_accumulation_adds_into_and_subtracts_from_running_sums(pool, timed):
+    # The stream's running sums: accumulated into zeros they are the new sums bit for bit,
+    # subtracted from zeros exactly their negation (each row's float32 sums negated, then added:
+    # -(a + b) = (-a) + (-b) in IEEE arithmetic), and into running sums they add up to the sums
+    # of both runs of frames at once (to float64 rounding).
+    smoothed, gx, gy, shift, flow, region = _scene(7, 23, 31, 13, 1, True)
+    frames = np.arange(2, 11)
+    tau = frames - 6.0 if timed else None
+
+    def sums(f, **kwargs):
+        index = f - 2  # gx, gy hold the central frames 2 .. 10
+        return _accumulation.accumulate_blocks(
+            smoothed, gx[index], gy[index], f, 2, shift, flow, region, PHIS, 3.0,
+            np.deg2rad(22.5), pool, noise_gradient_sigma=1.1,
+            tau=None if tau is None else tau[index], **kwargs,
+        )  # fmt: skip
+
+    fresh = sums(frames)
+    assert np.abs(fresh).max() > 0
+    into = np.zeros_like(fresh)
+    assert sums(frames, out=into) is into
+    np.testing.assert_array_equal(into, fresh)
+    np.testing.assert_array_equal(sums(frames, out=np.zeros_like(fresh), subtract=True), -fresh)
+    running = sums(frames[:4])
+    sums(frames[4:], out=running)
+    scale = np.abs(fresh).max(axis=(0, 1, 3), keepdims=True)
+    assert np.all(np.abs(running - fresh) <= 1e-5 * np.maximum(scale, 1e-300))
+    sums(frames[4:], out=running, subtract=True)
+    np.testing.assert_allclose(running, sums(frames[:4]), rtol=0, atol=1e-9 * np.abs(fresh).max())
+    with pytest.raises(ValueError, match="subtract needs the running sums"):
+        sums(frames, subtract=True)
+    with pytest.raises(ValueError, match=r"out must be writeable C-contiguous float64 block sums"):
+        sums(frames, out=np.zeros(fresh.shape, np.float32))
+    with pytest.raises(ValueError, match=r"of shape \("):
+        sums(frames, out=np.zeros((*fresh.shape[:-1], fresh.shape[-1] + 1)))
+    with pytest.raises(ValueError, match="C-contiguous"):
+        sums(frames, out=np.zeros(fresh.shape[::-1]).T)
+
+
 def _timed_sample_sums(rng, height, width, n_samples=9):
     # Per-pixel sums of samples whose flow and across-flow change over the frames on the lower
     # half of the rows (not on the upper), with their time-weighted sums (the first eight of
