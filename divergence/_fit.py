@@ -661,6 +661,149 @@ def _time_choice_constant(w, q, xp, yp, correlation, sigma_t2, pen):
     return _chosen_fit(fit, s2, 6.0, n, sigma_t2)
 
 
+@numba.njit(forceinline=True, error_model="numpy")
+def _solve_row(
+    window, x, yp, c, s, correlation, sigma_t2, affine, test, time, pen, want_d, want_a, n_par,
+    d_row, var_row, limit_row, o0, o1, o2, o3, o4,
+):  # fmt: skip
+    # Every window of one block row solved from its window sums ``window`` (n_m, W): D and its
+    # stderr into o0, o1 and / or the offset a and its stderr into o2, o3, the count into o4
+    # (_fits_kernel's fits; d_row, var_row, limit_row scratch rows of W).
+    cc = c * c
+    cs2 = 2.0 * c * s
+    ss = s * s
+    width = x.shape[0]
+    if time:
+        # One loop per candidate set, with no branch inside (the loops vectorise).
+        if want_d and affine:
+            # In two loops (one with every candidate did not vectorise; a loop writing
+            # more than three arrays does not): first the affine across-flow with and
+            # without the time slopes and (with the across-flow test) the constant
+            # across-flow without them, then the constant one with them (its own s^2
+            # the only thing it needs but the threshold its residual must meet). The
+            # least score wins, ties to the smaller model: in the order 8, 6 (affine),
+            # 6 (constant), 4 parameters, a later candidate takes a tie.
+            for q in range(width):
+                r = _affine_pair(window, q, x[q], yp)
+                fit = (r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], 8.0)
+                s2, unit, best = _first_choice(fit, r[16], correlation, sigma_t2, pen)
+                best, fit = _challenge(
+                    best,
+                    unit,
+                    fit,
+                    (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], 6.0),
+                    pen,
+                )
+                before = best  # the best of the candidates before the constant one's
+                ca, cbx, cby, caa, cxx, cxy, cyy, crss = _constant_sums(window, q, x[q], yp)
+                crss = crss if test else np.nan  # no constant candidates without the test
+                best, fit = _challenge(
+                    best, unit, fit, (ca, cbx, cby, caa, cxx, cxy, cyy, crss, 4.0), pen
+                )
+                _, bx, by, _, m_xx, m_xy, m_yy, s2, n = _chosen_fit(fit, s2, 8.0, r[16], sigma_t2)
+                d_row[q] = c * bx + s * by
+                var_row[q] = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                # The constant across-flow with the time slopes (6 parameters) wins
+                # where rss * unit + 6 pen <= the best before it, and < the 4's score
+                # where that won (strictly: the score less a relative 2^-52;
+                # np.nextafter does not vectorise): rss <= (bound - 6 pen) / unit.
+                below = best - abs(best) * 2.220446049250313e-16
+                bound = before if fit[8] != 4.0 else below
+                limit_row[q] = (bound - pen * 6.0) / unit
+            for q in range(width):
+                r = _constant_pair(window, q, x[q], yp)
+                n = r[16]
+                take = (r[15] <= limit_row[q]) & (r[15] == r[15]) & test
+                var6 = _nan_max(r[15] / max(n - 6.0, 1.0), sigma_t2) * (
+                    cc * r[12] + cs2 * r[13] + ss * r[14]
+                )
+                d = c * r[9] + s * r[10] if take else d_row[q]
+                var_d = correlation * var6 if take else var_row[q]
+                o0[q] = d
+                o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+                o4[q] = n
+        elif want_d:
+            for q in range(width):
+                _, bx, by, _, m_xx, m_xy, m_yy, s2, n = _time_choice_constant(
+                    window, q, x[q], yp, correlation, sigma_t2, pen
+                )
+                var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                o0[q] = c * bx + s * by
+                o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+                o4[q] = n
+        if want_a:
+            for q in range(width):
+                if affine and test:
+                    a, _, _, m_aa, _, _, _, s2, n = _time_choice_tested(
+                        window, q, x[q], yp, correlation, sigma_t2, pen
+                    )
+                elif affine:
+                    a, _, _, m_aa, _, _, _, s2, n = _time_choice_affine(
+                        window, q, x[q], yp, correlation, sigma_t2, pen
+                    )
+                else:
+                    a, _, _, m_aa, _, _, _, s2, n = _time_choice_constant(
+                        window, q, x[q], yp, correlation, sigma_t2, pen
+                    )
+                o2[q] = a
+                o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
+                o4[q] = n
+    elif affine:
+        if want_d:
+            for q in range(width):
+                _, bx, by, _, m_xx, m_xy, m_yy, rss, n = _affine_solve_sums(window, q, x[q], yp)
+                s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                if test:
+                    _, bx, by, _, m_xx, m_xy, m_yy, s2 = _across_test(
+                        window, q, x[q], yp, correlation, sigma_t2,
+                        0.0, bx, by, 0.0, m_xx, m_xy, m_yy, rss, s2, n, pen,
+                    )  # fmt: skip
+                var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                o0[q] = c * bx + s * by
+                o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+                o4[q] = n
+        if want_a:
+            for q in range(width):
+                a, _, _, m_aa, _, _, _, rss, n = _affine_solve_sums(window, q, x[q], yp)
+                s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                if test:
+                    a, _, _, m_aa, _, _, _, s2 = _across_test(
+                        window, q, x[q], yp, correlation, sigma_t2,
+                        a, 0.0, 0.0, m_aa, 0.0, 0.0, 0.0, rss, s2, n, pen,
+                    )  # fmt: skip
+                o2[q] = a
+                o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
+                o4[q] = n
+    else:
+        w0, w1, w2, w3 = window[0], window[1], window[2], window[3]
+        w4, w5, w6, w7 = window[4], window[5], window[6], window[7]
+        w8, w9, w10, w11 = window[8], window[9], window[10], window[11]
+        w12, w13, w14, w15 = window[12], window[13], window[14], window[15]
+        if want_d:
+            for q in range(width):
+                _, bx, by, _, m_xx, m_xy, m_yy, rss, n = _solve_sums(
+                    w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
+                    w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
+                    x[q], yp,
+                )  # fmt: skip
+                s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                o0[q] = c * bx + s * by
+                o1[q] = np.sqrt(_nan_max(var_d, 0.0))
+                o4[q] = n
+        if want_a:
+            for q in range(width):
+                a, _, _, m_aa, _, _, _, rss, n = _solve_sums(
+                    w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
+                    w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
+                    x[q], yp,
+                )  # fmt: skip
+                s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
+                o2[q] = a
+                o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
+                o4[q] = n
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _fits_kernel(
     blocks,
@@ -681,22 +824,26 @@ def _fits_kernel(
     other,
     d_self,
     d_other,
-    combine,
+    halves,
     t_pairs,
     tt_triples,
     out,
 ):
-    # combine: the fit of blocks and other together (two runs of frames; _combined_row, the
-    # samples' times moved by d_self and d_other), row by row, no combined array.
     # blocks (H, n_phi, N_BLOCK_SUMS, W) float64 in BLOCK_SUMS order; x (W,), y (H,) the block
     # centres; half: the window's half side in blocks; v the per-sample offset variance; out
-    # (5, n_phi, H, W) in DIRECTIONAL_FIT order. Per direction, one pass down the block rows:
-    # each row's moment images are computed once and summed along the row over the window
-    # (zero outside the image, as cv2.boxFilter with BORDER_CONSTANT), kept in a ring of the
-    # window's rows, and added to the running window sums as the window moves down (the row
-    # leaving it subtracted), so everything stays in cache; then every window of the row is
-    # solved. s^2 = max(rss / max(n - p, 1), sigma_t^2), p = 6 (affine) or 4 parameters, var =
-    # correlation s^2 (M^-1 entry), the detector's error model (divergence.detector docstring).
+    # (n_out, 5, n_phi, H, W) in DIRECTIONAL_FIT order, n_out = 1: the fits of blocks. Per
+    # direction, one pass down the block rows: each row's moment images are computed once and
+    # summed along the row over the window (zero outside the image, as cv2.boxFilter with
+    # BORDER_CONSTANT), kept in a ring of the window's rows, and added to the running window
+    # sums as the window moves down (the row leaving it subtracted), so everything stays in
+    # cache; then every window of the row is solved (_solve_row). s^2 = max(rss / max(n - p, 1),
+    # sigma_t^2), p = 6 (affine) or 4 parameters, var = correlation s^2 (M^-1 entry), the
+    # detector's error model (divergence.detector docstring).
+    # halves: blocks and other are two runs of frames (the halves of the window), n_out = 3:
+    # the fits of both together (the whole window), of blocks, of other. Their window sums are
+    # kept apart and the whole window's are formed from them, window by window (_combined_row
+    # on the moment images, the samples' times moved by d_self and d_other: t_pairs and
+    # tt_triples index the moment images), so the whole window costs its solve only.
     # want_d / want_a: D and its stderr / the offset a and its stderr are written (n always);
     # each pair is its own loop over the row's windows: a loop writing more than three output
     # rows does not vectorise (measured: 47 ns a window against 14 for the affine solve).
@@ -709,37 +856,33 @@ def _fits_kernel(
     n_m = 40 if time else (26 if affine else 16)
     span = 2 * half + 1
     n_par = (8.0 if affine else 6.0) if time else (6.0 if affine else 4.0)
+    n_runs = 2 if halves else 1
+    n_out = 3 if halves else 1
     padded = np.zeros((n_m, width + 2 * half))
-    ring = np.zeros((span, n_m, width))
+    rings = np.zeros((n_runs, span, n_m, width))
     # The across-flow test's two loops with the samples' times: the first one's winner and the
     # residual the second one's candidate must meet.
     d_row = np.empty(width)
     var_row = np.empty(width)
     limit_row = np.empty(width)
-    window = np.zeros((n_m, width))
-    both = np.empty((blocks.shape[2], width) if combine else (1, 1))
+    windows = np.zeros((3 if halves else 1, n_m, width))
     for j in range(n_phi):
         c = cos_phi[j]
         s = sin_phi[j]
-        cc = c * c
-        cs2 = 2.0 * c * s
-        ss = s * s
-        ring[:] = 0.0
-        window[:] = 0.0
+        rings[:] = 0.0
+        windows[:] = 0.0
         for r_in in range(height + half):
-            slot = ring[r_in % span]  # the row r_in - span, leaving the window
-            for m in range(n_m):
-                wm = window[m]
-                om = slot[m]
-                for q in range(width):
-                    wm[q] -= om[q]
-            if r_in < height:
-                sums = blocks[r_in, j]
-                if combine:
-                    _combined_row(
-                        sums, other[r_in, j], d_self, d_other, time, t_pairs, tt_triples, both
-                    )
-                    sums = both
+            for k in range(n_runs):
+                window = windows[k]
+                slot = rings[k, r_in % span]  # the row r_in - span, leaving the window
+                for m in range(n_m):
+                    wm = window[m]
+                    om = slot[m]
+                    for q in range(width):
+                        wm[q] -= om[q]
+                if r_in >= height:
+                    continue
+                sums = blocks[r_in, j] if k == 0 else other[r_in, j]
                 _moment_rows(sums, x, y[r_in], v, affine or time, padded, half)
                 if time:
                     _time_moment_rows(sums, x, y[r_in], padded, half)
@@ -757,147 +900,18 @@ def _fits_kernel(
             r = r_in - half
             if r < 0:
                 continue
+            if halves:
+                _combined_row(
+                    windows[0], windows[1], d_self, d_other, time, t_pairs, tt_triples, windows[2]
+                )
             yp = y[r]
-            o0, o1, o2, o3, o4 = (
-                out[0, j, r],
-                out[1, j, r],
-                out[2, j, r],
-                out[3, j, r],
-                out[4, j, r],
-            )
-            if time:
-                # One loop per candidate set, with no branch inside (the loops vectorise).
-                if want_d and affine:
-                    # In two loops (one with every candidate did not vectorise; a loop writing
-                    # more than three arrays does not): first the affine across-flow with and
-                    # without the time slopes and (with the across-flow test) the constant
-                    # across-flow without them, then the constant one with them (its own s^2
-                    # the only thing it needs but the threshold its residual must meet). The
-                    # least score wins, ties to the smaller model: in the order 8, 6 (affine),
-                    # 6 (constant), 4 parameters, a later candidate takes a tie.
-                    for q in range(width):
-                        r = _affine_pair(window, q, x[q], yp)
-                        fit = (r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15], 8.0)
-                        s2, unit, best = _first_choice(fit, r[16], correlation, sigma_t2, pen)
-                        best, fit = _challenge(
-                            best,
-                            unit,
-                            fit,
-                            (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], 6.0),
-                            pen,
-                        )
-                        before = best  # the best of the candidates before the constant one's
-                        ca, cbx, cby, caa, cxx, cxy, cyy, crss = _constant_sums(window, q, x[q], yp)
-                        crss = crss if test else np.nan  # no constant candidates without the test
-                        best, fit = _challenge(
-                            best, unit, fit, (ca, cbx, cby, caa, cxx, cxy, cyy, crss, 4.0), pen
-                        )
-                        _, bx, by, _, m_xx, m_xy, m_yy, s2, n = _chosen_fit(
-                            fit, s2, 8.0, r[16], sigma_t2
-                        )
-                        d_row[q] = c * bx + s * by
-                        var_row[q] = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
-                        # The constant across-flow with the time slopes (6 parameters) wins
-                        # where rss * unit + 6 pen <= the best before it, and < the 4's score
-                        # where that won (strictly: the score less a relative 2^-52;
-                        # np.nextafter does not vectorise): rss <= (bound - 6 pen) / unit.
-                        below = best - abs(best) * 2.220446049250313e-16
-                        bound = before if fit[8] != 4.0 else below
-                        limit_row[q] = (bound - pen * 6.0) / unit
-                    for q in range(width):
-                        r = _constant_pair(window, q, x[q], yp)
-                        n = r[16]
-                        take = (r[15] <= limit_row[q]) & (r[15] == r[15]) & test
-                        var6 = _nan_max(r[15] / max(n - 6.0, 1.0), sigma_t2) * (
-                            cc * r[12] + cs2 * r[13] + ss * r[14]
-                        )
-                        d = c * r[9] + s * r[10] if take else d_row[q]
-                        var_d = correlation * var6 if take else var_row[q]
-                        o0[q] = d
-                        o1[q] = np.sqrt(_nan_max(var_d, 0.0))
-                        o4[q] = n
-                elif want_d:
-                    for q in range(width):
-                        _, bx, by, _, m_xx, m_xy, m_yy, s2, n = _time_choice_constant(
-                            window, q, x[q], yp, correlation, sigma_t2, pen
-                        )
-                        var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
-                        o0[q] = c * bx + s * by
-                        o1[q] = np.sqrt(_nan_max(var_d, 0.0))
-                        o4[q] = n
-                if want_a:
-                    for q in range(width):
-                        if affine and test:
-                            a, _, _, m_aa, _, _, _, s2, n = _time_choice_tested(
-                                window, q, x[q], yp, correlation, sigma_t2, pen
-                            )
-                        elif affine:
-                            a, _, _, m_aa, _, _, _, s2, n = _time_choice_affine(
-                                window, q, x[q], yp, correlation, sigma_t2, pen
-                            )
-                        else:
-                            a, _, _, m_aa, _, _, _, s2, n = _time_choice_constant(
-                                window, q, x[q], yp, correlation, sigma_t2, pen
-                            )
-                        o2[q] = a
-                        o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
-                        o4[q] = n
-            elif affine:
-                if want_d:
-                    for q in range(width):
-                        _, bx, by, _, m_xx, m_xy, m_yy, rss, n = _affine_solve_sums(
-                            window, q, x[q], yp
-                        )
-                        s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
-                        if test:
-                            _, bx, by, _, m_xx, m_xy, m_yy, s2 = _across_test(
-                                window, q, x[q], yp, correlation, sigma_t2,
-                                0.0, bx, by, 0.0, m_xx, m_xy, m_yy, rss, s2, n, pen,
-                            )  # fmt: skip
-                        var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
-                        o0[q] = c * bx + s * by
-                        o1[q] = np.sqrt(_nan_max(var_d, 0.0))
-                        o4[q] = n
-                if want_a:
-                    for q in range(width):
-                        a, _, _, m_aa, _, _, _, rss, n = _affine_solve_sums(window, q, x[q], yp)
-                        s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
-                        if test:
-                            a, _, _, m_aa, _, _, _, s2 = _across_test(
-                                window, q, x[q], yp, correlation, sigma_t2,
-                                a, 0.0, 0.0, m_aa, 0.0, 0.0, 0.0, rss, s2, n, pen,
-                            )  # fmt: skip
-                        o2[q] = a
-                        o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
-                        o4[q] = n
-            else:
-                w0, w1, w2, w3 = window[0], window[1], window[2], window[3]
-                w4, w5, w6, w7 = window[4], window[5], window[6], window[7]
-                w8, w9, w10, w11 = window[8], window[9], window[10], window[11]
-                w12, w13, w14, w15 = window[12], window[13], window[14], window[15]
-                if want_d:
-                    for q in range(width):
-                        _, bx, by, _, m_xx, m_xy, m_yy, rss, n = _solve_sums(
-                            w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
-                            w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
-                            x[q], yp,
-                        )  # fmt: skip
-                        s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
-                        var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
-                        o0[q] = c * bx + s * by
-                        o1[q] = np.sqrt(_nan_max(var_d, 0.0))
-                        o4[q] = n
-                if want_a:
-                    for q in range(width):
-                        a, _, _, m_aa, _, _, _, rss, n = _solve_sums(
-                            w0[q], w1[q], w2[q], w3[q], w4[q], w5[q], w6[q], w7[q],
-                            w8[q], w9[q], w10[q], w11[q], w12[q], w13[q], w14[q], w15[q],
-                            x[q], yp,
-                        )  # fmt: skip
-                        s2 = _nan_max(rss / max(n - n_par, 1.0), sigma_t2)
-                        o2[q] = a
-                        o3[q] = np.sqrt(_nan_max(correlation * s2 * m_aa, 0.0))
-                        o4[q] = n
+            for k in range(n_out):
+                window = windows[(2, 0, 1)[k] if halves else 0]
+                _solve_row(
+                    window, x, yp, c, s, correlation, sigma_t2, affine, test, time, pen, want_d,
+                    want_a, n_par, d_row, var_row, limit_row, out[k, 0, j, r], out[k, 1, j, r],
+                    out[k, 2, j, r], out[k, 3, j, r], out[k, 4, j, r],
+                )  # fmt: skip
 
 
 # The 26 moment images of the affine across-flow fit, in the order of _moment_rows: the per-block
@@ -921,6 +935,22 @@ TIME_MOMENTS = (
     "tt_perp_weight",
     "t_value",
     "t_perp_value",
+)
+# The moment images that a move of the samples' times changes, as indices into AFFINE_MOMENTS +
+# TIME_MOMENTS: pairs (sum tau m, sum m) and triples (sum tau^2 m, sum tau m, sum m), as
+# _TIME_PAIRS and _TIME_TRIPLES are for the block sums (the halves' fit, _fits_kernel).
+_MOMENTS = AFFINE_MOMENTS + TIME_MOMENTS
+_MOMENT_PAIRS = np.array(
+    [(i, _MOMENTS.index(n[2:])) for i, n in enumerate(_MOMENTS) if n.startswith("t_")],
+    dtype=np.int64,
+)
+_MOMENT_TRIPLES = np.array(
+    [
+        (i, _MOMENTS.index("t_" + n[3:]), _MOMENTS.index(n[3:]))
+        for i, n in enumerate(_MOMENTS)
+        if n.startswith("tt_")
+    ],
+    dtype=np.int64,
 )
 
 
@@ -947,8 +977,6 @@ def directional_fits(
     solve_for: tuple[str, ...] = ("d", "a"),
     changing_flow: bool = False,
     penalty: float = ACROSS_TEST_PENALTY,
-    other: np.ndarray | None = None,
-    moves: tuple[float, float] = (0.0, 0.0),
 ) -> np.ndarray:
     """Windowed fits of every direction from the block sums, with stderrs.
 
@@ -982,10 +1010,57 @@ def directional_fits(
     the constant one too where ``across_test`` (only the constant one without
     ``affine_across``); the chosen fit's own s^2 then gives its standard error. (With
     ``penalty`` = -1e300 the largest candidate always wins: each fit alone, for tests.)
-    ``other``: the block sums of a second run of frames, fitted with ``blocks`` as one (their
-    sum, the samples' times moved by ``moves`` = (d_blocks, d_other) frames first:
-    :func:`combine_runs`, row by row without the combined array).
+    :func:`halves_fits` fits two halves of the frames and the whole window at once.
     """
+    return _run_fits(
+        blocks, None, (0.0, 0.0), x, y, window_px, phis, correlation, sigma_t, affine_across,
+        across_test, offset_variance, solve_for, changing_flow, penalty,
+    )[0]  # fmt: skip
+
+
+def halves_fits(
+    first: np.ndarray,
+    second: np.ndarray,
+    moves: tuple[float, float],
+    x: np.ndarray,
+    y: np.ndarray,
+    window_px: int,
+    phis: np.ndarray,
+    correlation: float,
+    sigma_t: float,
+    *,
+    affine_across: bool = True,
+    across_test: bool = False,
+    offset_variance: float = 0.0,
+    solve_for: tuple[str, ...] = ("d", "a"),
+    changing_flow: bool = False,
+    penalty: float = ACROSS_TEST_PENALTY,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`directional_fits` of the whole window and of its two halves, in one pass.
+
+    ``first``, ``second``: the block sums of two runs of frames (each with its samples' times
+    from its own middle); ``moves`` = (d_first, d_second): how far each run's times move to be
+    measured from the middle of both (``tau' = tau - d``). Returns the fits ``(5, n_phi, H, W)``
+    of the whole window (the two runs as one: the fit of :func:`combine_runs`), of ``first`` and
+    of ``second``; the halves' are :func:`directional_fits` of each, bit for bit. The whole
+    window's window sums are formed from the halves' (the same move of the times, on the window
+    sums of the moment images instead of the block sums: equal to rounding), so it costs its
+    solve only.
+    """
+    return tuple(
+        _run_fits(
+            first, second, moves, x, y, window_px, phis, correlation, sigma_t, affine_across,
+            across_test, offset_variance, solve_for, changing_flow, penalty,
+        )
+    )  # fmt: skip
+
+
+def _run_fits(
+    blocks, other, moves, x, y, window_px, phis, correlation, sigma_t, affine_across,
+    across_test, offset_variance, solve_for, changing_flow, penalty,
+) -> np.ndarray:  # fmt: skip
+    """The fits of :func:`directional_fits` (``other`` None, ``(1, 5, n_phi, H, W)``) or
+    :func:`halves_fits` (``(3, 5, n_phi, H, W)``)."""
     _check_window(window_px)
     blocks = np.ascontiguousarray(blocks, dtype=np.float64)
     x = np.ascontiguousarray(x, dtype=np.float64)
@@ -1003,12 +1078,17 @@ def directional_fits(
     if other is not None:
         other = np.ascontiguousarray(other, dtype=np.float64)
         if other.shape != blocks.shape:
-            raise ValueError(f"other must have the blocks' shape {blocks.shape}, got {other.shape}")
-    out = np.empty((5, n_phi, height, width))
+            raise ValueError(
+                f"the halves' block sums must have one shape, got {blocks.shape} and {other.shape}"
+            )
+        moves = tuple(float(m) for m in moves)
+        if len(moves) != 2 or not all(np.isfinite(moves)):
+            raise ValueError(f"moves must be two finite numbers of frames, got {moves!r}")
+    out = np.empty((1 if other is None else 3, 5, n_phi, height, width))
     if "d" not in solve_for:
-        out[0:2] = np.nan
+        out[:, 0:2] = np.nan
     if "a" not in solve_for:
-        out[2:4] = np.nan
+        out[:, 2:4] = np.nan
     _fits_kernel(
         blocks,
         x,
@@ -1029,8 +1109,8 @@ def directional_fits(
         float(moves[0]),
         float(moves[1]),
         other is not None,
-        _TIME_PAIRS,
-        _TIME_TRIPLES,
+        _MOMENT_PAIRS,
+        _MOMENT_TRIPLES,
         out,
     )
     return out

@@ -807,8 +807,8 @@ def time_moves(runs: tuple[range, range]) -> tuple[float, float]:
 def whole_window_sums(parts: list[np.ndarray], runs: tuple[range, ...]) -> np.ndarray:
     """The block sums of the whole window from those of its runs (:func:`fine_runs`): their sum,
     the sums with the samples' times first moved to the window's middle
-    (:func:`divergence._fit.combine_runs`; the fine fit does the same row by row). One run: its
-    own sums."""
+    (:func:`divergence._fit.combine_runs`; the fine fit, :func:`divergence._fit.halves_fits`,
+    does the same to the halves' window sums). One run: its own sums."""
     if len(parts) == 1:
         return parts[0]
     return _fit.combine_runs(parts[0], parts[1], *time_moves(runs))
@@ -864,9 +864,9 @@ def fine_estimate(
     if len(parts) == 1:
         whole = fit(parts[0])
     else:
-        # The whole window: both halves' sums fitted as one (whole_window_sums, row by row).
-        whole = fit(parts[0], other=parts[1], moves=time_moves(runs))
-        whole = blend_halves(whole, fit(parts[0]), fit(parts[1]))
+        # The whole window (both halves' sums as one, whole_window_sums) and each half, in one
+        # pass of the fit.
+        whole = blend_halves(*fit(parts[0], other=parts[1], moves=time_moves(runs)))
     return _to_pixels(whole, ("d", "d_se"), pool, height, width)
 
 
@@ -1110,7 +1110,7 @@ def _fit_directions(
     penalty: float = _fit.ACROSS_TEST_PENALTY,
     other: np.ndarray | None = None,
     moves: tuple[float, float] = (0.0, 0.0),
-) -> dict[str, np.ndarray]:
+) -> dict[str, np.ndarray] | tuple[dict[str, np.ndarray], ...]:
     """Windowed fits for every direction: D, its stderr, the offset a and its stderr, counts.
 
     ``affine_across``: the fine fit's window-affine across-flow, tested window by window when
@@ -1121,7 +1121,9 @@ def _fit_directions(
     (:func:`_accumulate` with ``times``) the fit chooses per window whether the flow changes over
     the frames (step 13); ``penalty``: Akaike's penalty per parameter of the per-window choices
     (:func:`divergence._fit.directional_fits`). ``other``: a second run's block sums, fitted
-    with ``blocks`` as one, the samples' times moved by ``moves`` (:func:`whole_window_sums`).
+    with ``blocks`` as one, the samples' times moved by ``moves`` (:func:`whole_window_sums`):
+    the result is then the fits of the whole window, of ``blocks`` and of ``other``, in that
+    order (:func:`divergence._fit.halves_fits`, one pass).
 
     ``blocks``: the block sums of :func:`_accumulate` over ``pool x pool`` pixel blocks (each
     sample then sits at its block's centre, at most ``(pool - 1) / sqrt(2)`` px from where it was,
@@ -1138,24 +1140,19 @@ def _fit_directions(
     solve_for = tuple(
         k for k, names in (("d", ("d", "d_se")), ("a", ("a", "a_se"))) if set(names) & set(outputs)
     ) or ("d", "a")
-    fits = _fit.directional_fits(
-        blocks,
-        x,
-        y,
-        pooled_window,
-        params.phis,
-        model.correlation,
-        model.sigma_t,
-        affine_across=affine_across,
-        across_test=affine_across and params.across_flow_test,
-        offset_variance=_accumulation.offset_variance(pool),
-        solve_for=solve_for,
-        changing_flow=blocks.shape[2] == _accumulation.N_TIME_BLOCK_SUMS,
-        penalty=penalty,
-        other=other,
-        moves=moves,
-    )
-    out = dict(zip(_fit.DIRECTIONAL_FIT, fits, strict=True))
+    options = {
+        "affine_across": affine_across,
+        "across_test": affine_across and params.across_flow_test,
+        "offset_variance": _accumulation.offset_variance(pool),
+        "solve_for": solve_for,
+        "changing_flow": blocks.shape[2] == _accumulation.N_TIME_BLOCK_SUMS,
+        "penalty": penalty,
+    }
+    common = (x, y, pooled_window, params.phis, model.correlation, model.sigma_t)
+    if other is None:
+        fits = (_fit.directional_fits(blocks, *common, **options),)
+    else:
+        fits = _fit.halves_fits(blocks, other, moves, *common, **options)
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
     # part of the window where samples can exist (away from the border, shifted samples inside)
     # lies within a quarter window of p, so the estimate interpolates and does not extrapolate.
@@ -1166,15 +1163,20 @@ def _fit_directions(
         cx = sx / s0 - x[None, :]
         cy = sy / s0 - y[:, None]
     one_sided = ~(np.hypot(cx, cy) <= window_px / 4.0)
-    # Finite where the window's system is regular (D and a share it: NaN together).
-    key = "d" if "d" in solve_for else "a"
-    enough = (out["n"] >= model.min_samples) & np.isfinite(out[key]) & np.isfinite(out[key + "_se"])
-    enough &= ~one_sided[None]
-    out["enough"] = enough
-    if pool == 1 or not upsample:
-        out["window"] = pooled_window
-        return out
-    return _to_pixels(out, outputs, pool, height, width)
+    results = []
+    for fit in fits:
+        out = dict(zip(_fit.DIRECTIONAL_FIT, fit, strict=True))
+        # Finite where the window's system is regular (D and a share it: NaN together).
+        key = "d" if "d" in solve_for else "a"
+        enough = (out["n"] >= model.min_samples) & np.isfinite(out[key])
+        enough &= np.isfinite(out[key + "_se"]) & ~one_sided[None]
+        out["enough"] = enough
+        if pool == 1 or not upsample:
+            out["window"] = pooled_window
+        else:
+            out = _to_pixels(out, outputs, pool, height, width)
+        results.append(out)
+    return results[0] if other is None else tuple(results)
 
 
 def _to_pixels(

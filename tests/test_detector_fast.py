@@ -844,6 +844,62 @@ def test_accumulation_adds_into_and_subtracts_from_running_sums(pool, timed):
         sums(frames, out=np.zeros(fresh.shape[::-1]).T)
 
 
+@pytest.mark.parametrize(
+    ("affine", "test", "timed", "solve_for"),
+    [
+        (True, True, True, ("d",)),
+        (True, False, True, ("d", "a")),
+        (False, False, True, ("a",)),
+        (True, True, False, ("d", "a")),
+        (False, False, False, ("d",)),
+    ],
+)
+def test_halves_fits_are_each_half_s_fit_and_the_fit_of_both_as_one(affine, test, timed, solve_for):
+    # The whole window and its two halves in one pass: each half's fit is directional_fits of
+    # its sums bit for bit, the whole window's the fit of the sums combined at the block level
+    # (combine_runs; here formed from the halves' window sums instead) to rounding.
+    smoothed, gx, gy, shift, flow, region = _scene(9, 29, 37, 15, 1, True)
+    frames = np.arange(2, 13)
+    runs = (frames[:5], frames[5:])
+    middle = 0.5 * (frames[0] + frames[-1])
+    moves = tuple(middle - 0.5 * (run[0] + run[-1]) for run in runs)
+
+    def sums(run):
+        index = run - 2
+        return _accumulation.accumulate_blocks(
+            smoothed, gx[index], gy[index], run, 2, shift, flow, region, PHIS, 3.0,
+            np.deg2rad(22.5), 2, noise_gradient_sigma=0.8,
+            tau=run - 0.5 * (run[0] + run[-1]) if timed else None,
+        )  # fmt: skip
+
+    first, second = (sums(run) for run in runs)
+    height, _, _, width = first.shape
+    x = np.arange(width) * 2.0 + 0.5 - (2 * width - 1) / 2.0
+    y = np.arange(height) * 2.0 + 0.5 - (2 * height - 1) / 2.0
+    common = (x, y, 5, PHIS, 4.2, 0.05)
+    options = {
+        "affine_across": affine, "across_test": test, "offset_variance": 0.5,
+        "solve_for": solve_for, "changing_flow": timed,
+    }  # fmt: skip
+    whole, got_first, got_second = _fit.halves_fits(first, second, moves, *common, **options)
+    np.testing.assert_array_equal(got_first, _fit.directional_fits(first, *common, **options))
+    np.testing.assert_array_equal(got_second, _fit.directional_fits(second, *common, **options))
+    want = _fit.directional_fits(_fit.combine_runs(first, second, *moves), *common, **options)
+    np.testing.assert_array_equal(np.isnan(whole), np.isnan(want))
+    np.testing.assert_array_equal(whole[4], want[4])  # the counts
+    for i in [i for i, name in ((0, "d"), (2, "a")) if name in solve_for]:  # D, a and stderrs
+        finite = np.isfinite(want[i + 1]) & (want[i + 1] > 0)
+        assert finite.mean() > 0.3
+        for k in (i, i + 1):
+            np.testing.assert_array_less(
+                np.abs(whole[k] - want[k])[finite], 1e-8 * want[i + 1][finite]
+            )
+    with pytest.raises(ValueError, match="the halves' block sums must have one shape"):
+        _fit.halves_fits(first, second[:-1], moves, *common, **options)
+    with pytest.raises(ValueError, match="moves must be two finite numbers"):
+        _fit.halves_fits(first, second, (np.nan, 1.0), *common, **options)
+
+
 def _timed_sample_sums(rng, height, width, n_samples=9):
     # Per-pixel sums of samples whose flow and across-flow change over the frames on the lower
     # half of the rows (not on the upper), with their time-weighted sums (the first eight of

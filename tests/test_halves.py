@@ -79,17 +79,32 @@ def test_the_whole_window_s_sums_are_the_halves_sums_with_their_times_moved():
     # The plain sums are the halves' sums, whatever their times.
     n_plain = _accumulation.N_BLOCK_SUMS
     np.testing.assert_array_equal(whole[:, :, :n_plain], (parts[0] + parts[1])[:, :, :n_plain])
-    # The fine fit of the two halves as one (row by row, no combined array) is the fit of the
-    # combined sums, bit for bit.
+    # The fit of the whole window and the halves in one pass (the whole window's window sums
+    # formed from the halves': the same move of the times on the moment images' window sums):
+    # each half's is its own fit bit for bit, the whole window's the fit of the combined sums
+    # to rounding (the same sums added in another order).
     region = np.ones((HEIGHT, WIDTH), np.uint8)
-    one = det_mod._fit_directions(whole, region, params, model, params.window_px,
-                                  outputs=("d", "d_se"), upsample=False)  # fmt: skip
-    two = det_mod._fit_directions(parts[0], region, params, model, params.window_px,
-                                  outputs=("d", "d_se"), upsample=False, other=parts[1],
-                                  moves=det_mod.time_moves(runs))  # fmt: skip
-    assert np.isfinite(one["d"]).mean() > 0.5
-    for key in ("d", "d_se", "n", "enough"):
-        np.testing.assert_array_equal(two[key], one[key])
+
+    def fit(blocks, **kwargs):
+        return det_mod._fit_directions(blocks, region, params, model, params.window_px,
+                                       outputs=("d", "d_se"), upsample=False, **kwargs)  # fmt: skip
+
+    both = fit(parts[0], other=parts[1], moves=det_mod.time_moves(runs))
+    one, first, second = fit(whole), fit(parts[0]), fit(parts[1])
+    for got, want in zip(both, (one, first, second), strict=True):
+        assert np.isfinite(want["d"]).mean() > 0.5
+        for key in ("n", "enough"):
+            np.testing.assert_array_equal(got[key], want[key])
+    for got, want in ((both[1], first), (both[2], second)):
+        for key in ("d", "d_se"):
+            np.testing.assert_array_equal(got[key], want[key])
+    enough = one["enough"]
+    for key in ("d", "d_se"):
+        # Within 1e-8 of the stderr (here at most 3e-10: the window sums' rounding, through
+        # the solve of up to 8 parameters).
+        np.testing.assert_array_less(
+            np.abs(both[0][key] - one[key])[enough], 1e-8 * one["d_se"][enough]
+        )
 
 
 def _fits(d, se, enough=True):
