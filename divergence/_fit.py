@@ -977,6 +977,7 @@ def directional_fits(
     solve_for: tuple[str, ...] = ("d", "a"),
     changing_flow: bool = False,
     penalty: float = ACROSS_TEST_PENALTY,
+    halves: tuple[np.ndarray, tuple[float, float]] | None = None,
 ) -> np.ndarray:
     """Windowed fits of every direction from the block sums, with stderrs.
 
@@ -1010,57 +1011,16 @@ def directional_fits(
     the constant one too where ``across_test`` (only the constant one without
     ``affine_across``); the chosen fit's own s^2 then gives its standard error. (With
     ``penalty`` = -1e300 the largest candidate always wins: each fit alone, for tests.)
-    :func:`halves_fits` fits two halves of the frames and the whole window at once.
+    ``halves`` = ``(second, moves)``: ``blocks`` and ``second`` are the block sums of two runs of
+    frames (the halves of a window, each with its samples' times from its own middle), ``moves``
+    = (d_blocks, d_second) how far each run's times move to be measured from the middle of both
+    (``tau' = tau - d``); the result is then ``(3, 5, n_phi, H, W)``: the fits of the whole
+    window (the two runs as one, the fit of :func:`combine_runs`), of ``blocks`` and of
+    ``second``, in one pass. The halves' are their own fits bit for bit; the whole window's
+    window sums are formed from the halves' (the same move of the times, on the window sums of
+    the moment images instead of the block sums: equal to rounding), so it costs its solve only.
     """
-    return _run_fits(
-        blocks, None, (0.0, 0.0), x, y, window_px, phis, correlation, sigma_t, affine_across,
-        across_test, offset_variance, solve_for, changing_flow, penalty,
-    )[0]  # fmt: skip
-
-
-def halves_fits(
-    first: np.ndarray,
-    second: np.ndarray,
-    moves: tuple[float, float],
-    x: np.ndarray,
-    y: np.ndarray,
-    window_px: int,
-    phis: np.ndarray,
-    correlation: float,
-    sigma_t: float,
-    *,
-    affine_across: bool = True,
-    across_test: bool = False,
-    offset_variance: float = 0.0,
-    solve_for: tuple[str, ...] = ("d", "a"),
-    changing_flow: bool = False,
-    penalty: float = ACROSS_TEST_PENALTY,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`directional_fits` of the whole window and of its two halves, in one pass.
-
-    ``first``, ``second``: the block sums of two runs of frames (each with its samples' times
-    from its own middle); ``moves`` = (d_first, d_second): how far each run's times move to be
-    measured from the middle of both (``tau' = tau - d``). Returns the fits ``(5, n_phi, H, W)``
-    of the whole window (the two runs as one: the fit of :func:`combine_runs`), of ``first`` and
-    of ``second``; the halves' are :func:`directional_fits` of each, bit for bit. The whole
-    window's window sums are formed from the halves' (the same move of the times, on the window
-    sums of the moment images instead of the block sums: equal to rounding), so it costs its
-    solve only.
-    """
-    return tuple(
-        _run_fits(
-            first, second, moves, x, y, window_px, phis, correlation, sigma_t, affine_across,
-            across_test, offset_variance, solve_for, changing_flow, penalty,
-        )
-    )  # fmt: skip
-
-
-def _run_fits(
-    blocks, other, moves, x, y, window_px, phis, correlation, sigma_t, affine_across,
-    across_test, offset_variance, solve_for, changing_flow, penalty,
-) -> np.ndarray:  # fmt: skip
-    """The fits of :func:`directional_fits` (``other`` None, ``(1, 5, n_phi, H, W)``) or
-    :func:`halves_fits` (``(3, 5, n_phi, H, W)``)."""
+    other, moves = (None, (0.0, 0.0)) if halves is None else halves
     _check_window(window_px)
     blocks = np.ascontiguousarray(blocks, dtype=np.float64)
     x = np.ascontiguousarray(x, dtype=np.float64)
@@ -1113,7 +1073,7 @@ def _run_fits(
         _MOMENT_TRIPLES,
         out,
     )
-    return out
+    return out[0] if other is None else out
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")

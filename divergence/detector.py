@@ -807,8 +807,9 @@ def time_moves(runs: tuple[range, range]) -> tuple[float, float]:
 def whole_window_sums(parts: list[np.ndarray], runs: tuple[range, ...]) -> np.ndarray:
     """The block sums of the whole window from those of its runs (:func:`fine_runs`): their sum,
     the sums with the samples' times first moved to the window's middle
-    (:func:`divergence._fit.combine_runs`; the fine fit, :func:`divergence._fit.halves_fits`,
-    does the same to the halves' window sums). One run: its own sums."""
+    (:func:`divergence._fit.combine_runs`; the fine fit,
+    :func:`divergence._fit.directional_fits` with ``halves``, does the same to the halves' window
+    sums). One run: its own sums."""
     if len(parts) == 1:
         return parts[0]
     return _fit.combine_runs(parts[0], parts[1], *time_moves(runs))
@@ -1123,7 +1124,7 @@ def _fit_directions(
     (:func:`divergence._fit.directional_fits`). ``other``: a second run's block sums, fitted
     with ``blocks`` as one, the samples' times moved by ``moves`` (:func:`whole_window_sums`):
     the result is then the fits of the whole window, of ``blocks`` and of ``other``, in that
-    order (:func:`divergence._fit.halves_fits`, one pass).
+    order (:func:`divergence._fit.directional_fits` with ``halves``, one pass).
 
     ``blocks``: the block sums of :func:`_accumulate` over ``pool x pool`` pixel blocks (each
     sample then sits at its block's centre, at most ``(pool - 1) / sqrt(2)`` px from where it was,
@@ -1152,7 +1153,7 @@ def _fit_directions(
     if other is None:
         fits = (_fit.directional_fits(blocks, *common, **options),)
     else:
-        fits = _fit.halves_fits(blocks, other, moves, *common, **options)
+        fits = _fit.directional_fits(blocks, *common, halves=(other, moves), **options)
     # Data sufficiency: enough samples, and a window that is not one-sided: the centroid of the
     # part of the window where samples can exist (away from the border, shifted samples inside)
     # lies within a quarter window of p, so the estimate interpolates and does not extrapolate.

@@ -854,7 +854,9 @@ def test_accumulation_adds_into_and_subtracts_from_running_sums(pool, timed):
         (False, False, False, ("d",)),
     ],
 )
-def test_halves_fits_are_each_half_s_fit_and_the_fit_of_both_as_one(affine, test, timed, solve_for):
+def test_fits_of_the_halves_are_each_half_s_fit_and_the_fit_of_both_as_one(
+    affine, test, timed, solve_for
+):
     # The whole window and its two halves in one pass: each half's fit is directional_fits of
     # its sums bit for bit, the whole window's the fit of the sums combined at the block level
     # (combine_runs; here formed from the halves' window sums instead) to rounding.
@@ -881,7 +883,9 @@ def test_halves_fits_are_each_half_s_fit_and_the_fit_of_both_as_one(affine, test
         "affine_across": affine, "across_test": test, "offset_variance": 0.5,
         "solve_for": solve_for, "changing_flow": timed,
     }  # fmt: skip
-    whole, got_first, got_second = _fit.halves_fits(first, second, moves, *common, **options)
+    whole, got_first, got_second = _fit.directional_fits(
+        first, *common, halves=(second, moves), **options
+    )
     np.testing.assert_array_equal(got_first, _fit.directional_fits(first, *common, **options))
     np.testing.assert_array_equal(got_second, _fit.directional_fits(second, *common, **options))
     want = _fit.directional_fits(_fit.combine_runs(first, second, *moves), *common, **options)
@@ -895,9 +899,9 @@ def test_halves_fits_are_each_half_s_fit_and_the_fit_of_both_as_one(affine, test
                 np.abs(whole[k] - want[k])[finite], 1e-8 * want[i + 1][finite]
             )
     with pytest.raises(ValueError, match="the halves' block sums must have one shape"):
-        _fit.halves_fits(first, second[:-1], moves, *common, **options)
+        _fit.directional_fits(first, *common, halves=(second[:-1], moves), **options)
     with pytest.raises(ValueError, match="moves must be two finite numbers"):
-        _fit.halves_fits(first, second, (np.nan, 1.0), *common, **options)
+        _fit.directional_fits(first, *common, halves=(second, (np.nan, 1.0)), **options)
 
 
 def _timed_sample_sums(rng, height, width, n_samples=9):
