@@ -343,6 +343,16 @@ def _gap_sweep_full_section(results: Path) -> list[str]:
             cells.append(f"{r['successes']}/{r['runs']} ({lo:.2f}-{hi:.2f})")
         done = f"{f['layouts_done']} of {f['layouts_planned']}"
         lines.append(f"| {family} | {done} | " + " | ".join(cells) + " |")
+    versions = s.get("code_versions") or {}
+    if versions:
+        from experiments._sweep import code_version
+
+        made = ", ".join(f"{v}: {n} runs" for v, n in versions.items())
+        lines += [
+            "",
+            f"Runs by code version (SHA-256 of the sources): {made}; these sources are "
+            f"{code_version()}.",
+        ]
     lines += [
         "",
         "Failure causes, the failing layouts and the command that reruns each: "
