@@ -306,7 +306,9 @@ calibration study measures them
    calibration grid the cells missing a target went from 41 to 20 of 816 (the approach at 0.01 /
    frame at 0.5 grey levels from 0.907-0.936 within 3 stderr to 0.974-0.999), none new, the
    informative fraction at most 2.8 points lower in any cell (median 0.1), the median relative
-   error within 0.8 points. Cost: two more fine fits (docs/detector.md, speed). With
+   error within 0.8 points. Cost: the fine fit solves three windows instead of one, from two
+   sets of window sums (the whole window's formed from the halves', in the same pass:
+   :func:`divergence._fit.directional_fits` with ``halves``; docs/detector.md, speed). With
    ``halves_test=False`` the detector is the one before this step, bit for bit.
 
 Error model and the a-priori thresholds

@@ -345,13 +345,11 @@ def _gap_sweep_full_section(results: Path) -> list[str]:
         lines.append(f"| {family} | {done} | " + " | ".join(cells) + " |")
     versions = s.get("code_versions") or {}
     if versions:
-        from experiments._sweep import code_version
-
         made = ", ".join(f"{v}: {n} runs" for v, n in versions.items())
         lines += [
             "",
-            f"Runs by code version (SHA-256 of the sources): {made}; these sources are "
-            f"{code_version()}.",
+            f"Runs by code version (SHA-256 of the sources, experiments._sweep.code_version): "
+            f"{made} (docs/sweeps.md: which code made which part).",
         ]
     lines += [
         "",
