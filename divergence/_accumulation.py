@@ -137,6 +137,7 @@ def _accumulate_blocks_kernel(
     tau,
     use_time,
     negate,
+    fresh,
     out,
 ):
     # Written for the vectoriser: rows outer, frames inside, and every innermost loop runs over
@@ -236,6 +237,11 @@ def _accumulate_blocks_kernel(
     cos2_32 = f32(cos2_delta)
     zero = f32(0.0)
     for y in range(height):
+        if fresh and y % pool == 0:
+            # New sums (``out`` allocated empty): each block row zeroed just before its first
+            # image row is added, while it is in cache (zeroing the whole array first cost
+            # about 1.5 ms more per 18 MB array).
+            out[y // pool] = 0.0
         reg = region[y]
         # Rows without samples are skipped. (Visiting only the region's span of a row was
         # 7 times slower: an index that may be negative, to numba, blocks vectorisation.)
@@ -839,10 +845,11 @@ def accumulate_blocks(
             )
     n_sums = N_BLOCK_SUMS if tau is None else N_TIME_BLOCK_SUMS
     shape = (-(-height // pool), len(phis), n_sums, -(-width // pool))
-    if out is None:
+    fresh = out is None
+    if fresh:
         if subtract:
             raise ValueError("subtract needs the running sums to subtract from (out)")
-        out = np.zeros(shape)
+        out = np.empty(shape)  # zeroed by the kernel, block row by block row
     elif (
         not isinstance(out, np.ndarray)
         or out.shape != shape
@@ -888,6 +895,7 @@ def accumulate_blocks(
         np.zeros(max(n_used, 1), dtype=f32) if tau is None else tau.astype(f32),
         tau is not None,
         bool(subtract),
+        fresh,
         out,
     )
     return out

@@ -375,6 +375,24 @@ def test_fused_accumulation_is_zero_outside_the_region_and_for_flat_frames():
     assert np.all(got == 0.0)  # no gradient above the floor: no sample
 
 
+@pytest.mark.parametrize("pool", [1, 2, 4])
+def test_new_sums_are_zeroed_block_row_by_block_row(monkeypatch, pool):
+    # New sums are allocated empty and each block row zeroed by the kernel before its first
+    # image row, rows without samples included: with the empty array full of NaN they are the
+    # sums accumulated into zeros, bit for bit (23 rows: a last block row of fewer than pool).
+    smoothed, gx, gy, shift, flow, region = _scene(8, 23, 31, 9, 1)
+    region[:5] = 0
+    region[-6:] = 0
+    frames = np.arange(2, 7)
+    args = (smoothed, gx[:5], gy[:5], frames, 2, shift, flow, region, PHIS, 3.0, 0.4, pool)
+    into = _accumulation.accumulate_blocks(*args, out=np.zeros(
+        (-(-23 // pool), len(PHIS), _accumulation.N_BLOCK_SUMS, -(-31 // pool))
+    ))  # fmt: skip
+    assert np.abs(into).max() > 0
+    monkeypatch.setattr(np, "empty", lambda shape, *a, **k: np.full(shape, np.nan))
+    np.testing.assert_array_equal(_accumulation.accumulate_blocks(*args), into)
+
+
 def test_fused_accumulation_rejects_frames_without_stencil_neighbours():
     smoothed, gx, gy, shift, flow, region = _scene(4, 20, 24, 5, 1)
     with pytest.raises(ValueError, match="frames must lie 2 frames inside"):
