@@ -887,8 +887,8 @@ def _accumulate(
     filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     clipped: np.ndarray | None = None,
     times: bool = False,
-    run: range | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+    runs: tuple[range, ...] | None = None,
+) -> tuple[list[np.ndarray], np.ndarray]:
     """Per-direction sums over the central frames and ``pool x pool`` blocks of the data.
 
     ``raw``: ``(N, H, W)`` float32 frames (smoothed here, with their gradients at every
@@ -897,7 +897,8 @@ def _accumulate(
     the gradients of every frame from the first central frame - 1 to the last + 1), or None.
     ``shift``: ``(2, H, W)`` integer px / frame by which frame k+m is sampled at ``x + m shift``
     (exact, no interpolation), and ``flow`` the smooth flow it was rounded from, or both None.
-    Returns the block sums ``(ceil(H / pool), n_phi, N_BLOCK_SUMS, ceil(W / pool))`` float64 of
+    Returns the block sums, a list with one per run (``runs`` below), each
+    ``(ceil(H / pool), n_phi, N_BLOCK_SUMS, ceil(W / pool))`` float64 of
     :data:`divergence._accumulation.BLOCK_SUMS` (``g_e^2, g_e y, y^2, n, g_e g_p, g_p^2, g_p y``
     and their offset moments, with ``y = g_e (e . s) + g_p (e_perp . (s - w)) - S_t``, module
     docstring step 3) and the sampling region ``(H, W)`` uint8 (1 where samples can exist: away
@@ -905,8 +906,10 @@ def _accumulate(
     clipped pixel (:func:`clipped_mask`), or None. ``times``: also the sums weighted by the
     samples' times ``tau = k - k_mid`` (k_mid the middle of the frames used) and ``tau^2``
     (:data:`divergence._accumulation.ALL_SUMS`, for the changing flow's terms, step 13).
-    ``run``: a run of consecutive central frames to sum over instead of all of them (a half of
-    the window, step 14; its times from its own middle).
+    ``runs``: runs of consecutive central frames, each summed apart (the halves of the window,
+    step 14; each with its times from its own middle), or None: all the central frames in one.
+    The region, the commutator terms and (with several runs) the filtered frames are made once
+    for all the runs.
     """
     n_frames, height, width = raw.shape
     half = temporal_stencil(n_frames) // 2
@@ -916,48 +919,56 @@ def _accumulate(
     # The shifted samples must be as far from the border as the unshifted ones.
     region = _masks.sampling_region(shift, margin, half)
     central = central_frames(n_frames)
-    if run is None:
-        run = central
-    elif run.step != 1 or len(run) == 0 or run.start < central.start or run.stop > central.stop:
-        raise ValueError(f"run must be consecutive central frames of {central}, got {run}")
-    frames = np.array(run[::frame_step], dtype=np.int64)
-    gradient_frames, own, select, after = selection_frames(frames)
-    if filtered is not None and run.start != central.start:
-        # _filter_all's gradients begin at the first central frame - 1, the run's later.
-        lag = run.start - central.start
-        own = own + lag
-        select, after = (np.where(i >= 0, i + lag, i) for i in (select, after))
-    if filtered is None:
-        smoothed, gx, gy = _filters.smooth_and_gradients(
-            raw, params.smoothing_sigma_px, gradient_frames, rows_first=True
-        )
-    else:
-        # Every frame's gradient from the first central frame - 1 on: the indices of
-        # selection_frames (relative to frames[0] - 1, the same first frame) hold.
-        smoothed, gx, gy = filtered
-    blocks = _accumulate_filtered(
-        smoothed,
-        gx,
-        gy,
-        frames,
-        half,
-        shift,
-        flow,
-        region,
-        params,
-        gradient_floor,
-        pool,
-        noise_gradient_sigma=noise_gradient_sigma,
-        commutator=_commutator_terms(flow, commutator_sigma_px(params), params.window_px)
+    runs = (central,) if runs is None else tuple(runs)
+    for run in runs:
+        if run.step != 1 or len(run) == 0 or run.start < central.start or run.stop > central.stop:
+            raise ValueError(f"runs must be consecutive central frames of {central}, got {run}")
+    if filtered is None and len(runs) > 1:
+        filtered = _filter_all(raw, params)
+    terms = (
+        _commutator_terms(flow, commutator_sigma_px(params), params.window_px)
         if commutator
-        else None,
-        gradient_index=own,
-        select_index=select,
-        select_next=after,
-        clipped=clipped,
-        tau=frame_times(frames) if times else None,
+        else None
     )
-    return blocks, region
+    parts = []
+    for run in runs:
+        frames = np.array(run[::frame_step], dtype=np.int64)
+        gradient_frames, own, select, after = selection_frames(frames)
+        if filtered is None:
+            smoothed, gx, gy = _filters.smooth_and_gradients(
+                raw, params.smoothing_sigma_px, gradient_frames, rows_first=True
+            )
+        else:
+            # Every frame's gradient from the first central frame - 1 on: the indices of
+            # selection_frames (relative to frames[0] - 1) hold for a run from the first central
+            # frame, and move by the lag for a later one.
+            smoothed, gx, gy = filtered
+            lag = run.start - central.start
+            own = own + lag
+            select, after = (np.where(i >= 0, i + lag, i) for i in (select, after))
+        parts.append(
+            _accumulate_filtered(
+                smoothed,
+                gx,
+                gy,
+                frames,
+                half,
+                shift,
+                flow,
+                region,
+                params,
+                gradient_floor,
+                pool,
+                noise_gradient_sigma=noise_gradient_sigma,
+                commutator=terms,
+                gradient_index=own,
+                select_index=select,
+                select_next=after,
+                clipped=clipped,
+                tau=frame_times(frames) if times else None,
+            )
+        )
+    return parts, region
 
 
 def frame_times(frames: np.ndarray) -> np.ndarray:
@@ -1276,7 +1287,7 @@ def _coarse_flow(
     # A coarse pass only places the shift (the finer pass measures what it leaves), so every
     # other central frame is enough for it.
     margin = _border_margin(params)
-    blocks, region = _accumulate(
+    (blocks,), region = _accumulate(
         coarse,
         params,
         model.gradient_floor,
@@ -1315,7 +1326,7 @@ def _fine_flow(
     level; ``filtered``: its :func:`_filter_all`, if already made."""
     _, height, width = stack.shape
     fit_pool = 4 if pool == 2 else pool
-    blocks, region = _accumulate(
+    (blocks,), region = _accumulate(
         stack,
         params,
         model.gradient_floor,
@@ -1489,24 +1500,21 @@ def _measure(
         filtered = _filter_all(stack, params)
         flow = _fine_flow(stack, params, model, shift, flow, margin, fine_pool, filtered, clipped)
     runs = fine_runs(n_frames, params)
-    parts = []
-    for run in runs:
-        blocks, region = _accumulate(
-            stack,
-            params,
-            model.gradient_floor,
-            shift,
-            flow,
-            margin,
-            pool=fine_pool,
-            noise_gradient_sigma=model.sigma_grad,
-            commutator=_COMMUTATOR and flow is not None,
-            filtered=filtered,
-            clipped=clipped,
-            times=params.changing_flow,
-            run=run,
-        )
-        parts.append(blocks)
+    parts, region = _accumulate(
+        stack,
+        params,
+        model.gradient_floor,
+        shift,
+        flow,
+        margin,
+        pool=fine_pool,
+        noise_gradient_sigma=model.sigma_grad,
+        commutator=_COMMUTATOR and flow is not None,
+        filtered=filtered,
+        clipped=clipped,
+        times=params.changing_flow,
+        runs=runs,
+    )
     fit = fine_estimate(parts, runs, region, params, model, fine_pool)
     return (
         fit["d"],

@@ -59,23 +59,35 @@ def test_the_whole_window_s_sums_are_the_halves_sums_with_their_times_moved():
     filtered = det_mod._filter_all(frames, params)
     runs = window_halves(N_FRAMES)
 
-    def sums(run, filtered):
-        blocks, _ = det_mod._accumulate(
+    def sums(runs, filtered):
+        parts, _ = det_mod._accumulate(
             frames, params, model.gradient_floor, shift, flow, margin,
             noise_gradient_sigma=model.sigma_grad, commutator=True, filtered=filtered,
-            times=True, run=run,
+            times=True, runs=runs,
         )  # fmt: skip
-        return blocks
+        return parts
 
-    at_once = sums(None, filtered)
-    parts = [sums(run, filtered) for run in runs]
+    (at_once,) = sums(None, filtered)
+    parts = [sums((run,), filtered)[0] for run in runs]
     whole = det_mod.whole_window_sums(parts, runs)
     # Each sum to 1e-5 of its largest value over the blocks and directions.
     scale = np.abs(at_once).max(axis=(0, 1, 3), keepdims=True)
     assert (scale > 0).all()
     assert np.all(np.abs(whole - at_once) <= 1e-5 * scale)
-    # A half filtered on its own (no filtered frames given) is the same half.
-    np.testing.assert_array_equal(sums(runs[1], None), parts[1])
+    # A half filtered on its own (no filtered frames given) is the same half, and so are both
+    # halves accumulated in one call (the frames filtered once for both).
+    np.testing.assert_array_equal(sums((runs[1],), None)[0], parts[1])
+    for got, want in zip(sums(runs, None), parts, strict=True):
+        np.testing.assert_array_equal(got, want)
+    central = central_frames(N_FRAMES)
+    for bad in (
+        range(central.start - 1, 10),
+        range(2, central.stop + 1),
+        range(4, 4),
+        range(2, 12, 2),
+    ):
+        with pytest.raises(ValueError, match="runs must be consecutive central frames"):
+            sums((runs[0], bad), filtered)
     # The plain sums are the halves' sums, whatever their times.
     n_plain = _accumulation.N_BLOCK_SUMS
     np.testing.assert_array_equal(whole[:, :, :n_plain], (parts[0] + parts[1])[:, :, :n_plain])

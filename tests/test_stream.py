@@ -56,24 +56,21 @@ def _held_flow_reference(frames, stream, levels, speed):
     model = det_mod.error_model(params, n)
     stack = det_mod.check_frames(frames)
     runs = det_mod.fine_runs(n, params)
-    parts = []
-    for run in runs:
-        blocks, region = det_mod._accumulate(
-            stack,
-            params,
-            model.gradient_floor,
-            stream._shift,
-            stream._flow,
-            det_mod._border_margin(params),
-            noise_gradient_sigma=model.sigma_grad,
-            commutator=det_mod._COMMUTATOR and params.coarse_to_fine,
-            clipped=det_mod.clipped_mask(np.asarray(frames), params.smoothing_sigma_px)
-            if params.drop_clipped
-            else None,
-            times=params.changing_flow,
-            run=run,
-        )
-        parts.append(blocks)
+    parts, region = det_mod._accumulate(
+        stack,
+        params,
+        model.gradient_floor,
+        stream._shift,
+        stream._flow,
+        det_mod._border_margin(params),
+        noise_gradient_sigma=model.sigma_grad,
+        commutator=det_mod._COMMUTATOR and params.coarse_to_fine,
+        clipped=det_mod.clipped_mask(np.asarray(frames), params.smoothing_sigma_px)
+        if params.drop_clipped
+        else None,
+        times=params.changing_flow,
+        runs=runs,
+    )
     fit = det_mod.fine_estimate(parts, runs, region, params, model, 2)
     d_caution = levels.thresholds_per_frame(speed)[1]
     d, se, informative = _masks.finish(
