@@ -806,17 +806,6 @@ def time_moves(runs: tuple[range, range]) -> tuple[float, float]:
     return middle - run_middle(runs[0]), middle - run_middle(runs[1])
 
 
-def whole_window_sums(parts: list[np.ndarray], runs: tuple[range, ...]) -> np.ndarray:
-    """The block sums of the whole window from those of its runs (:func:`fine_runs`): their sum,
-    the sums with the samples' times first moved to the window's middle
-    (:func:`divergence._fit.combine_runs`; the fine fit,
-    :func:`divergence._fit.directional_fits` with ``halves``, does the same to the halves' window
-    sums). One run: its own sums."""
-    if len(parts) == 1:
-        return parts[0]
-    return _fit.combine_runs(parts[0], parts[1], *time_moves(runs))
-
-
 def blend_halves(
     whole: dict[str, np.ndarray], first: dict[str, np.ndarray], second: dict[str, np.ndarray]
 ) -> dict[str, np.ndarray]:
@@ -867,8 +856,8 @@ def fine_estimate(
     if len(parts) == 1:
         whole = fit(parts[0])
     else:
-        # The whole window (both halves' sums as one, whole_window_sums) and each half, in one
-        # pass of the fit.
+        # The whole window (both halves' sums as one, their times moved to the window's middle:
+        # divergence._fit.combine_runs) and each half, in one pass of the fit.
         whole = blend_halves(*fit(parts[0], other=parts[1], moves=time_moves(runs)))
     return _to_pixels(whole, ("d", "d_se"), pool, height, width)
 
@@ -1135,7 +1124,8 @@ def _fit_directions(
     (:func:`_accumulate` with ``times``) the fit chooses per window whether the flow changes over
     the frames (step 13); ``penalty``: Akaike's penalty per parameter of the per-window choices
     (:func:`divergence._fit.directional_fits`). ``other``: a second run's block sums, fitted
-    with ``blocks`` as one, the samples' times moved by ``moves`` (:func:`whole_window_sums`):
+    with ``blocks`` as one, the samples' times moved by ``moves`` (:func:`time_moves`; the sums
+    of :func:`divergence._fit.combine_runs`):
     the result is then the fits of the whole window, of ``blocks`` and of ``other``, in that
     order (:func:`divergence._fit.directional_fits` with ``halves``, one pass).
 

@@ -14,7 +14,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from divergence import _accumulation
+from divergence import _accumulation, _fit
 from divergence import _synthetic as syn
 from divergence import calibration as cal
 from divergence import detector as det_mod
@@ -69,7 +69,7 @@ def test_the_whole_window_s_sums_are_the_halves_sums_with_their_times_moved():
 
     (at_once,) = sums(None, filtered)
     parts = [sums((run,), filtered)[0] for run in runs]
-    whole = det_mod.whole_window_sums(parts, runs)
+    whole = _fit.combine_runs(*parts, *det_mod.time_moves(runs))
     # Each sum to 1e-5 of its largest value over the blocks and directions.
     scale = np.abs(at_once).max(axis=(0, 1, 3), keepdims=True)
     assert (scale > 0).all()

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import pytest
 
-from divergence import _accumulation, _masks, _resample, _synthetic
+from divergence import _accumulation, _fit, _masks, _resample, _synthetic
 from divergence import detector as det_mod
 from divergence.detector import DetectorParams, detect
 from divergence.hazard import (
@@ -82,8 +82,10 @@ def _held_flow_reference(frames, stream, levels, speed):
     # by rounding at a window whose choice is that close, it picks another. What that can change
     # at a pixel: the interpolated block-wise spread of the candidate fits (with the halves,
     # of the blends of every choice in the whole window and in each half).
-    sums = [det_mod.whole_window_sums(parts, runs)]
-    sums += parts if len(parts) == 2 else []
+    if len(parts) == 2:  # the whole window (the halves as one) and each half
+        sums = [_fit.combine_runs(*parts, *det_mod.time_moves(runs)), *parts]
+    else:
+        sums = parts
     options = [_candidate_fits(blocks, region, params, model) for blocks in sums]
     if len(parts) == 2:
         options = [[det_mod.blend_halves(w, a, b) for w, a, b in itertools.product(*options)]]
