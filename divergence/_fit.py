@@ -77,10 +77,11 @@ def _copy_row(src, dst, channel, off):
 
 @numba.njit(nogil=True, error_model="numpy")
 def _combined_row(a, b, d_a, d_b, time, t_pairs, tt_triples, out):
-    # The block sums of two runs of frames (rows a, b (n_sums, W)) as one: their sum, with the
-    # samples' times moved by d_a and d_b (tau' = tau - d: sum tau' p = sum tau p - d sum p,
-    # sum tau'^2 p = sum tau^2 p - 2 d sum tau p + d^2 sum p; divergence._accumulation's
-    # recentre_times), into out.
+    # The window sums of two runs of frames (rows a, b (n_sums, W) of moment images) as one:
+    # their sum, with the samples' times moved by d_a and d_b (tau' = tau - d: sum tau' p =
+    # sum tau p - d sum p, sum tau'^2 p = sum tau^2 p - 2 d sum tau p + d^2 sum p, as
+    # divergence._accumulation's recentre_times does to block sums), into out; t_pairs and
+    # tt_triples index the moment images that move (_MOMENT_PAIRS, _MOMENT_TRIPLES).
     n_sums, width = a.shape
     for m in range(n_sums):
         am = a[m]
@@ -108,31 +109,17 @@ def _combined_row(a, b, d_a, d_b, time, t_pairs, tt_triples, out):
 
 def combine_runs(a: np.ndarray, b: np.ndarray, d_a: float, d_b: float) -> np.ndarray:
     """The block sums ``(H, n_phi, n_sums, W)`` of two runs of frames as those of one: summed,
-    and with the samples' times (:data:`divergence._accumulation.ALL_SUMS`) moved by ``d_a`` and
-    ``d_b`` frames first (``tau' = tau - d``, as
-    :func:`divergence._accumulation.recentre_times`); the same arithmetic as the fit's own
-    combination (:func:`directional_fits` with ``other``)."""
-    a = np.ascontiguousarray(a, dtype=np.float64)
-    b = np.ascontiguousarray(b, dtype=np.float64)
+    with the samples' times (:data:`divergence._accumulation.ALL_SUMS`) first moved by ``d_a``
+    and ``d_b`` frames (``tau' = tau - d``, :func:`divergence._accumulation.recentre_times`).
+    :func:`directional_fits` with ``halves`` does the same to the moment images' window sums
+    (:func:`_combined_row`)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
     if a.shape != b.shape:
         raise ValueError(f"the runs' block sums must have one shape, got {a.shape} and {b.shape}")
-    time = a.shape[2] == _accumulation.N_TIME_BLOCK_SUMS
-    out = np.empty_like(a)
-    _combine_kernel(a, b, float(d_a), float(d_b), time, _TIME_PAIRS, _TIME_TRIPLES, out)
-    return out
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _combine_kernel(a, b, d_a, d_b, time, t_pairs, tt_triples, out):
-    for r in range(a.shape[0]):
-        for j in range(a.shape[1]):
-            _combined_row(a[r, j], b[r, j], d_a, d_b, time, t_pairs, tt_triples, out[r, j])
-
-
-# The pairs (sum tau p, sum p) and triples (sum tau^2 p, sum tau p, sum p) of ALL_SUMS that a
-# move of the samples' times changes.
-_TIME_PAIRS = _accumulation.RECENTRE_PAIRS
-_TIME_TRIPLES = _accumulation.RECENTRE_TRIPLES
+    if a.shape[2] != _accumulation.N_TIME_BLOCK_SUMS:
+        return a + b
+    return _accumulation.recentre_times(a, d_a) + _accumulation.recentre_times(b, d_b)
 
 
 @numba.njit(forceinline=True, error_model="numpy")
@@ -938,7 +925,8 @@ TIME_MOMENTS = (
 )
 # The moment images that a move of the samples' times changes, as indices into AFFINE_MOMENTS +
 # TIME_MOMENTS: pairs (sum tau m, sum m) and triples (sum tau^2 m, sum tau m, sum m), as
-# _TIME_PAIRS and _TIME_TRIPLES are for the block sums (the halves' fit, _fits_kernel).
+# divergence._accumulation's RECENTRE_PAIRS and RECENTRE_TRIPLES are for the block sums (the
+# halves' fit, _fits_kernel).
 _MOMENTS = AFFINE_MOMENTS + TIME_MOMENTS
 _MOMENT_PAIRS = np.array(
     [(i, _MOMENTS.index(n[2:])) for i, n in enumerate(_MOMENTS) if n.startswith("t_")],
