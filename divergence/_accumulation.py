@@ -44,8 +44,10 @@ BLOCK_SUMS = (
 N_BLOCK_SUMS = len(BLOCK_SUMS)
 # With the samples' times (``tau``, the changing flow's terms of divergence.detector, step 13):
 # the sums weighted by the sample's frame time tau = k - k_ref, and by tau^2, that the fit's two
-# time-slope nuisance parameters need, and the first offset moments of three of them. Appended
-# to BLOCK_SUMS, in this order.
+# time-slope nuisance parameters need, and the first offset moments of three of them; then
+# (the accelerating flow's terms, step 15) those weighted by tau^2, tau^3 and tau^4 that the
+# flow's time curvature and D's time slope need, and the first offset moments of two of the
+# tau^2 sums. Appended to BLOCK_SUMS, in this order.
 TIME_SUMS = (
     "t_w",
     "t_value",
@@ -61,19 +63,34 @@ TIME_SUMS = (
     "t_cross_dy",
     "t_perp_weight_dx",
     "t_perp_weight_dy",
+    "tt_value",
+    "ttt_w",
+    "tttt_w",
+    "ttt_cross",
+    "tt_w_dx",
+    "tt_w_dy",
+    "tt_cross_dx",
+    "tt_cross_dy",
 )
 ALL_SUMS = BLOCK_SUMS + TIME_SUMS
 N_TIME_BLOCK_SUMS = len(ALL_SUMS)
 # The kernel's row buffers: the seven plain sums, then (with tau) sum tau p of g_e^2, g_e y,
-# g_e g_p, g_p^2, g_p y and the count, and sum tau^2 p of g_e^2, g_e g_p, g_p^2. Per row
-# buffer: its index in ALL_SUMS (-1: kept for the errors-in-variables terms only), the index of
-# its first offset moment (dx, then dy, then dx dy where it has one; -1 for none), and whether
-# it has dx dy.
-_OUT_INDEX = np.array([0, 1, 2, 3, 4, 5, 6, 20, 21, 22, 23, 24, -1, 25, 26, 27], dtype=np.int64)
-_FIRST_OFFSET = np.array(
-    [7, 10, -1, -1, 12, 15, 18, 28, -1, 30, 32, -1, -1, -1, -1, -1], dtype=np.int64
+# g_e g_p, g_p^2, g_p y and the count, sum tau^2 p of g_e^2, g_e g_p, g_p^2, then sum tau^2 p of
+# g_e y, sum tau^3 p and tau^4 p of g_e^2, sum tau^3 p of g_e g_p and sum tau^2 of the count.
+# Per row buffer: its index in ALL_SUMS (-1: kept for the errors-in-variables terms only), the
+# index of its first offset moment (dx, then dy, then dx dy where it has one; -1 for none), and
+# whether it has dx dy.
+_OUT_INDEX = np.array(
+    [0, 1, 2, 3, 4, 5, 6, 20, 21, 22, 23, 24, -1, 25, 26, 27, 34, 35, 36, 37, -1], dtype=np.int64
 )
-_HAS_DXDY = np.array([True, False, False, False, True, True, False] + [False] * 9)
+_FIRST_OFFSET = np.array(
+    [7, 10, -1, -1, 12, 15, 18, 28, -1, 30, 32, -1, -1, 38, 40, -1, -1, -1, -1, -1, -1],
+    dtype=np.int64,
+)
+_HAS_DXDY = np.array([True, False, False, False, True, True, False] + [False] * 14)
+# The time buffers (row buffers 7 ..): the plain buffer each weights, and the power of tau.
+_T_SOURCE = (0, 1, 4, 5, 6, 3, 0, 4, 5, 1, 0, 0, 4, 3)
+_T_POWER = (1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 3, 4, 3, 2)
 
 
 def offset_variance(pool: int) -> float:
@@ -169,11 +186,12 @@ def _accumulate_blocks_kernel(
         np.zeros((n_phi, width), dtype=f32),
         np.zeros((n_phi, width), dtype=f32),
     )
-    # With the samples' times: sum tau p (g_e^2, g_e y, g_e g_p, g_p^2, g_p y, count) and sum
-    # tau^2 p (g_e^2, g_e g_p, g_p^2), the row buffers 7 .. 15 (_OUT_INDEX). They are not summed
-    # sample by sample (three more loops per bin): after frame f the plain buffers hold the sums
-    # S_f over frames 0 .. f, and by summation by parts sum_f tau_f p_f = tau_L S_L -
-    # sum_{f < L} (tau_{f+1} - tau_f) S_f (and tau^2 alike), one multiply-add per buffer and
+    # With the samples' times: sum tau p (g_e^2, g_e y, g_e g_p, g_p^2, g_p y, count), sum
+    # tau^2 p (g_e^2, g_e g_p, g_p^2), then sum tau^2 p (g_e y), tau^3 p and tau^4 p (g_e^2),
+    # tau^3 p (g_e g_p) and tau^2 p (count), the row buffers 7 .. 20 (_OUT_INDEX, _T_SOURCE).
+    # They are not summed sample by sample (more loops per bin): after frame f the plain buffers
+    # hold the sums S_f over frames 0 .. f, and by summation by parts sum_f w_f p_f = w_L S_L -
+    # sum_{f < L} (w_{f+1} - w_f) S_f for the weights w = tau^m, one multiply-add per buffer and
     # frame.
     t_width = width if use_time else 1
     tacc = (
@@ -186,11 +204,17 @@ def _accumulate_blocks_kernel(
         np.zeros((n_phi, t_width), dtype=f32),
         np.zeros((n_phi, t_width), dtype=f32),
         np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
+        np.zeros((n_phi, t_width), dtype=f32),
     )
     rows = acc + tacc
-    n_rows = 16 if use_time else 7
-    # The plain buffer each time buffer weights (tau: 0, 1, 4, 5, 6, 3; tau^2: 0, 4, 5).
-    t_source = (0, 1, 4, 5, 6, 3, 0, 4, 5)
+    n_rows = 21 if use_time else 7
+    # The plain buffer each time buffer weights, and by which power of tau (_T_SOURCE, _T_POWER).
+    t_source = (0, 1, 4, 5, 6, 3, 0, 4, 5, 1, 0, 0, 4, 3)
+    t_power = (1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 3, 4, 3, 2)
     alpha = np.empty((n_phi, width), dtype=f32)
     beta = np.empty((n_phi, width), dtype=f32)
     v = np.empty((n_phi, width), dtype=f32)
@@ -575,14 +599,41 @@ def _accumulate_blocks_kernel(
                             p1[x] += d1 * src[x]
                             p2[x] += d2 * src[x]
                             p3[x] += d1 * more[x]
+                # The accelerating flow's: tau^2 g_e y, tau^2 count, tau^3 g_e g_p, then
+                # tau^3 and tau^4 g_e^2.
+                t0 = tau[f]
+                t1 = tau[f + 1]
+                d3 = t1 * t1 * t1 - t0 * t0 * t0
+                d4 = (t1 * t1) * (t1 * t1) - (t0 * t0) * (t0 * t0)
+                for j in range(n_phi):
+                    s1 = acc[1][j]
+                    s3 = acc[3][j]
+                    s4 = acc[4][j]
+                    p1 = tacc[9][j]
+                    p2 = tacc[13][j]
+                    p3 = tacc[12][j]
+                    for x in range(width):
+                        p1[x] += d2 * s1[x]
+                        p2[x] += d2 * s3[x]
+                        p3[x] += d3 * s4[x]
+                    s0 = acc[0][j]
+                    p1 = tacc[10][j]
+                    p2 = tacc[11][j]
+                    for x in range(width):
+                        p1[x] += d3 * s0[x]
+                        p2[x] += d4 * s0[x]
         if use_time:
             last = tau[n_frames - 1]
             last2 = last * last
+            last3 = last2 * last
+            last4 = last2 * last2
             for j in range(n_phi):
-                for i in range(9):
+                for i in range(14):
                     src = acc[t_source[i]][j]
                     p1 = tacc[i][j]
-                    weight = last if i < 6 else last2
+                    power = t_power[i]
+                    weight = last if power == 1 else last2
+                    weight = last3 if power == 3 else (last4 if power == 4 else weight)
                     for x in range(width):
                         p1[x] = weight * src[x] - p1[x]
         # Errors in variables: y carries -nu . r (nu the gradient noise, r = flow - shift the
@@ -613,6 +664,11 @@ def _accumulate_blocks_kernel(
                     r = tacc[4][j]
                     for x in range(width):
                         r[x] -= eiv * tcnt[x] * be[x]
+                    # And by tau^2 (the accelerating flow's sum tau^2 g_e y): count -> tau^2.
+                    tcnt = tacc[13][j]
+                    r = tacc[9][j]
+                    for x in range(width):
+                        r[x] += eiv * tcnt[x] * (c * flow[0, y, x] + s * flow[1, y, x] - al[x])
         if negate:
             # Subtracted from ``out``: the row's sums negated (exactly) before they are added.
             for i in range(n_rows):
@@ -789,8 +845,9 @@ def accumulate_blocks(
     ``x + m shift`` for any m of the stencil (m = 0 included); None: none is dropped.
     ``tau``: ``(F,)`` the time of each of ``frames`` (frames, from a reference frame: small,
     the sums are float32 per row), or None. With it the result has :data:`N_TIME_BLOCK_SUMS`
-    sums, :data:`ALL_SUMS`: also the sums of the products weighted by tau and tau^2 named in
-    :data:`TIME_SUMS` (their errors-in-variables terms weighted by tau too).
+    sums, :data:`ALL_SUMS`: also the sums of the products weighted by tau, tau^2, tau^3 and
+    tau^4 named in :data:`TIME_SUMS` (their errors-in-variables terms weighted by tau and tau^2
+    too).
     ``out``: block sums of this shape (float64, C-contiguous) to add the sums to, in place, and
     return (running sums: :mod:`divergence.stream`), or None for new ones; ``subtract``: subtract
     them instead (each image row's float32 sums negated, exactly, then added).
@@ -903,10 +960,11 @@ def accumulate_blocks(
 
 def recentre_times(blocks: np.ndarray, delta: float, *, in_place: bool = False) -> np.ndarray:
     """The block sums ``(..., N_TIME_BLOCK_SUMS, W)`` of :func:`accumulate_blocks` with the
-    samples' times measured from ``delta`` frames later, ``tau' = tau - delta``: ``sum tau' p =
-    sum tau p - delta sum p`` and ``sum tau'^2 p = sum tau^2 p - 2 delta sum tau p + delta^2
-    sum p`` (the plain sums are unchanged). A new array, or ``blocks`` itself (float64) changed
-    in place."""
+    samples' times measured from ``delta`` frames later, ``tau' = tau - delta``: by the binomial
+    theorem ``sum tau'^m p = sum_k C(m, k) (-delta)^(m - k) sum tau^k p`` (``sum tau' p = sum tau
+    p - delta sum p``, ``sum tau'^2 p = sum tau^2 p - 2 delta sum tau p + delta^2 sum p``, and so
+    on to tau^4; the plain sums are unchanged). A new array, or ``blocks`` itself (float64)
+    changed in place."""
     if not in_place:
         blocks = np.array(blocks, dtype=np.float64)
     elif blocks.dtype != np.float64:
@@ -919,41 +977,70 @@ def recentre_times(blocks: np.ndarray, delta: float, *, in_place: bool = False) 
     d = float(delta)
     if d != 0.0:
         flat = blocks.reshape(-1, N_TIME_BLOCK_SUMS, blocks.shape[-1])
-        _recentre_kernel(flat, d, RECENTRE_PAIRS, RECENTRE_TRIPLES)
+        _recentre_kernel(flat, d, RECENTRE_CHAINS)
     return blocks
 
 
-# recentre_times' pairs: (sum tau p, sum p) for every sum tau p, and (sum tau^2 p, sum tau p,
-# sum p) for every sum tau^2 p, as indices into ALL_SUMS (also divergence._fit's, to combine
-# two runs of frames).
-RECENTRE_PAIRS = np.array(
-    [(ALL_SUMS.index(n), ALL_SUMS.index(n[2:])) for n in TIME_SUMS if n.startswith("t_")],
-    dtype=np.int64,
-)
-RECENTRE_TRIPLES = np.array(
-    [
-        (ALL_SUMS.index(n), ALL_SUMS.index("t_" + n[3:]), ALL_SUMS.index(n[3:]))
-        for n in TIME_SUMS
-        if n.startswith("tt_")
-    ],
-    dtype=np.int64,
-)
+def time_power(name: str) -> tuple[int, str]:
+    """The power m of tau that a sum's name carries and the plain sum it weights:
+    ``"tt_w_dx"`` -> ``(2, "w_dx")``, ``"value"`` -> ``(0, "value")``."""
+    head, _, rest = name.partition("_")
+    if rest and head and set(head) == {"t"}:
+        return len(head), rest
+    return 0, name
+
+
+def recentre_chains(names: tuple[str, ...]) -> np.ndarray:
+    """For every time-weighted name in ``names``, highest power first: the power m and the
+    indices of the same product weighted by tau^m, tau^(m - 1), .., tau^0 (``(n, 6)`` int64,
+    padded with -1): what :func:`recentre_times` moves, and :mod:`divergence._fit` moves the
+    same way for its moment images."""
+    rows = []
+    for name in names:
+        m, base = time_power(name)
+        if m == 0:
+            continue
+        chain = [names.index(("t" * k + "_" + base) if k else base) for k in range(m, -1, -1)]
+        rows.append([m] + chain + [-1] * (5 - len(chain)))
+    rows.sort(key=lambda r: -r[0])
+    return np.array(rows, dtype=np.int64).reshape(-1, 6)
+
+
+# recentre_times' chains over ALL_SUMS (recentre_chains).
+RECENTRE_CHAINS = recentre_chains(ALL_SUMS)
+
+
+@numba.njit(forceinline=True, error_model="numpy")
+def _binomial(m, k):
+    out = 1.0
+    for i in range(k):
+        out = out * (m - i) / (i + 1)
+    return out
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _recentre_kernel(blocks, d, t_pairs, tt_triples):
-    # blocks (R, N_TIME_BLOCK_SUMS, W) float64, in place: the tau^2 sums first (they read the
-    # tau sums before those move).
+def _recentre_kernel(blocks, d, chains):
+    # blocks (R, N_TIME_BLOCK_SUMS, W) float64, in place. The chains come highest power first,
+    # so each sum reads the lower powers before they move. tau^1 and tau^2 as before the higher
+    # powers existed (the same operations, so the same rounding).
     for r in range(blocks.shape[0]):
         row = blocks[r]
-        for i in range(tt_triples.shape[0]):
-            tt = row[tt_triples[i, 0]]
-            t = row[tt_triples[i, 1]]
-            p = row[tt_triples[i, 2]]
-            for q in range(row.shape[1]):
-                tt[q] += -2.0 * d * t[q] + d * d * p[q]
-        for i in range(t_pairs.shape[0]):
-            t = row[t_pairs[i, 0]]
-            p = row[t_pairs[i, 1]]
-            for q in range(row.shape[1]):
-                t[q] -= d * p[q]
+        for i in range(chains.shape[0]):
+            m = chains[i, 0]
+            top = row[chains[i, 1]]
+            if m == 1:
+                p = row[chains[i, 2]]
+                for q in range(row.shape[1]):
+                    top[q] -= d * p[q]
+            elif m == 2:
+                t = row[chains[i, 2]]
+                p = row[chains[i, 3]]
+                for q in range(row.shape[1]):
+                    top[q] += -2.0 * d * t[q] + d * d * p[q]
+            else:
+                for k in range(m):
+                    # the term of tau^k: C(m, k) (-d)^(m - k)
+                    coefficient = _binomial(m, k) * (-d) ** (m - k)
+                    low = row[chains[i, 1 + m - k]]
+                    for q in range(row.shape[1]):
+                        top[q] += coefficient * low[q]

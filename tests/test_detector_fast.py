@@ -73,7 +73,7 @@ def _reference_blocks(
     ``c_xx d(g_x)/dx + c_xy (d(g_x)/dy + d(g_y)/dx) / 2 + c_yy d(g_y)/dy``. ``clipped``:
     ``(N, H, W)``, a sample of frame k at x dropped where frame k + m is set at x + m shift for
     any m of the stencil, 0 included. ``tau``: ``(F,)`` the samples' times: then also the
-    products times tau and tau^2 of TIME_SUMS (N_TIME_BLOCK_SUMS sums in all)."""
+    products times the powers of tau of TIME_SUMS (N_TIME_BLOCK_SUMS sums in all)."""
     n_phi = len(phis)
     height, width = region.shape
     grid_h, grid_w = -(-height // pool), -(-width // pool)
@@ -143,19 +143,18 @@ def _reference_blocks(
                 gp * y + eiv * r_p,
             )
             by_name = dict(zip(names[:7], products, strict=True))
-            if tau is not None:
-                for base in ("w", "value", "cross", "perp_weight", "perp_value"):
-                    by_name["t_" + base] = tau[f] * by_name[base]
-                for base in ("w", "cross", "perp_weight"):
-                    by_name["tt_" + base] = tau[f] ** 2 * by_name[base]
             for i, name in enumerate(names):
-                base, _, offset = name.partition("_d")
-                if not offset:
-                    p = by_name[name]
+                # A name: tau's power as that many t's ("tt_w": tau^2 g_e^2), the product, and
+                # an offset moment ("_dx", "_dy", "_dxdy").
+                head, _, rest = name.partition("_")
+                power, plain = (len(head), rest) if set(head) == {"t"} else (0, name)
+                product, _, offset = plain.partition("_d")
+                if offset:
+                    product = plain[: -len("_" + plain.rsplit("_", 1)[1])]
+                    factor = {"dx": dx, "dy": dy, "dxdy": dx * dy}[plain.rsplit("_", 1)[1]]
                 else:
-                    base = name[: -len("_" + name.rsplit("_", 1)[1])]
-                    factor = {"dx": dx, "dy": dy, "dxdy": dx * dy}[name.rsplit("_", 1)[1]]
-                    p = by_name[base] * factor
+                    factor = 1.0
+                p = by_name[product] * factor * (float(tau[f]) ** power if power else 1.0)
                 np.add.at(out[:, j, i, :], (yy[sel] // pool, xx[sel] // pool), p[sel])
     return out
 
