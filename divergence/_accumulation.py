@@ -45,9 +45,10 @@ N_BLOCK_SUMS = len(BLOCK_SUMS)
 # With the samples' times (``tau``, the changing flow's terms of divergence.detector, step 13):
 # the sums weighted by the sample's frame time tau = k - k_ref, and by tau^2, that the fit's two
 # time-slope nuisance parameters need, and the first offset moments of three of them; then
-# (the accelerating flow's terms, step 15) those weighted by tau^2, tau^3 and tau^4 that the
-# flow's time curvature and D's time slope need, and the first offset moments of two of the
-# tau^2 sums. Appended to BLOCK_SUMS, in this order.
+# (the accelerating flow's terms, step 15) those weighted by tau^2, tau^3 and tau^4 and the
+# offset moments that the flow's time curvature and D's time slope need. Appended to
+# BLOCK_SUMS, in this order. A name is its power of tau (that many t's), the product, and the
+# offset moment.
 TIME_SUMS = (
     "t_w",
     "t_value",
@@ -71,26 +72,38 @@ TIME_SUMS = (
     "tt_w_dy",
     "tt_cross_dx",
     "tt_cross_dy",
+    "t_w_dxdy",
+    "tt_w_dxdy",
+    "t_value_dx",
+    "t_value_dy",
+    "t_cross_dxdy",
+    "ttt_w_dx",
+    "ttt_w_dy",
 )
 ALL_SUMS = BLOCK_SUMS + TIME_SUMS
 N_TIME_BLOCK_SUMS = len(ALL_SUMS)
-# The kernel's row buffers: the seven plain sums, then (with tau) sum tau p of g_e^2, g_e y,
-# g_e g_p, g_p^2, g_p y and the count, sum tau^2 p of g_e^2, g_e g_p, g_p^2, then sum tau^2 p of
-# g_e y, sum tau^3 p and tau^4 p of g_e^2, sum tau^3 p of g_e g_p and sum tau^2 of the count.
-# Per row buffer: its index in ALL_SUMS (-1: kept for the errors-in-variables terms only), the
-# index of its first offset moment (dx, then dy, then dx dy where it has one; -1 for none), and
-# whether it has dx dy.
-_OUT_INDEX = np.array(
-    [0, 1, 2, 3, 4, 5, 6, 20, 21, 22, 23, 24, -1, 25, 26, 27, 34, 35, 36, 37, -1], dtype=np.int64
-)
-_FIRST_OFFSET = np.array(
-    [7, 10, -1, -1, 12, 15, 18, 28, -1, 30, 32, -1, -1, 38, 40, -1, -1, -1, -1, -1, -1],
-    dtype=np.int64,
-)
-_HAS_DXDY = np.array([True, False, False, False, True, True, False] + [False] * 14)
-# The time buffers (row buffers 7 ..): the plain buffer each weights, and the power of tau.
-_T_SOURCE = (0, 1, 4, 5, 6, 3, 0, 4, 5, 1, 0, 0, 4, 3)
-_T_POWER = (1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 3, 4, 3, 2)
+# The kernel's row buffers, by the sum each holds: the seven plain sums, then (with tau) sum
+# tau p of g_e^2, g_e y, g_e g_p, g_p^2, g_p y and the count, sum tau^2 p of g_e^2, g_e g_p,
+# g_p^2, then sum tau^2 p of g_e y, sum tau^3 p and tau^4 p of g_e^2, sum tau^3 p of g_e g_p and
+# sum tau^2 of the count (None: the counts weighted by tau, kept for the errors-in-variables
+# terms only).
+_ROW_SUMS = (
+    "w", "value", "square", "n", "cross", "perp_weight", "perp_value",
+    "t_w", "t_value", "t_cross", "t_perp_weight", "t_perp_value", None,
+    "tt_w", "tt_cross", "tt_perp_weight", "tt_value", "ttt_w", "tttt_w", "ttt_cross", None,
+)  # fmt: skip
+
+
+def _index(name: str | None) -> int:
+    return ALL_SUMS.index(name) if name in ALL_SUMS else -1
+
+
+# Per row buffer: its index in ALL_SUMS (-1: none), and those of its offset moments dx, dy and
+# dx dy (-1 where it has none).
+_OUT_INDEX = np.array([_index(n) for n in _ROW_SUMS], dtype=np.int64)
+_DX_INDEX = np.array([_index(n and n + "_dx") for n in _ROW_SUMS], dtype=np.int64)
+_DY_INDEX = np.array([_index(n and n + "_dy") for n in _ROW_SUMS], dtype=np.int64)
+_DXDY_INDEX = np.array([_index(n and n + "_dxdy") for n in _ROW_SUMS], dtype=np.int64)
 
 
 def offset_variance(pool: int) -> float:
@@ -188,7 +201,7 @@ def _accumulate_blocks_kernel(
     )
     # With the samples' times: sum tau p (g_e^2, g_e y, g_e g_p, g_p^2, g_p y, count), sum
     # tau^2 p (g_e^2, g_e g_p, g_p^2), then sum tau^2 p (g_e y), tau^3 p and tau^4 p (g_e^2),
-    # tau^3 p (g_e g_p) and tau^2 p (count), the row buffers 7 .. 20 (_OUT_INDEX, _T_SOURCE).
+    # tau^3 p (g_e g_p) and tau^2 p (count), the row buffers 7 .. 20 (_ROW_SUMS).
     # They are not summed sample by sample (more loops per bin): after frame f the plain buffers
     # hold the sums S_f over frames 0 .. f, and by summation by parts sum_f w_f p_f = w_L S_L -
     # sum_{f < L} (w_{f+1} - w_f) S_f for the weights w = tau^m, one multiply-add per buffer and
@@ -212,7 +225,7 @@ def _accumulate_blocks_kernel(
     )
     rows = acc + tacc
     n_rows = 21 if use_time else 7
-    # The plain buffer each time buffer weights, and by which power of tau (_T_SOURCE, _T_POWER).
+    # The plain buffer each time buffer weights, and by which power of tau.
     t_source = (0, 1, 4, 5, 6, 3, 0, 4, 5, 1, 0, 0, 4, 3)
     t_power = (1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 3, 4, 3, 2)
     alpha = np.empty((n_phi, width), dtype=f32)
@@ -697,7 +710,7 @@ def _accumulate_blocks_kernel(
                         continue
                     r = rows[i][j]
                     o = out[by, j, _OUT_INDEX[i]]
-                    first = _FIRST_OFFSET[i]
+                    first = _DX_INDEX[i]
                     for q in range(quad_w):
                         o[q] += (
                             np.float64(r[4 * q])
@@ -710,7 +723,7 @@ def _accumulate_blocks_kernel(
                     if first < 0:  # square, n: no offset moments
                         continue
                     ox = out[by, j, first]
-                    oy = out[by, j, first + 1]
+                    oy = out[by, j, _DY_INDEX[i]]
                     for q in range(quad_w):
                         total = (
                             np.float64(r[4 * q])
@@ -725,9 +738,9 @@ def _accumulate_blocks_kernel(
                     for x in range(4 * quad_w, width):
                         ox[quad_w] += (f64(x - 4 * quad_w) - 1.5) * np.float64(r[x])
                         oy[quad_w] += dy * np.float64(r[x])
-                    if _HAS_DXDY[i]:
+                    if _DXDY_INDEX[i] >= 0:
                         # sum A dx dy = dy sum A dx over the row: the row's part of ox, times dy.
-                        oxy = out[by, j, first + 2]
+                        oxy = out[by, j, _DXDY_INDEX[i]]
                         for q in range(quad_w):
                             oxy[q] += dy * (
                                 0.5 * (np.float64(r[4 * q + 2]) - np.float64(r[4 * q + 1]))
@@ -747,7 +760,7 @@ def _accumulate_blocks_kernel(
                     continue
                 r = rows[i][j]
                 o = out[by, j, _OUT_INDEX[i]]
-                first = _FIRST_OFFSET[i]
+                first = _DX_INDEX[i]
                 if first < 0:  # no offset moments
                     for q in range(half_w):
                         o[q] += np.float64(r[2 * q]) + np.float64(r[2 * q + 1])
@@ -755,9 +768,9 @@ def _accumulate_blocks_kernel(
                         o[half_w] += np.float64(r[width - 1])
                     continue
                 ox = out[by, j, first]
-                oy = out[by, j, first + 1]
-                if _HAS_DXDY[i]:
-                    oxy = out[by, j, first + 2]
+                oy = out[by, j, _DY_INDEX[i]]
+                if _DXDY_INDEX[i] >= 0:
+                    oxy = out[by, j, _DXDY_INDEX[i]]
                     for q in range(half_w):
                         ev = np.float64(r[2 * q])
                         od = np.float64(r[2 * q + 1])

@@ -75,13 +75,43 @@ def _copy_row(src, dst, channel, off):
         d[q] = src[q]
 
 
+@numba.njit(forceinline=True, error_model="numpy")
+def _first_rows(a0, adx, ady, x, yr, dst, first, off):
+    # sum A x and sum A y of the samples at their own positions (as _linear_rows, without a0).
+    width = x.shape[0]
+    d = dst[first, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * x[q] + adx[q]
+    d = dst[first + 1, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * yr + ady[q]
+
+
+@numba.njit(forceinline=True, error_model="numpy")
+def _second_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
+    # sum A x^2, sum A x y, sum A y^2 of the samples at their own positions (as _exact_rows'
+    # last three).
+    width = x.shape[0]
+    d = dst[first, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * (x[q] * x[q] + v) + 2.0 * x[q] * adx[q]
+    d = dst[first + 1, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * (x[q] * yr) + x[q] * ady[q] + yr * adx[q] + adxdy[q]
+    d = dst[first + 2, off : off + width]
+    for q in range(width):
+        d[q] = a0[q] * (yr * yr + v) + 2.0 * yr * ady[q]
+
+
 @numba.njit(nogil=True, error_model="numpy")
-def _combined_row(a, b, d_a, d_b, time, t_pairs, tt_triples, out):
+def _combined_row(a, b, d_a, d_b, time, chains, out):
     # The window sums of two runs of frames (rows a, b (n_sums, W) of moment images) as one:
-    # their sum, with the samples' times moved by d_a and d_b (tau' = tau - d: sum tau' p =
-    # sum tau p - d sum p, sum tau'^2 p = sum tau^2 p - 2 d sum tau p + d^2 sum p, as
-    # divergence._accumulation's recentre_times does to block sums), into out; t_pairs and
-    # tt_triples index the moment images that move (_MOMENT_PAIRS, _MOMENT_TRIPLES).
+    # their sum, with the samples' times moved by d_a and d_b (tau' = tau - d: sum tau'^m p =
+    # sum_k C(m, k) (-d)^(m - k) sum tau^k p; sum tau' p = sum tau p - d sum p, sum tau'^2 p =
+    # sum tau^2 p - 2 d sum tau p + d^2 sum p, as divergence._accumulation's recentre_times does
+    # to block sums), into out. ``chains`` (_MOMENT_CHAINS): per moment image that moves, the
+    # power m and the indices of the same image weighted by tau^m .. tau^0; those beyond the
+    # row's n_sums images are not in this fit.
     n_sums, width = a.shape
     for m in range(n_sums):
         am = a[m]
@@ -91,20 +121,32 @@ def _combined_row(a, b, d_a, d_b, time, t_pairs, tt_triples, out):
             om[q] = am[q] + bm[q]
     if not time:
         return
-    for i in range(tt_triples.shape[0]):
-        k, t, p = tt_triples[i, 0], tt_triples[i, 1], tt_triples[i, 2]
-        at, ap, bt, bp = a[t], a[p], b[t], b[p]
-        om = out[k]
-        for q in range(width):
-            om[q] += (d_a * d_a * ap[q] - 2.0 * d_a * at[q]) + (
-                d_b * d_b * bp[q] - 2.0 * d_b * bt[q]
-            )
-    for i in range(t_pairs.shape[0]):
-        k, p = t_pairs[i, 0], t_pairs[i, 1]
-        ap, bp = a[p], b[p]
-        om = out[k]
-        for q in range(width):
-            om[q] -= d_a * ap[q] + d_b * bp[q]
+    for i in range(chains.shape[0]):
+        m = chains[i, 0]
+        if chains[i, 1] >= n_sums:
+            continue
+        om = out[chains[i, 1]]
+        if m == 1:
+            ap, bp = a[chains[i, 2]], b[chains[i, 2]]
+            for q in range(width):
+                om[q] -= d_a * ap[q] + d_b * bp[q]
+        elif m == 2:
+            at, ap, bt, bp = a[chains[i, 2]], a[chains[i, 3]], b[chains[i, 2]], b[chains[i, 3]]
+            for q in range(width):
+                om[q] += (d_a * d_a * ap[q] - 2.0 * d_a * at[q]) + (
+                    d_b * d_b * bp[q] - 2.0 * d_b * bt[q]
+                )
+        else:
+            for k in range(m):
+                # the term of tau^k: C(m, k) (-d)^(m - k)
+                binomial = 1.0
+                for u in range(k):
+                    binomial = binomial * (m - u) / (u + 1)
+                ca = binomial * (-d_a) ** (m - k)
+                cb = binomial * (-d_b) ** (m - k)
+                ak, bk = a[chains[i, 1 + m - k]], b[chains[i, 1 + m - k]]
+                for q in range(width):
+                    om[q] += ca * ak[q] + cb * bk[q]
 
 
 def combine_runs(a: np.ndarray, b: np.ndarray, d_a: float, d_b: float) -> np.ndarray:
@@ -135,6 +177,46 @@ def _time_moment_rows(sums, x, yr, dst, off):
     _copy_row(sums[27], dst, 37, off)
     _copy_row(sums[21], dst, 38, off)
     _copy_row(sums[24], dst, 39, off)
+
+
+_SUM = {name: i for i, name in enumerate(_accumulation.ALL_SUMS)}
+_T_W, _T_W_DX, _T_W_DY, _T_W_DXDY = (_SUM[n] for n in ("t_w", "t_w_dx", "t_w_dy", "t_w_dxdy"))
+_TT_W, _TT_W_DX, _TT_W_DY, _TT_W_DXDY = (
+    _SUM[n] for n in ("tt_w", "tt_w_dx", "tt_w_dy", "tt_w_dxdy")
+)
+_TTT_W, _TTT_W_DX, _TTT_W_DY, _TTTT_W = (
+    _SUM[n] for n in ("ttt_w", "ttt_w_dx", "ttt_w_dy", "tttt_w")
+)
+_T_CROSS, _T_CROSS_DX, _T_CROSS_DY, _T_CROSS_DXDY = (
+    _SUM[n] for n in ("t_cross", "t_cross_dx", "t_cross_dy", "t_cross_dxdy")
+)
+_TT_CROSS, _TT_CROSS_DX, _TT_CROSS_DY, _TTT_CROSS = (
+    _SUM[n] for n in ("tt_cross", "tt_cross_dx", "tt_cross_dy", "ttt_cross")
+)
+_T_VALUE, _T_VALUE_DX, _T_VALUE_DY, _TT_VALUE = (
+    _SUM[n] for n in ("t_value", "t_value_dx", "t_value_dy", "tt_value")
+)
+
+
+@numba.njit(forceinline=True, error_model="numpy")
+def _accel_moment_rows(sums, x, yr, v, dst, off):
+    # The 21 moment images of the accelerating flow's terms (ACCEL_MOMENTS, after the 40 of
+    # AFFINE_MOMENTS and TIME_MOMENTS), every sample at its own position.
+    _second_rows(sums[_T_W], sums[_T_W_DX], sums[_T_W_DY], sums[_T_W_DXDY], x, yr, v, dst, 40, off)
+    _first_rows(sums[_TT_W], sums[_TT_W_DX], sums[_TT_W_DY], x, yr, dst, 43, off)
+    _second_rows(
+        sums[_TT_W], sums[_TT_W_DX], sums[_TT_W_DY], sums[_TT_W_DXDY], x, yr, v, dst, 45, off
+    )
+    _linear_rows(sums[_TTT_W], sums[_TTT_W_DX], sums[_TTT_W_DY], x, yr, dst, 48, off)
+    _copy_row(sums[_TTTT_W], dst, 51, off)
+    _second_rows(
+        sums[_T_CROSS], sums[_T_CROSS_DX], sums[_T_CROSS_DY], sums[_T_CROSS_DXDY], x, yr, v, dst,
+        52, off,
+    )  # fmt: skip
+    _first_rows(sums[_TT_CROSS], sums[_TT_CROSS_DX], sums[_TT_CROSS_DY], x, yr, dst, 55, off)
+    _copy_row(sums[_TTT_CROSS], dst, 57, off)
+    _first_rows(sums[_T_VALUE], sums[_T_VALUE_DX], sums[_T_VALUE_DY], x, yr, dst, 58, off)
+    _copy_row(sums[_TT_VALUE], dst, 60, off)
 
 
 @numba.njit(forceinline=True, error_model="numpy")
@@ -648,18 +730,200 @@ def _time_choice_constant(w, q, xp, yp, correlation, sigma_t2, pen):
     return _chosen_fit(fit, s2, 6.0, n, sigma_t2)
 
 
+# The accelerating flow's fit (divergence.detector, step 15): y = g_e (a + b . X + a_t tau +
+# (b_t . X) tau + a_tt tau^2) + g_p (c0 + c . X + c_t tau), 11 parameters in the order of its
+# normal matrix, the slope (bx, by) last: a, a_t, a_tt, b_tx, b_ty, c0, cx, cy, c_t, bx, by.
+# _ACCEL_PACKED[i, l] (i <= l) is the row of entry (i, l) in the packed upper triangle.
+_N_ACCEL = 11
+_ACCEL_PACKED = np.full((_N_ACCEL, _N_ACCEL), -1, dtype=np.int64)
+for _i in range(_N_ACCEL):
+    for _l in range(_i, _N_ACCEL):
+        _ACCEL_PACKED[_i, _l] = _i * _N_ACCEL - _i * (_i - 1) // 2 + (_l - _i)
+_N_PACKED = _N_ACCEL * (_N_ACCEL + 1) // 2
+
+
+@numba.njit(forceinline=True, error_model="numpy")
+def _put(mat, q, i, values):
+    # Row i of the packed upper triangle of window q: entries (i, i), (i, i + 1), ...
+    base = _ACCEL_PACKED[i, i]
+    for k in range(len(values)):
+        mat[base + k, q] = values[k]
+
+
+@numba.njit(nogil=True, error_model="numpy")
+def _accelerating_row(window, x, yp, c, s, correlation, sigma_t2, pen, mat, vec, diag, d_row,
+                      var_row, thr_row):  # fmt: skip
+    # Every window of one block row: the accelerating flow's fit from its 61 window sums (the
+    # moment images of AFFINE_MOMENTS, TIME_MOMENTS, ACCEL_MOMENTS), by a Cholesky factor
+    # M = U^T U of its 11 x 11 normal matrix, vectorised over the row's windows (each loop
+    # writes one row of the scratch ``mat`` (66, W), ``vec`` (11, W), ``diag`` (11, W)). With
+    # z = U^-T r: rss = sum y^2 - |z|^2, and as (bx, by) come last, their block of M^-1 is
+    # (U_22^T U_22)^-1 and their values U_22^-1 (z_9, z_10) (U_22 the trailing 2 x 2 of U).
+    # Writes D = c bx + s by, its variance C s^2 e^T (M^-1)_bb e (s^2 = max(rss / max(n - 11,
+    # 1), sigma_t^2)) and the residual sum of squares that the changing flow's fit (8
+    # parameters) must exceed for this fit to win by Akaike's rule, rss + 3 pen C s^2 (NaN:
+    # singular, or fewer than 11 samples).
+    width = x.shape[0]
+    for q in range(width):
+        w = window
+        xp = x[q]
+        e00, e10, e01, e20, e11, e02 = _centred(
+            w[0, q], w[1, q], w[2, q], w[3, q], w[4, q], w[5, q], xp, yp
+        )
+        f0 = w[6, q]
+        f1 = w[7, q] - xp * f0
+        f2 = w[8, q] - yp * f0
+        k00, k10, k01, k20, k11, k02 = _centred(
+            w[9, q], w[10, q], w[11, q], w[12, q], w[13, q], w[14, q], xp, yp
+        )
+        p00, p10, p01, p20, p11, p02 = _centred(
+            w[15, q], w[16, q], w[17, q], w[18, q], w[19, q], w[20, q], xp, yp
+        )
+        h0 = w[21, q]
+        h1 = w[22, q] - xp * h0
+        h2 = w[23, q] - yp * h0
+        t10, t1x, t1y, t1xx, t1xy, t1yy = _centred(
+            w[26, q], w[27, q], w[28, q], w[40, q], w[41, q], w[42, q], xp, yp
+        )
+        u10, u1x, u1y, u1xx, u1xy, u1yy = _centred(
+            w[29, q], w[30, q], w[31, q], w[52, q], w[53, q], w[54, q], xp, yp
+        )
+        v10 = w[32, q]
+        v1x = w[33, q] - xp * v10
+        v1y = w[34, q] - yp * v10
+        t20, t2x, t2y, t2xx, t2xy, t2yy = _centred(
+            w[35, q], w[43, q], w[44, q], w[45, q], w[46, q], w[47, q], xp, yp
+        )
+        u20 = w[36, q]
+        u2x = w[55, q] - xp * u20
+        u2y = w[56, q] - yp * u20
+        v2 = w[37, q]
+        ft0 = w[38, q]
+        ftx = w[58, q] - xp * ft0
+        fty = w[59, q] - yp * ft0
+        ht = w[39, q]
+        t30 = w[48, q]
+        t3x = w[49, q] - xp * t30
+        t3y = w[50, q] - yp * t30
+        t4 = w[51, q]
+        u3 = w[57, q]
+        ftt = w[60, q]
+        _put(mat, q, 0, (e00, t10, t20, t1x, t1y, k00, k10, k01, u10, e10, e01))
+        _put(mat, q, 1, (t20, t30, t2x, t2y, u10, u1x, u1y, u20, t1x, t1y))
+        _put(mat, q, 2, (t4, t3x, t3y, u20, u2x, u2y, u3, t2x, t2y))
+        _put(mat, q, 3, (t2xx, t2xy, u1x, u1xx, u1xy, u2x, t1xx, t1xy))
+        _put(mat, q, 4, (t2yy, u1y, u1xy, u1yy, u2y, t1xy, t1yy))
+        _put(mat, q, 5, (p00, p10, p01, v10, k10, k01))
+        _put(mat, q, 6, (p20, p11, v1x, k20, k11))
+        _put(mat, q, 7, (p02, v1y, k11, k02))
+        _put(mat, q, 8, (v2, u1x, u1y))
+        _put(mat, q, 9, (e20, e11))
+        _put(mat, q, 10, (e02,))
+        vec[0, q] = f0
+        vec[1, q] = ft0
+        vec[2, q] = ftt
+        vec[3, q] = ftx
+        vec[4, q] = fty
+        vec[5, q] = h0
+        vec[6, q] = h1
+        vec[7, q] = h2
+        vec[8, q] = ht
+        vec[9, q] = f1
+        vec[10, q] = f2
+    for i in range(_N_ACCEL):
+        src = mat[_ACCEL_PACKED[i, i]]
+        dst = diag[i]
+        for q in range(width):
+            dst[q] = src[q]
+    # U row by row: U_kl = (M_kl - sum_{j < k} U_jk U_jl) / U_kk, U_kk = sqrt(pivot); a pivot
+    # at most 1e-9 of M_kk (the regressor nearly a combination of those before it) or a window
+    # with fewer than 11 samples makes the window NaN.
+    for k in range(_N_ACCEL):
+        for j in range(k):
+            ujk = mat[_ACCEL_PACKED[j, k]]
+            for l in range(k, _N_ACCEL):
+                ujl = mat[_ACCEL_PACKED[j, l]]
+                dst = mat[_ACCEL_PACKED[k, l]]
+                for q in range(width):
+                    dst[q] -= ujk[q] * ujl[q]
+        pivot = mat[_ACCEL_PACKED[k, k]]
+        dk = diag[k]
+        for q in range(width):
+            ok = (pivot[q] > 1e-9 * dk[q]) & (dk[q] > 0.0)
+            pivot[q] = np.sqrt(pivot[q]) if ok else np.nan
+        for l in range(k + 1, _N_ACCEL):
+            dst = mat[_ACCEL_PACKED[k, l]]
+            for q in range(width):
+                dst[q] = dst[q] / pivot[q]
+    # z = U^-T r, in place in vec.
+    for k in range(_N_ACCEL):
+        zk = vec[k]
+        for j in range(k):
+            ujk = mat[_ACCEL_PACKED[j, k]]
+            zj = vec[j]
+            for q in range(width):
+                zk[q] -= ujk[q] * zj[q]
+        pivot = mat[_ACCEL_PACKED[k, k]]
+        for q in range(width):
+            zk[q] = zk[q] / pivot[q]
+    cc = c * c
+    cs2 = 2.0 * c * s
+    ss = s * s
+    u99 = mat[_ACCEL_PACKED[9, 9]]
+    u9t = mat[_ACCEL_PACKED[9, 10]]
+    utt = mat[_ACCEL_PACKED[10, 10]]
+    z9 = vec[9]
+    z10 = vec[10]
+    for q in range(width):
+        by = z10[q] / utt[q]
+        bx = (z9[q] - u9t[q] * by) / u99[q]
+        m_yy = 1.0 / (utt[q] * utt[q])
+        cross = u9t[q] / (u99[q] * utt[q])
+        m_xy = -cross / utt[q]
+        m_xx = 1.0 / (u99[q] * u99[q]) + cross * cross
+        d_row[q] = c * bx + s * by
+        var_row[q] = cc * m_xx + cs2 * m_xy + ss * m_yy
+    for q in range(width):
+        total = 0.0
+        for k in range(_N_ACCEL):
+            total += vec[k, q] * vec[k, q]
+        rss = window[24, q] - total
+        rss = rss if (rss != rss) else max(rss, 0.0)
+        n = window[25, q]
+        rss = rss if n >= 11.0 else np.nan
+        s2 = _nan_max(rss / max(n - 11.0, 1.0), sigma_t2)
+        var_row[q] = correlation * s2 * var_row[q]
+        thr_row[q] = rss + 3.0 * pen * correlation * s2
+
+
 @numba.njit(forceinline=True, error_model="numpy")
 def _solve_row(
-    window, x, yp, c, s, correlation, sigma_t2, affine, test, time, pen, want_d, want_a, n_par,
-    d_row, var_row, limit_row, o0, o1, o2, o3, o4,
+    window, x, yp, c, s, correlation, sigma_t2, affine, test, time, accel, pen, want_d, want_a,
+    n_par, d_row, var_row, limit_row, scratch, o0, o1, o2, o3, o4,
 ):  # fmt: skip
     # Every window of one block row solved from its window sums ``window`` (n_m, W): D and its
     # stderr into o0, o1 and / or the offset a and its stderr into o2, o3, the count into o4
-    # (_fits_kernel's fits; d_row, var_row, limit_row scratch rows of W).
+    # (_fits_kernel's fits; d_row, var_row, limit_row scratch rows of W; ``scratch`` the
+    # accelerating flow's: (_N_PACKED + 2 _N_ACCEL + 3, W)).
     cc = c * c
     cs2 = 2.0 * c * s
     ss = s * s
     width = x.shape[0]
+    # The accelerating flow's fit (accel, with the affine across-flow and the time slopes):
+    # where its Akaike score is below the changing flow's fit's (8 parameters; its s^2 the
+    # reference), it is the answer, whatever the choice among the smaller fits below would be.
+    thr_row = scratch[_N_PACKED + 2 * _N_ACCEL + 2]
+    d11_row = scratch[_N_PACKED + 2 * _N_ACCEL]
+    var11_row = scratch[_N_PACKED + 2 * _N_ACCEL + 1]
+    if time and want_d and affine and accel:
+        _accelerating_row(
+            window, x, yp, c, s, correlation, sigma_t2, pen, scratch[:_N_PACKED],
+            scratch[_N_PACKED : _N_PACKED + _N_ACCEL],
+            scratch[_N_PACKED + _N_ACCEL : _N_PACKED + 2 * _N_ACCEL], d11_row, var11_row, thr_row,
+        )  # fmt: skip
+    else:
+        for q in range(width):
+            thr_row[q] = np.nan
     if time:
         # One loop per candidate set, with no branch inside (the loops vectorise).
         if want_d and affine:
@@ -688,15 +952,21 @@ def _solve_row(
                     best, unit, fit, (ca, cbx, cby, caa, cxx, cxy, cyy, crss, 4.0), pen
                 )
                 _, bx, by, _, m_xx, m_xy, m_yy, s2, n = _chosen_fit(fit, s2, 8.0, r[16], sigma_t2)
-                d_row[q] = c * bx + s * by
-                var_row[q] = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
+                d = c * bx + s * by
+                var_d = correlation * s2 * (cc * m_xx + cs2 * m_xy + ss * m_yy)
                 # The constant across-flow with the time slopes (6 parameters) wins
                 # where rss * unit + 6 pen <= the best before it, and < the 4's score
                 # where that won (strictly: the score less a relative 2^-52;
                 # np.nextafter does not vectorise): rss <= (bound - 6 pen) / unit.
                 below = best - abs(best) * 2.220446049250313e-16
                 bound = before if fit[8] != 4.0 else below
-                limit_row[q] = (bound - pen * 6.0) / unit
+                limit = (bound - pen * 6.0) / unit
+                # The accelerating flow's fit wins where the 8's rss exceeds its threshold
+                # (NaN: never); then no other candidate may (the limit -inf).
+                take = r[15] > thr_row[q]
+                d_row[q] = d11_row[q] if take else d
+                var_row[q] = var11_row[q] if take else var_d
+                limit_row[q] = -np.inf if take else limit
             for q in range(width):
                 r = _constant_pair(window, q, x[q], yp)
                 n = r[16]
@@ -805,6 +1075,7 @@ def _fits_kernel(
     affine,
     test,
     time,
+    accel,
     pen,
     want_d,
     want_a,
@@ -812,8 +1083,7 @@ def _fits_kernel(
     d_self,
     d_other,
     halves,
-    t_pairs,
-    tt_triples,
+    chains,
     out,
 ):
     # blocks (H, n_phi, N_BLOCK_SUMS, W) float64 in BLOCK_SUMS order; x (W,), y (H,) the block
@@ -829,8 +1099,8 @@ def _fits_kernel(
     # halves: blocks and other are two runs of frames (the halves of the window), n_out = 3:
     # the fits of both together (the whole window), of blocks, of other. Their window sums are
     # kept apart and the whole window's are formed from them, window by window (_combined_row
-    # on the moment images, the samples' times moved by d_self and d_other: t_pairs and
-    # tt_triples index the moment images), so the whole window costs its solve only.
+    # on the moment images, the samples' times moved by d_self and d_other: ``chains``,
+    # _MOMENT_CHAINS), so the whole window costs its solve only.
     # want_d / want_a: D and its stderr / the offset a and its stderr are written (n always);
     # each pair is its own loop over the row's windows: a loop writing more than three output
     # rows does not vectorise (measured: 47 ns a window against 14 for the affine solve).
@@ -840,7 +1110,8 @@ def _fits_kernel(
     # time: the time-slope terms too (40 moment images, _time_choice; p = 8 with the affine
     # across-flow, 6 with the constant one, the test's alternative).
     height, n_phi, _, width = blocks.shape
-    n_m = 40 if time else (26 if affine else 16)
+    # accel (with time): the accelerating flow's fit too (61 moment images, _accelerating_row).
+    n_m = (61 if accel else 40) if time else (26 if affine else 16)
     span = 2 * half + 1
     n_par = (8.0 if affine else 6.0) if time else (6.0 if affine else 4.0)
     n_runs = 2 if halves else 1
@@ -853,6 +1124,7 @@ def _fits_kernel(
     var_row = np.empty(width)
     limit_row = np.empty(width)
     windows = np.zeros((3 if halves else 1, n_m, width))
+    scratch = np.empty((_N_PACKED + 2 * _N_ACCEL + 3, width))
     for j in range(n_phi):
         c = cos_phi[j]
         s = sin_phi[j]
@@ -873,6 +1145,8 @@ def _fits_kernel(
                 _moment_rows(sums, x, y[r_in], v, affine or time, padded, half)
                 if time:
                     _time_moment_rows(sums, x, y[r_in], padded, half)
+                    if accel:
+                        _accel_moment_rows(sums, x, y[r_in], v, padded, half)
                 for m in range(n_m):
                     src = padded[m]
                     dst = slot[m]
@@ -888,16 +1162,14 @@ def _fits_kernel(
             if r < 0:
                 continue
             if halves:
-                _combined_row(
-                    windows[0], windows[1], d_self, d_other, time, t_pairs, tt_triples, windows[2]
-                )
+                _combined_row(windows[0], windows[1], d_self, d_other, time, chains, windows[2])
             yp = y[r]
             for k in range(n_out):
                 window = windows[(2, 0, 1)[k] if halves else 0]
                 _solve_row(
-                    window, x, yp, c, s, correlation, sigma_t2, affine, test, time, pen, want_d,
-                    want_a, n_par, d_row, var_row, limit_row, out[k, 0, j, r], out[k, 1, j, r],
-                    out[k, 2, j, r], out[k, 3, j, r], out[k, 4, j, r],
+                    window, x, yp, c, s, correlation, sigma_t2, affine, test, time, accel, pen,
+                    want_d, want_a, n_par, d_row, var_row, limit_row, scratch, out[k, 0, j, r],
+                    out[k, 1, j, r], out[k, 2, j, r], out[k, 3, j, r], out[k, 4, j, r],
                 )  # fmt: skip
 
 
@@ -923,23 +1195,28 @@ TIME_MOMENTS = (
     "t_value",
     "t_perp_value",
 )
-# The moment images that a move of the samples' times changes, as indices into AFFINE_MOMENTS +
-# TIME_MOMENTS: pairs (sum tau m, sum m) and triples (sum tau^2 m, sum tau m, sum m), as
-# divergence._accumulation's RECENTRE_PAIRS and RECENTRE_TRIPLES are for the block sums (the
+# The 21 moment images of the accelerating flow's terms, after TIME_MOMENTS
+# (_accel_moment_rows): the time-weighted sums the fit's 11 parameters need beyond the 8 of the
+# changing flow (divergence.detector, step 15).
+ACCEL_MOMENTS = (
+    *(f"t_w{m}" for m in ("xx", "xy", "yy")),
+    *(f"tt_w{m}" for m in ("x", "y", "xx", "xy", "yy")),
+    *(f"ttt_w{m}" for m in ("", "x", "y")),
+    "tttt_w",
+    *(f"t_cross{m}" for m in ("xx", "xy", "yy")),
+    *(f"tt_cross{m}" for m in ("x", "y")),
+    "ttt_cross",
+    *(f"t_value{m}" for m in ("x", "y")),
+    "tt_value",
+)
+# The moment images that a move of the samples' times changes, as chains into AFFINE_MOMENTS +
+# TIME_MOMENTS + ACCEL_MOMENTS (the power m of tau, then the indices of the same image weighted
+# by tau^m .. tau^0), as divergence._accumulation's RECENTRE_CHAINS are for the block sums (the
 # halves' fit, _fits_kernel).
-_MOMENTS = AFFINE_MOMENTS + TIME_MOMENTS
-_MOMENT_PAIRS = np.array(
-    [(i, _MOMENTS.index(n[2:])) for i, n in enumerate(_MOMENTS) if n.startswith("t_")],
-    dtype=np.int64,
-)
-_MOMENT_TRIPLES = np.array(
-    [
-        (i, _MOMENTS.index("t_" + n[3:]), _MOMENTS.index(n[3:]))
-        for i, n in enumerate(_MOMENTS)
-        if n.startswith("tt_")
-    ],
-    dtype=np.int64,
-)
+_MOMENTS = AFFINE_MOMENTS + TIME_MOMENTS + ACCEL_MOMENTS
+_MOMENT_CHAINS = _accumulation.recentre_chains(_MOMENTS)
+_N_TIME_MOMENTS = len(AFFINE_MOMENTS) + len(TIME_MOMENTS)
+_N_ACCEL_MOMENTS = len(_MOMENTS)
 
 
 def _check_window(window_px: int) -> None:
@@ -964,6 +1241,7 @@ def directional_fits(
     offset_variance: float = 0.0,
     solve_for: tuple[str, ...] = ("d", "a"),
     changing_flow: bool = False,
+    accelerating: bool = False,
     penalty: float = ACROSS_TEST_PENALTY,
     halves: tuple[np.ndarray, tuple[float, float]] | None = None,
 ) -> np.ndarray:
@@ -1023,6 +1301,11 @@ def directional_fits(
             f"changing_flow needs the block sums with the samples' times "
             f"({_accumulation.N_TIME_BLOCK_SUMS} sums), got {blocks.shape[2]}"
         )
+    if accelerating and not (changing_flow and affine_across):
+        raise ValueError(
+            "accelerating needs changing_flow and affine_across (its fit extends theirs), got "
+            f"changing_flow={changing_flow!r}, affine_across={affine_across!r}"
+        )
     if other is not None:
         other = np.ascontiguousarray(other, dtype=np.float64)
         if other.shape != blocks.shape:
@@ -1050,6 +1333,7 @@ def directional_fits(
         bool(affine_across),
         bool(across_test) and bool(affine_across),
         bool(changing_flow),
+        bool(accelerating),
         float(penalty),
         "d" in solve_for,
         "a" in solve_for,
@@ -1057,8 +1341,7 @@ def directional_fits(
         float(moves[0]),
         float(moves[1]),
         other is not None,
-        _MOMENT_PAIRS,
-        _MOMENT_TRIPLES,
+        _MOMENT_CHAINS,
         out,
     )
     return out[0] if other is None else out

@@ -486,9 +486,13 @@ class DetectorParams:
     # whole window's D where they disagree beyond their errors (D that changes during the
     # sequence; module docstring, step 14)
     halves_test: bool = True
+    # [-] with changing_flow, the fine fit may also let the projected flow bend in time and D
+    # change linearly over the frames (three more nuisance parameters: an approach accelerates;
+    # module docstring, step 15), where Akaike's rule says they pay
+    accelerating_flow: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("changing_flow", "halves_test"):
+        for name in ("changing_flow", "halves_test", "accelerating_flow"):
             if not isinstance(getattr(self, name), bool | np.bool_):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.drop_clipped, bool | np.bool_):
@@ -1152,6 +1156,11 @@ def _fit_directions(
         "changing_flow": blocks.shape[2] == _accumulation.N_TIME_BLOCK_SUMS,
         "penalty": penalty,
     }
+    # The accelerating flow's candidate (step 15): the fine fit's D only, with the affine
+    # across-flow and the time slopes.
+    options["accelerating"] = bool(
+        params.accelerating_flow and options["changing_flow"] and affine_across and "d" in solve_for
+    )
     common = (x, y, pooled_window, params.phis, model.correlation, model.sigma_t)
     if other is None:
         fits = (_fit.directional_fits(blocks, *common, **options),)

@@ -6,6 +6,8 @@ normal-equation solve per pixel from window sums, in float64, with no shortcut t
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from divergence import _fit
@@ -265,5 +267,99 @@ def windowed_fit_changing_flow(
             out["m_inv_xy"][r, c] = inv[1, 2]
             out["m_inv_yy"][r, c] = inv[2, 2]
             out["rss"][r, c] = max(q[r, c] - theta @ b, 0.0)
+    out["n"] = n
+    return out
+
+
+# The accelerating flow's fit (divergence.detector, step 15): each regressor as (the gradient it
+# multiplies, its power of tau, its position factors).
+ACCELERATING_REGRESSORS = (
+    ("e", 0, ""), ("e", 0, "x"), ("e", 0, "y"), ("e", 1, ""), ("e", 1, "x"), ("e", 1, "y"),
+    ("e", 2, ""), ("p", 0, ""), ("p", 0, "x"), ("p", 0, "y"), ("p", 1, ""),
+)  # fmt: skip
+_PRODUCT = {("e", "e"): "w", ("e", "p"): "cross", ("p", "p"): "perp_weight"}
+_RIGHT = {"e": "value", "p": "perp_value"}
+
+
+def windowed_fit_accelerating(
+    blocks: np.ndarray, x: np.ndarray, y: np.ndarray, window: int, offset_variance: float
+) -> dict[str, np.ndarray]:
+    """Per-window least squares of ``y_i = g_e,i (a + b . X_i + a_t tau_i + (b_t . X_i) tau_i +
+    a_tt tau_i^2) + g_p,i (c0 + c . X_i + c_t tau_i)`` (X_i = the sample's position - the
+    window's centre) from one direction's block sums ``blocks`` ``(H, N_TIME_BLOCK_SUMS, W)``
+    (:data:`divergence._accumulation.ALL_SUMS`, with the offset moments of the samples from
+    their block's centre, ``sum dx^2`` = ``offset_variance`` per sample), ``x`` ``(W,)``, ``y``
+    ``(H,)`` the block centres, a window of ``window`` blocks. Each entry of the 11 x 11 normal
+    matrix is the window sum of the product its two regressors name, the position factors
+    expanded about the window's centre; solved by ``np.linalg.solve`` window by window.
+    Returns ``bx``, ``by``, ``m_inv_xx``, ``m_inv_xy``, ``m_inv_yy``, ``rss``, ``n``."""
+    from divergence import _accumulation
+
+    index = {name: i for i, name in enumerate(_accumulation.ALL_SUMS)}
+    height, _, width = blocks.shape
+    bx_, by_ = np.meshgrid(x, y)
+
+    def block(name):
+        return blocks[:, index[name], :].astype(np.float64)
+
+    def raw(name, ax, ay):
+        # sum over a block's samples of A x^ax y^ay at the samples' own positions
+        s = block(name)
+        if (ax, ay) == (0, 0):
+            return s
+        if (ax, ay) == (1, 0):
+            return s * bx_ + block(name + "_dx")
+        if (ax, ay) == (0, 1):
+            return s * by_ + block(name + "_dy")
+        if (ax, ay) == (2, 0):
+            return s * (bx_ * bx_ + offset_variance) + 2.0 * bx_ * block(name + "_dx")
+        if (ax, ay) == (0, 2):
+            return s * (by_ * by_ + offset_variance) + 2.0 * by_ * block(name + "_dy")
+        return (
+            s * bx_ * by_ + bx_ * block(name + "_dy") + by_ * block(name + "_dx")
+            + block(name + "_dxdy")
+        )  # fmt: skip
+
+    def centred(name, factors):
+        # window sums of A (x - x_p)^ax (y - y_p)^ay
+        ax, ay = factors.count("x"), factors.count("y")
+        sums = {
+            (i, j): _fit.box_sum(raw(name, i, j), window)
+            for i in range(ax + 1)
+            for j in range(ay + 1)
+        }
+        total = np.zeros((height, width))
+        for (i, j), value in sums.items():
+            coefficient = math.comb(ax, i) * math.comb(ay, j)
+            total += coefficient * (-bx_) ** (ax - i) * (-by_) ** (ay - j) * value
+        return total
+
+    def named(m, base):
+        return ("t" * m + "_" + base) if m else base
+
+    p = len(ACCELERATING_REGRESSORS)
+    mat = np.empty((height, width, p, p))
+    rhs = np.empty((height, width, p))
+    for i, (gi, mi, fi) in enumerate(ACCELERATING_REGRESSORS):
+        rhs[..., i] = centred(named(mi, _RIGHT[gi]), fi)
+        for k, (gk, mk, fk) in enumerate(ACCELERATING_REGRESSORS):
+            product = _PRODUCT[tuple(sorted((gi, gk)))]
+            mat[..., i, k] = centred(named(mi + mk, product), fi + fk)
+    q = _fit.box_sum(block("square"), window)
+    n = _fit.box_sum(block("n"), window)
+    out = {k: np.full((height, width), np.nan) for k in ("bx", "by", "m_inv_xx", "m_inv_xy",
+                                                         "m_inv_yy", "rss")}  # fmt: skip
+    for r in range(height):
+        for c in range(width):
+            m = mat[r, c]
+            if n[r, c] < p or not np.isfinite(m).all() or np.linalg.cond(m) > 1e12:
+                continue
+            theta = np.linalg.solve(m, rhs[r, c])
+            inv = np.linalg.inv(m)
+            out["bx"][r, c], out["by"][r, c] = theta[1], theta[2]
+            out["m_inv_xx"][r, c] = inv[1, 1]
+            out["m_inv_xy"][r, c] = inv[1, 2]
+            out["m_inv_yy"][r, c] = inv[2, 2]
+            out["rss"][r, c] = max(q[r, c] - theta @ rhs[r, c], 0.0)
     out["n"] = n
     return out

@@ -551,8 +551,9 @@ def test_changing_flow_terms_keep_an_approach_s_standard_errors_honest(tex, dept
     # while the texture moves across the window, and a fit with one flow per window for all
     # frames reads the growth in time as a slope in space. With the time slopes (the changing
     # flow's terms, step 13) the errors are within their standard errors as the targets ask;
-    # without them they are not (step 14, the halves' test, off: it alone would take the
-    # coverage back to about 0.99). Truth: the plain mean of D over the central frames.
+    # without them they are not (step 14, the halves' test, and step 15, the accelerating
+    # flow's terms, off: either alone would take the coverage back to about 0.99). Truth: the
+    # plain mean of D over the central frames.
     frames = syn.render(
         syn.approach_homographies(K, N_FRAMES, SPEED, depth_m), tex, WIDTH, HEIGHT, OFFSET
     )
@@ -560,9 +561,14 @@ def test_changing_flow_terms_keep_an_approach_s_standard_errors_honest(tex, dept
     noisy = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
     truth = np.mean([SPEED / (depth_m - k * SPEED) for k in central_frames(N_FRAMES)])
     coverage = {}
-    for changing, halves in ((False, False), (True, False), ("default", True)):
-        params = DetectorParams(noise_sigma_grey=float(np.sqrt(1.0 + 1.0 / 12.0)),
-                                changing_flow=bool(changing), halves_test=halves)  # fmt: skip
+    configurations = {
+        False: {"changing_flow": False, "halves_test": False},
+        True: {"halves_test": False, "accelerating_flow": False},
+        "accelerating": {"halves_test": False},
+        "default": {},
+    }
+    for changing, options in configurations.items():
+        params = DetectorParams(noise_sigma_grey=float(np.sqrt(1.0 + 1.0 / 12.0)), **options)
         det = detect(noisy, K, speed_m_per_frame=SPEED, params=params)
         inside = det.informative[:, INTERIOR[0], INTERIOR[1]]
         assert inside.mean() > 0.95
@@ -581,9 +587,12 @@ def test_changing_flow_terms_keep_an_approach_s_standard_errors_honest(tex, dept
         # Nearer, D changes by a fifth over the frames: the whole window's D leans to the frames
         # where the texture has most information (step 14), within 2 stderr too rarely.
         assert coverage[True][2] < 0.95
-    # The defaults, the halves' test with the changing flow's terms: both targets at both depths.
-    assert coverage["default"][3] >= 0.99
-    assert coverage["default"][2] >= 0.95
+    # D's time slope and the flow's bend in time (the accelerating flow's terms, step 15) take
+    # the change of D itself into the fit: both targets at both depths without the halves' test,
+    # and with it (the defaults).
+    for name in ("accelerating", "default"):
+        assert coverage[name][3] >= 0.99
+        assert coverage[name][2] >= 0.95
 
 
 def test_first_fine_offsets_further_from_the_shift_than_the_residual_motion_are_dropped():

@@ -183,7 +183,11 @@ def test_where_d_is_constant_the_whole_window_and_the_halves_mean_differ_by_nois
     g2 = 0.25 * (first["d_se"] ** 2 + second["d_se"] ** 2) - whole["d_se"] ** 2
     # Rarely the halves claim more precision than the whole window (their fits chose smaller
     # models, or their residual variance is smaller): g^2 <= 0, and the blend keeps W's stderr.
-    assert both.sum() > 5_000 and np.mean(g2[both] > 0) > 0.99
+    # (Since the accelerating flow's fit (step 15) the whole window has a larger candidate, that
+    # Akaike's rule takes by chance in about a tenth of the windows where nothing accelerates,
+    # P(chi^2_3 > 6) = 0.11, and the halves choose apart: 1.6-2.8 % of the pixels here, against
+    # under 1 % before.)
+    assert both.sum() > 5_000 and np.mean(g2[both] > 0) > 0.95
     use = both & (g2 > 0)
     h = np.abs(whole["d"] - mean)[use] / np.sqrt(g2[use])
     print(f"share of |W - A| / g within 2: {np.mean(h <= 2):.4f}, within 3: {np.mean(h <= 3):.4f}")
@@ -200,21 +204,25 @@ def test_an_approach_whose_d_grows_by_a_tenth_over_the_frames_gets_honest_stderr
     texture, noise_grey, model
 ):
     # Approached at 0.01 / frame, D grows by a tenth over the 20 central frames. The whole
-    # window's D alone misses the targets (within 3 stderr 0.91 and 0.99 in the full grid's
-    # cells); blended with the halves' mean it meets them. Seeded, as the calibration subsets.
+    # window's D with one D for all frames misses the targets (within 3 stderr 0.91 and 0.99 in
+    # the full grid's cells); blended with the halves' mean it meets them, and so does the
+    # accelerating flow's fit (step 15: D's time slope in the fit), alone or with the blend (the
+    # defaults). Seeded, as the calibration subsets.
     motion = cal.Motion("approach", 0.01)
     seq = cal.make_sequence(texture, motion, SETTINGS, PHIS)
     results = {}
-    for halves in (False, True):
-        params = replace(DetectorParams(), halves_test=halves)
-        results[halves], _ = cal.run_cell(
+    for halves, accelerating in ((False, False), (True, False), (False, True), (True, True)):
+        params = replace(DetectorParams(), halves_test=halves, accelerating_flow=accelerating)
+        results[halves, accelerating], _ = cal.run_cell(
             seq, motion, noise_grey, SETTINGS, noise_model=model, params=params, noise_seed=7
         )
-    assert results[False]["coverage_3"] < 0.99
-    assert results[True]["coverage_3"] >= 0.99
-    assert results[True]["coverage_2"] >= 0.95
-    assert results[True]["informative_fraction"] >= results[False]["informative_fraction"] - 0.02
-    assert results[True]["median_rel_error"] <= 0.05
+    alone = results[False, False]
+    assert alone["coverage_3"] < 0.99
+    for key in ((True, False), (False, True), (True, True)):
+        assert results[key]["coverage_3"] >= 0.99
+        assert results[key]["coverage_2"] >= 0.95
+        assert results[key]["informative_fraction"] >= alone["informative_fraction"] - 0.02
+        assert results[key]["median_rel_error"] <= 0.05
 
 
 def test_detect_reports_whether_the_halves_test_ran():
