@@ -13,8 +13,8 @@ docs/detector.md): the derivative-of-Gaussian gradients and the 5-frame temporal
 and the block offset moments (4), the window-affine across-flow (5), the errors-in-variables
 correction (6), the photometric normalisation (7), the smoothing / motion commutator (8), the
 selection by the neighbouring frames' gradient (9), the flow from a first fine pass (10), the
-camera pixel's blur (11), the clipped samples dropped (12) and the changing flow's terms (13). A
-measurement "X -> Y" is an
+camera pixel's blur (11), the clipped samples dropped (12), the changing flow's terms (13), the
+halves' test (14) and the accelerating flow's terms (15). A measurement "X -> Y" is an
 ablation: the detector without the refinement named, then with it, on the sequences named,
 unless the step says otherwise (an exact flow in place of an estimated one, say); the
 calibration study measures them
@@ -310,6 +310,41 @@ calibration study measures them
    sets of window sums (the whole window's formed from the halves', in the same pass:
    :func:`divergence._fit.directional_fits` with ``halves``; docs/detector.md, speed). With
    ``halves_test=False`` the detector is the one before this step, bit for bit.
+15. The accelerating flow's terms (``accelerating_flow``, default on; with ``changing_flow``).
+   On an approach at speed V to a surface at depth Z(tau) = Z_mid - V tau, D(tau) = D_0 / (1 -
+   D_0 tau) = D_0 (1 + D_0 tau + D_0^2 tau^2 + ..), and the flow at X from the window's centre p
+   is D(tau) (p + X - x_c) (x_c the focus of expansion), so its projection is, to second order
+   in tau, ``f = a + b . X + a_t tau + (b_t . X) tau + a_tt tau^2``: D itself has a time slope
+   (``b_t = D_0 b``) and the flow at p bends (``a_tt = D_0 a_t``). Step 13 holds b constant over
+   the frames, so its D is a mean of D(tau) weighted by where the texture carries information in
+   each frame (the bias step 14 blends away), and the bend is read partly as a slope. So the fine
+   fit may add b_tx, b_ty and a_tt, three more nuisance parameters (11 in all, with the affine
+   across-flow and step 13's time slopes); D = b . e is then D at the window's middle whatever
+   the weights, for a D that changes linearly. The accumulation sums ``g_e^2`` times tau^3 and
+   tau^4, ``g_e g_p`` times tau^3, ``g_e y`` and the count times tau^2 (by summation by parts, as
+   in step 13) and the offset moments these terms need: 15 more block sums (49 in all); the fit
+   takes 21 more moment images (61) and solves the 11 x 11 normal equations by a Cholesky
+   factor ``M = U^T U`` with the slope last, so that with ``z = U^-T r`` the residual is
+   ``sum y^2 - |z|^2``, the slope ``U_22^-1 (z_9, z_10)`` and its block of ``M^-1`` is
+   ``(U_22^T U_22)^-1`` (U_22 the trailing 2 x 2 of U); a pivot at most 1e-9 of its diagonal
+   entry (a regressor nearly a combination of the others) leaves the window to step 13's fits.
+   Akaike's rule decides, against step 13's largest fit (8 parameters), with the 11-parameter
+   fit's s^2: it is the answer where ``rss_8 - rss_11 > 3 x 2 C s^2``; elsewhere the choice of
+   step 13 stands. Measured (the terms without -> with, calibration study, 0.5 grey levels, the
+   noise given; the terms are the expansion's, nothing was fitted; a numpy prototype on the
+   same sums, always the largest fit, showed that both are needed: on the wall approached at
+   0.01 / frame D's time slope alone 0.978 -> 0.978 with the halves' test and 0.911 -> 0.973
+   without it, with the bend too 0.986 and 0.988): the wall
+   approached at 0.01 / frame within 3 stderr 0.977 -> 0.984 (1 grey level 0.987 -> 0.994),
+   the portrait 0.981 -> 0.986 (1 grey level 0.989 -> 0.993), brick 0.988 -> 0.993; the
+   tests' exact approach to a plane at 0.35 m (1 grey level, without the halves' test) within 2
+   stderr 0.932 -> 0.995. Full calibration grid (seed 0): cells missing a target 20 -> 10 of
+   816, none new; the informative fraction at most 1.9 points lower in any cell (stone and the
+   wall translating at 1.5 px / frame; median 0.06), coverage within 3 stderr at most 0.003
+   lower. Where nothing accelerates Akaike's rule takes the terms by chance in about a tenth of
+   the windows (``P(chi^2_3 > 6) = 0.11``), each time with the larger fit's stderr. Cost:
+   docs/detector.md, speed. With ``accelerating_flow=False`` the detector is the one before this
+   step, bit for bit.
 
 Error model and the a-priori thresholds
 ---------------------------------------
