@@ -742,21 +742,96 @@ for _i in range(_N_ACCEL):
 _N_PACKED = _N_ACCEL * (_N_ACCEL + 1) // 2
 
 
+# The accelerating fit's normal matrix and right-hand side from the 61 window sums: every entry
+# is a window sum centred on the window, sum A (x - x_p)^i (y - y_p)^j (i + j <= 2), of one
+# product A (its images in _MOMENTS: A, A x, A y, A x^2, A x y, A y^2 as far as it needs).
+_CENTRED = {}
+for _name, _images in (
+    ("e", (0, 1, 2, 3, 4, 5)), ("f", (6, 7, 8)), ("k", (9, 10, 11, 12, 13, 14)),
+    ("p", (15, 16, 17, 18, 19, 20)), ("h", (21, 22, 23)), ("t1", (26, 27, 28, 40, 41, 42)),
+    ("u1", (29, 30, 31, 52, 53, 54)), ("v1", (32, 33, 34)), ("t2", (35, 43, 44, 45, 46, 47)),
+    ("u2", (36, 55, 56)), ("v2", (37,)), ("ft", (38, 58, 59)), ("ht", (39,)),
+    ("t3", (48, 49, 50)), ("t4", (51,)), ("u3", (57,)), ("ftt", (60,)),
+):  # fmt: skip
+    # kind: 0 the sum itself, 1 and 2 the first moments in x and y, 3, 4, 5 the second (xx,
+    # xy, yy), each with the images it reads (-1: none).
+    i = _images
+    _CENTRED[_name] = (0, i[0], -1, -1, -1)
+    if len(i) >= 3:
+        _CENTRED[_name + "x"] = (1, i[0], i[1], -1, -1)
+        _CENTRED[_name + "y"] = (2, i[0], i[2], -1, -1)
+    if len(i) == 6:
+        _CENTRED[_name + "xx"] = (3, i[0], i[1], i[3], -1)
+        _CENTRED[_name + "xy"] = (4, i[0], i[1], i[2], i[4])
+        _CENTRED[_name + "yy"] = (5, i[0], i[2], i[5], -1)
+_ACCEL_ROWS = (
+    ("e", "t1", "t2", "t1x", "t1y", "k", "kx", "ky", "u1", "ex", "ey"),
+    ("t2", "t3", "t2x", "t2y", "u1", "u1x", "u1y", "u2", "t1x", "t1y"),
+    ("t4", "t3x", "t3y", "u2", "u2x", "u2y", "u3", "t2x", "t2y"),
+    ("t2xx", "t2xy", "u1x", "u1xx", "u1xy", "u2x", "t1xx", "t1xy"),
+    ("t2yy", "u1y", "u1xy", "u1yy", "u2y", "t1xy", "t1yy"),
+    ("p", "px", "py", "v1", "kx", "ky"),
+    ("pxx", "pxy", "v1x", "kxx", "kxy"),
+    ("pyy", "v1y", "kxy", "kyy"),
+    ("v2", "u1x", "u1y"),
+    ("exx", "exy"),
+    ("eyy",),
+)
+_ACCEL_RHS = ("f", "ft", "ftt", "ftx", "fty", "h", "hx", "hy", "ht", "fx", "fy")
+# Per row of the scratch (the packed upper triangle, then the right-hand side): its kind and
+# images.
+_ACCEL_BUILD = np.array(
+    [_CENTRED[name] for row in _ACCEL_ROWS for name in row] + [_CENTRED[n] for n in _ACCEL_RHS],
+    dtype=np.int64,
+)
+
+
 @numba.njit(forceinline=True, error_model="numpy")
-def _put(mat, q, i, values):
-    # Row i of the packed upper triangle of window q: entries (i, i), (i, i + 1), ...
-    base = _ACCEL_PACKED[i, i]
-    for k in range(len(values)):
-        mat[base + k, q] = values[k]
+def _accel_build(window, x, yp, build):
+    # build (_N_PACKED + _N_ACCEL, W): the normal matrix's packed upper triangle and the
+    # right-hand side of every window of the row, one loop per entry (the loops vectorise).
+    width = x.shape[0]
+    for r in range(_ACCEL_BUILD.shape[0]):
+        kind = _ACCEL_BUILD[r, 0]
+        d = build[r]
+        s0 = window[_ACCEL_BUILD[r, 1]]
+        if kind == 0:
+            for q in range(width):
+                d[q] = s0[q]
+        elif kind == 1:
+            s1 = window[_ACCEL_BUILD[r, 2]]
+            for q in range(width):
+                d[q] = s1[q] - x[q] * s0[q]
+        elif kind == 2:
+            s1 = window[_ACCEL_BUILD[r, 2]]
+            for q in range(width):
+                d[q] = s1[q] - yp * s0[q]
+        elif kind == 3:
+            sx = window[_ACCEL_BUILD[r, 2]]
+            sxx = window[_ACCEL_BUILD[r, 3]]
+            for q in range(width):
+                d[q] = sxx[q] - 2.0 * x[q] * sx[q] + x[q] * x[q] * s0[q]
+        elif kind == 4:
+            sx = window[_ACCEL_BUILD[r, 2]]
+            sy = window[_ACCEL_BUILD[r, 3]]
+            sxy = window[_ACCEL_BUILD[r, 4]]
+            for q in range(width):
+                d[q] = sxy[q] - x[q] * sy[q] - yp * sx[q] + x[q] * yp * s0[q]
+        else:
+            sy = window[_ACCEL_BUILD[r, 2]]
+            syy = window[_ACCEL_BUILD[r, 3]]
+            for q in range(width):
+                d[q] = syy[q] - 2.0 * yp * sy[q] + yp * yp * s0[q]
 
 
 @numba.njit(nogil=True, error_model="numpy")
-def _accelerating_row(window, x, yp, c, s, correlation, sigma_t2, pen, mat, vec, diag, d_row,
+def _accelerating_row(window, x, yp, c, s, correlation, sigma_t2, pen, build, diag, d_row,
                       var_row, thr_row):  # fmt: skip
     # Every window of one block row: the accelerating flow's fit from its 61 window sums (the
     # moment images of AFFINE_MOMENTS, TIME_MOMENTS, ACCEL_MOMENTS), by a Cholesky factor
     # M = U^T U of its 11 x 11 normal matrix, vectorised over the row's windows (each loop
-    # writes one row of the scratch ``mat`` (66, W), ``vec`` (11, W), ``diag`` (11, W)). With
+    # writes one row of the scratch ``build`` (77, W): the packed upper triangle of M, 66 rows,
+    # then the right-hand side r, 11; and ``diag`` (11, W)). With
     # z = U^-T r: rss = sum y^2 - |z|^2, and as (bx, by) come last, their block of M^-1 is
     # (U_22^T U_22)^-1 and their values U_22^-1 (z_9, z_10) (U_22 the trailing 2 x 2 of U).
     # Writes D = c bx + s by, its variance C s^2 e^T (M^-1)_bb e (s^2 = max(rss / max(n - 11,
@@ -764,80 +839,17 @@ def _accelerating_row(window, x, yp, c, s, correlation, sigma_t2, pen, mat, vec,
     # parameters) must exceed for this fit to win by Akaike's rule, rss + 3 pen C s^2 (NaN:
     # singular, or fewer than 11 samples).
     width = x.shape[0]
-    for q in range(width):
-        w = window
-        xp = x[q]
-        e00, e10, e01, e20, e11, e02 = _centred(
-            w[0, q], w[1, q], w[2, q], w[3, q], w[4, q], w[5, q], xp, yp
-        )
-        f0 = w[6, q]
-        f1 = w[7, q] - xp * f0
-        f2 = w[8, q] - yp * f0
-        k00, k10, k01, k20, k11, k02 = _centred(
-            w[9, q], w[10, q], w[11, q], w[12, q], w[13, q], w[14, q], xp, yp
-        )
-        p00, p10, p01, p20, p11, p02 = _centred(
-            w[15, q], w[16, q], w[17, q], w[18, q], w[19, q], w[20, q], xp, yp
-        )
-        h0 = w[21, q]
-        h1 = w[22, q] - xp * h0
-        h2 = w[23, q] - yp * h0
-        t10, t1x, t1y, t1xx, t1xy, t1yy = _centred(
-            w[26, q], w[27, q], w[28, q], w[40, q], w[41, q], w[42, q], xp, yp
-        )
-        u10, u1x, u1y, u1xx, u1xy, u1yy = _centred(
-            w[29, q], w[30, q], w[31, q], w[52, q], w[53, q], w[54, q], xp, yp
-        )
-        v10 = w[32, q]
-        v1x = w[33, q] - xp * v10
-        v1y = w[34, q] - yp * v10
-        t20, t2x, t2y, t2xx, t2xy, t2yy = _centred(
-            w[35, q], w[43, q], w[44, q], w[45, q], w[46, q], w[47, q], xp, yp
-        )
-        u20 = w[36, q]
-        u2x = w[55, q] - xp * u20
-        u2y = w[56, q] - yp * u20
-        v2 = w[37, q]
-        ft0 = w[38, q]
-        ftx = w[58, q] - xp * ft0
-        fty = w[59, q] - yp * ft0
-        ht = w[39, q]
-        t30 = w[48, q]
-        t3x = w[49, q] - xp * t30
-        t3y = w[50, q] - yp * t30
-        t4 = w[51, q]
-        u3 = w[57, q]
-        ftt = w[60, q]
-        _put(mat, q, 0, (e00, t10, t20, t1x, t1y, k00, k10, k01, u10, e10, e01))
-        _put(mat, q, 1, (t20, t30, t2x, t2y, u10, u1x, u1y, u20, t1x, t1y))
-        _put(mat, q, 2, (t4, t3x, t3y, u20, u2x, u2y, u3, t2x, t2y))
-        _put(mat, q, 3, (t2xx, t2xy, u1x, u1xx, u1xy, u2x, t1xx, t1xy))
-        _put(mat, q, 4, (t2yy, u1y, u1xy, u1yy, u2y, t1xy, t1yy))
-        _put(mat, q, 5, (p00, p10, p01, v10, k10, k01))
-        _put(mat, q, 6, (p20, p11, v1x, k20, k11))
-        _put(mat, q, 7, (p02, v1y, k11, k02))
-        _put(mat, q, 8, (v2, u1x, u1y))
-        _put(mat, q, 9, (e20, e11))
-        _put(mat, q, 10, (e02,))
-        vec[0, q] = f0
-        vec[1, q] = ft0
-        vec[2, q] = ftt
-        vec[3, q] = ftx
-        vec[4, q] = fty
-        vec[5, q] = h0
-        vec[6, q] = h1
-        vec[7, q] = h2
-        vec[8, q] = ht
-        vec[9, q] = f1
-        vec[10, q] = f2
+    _accel_build(window, x, yp, build)
+    mat = build[:_N_PACKED]
+    vec = build[_N_PACKED:]
     for i in range(_N_ACCEL):
         src = mat[_ACCEL_PACKED[i, i]]
         dst = diag[i]
         for q in range(width):
             dst[q] = src[q]
-    # U row by row: U_kl = (M_kl - sum_{j < k} U_jk U_jl) / U_kk, U_kk = sqrt(pivot); a pivot
-    # at most 1e-9 of M_kk (the regressor nearly a combination of those before it) or a window
-    # with fewer than 11 samples makes the window NaN.
+    # U row by row: U_kl = (M_kl - sum_{j < k} U_jk U_jl) / U_kk, U_kk = sqrt(pivot); a
+    # pivot at most 1e-9 of M_kk (the regressor nearly a combination of those before it)
+    # makes the window NaN.
     for k in range(_N_ACCEL):
         for j in range(k):
             ujk = mat[_ACCEL_PACKED[j, k]]
@@ -846,15 +858,18 @@ def _accelerating_row(window, x, yp, c, s, correlation, sigma_t2, pen, mat, vec,
                 dst = mat[_ACCEL_PACKED[k, l]]
                 for q in range(width):
                     dst[q] -= ujk[q] * ujl[q]
+        # diag[k] then holds 1 / U_kk (multiplied by, not divided by, below).
         pivot = mat[_ACCEL_PACKED[k, k]]
         dk = diag[k]
         for q in range(width):
             ok = (pivot[q] > 1e-9 * dk[q]) & (dk[q] > 0.0)
-            pivot[q] = np.sqrt(pivot[q]) if ok else np.nan
+            root = np.sqrt(pivot[q])
+            pivot[q] = root if ok else np.nan
+            dk[q] = 1.0 / root if ok else np.nan
         for l in range(k + 1, _N_ACCEL):
             dst = mat[_ACCEL_PACKED[k, l]]
             for q in range(width):
-                dst[q] = dst[q] / pivot[q]
+                dst[q] = dst[q] * dk[q]
     # z = U^-T r, in place in vec.
     for k in range(_N_ACCEL):
         zk = vec[k]
@@ -863,24 +878,24 @@ def _accelerating_row(window, x, yp, c, s, correlation, sigma_t2, pen, mat, vec,
             zj = vec[j]
             for q in range(width):
                 zk[q] -= ujk[q] * zj[q]
-        pivot = mat[_ACCEL_PACKED[k, k]]
+        dk = diag[k]
         for q in range(width):
-            zk[q] = zk[q] / pivot[q]
+            zk[q] = zk[q] * dk[q]
     cc = c * c
     cs2 = 2.0 * c * s
     ss = s * s
-    u99 = mat[_ACCEL_PACKED[9, 9]]
+    i99 = diag[9]
     u9t = mat[_ACCEL_PACKED[9, 10]]
-    utt = mat[_ACCEL_PACKED[10, 10]]
+    itt = diag[10]
     z9 = vec[9]
     z10 = vec[10]
     for q in range(width):
-        by = z10[q] / utt[q]
-        bx = (z9[q] - u9t[q] * by) / u99[q]
-        m_yy = 1.0 / (utt[q] * utt[q])
-        cross = u9t[q] / (u99[q] * utt[q])
-        m_xy = -cross / utt[q]
-        m_xx = 1.0 / (u99[q] * u99[q]) + cross * cross
+        by = z10[q] * itt[q]
+        bx = (z9[q] - u9t[q] * by) * i99[q]
+        m_yy = itt[q] * itt[q]
+        cross = u9t[q] * i99[q] * itt[q]
+        m_xy = -cross * itt[q]
+        m_xx = i99[q] * i99[q] + cross * cross
         d_row[q] = c * bx + s * by
         var_row[q] = cc * m_xx + cs2 * m_xy + ss * m_yy
     for q in range(width):
@@ -917,8 +932,7 @@ def _solve_row(
     var11_row = scratch[_N_PACKED + 2 * _N_ACCEL + 1]
     if time and want_d and affine and accel:
         _accelerating_row(
-            window, x, yp, c, s, correlation, sigma_t2, pen, scratch[:_N_PACKED],
-            scratch[_N_PACKED : _N_PACKED + _N_ACCEL],
+            window, x, yp, c, s, correlation, sigma_t2, pen, scratch[: _N_PACKED + _N_ACCEL],
             scratch[_N_PACKED + _N_ACCEL : _N_PACKED + 2 * _N_ACCEL], d11_row, var11_row, thr_row,
         )  # fmt: skip
     else:
