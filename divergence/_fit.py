@@ -1122,9 +1122,10 @@ def _fits_kernel(
     # they lower the residual by more than ACROSS_TEST_PENALTY C s^2; elsewhere the constant
     # across-flow fit of the same window sums (a subset of the affine fit's) is the answer.
     # time: the time-slope terms too (40 moment images, _time_choice; p = 8 with the affine
-    # across-flow, 6 with the constant one, the test's alternative).
+    # across-flow, 6 with the constant one, the test's alternative). accel (with time and the
+    # affine across-flow, D only): the accelerating flow's fit too (61 moment images,
+    # _accelerating_row; p = 11), chosen against the 8 by Akaike's rule.
     height, n_phi, _, width = blocks.shape
-    # accel (with time): the accelerating flow's fit too (61 moment images, _accelerating_row).
     n_m = (61 if accel else 40) if time else (26 if affine else 16)
     span = 2 * half + 1
     n_par = (8.0 if affine else 6.0) if time else (6.0 if affine else 4.0)
@@ -1291,6 +1292,12 @@ def directional_fits(
     the constant one too where ``across_test`` (only the constant one without
     ``affine_across``); the chosen fit's own s^2 then gives its standard error. (With
     ``penalty`` = -1e300 the largest candidate always wins: each fit alone, for tests.)
+    ``accelerating`` (with ``changing_flow`` and ``affine_across``; D only): the accelerating
+    flow's fit too, ``y = g_e (a + b . X + a_t tau + (b_t . X) tau + a_tt tau^2) + g_p (c0 + c .
+    X + c_t tau)`` (11 parameters; ``blocks`` hold every sum of ALL_SUMS, the powers of tau to 4;
+    the oracle is ``windowed_fit_accelerating`` of tests/_fit_oracles.py), the answer where its
+    score is below the 8-parameter fit's with its own s^2 (``rss_8 - rss_11 > 3 penalty C s^2``);
+    elsewhere the choice above. (With ``penalty`` = 1e300 it never wins: the fits without it.)
     ``halves`` = ``(second, moves)``: ``blocks`` and ``second`` are the block sums of two runs of
     frames (the halves of a window, each with its samples' times from its own middle), ``moves``
     = (d_blocks, d_second) how far each run's times move to be measured from the middle of both
