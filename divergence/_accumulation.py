@@ -5,8 +5,9 @@ integer shift and the flow of the coarse-to-fine step and the sampling region, a
 direction bin, over the frames and over ``pool x pool`` pixel blocks, the products named in
 :data:`BLOCK_SUMS`: the seven sums the fit needs (``g_e^2, g_e y, y^2, n, g_e g_p, g_p^2, g_p y``)
 and, with pool 2 or 4, the moments of the samples' offsets from their block's centre; given the
-samples' times (``tau``), also the products weighted by tau and tau^2 that the changing flow's
-terms need (:data:`TIME_SUMS`; :func:`recentre_times` moves their origin). The work is
+samples' times (``tau``), also the products weighted by the powers of tau that the changing and
+the accelerating flow's terms need, tau to tau^4 (:data:`TIME_SUMS`; :func:`recentre_times` moves
+their origin). The work is
 one fused Numba pass (single-threaded, compiled on first use and cached on disk), float32 over one
 pixel's frames and float64 over the block; tests/test_detector_fast.py checks it against the same
 sums computed pixel by pixel in numpy. The fit of these sums is :mod:`divergence._fit`."""

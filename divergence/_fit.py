@@ -1230,8 +1230,6 @@ ACCEL_MOMENTS = (
 # halves' fit, _fits_kernel).
 _MOMENTS = AFFINE_MOMENTS + TIME_MOMENTS + ACCEL_MOMENTS
 _MOMENT_CHAINS = _accumulation.recentre_chains(_MOMENTS)
-_N_TIME_MOMENTS = len(AFFINE_MOMENTS) + len(TIME_MOMENTS)
-_N_ACCEL_MOMENTS = len(_MOMENTS)
 
 
 def _check_window(window_px: int) -> None:
