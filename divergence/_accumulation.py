@@ -90,21 +90,21 @@ N_TIME_BLOCK_SUMS = len(ALL_SUMS)
 # terms only).
 _ROW_SUMS = (
     "w", "value", "square", "n", "cross", "perp_weight", "perp_value",
-    "t_w", "t_value", "t_cross", "t_perp_weight", "t_perp_value", None,
-    "tt_w", "tt_cross", "tt_perp_weight", "tt_value", "ttt_w", "tttt_w", "ttt_cross", None,
+    "t_w", "t_value", "t_cross", "t_perp_weight", "t_perp_value", "t_n",
+    "tt_w", "tt_cross", "tt_perp_weight", "tt_value", "ttt_w", "tttt_w", "ttt_cross", "tt_n",
 )  # fmt: skip
 
 
-def _index(name: str | None) -> int:
+def _index(name: str) -> int:
     return ALL_SUMS.index(name) if name in ALL_SUMS else -1
 
 
-# Per row buffer: its index in ALL_SUMS (-1: none), and those of its offset moments dx, dy and
-# dx dy (-1 where it has none).
+# Per row buffer: its index in ALL_SUMS (-1: none, the counts weighted by tau), and those of its
+# offset moments dx, dy and dx dy (-1 where it has none).
 _OUT_INDEX = np.array([_index(n) for n in _ROW_SUMS], dtype=np.int64)
-_DX_INDEX = np.array([_index(n and n + "_dx") for n in _ROW_SUMS], dtype=np.int64)
-_DY_INDEX = np.array([_index(n and n + "_dy") for n in _ROW_SUMS], dtype=np.int64)
-_DXDY_INDEX = np.array([_index(n and n + "_dxdy") for n in _ROW_SUMS], dtype=np.int64)
+_DX_INDEX = np.array([_index(n + "_dx") for n in _ROW_SUMS], dtype=np.int64)
+_DY_INDEX = np.array([_index(n + "_dy") for n in _ROW_SUMS], dtype=np.int64)
+_DXDY_INDEX = np.array([_index(n + "_dxdy") for n in _ROW_SUMS], dtype=np.int64)
 
 
 def offset_variance(pool: int) -> float:
@@ -226,9 +226,9 @@ def _accumulate_blocks_kernel(
     )
     rows = acc + tacc
     n_rows = 21 if use_time else 7
-    # The plain buffer each time buffer weights, and by which power of tau.
-    t_source = (0, 1, 4, 5, 6, 3, 0, 4, 5, 1, 0, 0, 4, 3)
-    t_power = (1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 3, 4, 3, 2)
+    # The plain buffer each time buffer weights, and by which power of tau (_T_SOURCE, _T_POWER).
+    t_source = _T_SOURCE
+    t_power = _T_POWER
     alpha = np.empty((n_phi, width), dtype=f32)
     beta = np.empty((n_phi, width), dtype=f32)
     v = np.empty((n_phi, width), dtype=f32)
@@ -670,19 +670,17 @@ def _accumulate_blocks_kernel(
                 for x in range(width):
                     r[x] -= eiv * cnt[x] * be[x]
                 if use_time:
-                    # The same terms weighted by the samples' times: count -> sum tau.
+                    # The same terms weighted by the samples' times: count -> sum tau, and
+                    # sum tau^2 for sum tau^2 g_e y (the accelerating flow's).
+                    for u in range(2):
+                        tcnt = tacc[(5, 13)[u]][j]
+                        r = tacc[(1, 9)[u]][j]
+                        for x in range(width):
+                            r[x] += eiv * tcnt[x] * (c * flow[0, y, x] + s * flow[1, y, x] - al[x])
                     tcnt = tacc[5][j]
-                    r = tacc[1][j]
-                    for x in range(width):
-                        r[x] += eiv * tcnt[x] * (c * flow[0, y, x] + s * flow[1, y, x] - al[x])
                     r = tacc[4][j]
                     for x in range(width):
                         r[x] -= eiv * tcnt[x] * be[x]
-                    # And by tau^2 (the accelerating flow's sum tau^2 g_e y): count -> tau^2.
-                    tcnt = tacc[13][j]
-                    r = tacc[9][j]
-                    for x in range(width):
-                        r[x] += eiv * tcnt[x] * (c * flow[0, y, x] + s * flow[1, y, x] - al[x])
         if negate:
             # Subtracted from ``out``: the row's sums negated (exactly) before they are added.
             for i in range(n_rows):
@@ -1004,6 +1002,12 @@ def time_power(name: str) -> tuple[int, str]:
     return 0, name
 
 
+# The kernel's time row buffers (7 ..): the plain row buffer each weights, and by which power of
+# tau (from their names, _ROW_SUMS).
+_T_SOURCE = tuple(_ROW_SUMS.index(time_power(n)[1]) for n in _ROW_SUMS[7:])
+_T_POWER = tuple(time_power(n)[0] for n in _ROW_SUMS[7:])
+
+
 def recentre_chains(names: tuple[str, ...]) -> np.ndarray:
     """For every time-weighted name in ``names``, highest power first: the power m and the
     indices of the same product weighted by tau^m, tau^(m - 1), .., tau^0 (``(n, 6)`` int64,
@@ -1025,7 +1029,8 @@ RECENTRE_CHAINS = recentre_chains(ALL_SUMS)
 
 
 @numba.njit(forceinline=True, error_model="numpy")
-def _binomial(m, k):
+def binomial(m, k):
+    # C(m, k) as a float (recentre_times' and divergence._fit's moves of the times).
     out = 1.0
     for i in range(k):
         out = out * (m - i) / (i + 1)
@@ -1054,7 +1059,7 @@ def _recentre_kernel(blocks, d, chains):
             else:
                 for k in range(m):
                     # the term of tau^k: C(m, k) (-d)^(m - k)
-                    coefficient = _binomial(m, k) * (-d) ** (m - k)
+                    coefficient = binomial(m, k) * (-d) ** (m - k)
                     low = row[chains[i, 1 + m - k]]
                     for q in range(row.shape[1]):
                         top[q] += coefficient * low[q]

@@ -34,40 +34,6 @@ def box_sum(image: np.ndarray, window_px: int) -> np.ndarray:
 
 
 @numba.njit(forceinline=True, error_model="numpy")
-def _linear_rows(a0, adx, ady, x, yr, dst, first, off):
-    # Over a block row, channel by channel: the block sums a0 of A, sum A x and sum A y of its
-    # samples at their own positions x = X + dx (a0 X + sum A dx, a0 Y + sum A dy), into
-    # dst[first + i, off + q] for block q (one output row per loop: the loops vectorise).
-    width = x.shape[0]
-    d = dst[first, off : off + width]
-    for q in range(width):
-        d[q] = a0[q]
-    d = dst[first + 1, off : off + width]
-    for q in range(width):
-        d[q] = a0[q] * x[q] + adx[q]
-    d = dst[first + 2, off : off + width]
-    for q in range(width):
-        d[q] = a0[q] * yr + ady[q]
-
-
-@numba.njit(forceinline=True, error_model="numpy")
-def _exact_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
-    # _linear_rows and the second moments sum A x^2, sum A x y, sum A y^2 (from sum A dx dy and
-    # sum A dx^2 = sum A dy^2 = v a0), into dst[first .. first + 5].
-    _linear_rows(a0, adx, ady, x, yr, dst, first, off)
-    width = x.shape[0]
-    d = dst[first + 3, off : off + width]
-    for q in range(width):
-        d[q] = a0[q] * (x[q] * x[q] + v) + 2.0 * x[q] * adx[q]
-    d = dst[first + 4, off : off + width]
-    for q in range(width):
-        d[q] = a0[q] * (x[q] * yr) + x[q] * ady[q] + yr * adx[q] + adxdy[q]
-    d = dst[first + 5, off : off + width]
-    for q in range(width):
-        d[q] = a0[q] * (yr * yr + v) + 2.0 * yr * ady[q]
-
-
-@numba.njit(forceinline=True, error_model="numpy")
 def _copy_row(src, dst, channel, off):
     width = src.shape[0]
     d = dst[channel, off : off + width]
@@ -77,7 +43,9 @@ def _copy_row(src, dst, channel, off):
 
 @numba.njit(forceinline=True, error_model="numpy")
 def _first_rows(a0, adx, ady, x, yr, dst, first, off):
-    # sum A x and sum A y of the samples at their own positions (as _linear_rows, without a0).
+    # Over a block row, channel by channel: sum A x and sum A y of the samples of A (block sums
+    # a0) at their own positions x = X + dx (a0 X + sum A dx, a0 Y + sum A dy), into
+    # dst[first + i, off + q] for block q (one output row per loop: the loops vectorise).
     width = x.shape[0]
     d = dst[first, off : off + width]
     for q in range(width):
@@ -89,8 +57,8 @@ def _first_rows(a0, adx, ady, x, yr, dst, first, off):
 
 @numba.njit(forceinline=True, error_model="numpy")
 def _second_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
-    # sum A x^2, sum A x y, sum A y^2 of the samples at their own positions (as _exact_rows'
-    # last three).
+    # The second moments sum A x^2, sum A x y, sum A y^2 (from sum A dx dy and sum A dx^2 =
+    # sum A dy^2 = v a0), into dst[first .. first + 2].
     width = x.shape[0]
     d = dst[first, off : off + width]
     for q in range(width):
@@ -101,6 +69,20 @@ def _second_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
     d = dst[first + 2, off : off + width]
     for q in range(width):
         d[q] = a0[q] * (yr * yr + v) + 2.0 * yr * ady[q]
+
+
+@numba.njit(forceinline=True, error_model="numpy")
+def _linear_rows(a0, adx, ady, x, yr, dst, first, off):
+    # The block sums a0 of A, then sum A x and sum A y (_first_rows), into dst[first .. first + 2].
+    _copy_row(a0, dst, first, off)
+    _first_rows(a0, adx, ady, x, yr, dst, first + 1, off)
+
+
+@numba.njit(forceinline=True, error_model="numpy")
+def _exact_rows(a0, adx, ady, adxdy, x, yr, v, dst, first, off):
+    # _linear_rows and the second moments (_second_rows), into dst[first .. first + 5].
+    _linear_rows(a0, adx, ady, x, yr, dst, first, off)
+    _second_rows(a0, adx, ady, adxdy, x, yr, v, dst, first + 3, off)
 
 
 @numba.njit(nogil=True, error_model="numpy")
@@ -139,9 +121,7 @@ def _combined_row(a, b, d_a, d_b, time, chains, out):
         else:
             for k in range(m):
                 # the term of tau^k: C(m, k) (-d)^(m - k)
-                binomial = 1.0
-                for u in range(k):
-                    binomial = binomial * (m - u) / (u + 1)
+                binomial = _accumulation.binomial(m, k)
                 ca = binomial * (-d_a) ** (m - k)
                 cb = binomial * (-d_b) ** (m - k)
                 ak, bk = a[chains[i, 1 + m - k]], b[chains[i, 1 + m - k]]
@@ -935,9 +915,9 @@ def _solve_row(
             window, x, yp, c, s, correlation, sigma_t2, pen, scratch[: _N_PACKED + _N_ACCEL],
             scratch[_N_PACKED + _N_ACCEL : _N_PACKED + 2 * _N_ACCEL], d11_row, var11_row, thr_row,
         )  # fmt: skip
-    else:
+    elif time and want_d and affine:
         for q in range(width):
-            thr_row[q] = np.nan
+            thr_row[q] = np.nan  # never taken
     if time:
         # One loop per candidate set, with no branch inside (the loops vectorise).
         if want_d and affine:

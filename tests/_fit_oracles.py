@@ -271,6 +271,20 @@ def windowed_fit_changing_flow(
     return out
 
 
+def block_sum_term(name: str, products: dict, dx, dy, tau: float):
+    """Each sample's term of the block sum ``name`` (:data:`divergence._accumulation.ALL_SUMS`),
+    by its name: the power of tau as that many t's (``"tt_w"``: tau^2 g_e^2), the product
+    (``products["w"]``), and an offset moment from the block's centre (``"_dx"``, ``"_dy"``,
+    ``"_dxdy"``: times dx, dy, dx dy)."""
+    head, _, rest = name.partition("_")
+    power, plain = (len(head), rest) if set(head) == {"t"} else (0, name)
+    base, _, moment = plain.rpartition("_")
+    factor = {"dx": dx, "dy": dy, "dxdy": dx * dy}.get(moment)
+    if factor is None:
+        base, factor = plain, 1.0
+    return products[base] * factor * (float(tau) ** power if power else 1.0)
+
+
 # The accelerating flow's fit (divergence.detector, step 15): each regressor as (the gradient it
 # multiplies, its power of tau, its position factors).
 ACCELERATING_REGRESSORS = (

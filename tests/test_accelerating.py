@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _fit_oracles import windowed_fit_accelerating
+from _fit_oracles import block_sum_term, windowed_fit_accelerating
 
 from divergence import _accumulation, _fit
 from divergence.detector import DetectorParams
@@ -57,16 +57,8 @@ def _blocks(rng, pool, noise, frames, params=TRUE, tau_origin=None):
                 "perp_value": gp * value,
             }  # fmt: skip
             for i, name in enumerate(_accumulation.ALL_SUMS):
-                power, plain = _accumulation.time_power(name)
-                base, _, moment = plain.rpartition("_")
-                factor = {"dx": dx, "dy": dy, "dxdy": dx * dy}.get(moment)
-                if factor is None:
-                    base, factor = plain, 1.0
-                np.add.at(
-                    out[:, j, i, :],
-                    (yy // pool, xx // pool),
-                    product[base] * factor * float(tau) ** power,
-                )
+                term = block_sum_term(name, product, dx, dy, tau)
+                np.add.at(out[:, j, i, :], (yy // pool, xx // pool), term)
     return out
 
 

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 from _fit_oracles import (
+    block_sum_term,
     windowed_affine_fit,
     windowed_fit_affine_across,
     windowed_fit_changing_flow,
@@ -144,17 +145,7 @@ def _reference_blocks(
             )
             by_name = dict(zip(names[:7], products, strict=True))
             for i, name in enumerate(names):
-                # A name: tau's power as that many t's ("tt_w": tau^2 g_e^2), the product, and
-                # an offset moment ("_dx", "_dy", "_dxdy").
-                head, _, rest = name.partition("_")
-                power, plain = (len(head), rest) if set(head) == {"t"} else (0, name)
-                product, _, offset = plain.partition("_d")
-                if offset:
-                    product = plain[: -len("_" + plain.rsplit("_", 1)[1])]
-                    factor = {"dx": dx, "dy": dy, "dxdy": dx * dy}[plain.rsplit("_", 1)[1]]
-                else:
-                    factor = 1.0
-                p = by_name[product] * factor * (float(tau[f]) ** power if power else 1.0)
+                p = block_sum_term(name, by_name, dx, dy, tau[f] if tau is not None else 0.0)
                 np.add.at(out[:, j, i, :], (yy[sel] // pool, xx[sel] // pool), p[sel])
     return out
 
