@@ -715,55 +715,18 @@ def _time_choice_constant(w, q, xp, yp, correlation, sigma_t2, pen):
 # normal matrix, the slope (bx, by) last: a, a_t, a_tt, b_tx, b_ty, c0, cx, cy, c_t, bx, by.
 # _ACCEL_PACKED[i, l] (i <= l) is the row of entry (i, l) in the packed upper triangle.
 _N_ACCEL = 11
-_ACCEL_PACKED = np.full((_N_ACCEL, _N_ACCEL), -1, dtype=np.int64)
-for _i in range(_N_ACCEL):
-    for _l in range(_i, _N_ACCEL):
-        _ACCEL_PACKED[_i, _l] = _i * _N_ACCEL - _i * (_i - 1) // 2 + (_l - _i)
+
+
+def _packed_rows(n: int) -> np.ndarray:
+    out = np.full((n, n), -1, dtype=np.int64)
+    for i in range(n):
+        for k in range(i, n):
+            out[i, k] = i * n - i * (i - 1) // 2 + (k - i)
+    return out
+
+
+_ACCEL_PACKED = _packed_rows(_N_ACCEL)
 _N_PACKED = _N_ACCEL * (_N_ACCEL + 1) // 2
-
-
-# The accelerating fit's normal matrix and right-hand side from the 61 window sums: every entry
-# is a window sum centred on the window, sum A (x - x_p)^i (y - y_p)^j (i + j <= 2), of one
-# product A (its images in _MOMENTS: A, A x, A y, A x^2, A x y, A y^2 as far as it needs).
-_CENTRED = {}
-for _name, _images in (
-    ("e", (0, 1, 2, 3, 4, 5)), ("f", (6, 7, 8)), ("k", (9, 10, 11, 12, 13, 14)),
-    ("p", (15, 16, 17, 18, 19, 20)), ("h", (21, 22, 23)), ("t1", (26, 27, 28, 40, 41, 42)),
-    ("u1", (29, 30, 31, 52, 53, 54)), ("v1", (32, 33, 34)), ("t2", (35, 43, 44, 45, 46, 47)),
-    ("u2", (36, 55, 56)), ("v2", (37,)), ("ft", (38, 58, 59)), ("ht", (39,)),
-    ("t3", (48, 49, 50)), ("t4", (51,)), ("u3", (57,)), ("ftt", (60,)),
-):  # fmt: skip
-    # kind: 0 the sum itself, 1 and 2 the first moments in x and y, 3, 4, 5 the second (xx,
-    # xy, yy), each with the images it reads (-1: none).
-    i = _images
-    _CENTRED[_name] = (0, i[0], -1, -1, -1)
-    if len(i) >= 3:
-        _CENTRED[_name + "x"] = (1, i[0], i[1], -1, -1)
-        _CENTRED[_name + "y"] = (2, i[0], i[2], -1, -1)
-    if len(i) == 6:
-        _CENTRED[_name + "xx"] = (3, i[0], i[1], i[3], -1)
-        _CENTRED[_name + "xy"] = (4, i[0], i[1], i[2], i[4])
-        _CENTRED[_name + "yy"] = (5, i[0], i[2], i[5], -1)
-_ACCEL_ROWS = (
-    ("e", "t1", "t2", "t1x", "t1y", "k", "kx", "ky", "u1", "ex", "ey"),
-    ("t2", "t3", "t2x", "t2y", "u1", "u1x", "u1y", "u2", "t1x", "t1y"),
-    ("t4", "t3x", "t3y", "u2", "u2x", "u2y", "u3", "t2x", "t2y"),
-    ("t2xx", "t2xy", "u1x", "u1xx", "u1xy", "u2x", "t1xx", "t1xy"),
-    ("t2yy", "u1y", "u1xy", "u1yy", "u2y", "t1xy", "t1yy"),
-    ("p", "px", "py", "v1", "kx", "ky"),
-    ("pxx", "pxy", "v1x", "kxx", "kxy"),
-    ("pyy", "v1y", "kxy", "kyy"),
-    ("v2", "u1x", "u1y"),
-    ("exx", "exy"),
-    ("eyy",),
-)
-_ACCEL_RHS = ("f", "ft", "ftt", "ftx", "fty", "h", "hx", "hy", "ht", "fx", "fy")
-# Per row of the scratch (the packed upper triangle, then the right-hand side): its kind and
-# images.
-_ACCEL_BUILD = np.array(
-    [_CENTRED[name] for row in _ACCEL_ROWS for name in row] + [_CENTRED[n] for n in _ACCEL_RHS],
-    dtype=np.int64,
-)
 
 
 @numba.njit(forceinline=True, error_model="numpy")
@@ -1210,6 +1173,54 @@ ACCEL_MOMENTS = (
 # halves' fit, _fits_kernel).
 _MOMENTS = AFFINE_MOMENTS + TIME_MOMENTS + ACCEL_MOMENTS
 _MOMENT_CHAINS = _accumulation.recentre_chains(_MOMENTS)
+
+# The accelerating fit's normal matrix and right-hand side from its 61 window sums (_MOMENTS):
+# every entry is a window sum centred on the window, sum A (x - x_p)^i (y - y_p)^j (i + j <= 2),
+# of one product A. Named here by the product's moment image and the moment: "t_w" + "xy" is
+# sum tau g_e^2 (x - x_p) (y - y_p). Rows of the packed upper triangle, parameters in the order
+# a, a_t, a_tt, b_tx, b_ty, c0, cx, cy, c_t, bx, by (_accelerating_row), then the right-hand side.
+_ACCEL_ROWS = (
+    ("w", "t_w", "tt_w", "t_wx", "t_wy", "cross", "crossx", "crossy", "t_cross", "wx", "wy"),
+    ("tt_w", "ttt_w", "tt_wx", "tt_wy", "t_cross", "t_crossx", "t_crossy", "tt_cross", "t_wx",
+     "t_wy"),
+    ("tttt_w", "ttt_wx", "ttt_wy", "tt_cross", "tt_crossx", "tt_crossy", "ttt_cross", "tt_wx",
+     "tt_wy"),
+    ("tt_wxx", "tt_wxy", "t_crossx", "t_crossxx", "t_crossxy", "tt_crossx", "t_wxx", "t_wxy"),
+    ("tt_wyy", "t_crossy", "t_crossxy", "t_crossyy", "tt_crossy", "t_wxy", "t_wyy"),
+    ("perp_weight", "perp_weightx", "perp_weighty", "t_perp_weight", "crossx", "crossy"),
+    ("perp_weightxx", "perp_weightxy", "t_perp_weightx", "crossxx", "crossxy"),
+    ("perp_weightyy", "t_perp_weighty", "crossxy", "crossyy"),
+    ("tt_perp_weight", "t_crossx", "t_crossy"),
+    ("wxx", "wxy"),
+    ("wyy",),
+)  # fmt: skip
+_ACCEL_RHS = (
+    "value", "t_value", "tt_value", "t_valuex", "t_valuey", "perp_value", "perp_valuex",
+    "perp_valuey", "t_perp_value", "valuex", "valuey",
+)  # fmt: skip
+_MOMENT_KINDS = {"": 0, "x": 1, "y": 2, "xx": 3, "xy": 4, "yy": 5}
+
+
+def _centred_entry(name: str) -> tuple[int, int, int, int, int]:
+    # The kind (0 the sum itself, 1 and 2 the first moments in x and y, 3, 4, 5 the second:
+    # xx, xy, yy) and the moment images it reads (-1: none), for _accel_build.
+    for moment in ("xx", "xy", "yy", "x", "y", ""):
+        base = name[: len(name) - len(moment)]
+        if name.endswith(moment) and base in _MOMENTS:
+            break
+    reads = {"": (), "x": ("x",), "y": ("y",), "xx": ("x", "xx"), "xy": ("x", "y", "xy"),
+             "yy": ("y", "yy")}[moment]  # fmt: skip
+    images = [_MOMENTS.index(base)] + [_MOMENTS.index(base + r) for r in reads]
+    return (_MOMENT_KINDS[moment], *images, *([-1] * (4 - len(images))))
+
+
+# Per row of the scratch (the packed upper triangle, then the right-hand side): its kind and
+# images.
+_ACCEL_BUILD = np.array(
+    [_centred_entry(n) for row in _ACCEL_ROWS for n in row]
+    + [_centred_entry(n) for n in _ACCEL_RHS],
+    dtype=np.int64,
+)
 
 
 def _check_window(window_px: int) -> None:
