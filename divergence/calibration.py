@@ -47,8 +47,12 @@ texture and motion, noise 1 grey level, plus every noise level on a subset), ``-
 cell; it writes ``calibration.json``, ``calibration.png`` and prints the table. ``--rig`` adds
 the rendered rig sequences (:func:`rig_cells`; needs the simulator). Besides the keys above each
 cell records ``photometric`` (the light change), ``noise_model`` (given or estimated),
-``noise_used_grey`` (the noise std the detector used) and ``z_tail_99`` (the 99th percentile of
-``|z|``).
+``noise_used_grey`` (the noise std the detector used), ``z_tail_99`` (the 99th percentile of
+``|z|``), the signed tails ``z_above_3`` and ``z_below_3`` (the shares of z above +3 and below
+-3: an honest Gaussian error puts 0.00135 in each; a bias shows as one tail much larger than the
+other, a standard error that is too small as both) and ``coverage_3_by_direction`` (the share of
+``|z| <= 3`` in each direction phi of the detection, None where a direction has no informative
+pixel: errors tied to straight edges show in the directions across them).
 """
 
 from __future__ import annotations
@@ -383,18 +387,38 @@ def add_noise(frames: np.ndarray, noise_grey: float, seed: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- scoring
 
 
-def score(detection, seq: Sequence, motion: Motion) -> dict[str, float | int | None]:
-    """The cell's metrics (module docstring) from a Detection and its sequence."""
-    inf = detection.informative & seq.scored[None]
-    d_hat = detection.divergence
-    se = detection.stderr
-    z = (d_hat[inf] - seq.d_true[inf]) / se[inf]
+def z_metrics(
+    d_hat: np.ndarray, stderr: np.ndarray, d_true: np.ndarray, informative: np.ndarray
+) -> dict[str, float | int | list | None]:
+    """The error-model metrics of ``z = (d_hat - d_true) / stderr`` over ``informative``, all
+    ``(n_phi, H, W)``: ``n``, ``coverage_1`` .. ``coverage_3``, ``z_scale``, ``z_tail_99``,
+    ``z_above_3``, ``z_below_3`` and ``coverage_3_by_direction`` (module docstring); None where
+    there is no informative pixel."""
+    z = (d_hat[informative] - d_true[informative]) / stderr[informative]
     az = np.abs(z)
     n = int(az.size)
-    out: dict[str, float | int | None] = {"n": n}
+    out: dict[str, float | int | list | None] = {"n": n}
     for q in (1, 2, 3):
         out[f"coverage_{q}"] = float((az <= q).mean()) if n else None
     out["z_scale"] = float(np.median(az) / 0.6745) if n else None
+    out["z_tail_99"] = float(np.quantile(az, 0.99)) if n else None
+    out["z_above_3"] = float((z > 3).mean()) if n else None
+    out["z_below_3"] = float((z < -3).mean()) if n else None
+    by_direction: list[float | None] = []
+    for j in range(d_hat.shape[0]):
+        m = informative[j]
+        zj = np.abs(d_hat[j][m] - d_true[j][m]) / stderr[j][m]
+        by_direction.append(float((zj <= 3).mean()) if zj.size else None)
+    out["coverage_3_by_direction"] = by_direction
+    return out
+
+
+def score(detection, seq: Sequence, motion: Motion) -> dict[str, float | int | list | None]:
+    """The cell's metrics (module docstring) from a Detection and its sequence."""
+    inf = detection.informative & seq.scored[None]
+    d_hat = detection.divergence
+    out = z_metrics(d_hat, detection.stderr, seq.d_true, inf)
+    n = out["n"]
     n_scored = int(seq.scored.sum())
     if motion.name in ZERO_D_MOTIONS:
         lab = detection.labels[seq.scored]
@@ -409,7 +433,6 @@ def score(detection, seq: Sequence, motion: Motion) -> dict[str, float | int | N
     else:
         out["median_rel_error"] = None
     out["informative_fraction"] = float(inf.sum() / (n_scored * d_hat.shape[0]))
-    out["z_tail_99"] = float(np.quantile(az, 0.99)) if n else None
     return out
 
 
@@ -649,8 +672,6 @@ def rig_cells(
                     levels=levels,
                 )
                 inf = det.informative & scored[None]
-                z = (det.divergence[inf] - truth[inf]) / det.stderr[inf]
-                az = np.abs(z)
                 safe = scored & (truth_labels == Hazard.SAFE)
                 big = inf & (np.abs(truth) > d_caution)
                 rel = np.abs(det.divergence[big] - truth[big]) / np.abs(truth[big])
@@ -661,12 +682,7 @@ def rig_cells(
                     "noise_grey": noise_grey,
                     "photometric": "none",
                     "noise_model": "given",
-                    "n": int(az.size),
-                    **{
-                        f"coverage_{q}": float((az <= q).mean()) if az.size else None
-                        for q in (1, 2, 3)
-                    },
-                    "z_scale": float(np.median(az) / 0.6745) if az.size else None,
+                    **z_metrics(det.divergence, det.stderr, truth, inf),
                     "danger_fraction": float((det.labels[safe] == Hazard.DANGER).mean())
                     if safe.any()
                     else None,
@@ -675,7 +691,6 @@ def rig_cells(
                     else None,
                     "median_rel_error": float(np.median(rel)) if rel.size else None,
                     "informative_fraction": float(inf.sum() / (scored.sum() * len(phis))),
-                    "z_tail_99": float(np.quantile(az, 0.99)) if az.size else None,
                     "noise_used_grey": total,
                 }
                 records.append(record)
@@ -715,7 +730,7 @@ def table(records: list[dict]) -> str:
     head = (
         f"{'texture':<12} {'motion':<18} {'light':<8} {'noise':>5} {'model':<5} {'n':>7} "
         f"{'cov1':>6} {'cov2':>6} {'cov3':>6} {'zscl':>5} {'dang':>6} {'caut':>6} {'relerr':>6} "
-        f"{'inform':>6} {'sig':>5}  misses"
+        f"{'inform':>6} {'sig':>5} {'z>3':>6} {'z<-3':>6}  misses"
     )
     lines = [head]
     for r in records:
@@ -725,7 +740,8 @@ def table(records: list[dict]) -> str:
             f"{_fmt(r['coverage_2'], '6.3f')} {_fmt(r['coverage_3'], '6.3f')} "
             f"{_fmt(r['z_scale'], '5.2f')} {_fmt(r['danger_fraction'], '6.4f')} "
             f"{_fmt(r['caution_fraction'], '6.4f')} {_fmt(r['median_rel_error'], '6.3f')} "
-            f"{r['informative_fraction']:6.3f} {r['noise_used_grey']:5.2f}  "
+            f"{r['informative_fraction']:6.3f} {r['noise_used_grey']:5.2f} "
+            f"{_fmt(r.get('z_above_3'), '6.4f')} {_fmt(r.get('z_below_3'), '6.4f')}  "
             f"{','.join(failures(r))}"
         )
     bad = sum(1 for r in records if failures(r))

@@ -389,8 +389,12 @@ def test_study_writes_the_promised_json_and_figure(tmp_path):
         "caution_fraction",
         "median_rel_error",
         "informative_fraction",
+        "z_above_3",
+        "z_below_3",
+        "coverage_3_by_direction",
     }
     assert doc["cells"] and all(keys <= set(c) for c in doc["cells"])
+    assert all(len(c["coverage_3_by_direction"]) == 4 for c in doc["cells"])
     assert {c["texture"] for c in doc["cells"]} == {"stone"}
     assert doc["settings"]["width_px"] == 320
     assert (out / "calibration.png").stat().st_size > 10_000
@@ -436,3 +440,33 @@ def test_bad_image_is_a_clear_error(tmp_path):
     bad.write_bytes(b"not an image")
     with pytest.raises(ValueError, match="could not be read"):
         cal.texture_image(str(bad), (64, 64), seed=0)
+
+
+def test_z_metrics_tell_a_bias_from_a_spread_and_the_directions_apart():
+    # Known errors, in standard errors: direction 0 holds 1000 informative pixels, 10 at +4,
+    # 5 at -3.5, one at exactly +3 (within 3: |z| <= 3) and the rest at 0.5; direction 1 has no
+    # informative pixel; direction 2 holds 100 pixels, all at -2.5 with a stderr of 2 (z -1.25).
+    d_true = np.full((3, 40, 50), 0.01)
+    stderr = np.ones((3, 40, 50))
+    d_hat = d_true.copy()
+    informative = np.zeros((3, 40, 50), dtype=bool)
+    flat = d_hat[0].reshape(-1)
+    values = np.r_[np.full(10, 4.0), np.full(5, -3.5), 3.0, np.full(984, 0.5)]
+    flat[:1000] += values
+    informative[0].reshape(-1)[:1000] = True
+    informative[2, :10, :10] = True
+    d_hat[2, :10, :10] -= 2.5
+    stderr[2, :10, :10] = 2.0
+    d_hat[1] = np.nan  # not informative: never read
+    out = cal.z_metrics(d_hat, stderr, d_true, informative)
+    assert out["n"] == 1100
+    assert out["z_above_3"] == pytest.approx(10 / 1100, abs=1e-15)
+    assert out["z_below_3"] == pytest.approx(5 / 1100, abs=1e-15)
+    assert out["coverage_3"] == pytest.approx(1085 / 1100, abs=1e-15)
+    assert out["coverage_1"] == pytest.approx(984 / 1100, abs=1e-15)  # direction 2: 1.25
+    assert out["coverage_3_by_direction"][0] == pytest.approx(985 / 1000, abs=1e-15)
+    assert out["coverage_3_by_direction"][1] is None
+    assert out["coverage_3_by_direction"][2] == 1.0
+    empty = cal.z_metrics(d_hat, stderr, d_true, np.zeros_like(informative))
+    assert empty["n"] == 0 and empty["z_above_3"] is None
+    assert empty["coverage_3_by_direction"] == [None, None, None]
