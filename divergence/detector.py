@@ -14,7 +14,8 @@ and the block offset moments (4), the window-affine across-flow (5), the errors-
 correction (6), the photometric normalisation (7), the smoothing / motion commutator (8), the
 selection by the neighbouring frames' gradient (9), the flow from a first fine pass (10), the
 camera pixel's blur (11), the clipped samples dropped (12), the changing flow's terms (13), the
-halves' test (14) and the accelerating flow's terms (15). A measurement "X -> Y" is an
+halves' test (14), the accelerating flow's terms (15) and the commutator's A from D (16). A
+measurement "X -> Y" is an
 ablation: the detector without the refinement named, then with it, on the sequences named,
 unless the step says otherwise (an exact flow in place of an estimated one, say); the
 calibration study measures them
@@ -345,6 +346,39 @@ calibration study measures them
    the windows (``P(chi^2_3 > 6) = 0.11``), each time with the larger fit's stderr. Cost:
    docs/detector.md, speed. With ``accelerating_flow=False`` the detector is the one before this
    step, bit for bit.
+16. The commutator's A from D (``commutator_from_divergence``, default on). Step 8's term
+   ``sigma^2 A : Hess S`` needs the flow's gradient A at every sample, and needs it well: at a
+   sharp straight edge the Hessian is large, so an error dA of A is an error
+   ``sigma^2 dA : Hess S`` of the sample, tied to the edge and alike in every frame. Step 10
+   takes A from the first fine pass's flow, the central differences of its offsets averaged over
+   the fit's window. Those offsets carry texture-tied errors of a few hundredths of a pixel, and
+   their differences put an error of about 2e-3 / frame into A (rms of A_xx and A_yy, the wall
+   approached at 0.01 / frame, 0.5 grey levels: a fifth of A itself). The window's own estimate
+   of A's symmetric part (all the commutator needs, the Hessian being symmetric) is D:
+   ``D_phi = e_phi^T A e_phi = A_xx cos^2 + (A_xy + A_yx) cos sin + A_yy sin^2``. So a D pass
+   (:func:`fine_commutator`) measures D_phi along the first fine pass's flow: that pass's frames
+   and 4 x 4 blocks, the fine fit's model (the window-affine across-flow and the changing flow's
+   terms) and step 10's commutator. Per block the three components are the least squares
+   solution of those equations over the directions with enough data and a credible D, weighted by
+   ``1 / stderr^2`` (:func:`symmetric_gradient`; credible: ``|D| <= 2 max_image_motion_px /
+   window_px`` give or take 3 stderr, as a flow within the motion limit at both ends of a window
+   cannot change by more across it, :func:`_credible_divergence`). They are averaged over the
+   fit's window as step 10's are, each block weighted by the inverse of its variance (the
+   solution's, from the same normal equations), and interpolated to the pixels; where fewer than
+   half the window's blocks have them, step 10's A stays. The D pass needs the changing flow's
+   terms: an approach's flow changes over the frames, and without them its D is far off (the
+   study's wall approached at 0.01 / frame, within 3 stderr: 0.967 with such a D pass).
+   Measured (calibration study, seed 0, 0.5 grey levels, the noise given; step 10's A -> this
+   step's): rms error of (A_xx, A_xy + A_yx, A_yy) on the wall's approach (2.1, 1.5, 2.0)e-3 ->
+   (0.47, 0.81, 0.49)e-3 / frame; within 3 stderr the wall approached at 0.01 / frame 0.984 ->
+   0.999, the portrait 0.986 -> 0.998, the two layers on the wall 0.987 -> 0.999 and on brick
+   0.984 -> 0.995 (the inverse-variance average keeps the blocks across the layers' outline,
+   whose fits do not hold, from the far layer's A). With the exact A (``A = D I`` of the
+   approach) the two approaches gave 0.999 and 0.9995: what the study had left there was A's
+   error, not the fit's model of time. Full calibration grid: cells missing a target 10 -> 1 of
+   816, none new (docs/detector.md, with the held-out seeds and the rig). Cost:
+   docs/detector.md, speed. With ``commutator_from_divergence=False`` the detector is the one
+   before this step, bit for bit.
 
 Error model and the a-priori thresholds
 ---------------------------------------
@@ -479,6 +513,8 @@ _COMMUTATOR = True
 _COARSE_AGAIN = True
 # The first fine pass (the flow from a first fine pass) uses every other central frame.
 _FINE_FLOW_STEP = 2
+# The D pass of the commutator's A from D (step 16) uses every _D_PASS_STEP-th central frame.
+_D_PASS_STEP = 2
 # Photometric normalisation passes along that flow, after the coarse ones.
 _PHOTOMETRIC_FINE_ITERATIONS = 2
 
@@ -525,9 +561,18 @@ class DetectorParams:
     # change linearly over the frames (three more nuisance parameters: an approach accelerates;
     # module docstring, step 15), where Akaike's rule says they pay
     accelerating_flow: bool = True
+    # [-] the fine pass's smoothing / motion commutator takes the flow's gradient A from D
+    # measured in a pass of its own instead of the first fine pass's flow's differences (module
+    # docstring, step 16)
+    commutator_from_divergence: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("changing_flow", "halves_test", "accelerating_flow"):
+        for name in (
+            "changing_flow",
+            "halves_test",
+            "accelerating_flow",
+            "commutator_from_divergence",
+        ):
             if not isinstance(getattr(self, name), bool | np.bool_):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.drop_clipped, bool | np.bool_):
@@ -911,7 +956,7 @@ def _accumulate(
     frame_step: int = 1,
     pool: int = 2,
     noise_gradient_sigma: float = 0.0,
-    commutator: bool = False,
+    commutator: bool | np.ndarray = False,
     filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     clipped: np.ndarray | None = None,
     times: bool = False,
@@ -937,7 +982,8 @@ def _accumulate(
     ``runs``: runs of consecutive central frames, each summed apart (the halves of the window,
     step 14; each with its times from its own middle), or None: all the central frames in one.
     The region, the commutator terms and (with several runs) the filtered frames are made once
-    for all the runs.
+    for all the runs. ``commutator``: True for the terms of :func:`_commutator_terms` of
+    ``flow``, or the ``(3, H, W)`` terms themselves (:func:`fine_commutator`).
     """
     n_frames, height, width = raw.shape
     half = temporal_stencil(n_frames) // 2
@@ -953,11 +999,18 @@ def _accumulate(
             raise ValueError(f"runs must be consecutive central frames of {central}, got {run}")
     if filtered is None and len(runs) > 1:
         filtered = _filter_all(raw, params)
-    terms = (
-        _commutator_terms(flow, commutator_sigma_px(params), params.window_px)
-        if commutator
-        else None
-    )
+    if isinstance(commutator, np.ndarray):
+        if commutator.shape != (3, height, width):
+            raise ValueError(
+                f"commutator terms must be (3, {height}, {width}), got {commutator.shape}"
+            )
+        terms = commutator
+    else:
+        terms = (
+            _commutator_terms(flow, commutator_sigma_px(params), params.window_px)
+            if commutator
+            else None
+        )
     parts = []
     for run in runs:
         frames = np.array(run[::frame_step], dtype=np.int64)
@@ -1137,6 +1190,149 @@ def _commutator_terms(flow: np.ndarray, sigma_px: float, window_px: int = 1) -> 
         for plane in out:
             cv2.blur(plane, (window_px, window_px), dst=plane, borderType=cv2.BORDER_REPLICATE)
     return out
+
+
+def symmetric_gradient(
+    d: np.ndarray, d_se: np.ndarray, enough: np.ndarray, phis: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The symmetric part of the flow's gradient A from directional divergences (step 16):
+    ``(A_xx, A_xy + A_yx, A_yy)`` ``(3, ...)`` float64, per point the weighted least squares
+    solution of ``D_phi = A_xx cos^2 phi + (A_xy + A_yx) cos phi sin phi + A_yy sin^2 phi`` over
+    the directions where ``enough`` (weights ``1 / d_se^2``), and the three variances of that
+    solution (the diagonal of the inverse normal matrix); both NaN where fewer than three
+    directions take part (or their system is singular). ``d``, ``d_se``, ``enough``:
+    ``(n_phi, ...)``, ``phis`` ``(n_phi,)`` radians."""
+    d = np.asarray(d, dtype=np.float64)
+    d_se = np.asarray(d_se, dtype=np.float64)
+    phis = np.asarray(phis, dtype=np.float64)
+    if d.shape != d_se.shape or d.shape != np.shape(enough) or d.shape[0] != phis.shape[0]:
+        raise ValueError(
+            f"d, d_se and enough must be (n_phi, ...) with n_phi = {phis.shape[0]}, got "
+            f"{d.shape}, {d_se.shape} and {np.shape(enough)}"
+        )
+    c, s = np.cos(phis), np.sin(phis)
+    rows = np.stack([c * c, c * s, s * s], axis=-1)  # (n_phi, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        use = np.asarray(enough, bool) & np.isfinite(d) & np.isfinite(d_se) & (d_se > 0)
+        w = np.where(use, 1.0 / np.where(use, d_se, 1.0) ** 2, 0.0)
+    dw = np.where(use, d, 0.0) * w
+    normal = np.einsum("j...,ja,jb->...ab", w, rows, rows)
+    rhs = np.einsum("j...,ja->...a", dw, rows)
+    count = use.sum(axis=0)
+    # Scaled to unit diagonal before the determinant test, so the test does not depend on the
+    # weights' units.
+    diag = np.sqrt(np.abs(np.einsum("...aa->...a", normal)))
+    diag = np.where(diag > 0, diag, 1.0)
+    scaled = normal / diag[..., :, None] / diag[..., None, :]
+    ok = (count >= 3) & (np.abs(np.linalg.det(scaled)) > 1e-9)
+    safe = np.where(ok[..., None, None], scaled, np.eye(3))
+    solved = np.linalg.solve(safe, (rhs / diag)[..., None])[..., 0] / diag
+    variance = np.einsum("...aa->...a", np.linalg.inv(safe)) / diag**2
+    return (
+        np.moveaxis(np.where(ok[..., None], solved, np.nan), -1, 0),
+        np.moveaxis(np.where(ok[..., None], variance, np.nan), -1, 0),
+    )
+
+
+def _credible_divergence(fit: dict[str, np.ndarray], params: DetectorParams) -> np.ndarray:
+    """The D pass's directions whose D is credible (step 16): ``fit["enough"]`` where also
+    ``|D| <= 2 max_image_motion_px / window_px + significance * stderr(D)``. A flow within the
+    motion limit at both ends of the window changes by at most twice that limit across it;
+    beyond, the D is a degenerate window's (measured: |D| of 40 / frame on the rig's wall, where
+    the flow's gradient is 0.01 / frame) and, averaged over the window, would spread over its
+    neighbours."""
+    with np.errstate(invalid="ignore"):
+        bound = 2.0 * params.max_image_motion_px / params.window_px
+        return fit["enough"] & (np.abs(fit["d"]) <= bound + params.significance * fit["d_se"])
+
+
+def fine_commutator(
+    stack: np.ndarray,
+    params: DetectorParams,
+    model: _ErrorModel,
+    shift: np.ndarray,
+    flow: np.ndarray,
+    margin: int,
+    pool: int = 2,
+    filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    clipped: np.ndarray | None = None,
+) -> np.ndarray:
+    """The fine pass's commutator terms ``sigma^2 (A_xx, A_xy + A_yx, A_yy)`` ``(3, H, W)``
+    float32 along ``flow`` (the first fine pass's, :func:`_fine_flow`): with
+    ``params.commutator_from_divergence`` A's symmetric part from D measured by a D pass (step 16
+    of the module docstring: the first fine pass's frames and blocks, the fine fit's model without
+    step 15's terms), step 10's :func:`_commutator_terms` where fewer than three directions have
+    enough data; without it step 10's terms. ``filtered``: the frames' :func:`_filter_all`, if
+    already made; ``clipped``: as :func:`_accumulate`'s."""
+    sigma = commutator_sigma_px(params)
+    box = _commutator_terms(flow, sigma, params.window_px)
+    if not params.commutator_from_divergence:
+        return box
+    _, height, width = stack.shape
+    fit_pool = 4 if pool == 2 else pool
+    (blocks,), region = _accumulate(
+        stack,
+        params,
+        model.gradient_floor,
+        shift,
+        flow,
+        margin,
+        frame_step=_D_PASS_STEP,
+        pool=fit_pool,
+        noise_gradient_sigma=model.sigma_grad,
+        commutator=box,
+        filtered=filtered,
+        clipped=clipped,
+        times=True,
+    )
+    # As the first fine pass: half the central frames, the data-sufficiency count scaled alike.
+    central = central_frames(stack.shape[0])
+    used = len(central[::_D_PASS_STEP]) / len(central)
+    fit = _fit_directions(
+        blocks,
+        region,
+        replace(params, accelerating_flow=False),
+        replace(model, min_samples=model.min_samples * used),
+        params.window_px,
+        pool=fit_pool,
+        outputs=("d", "d_se"),
+        affine_across=True,
+        upsample=False,
+    )
+    credible = _credible_divergence(fit, params)
+    planes, variance = symmetric_gradient(fit["d"], fit["d_se"], credible, params.phis)
+    # Averaged over the fit's window (in blocks), as step 10's, each block weighted by the
+    # inverse of its variance; none where fewer than half the window's blocks have it.
+    known = np.isfinite(planes).all(axis=0)
+    size = (fit["window"], fit["window"])
+
+    def blur(image: np.ndarray) -> np.ndarray:
+        return cv2.blur(image, size, borderType=cv2.BORDER_REPLICATE)
+
+    count = blur(known.astype(np.float64))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        weight = np.where(known, 1.0 / np.where(known, variance, 1.0), 0.0)
+        planes = np.stack(
+            [
+                blur(np.where(known, p * w, 0.0)) / blur(w)
+                for p, w in zip(planes, weight, strict=True)
+            ]
+        )
+        planes = np.where(count >= 0.5, planes * sigma**2, np.nan)
+    if fit_pool == 1:
+        return np.where(np.isfinite(planes), planes, box).astype(np.float32)
+    # Where D cannot give A, step 10's terms averaged over the block.
+    grid_h, grid_w = planes.shape[1:]
+    padded = np.pad(
+        box.astype(np.float64),
+        ((0, 0), (0, grid_h * fit_pool - height), (0, grid_w * fit_pool - width)),
+        mode="edge",
+    )
+    block_box = padded.reshape(3, grid_h, fit_pool, grid_w, fit_pool).mean(axis=(2, 4))
+    planes = np.where(np.isfinite(planes), planes, block_box)
+    return np.stack(
+        [_resize(p.astype(np.float32), fit_pool, height, width, cv2.INTER_LINEAR) for p in planes]
+    )
 
 
 def _fit_directions(
@@ -1533,6 +1729,11 @@ def _measure(
         # the coarse one. Both passes read the same filtered frames.
         filtered = _filter_all(stack, params)
         flow = _fine_flow(stack, params, model, shift, flow, margin, fine_pool, filtered, clipped)
+    terms = (
+        fine_commutator(stack, params, model, shift, flow, margin, fine_pool, filtered, clipped)
+        if _COMMUTATOR and flow is not None
+        else None
+    )
     runs = fine_runs(n_frames, params)
     parts, region = _accumulate(
         stack,
@@ -1543,7 +1744,7 @@ def _measure(
         margin,
         pool=fine_pool,
         noise_gradient_sigma=model.sigma_grad,
-        commutator=_COMMUTATOR and flow is not None,
+        commutator=terms if terms is not None else False,
         filtered=filtered,
         clipped=clipped,
         times=params.changing_flow,

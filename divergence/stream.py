@@ -417,8 +417,14 @@ class StreamingDetector:
                 clipped=self._clipped(range(first, first + n)),
             )
             if _det._COMMUTATOR:
-                commutator = _det._commutator_terms(
-                    flow, _det.commutator_sigma_px(params), params.window_px
+                commutator = _det.fine_commutator(
+                    stack,
+                    params,
+                    model,
+                    shift,
+                    flow,
+                    self._margin,
+                    clipped=self._clipped(range(first, first + n)),
                 )
         self._params, self._model = params, model
         self._commutator = commutator

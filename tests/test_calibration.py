@@ -242,15 +242,21 @@ def test_coarse_pass_again_with_the_estimated_noise(monkeypatch):
     # too high); on the portrait zooming at 0.015 / frame at 0.5 grey levels its flow then let
     # pixels beyond the motion limit (2 px / frame) through, and the cell missed the coverage
     # target. Run again with the estimate, the shift and the motion limit are those of the
-    # noise given. (The clipped samples kept, the across-flow test and the accelerating flow's
-    # terms off, as before those refinements: the cause alone. With the clipped samples kept,
-    # the across-flow test alone takes this cell from 0.993 to 0.987: docs/detector.md; the
-    # accelerating flow's terms take the cell without the coarse pass again to 0.990.)
+    # noise given. (The clipped samples kept, the across-flow test, the accelerating flow's
+    # terms and the commutator's A from D off, as before those refinements: the cause alone.
+    # With the clipped samples kept, the across-flow test alone takes this cell from 0.993 to
+    # 0.987: docs/detector.md; the accelerating flow's terms take the cell without the coarse
+    # pass again to 0.990, the commutator's A from D to 0.993.)
     from divergence import detector
 
     motion = cal.Motion("zoom", 0.015)
     seq = cal.make_sequence("portrait", motion, SETTINGS, PHIS)
-    keep = DetectorParams(drop_clipped=False, across_flow_test=False, accelerating_flow=False)
+    keep = DetectorParams(
+        drop_clipped=False,
+        across_flow_test=False,
+        accelerating_flow=False,
+        commutator_from_divergence=False,
+    )
     given, _ = cal.run_cell(seq, motion, 0.5, SETTINGS, params=keep, noise_seed=7)
     out = {}
     for again in (False, True):

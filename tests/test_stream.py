@@ -50,7 +50,8 @@ def approach():
 
 def _held_flow_reference(frames, stream, levels, speed):
     """The batch detector's fine pass (detector._measure's calls) on ``frames`` with the
-    stream's held coarse flow and noise."""
+    stream's held coarse flow, noise and commutator terms (those of the window where the flow
+    was estimated: with step 16 they come from that window's D, not from the flow alone)."""
     params = stream._params
     n = frames.shape[0]
     model = det_mod.error_model(params, n)
@@ -64,7 +65,7 @@ def _held_flow_reference(frames, stream, levels, speed):
         stream._flow,
         det_mod._border_margin(params),
         noise_gradient_sigma=model.sigma_grad,
-        commutator=det_mod._COMMUTATOR and params.coarse_to_fine,
+        commutator=stream._commutator if stream._commutator is not None else False,
         clipped=det_mod.clipped_mask(np.asarray(frames), params.smoothing_sigma_px)
         if params.drop_clipped
         else None,
