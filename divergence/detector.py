@@ -1261,9 +1261,11 @@ def fine_commutator(
     float32 along ``flow`` (the first fine pass's, :func:`_fine_flow`): with
     ``params.commutator_from_divergence`` A's symmetric part from D measured by a D pass (step 16
     of the module docstring: the first fine pass's frames and blocks, the fine fit's model without
-    step 15's terms), step 10's :func:`_commutator_terms` where fewer than three directions have
-    enough data; without it step 10's terms. ``filtered``: the frames' :func:`_filter_all`, if
-    already made; ``clipped``: as :func:`_accumulate`'s."""
+    step 15's terms), each block's A from its directions with enough data and a credible D (at
+    least three), averaged over the fit's window by inverse variance; step 10's
+    :func:`_commutator_terms` where fewer than half the window's blocks have an A; without the
+    option step 10's terms everywhere. ``filtered``: the frames' :func:`_filter_all`, if already
+    made; ``clipped``: as :func:`_accumulate`'s."""
     sigma = commutator_sigma_px(params)
     box = _commutator_terms(flow, sigma, params.window_px)
     if not params.commutator_from_divergence:
