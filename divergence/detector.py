@@ -513,8 +513,6 @@ _COMMUTATOR = True
 _COARSE_AGAIN = True
 # The first fine pass (the flow from a first fine pass) uses every other central frame.
 _FINE_FLOW_STEP = 2
-# The D pass of the commutator's A from D (step 16) uses every _D_PASS_STEP-th central frame.
-_D_PASS_STEP = 2
 # Photometric normalisation passes along that flow, after the coarse ones.
 _PHOTOMETRIC_FINE_ITERATIONS = 2
 
@@ -1271,35 +1269,20 @@ def fine_commutator(
     if not params.commutator_from_divergence:
         return box
     _, height, width = stack.shape
-    fit_pool = 4 if pool == 2 else pool
-    (blocks,), region = _accumulate(
+    fit, fit_pool = _first_fine_fit(
         stack,
-        params,
-        model.gradient_floor,
+        replace(params, accelerating_flow=False),
+        model,
         shift,
         flow,
         margin,
-        frame_step=_D_PASS_STEP,
-        pool=fit_pool,
-        noise_gradient_sigma=model.sigma_grad,
+        pool,
+        filtered,
+        clipped,
         commutator=box,
-        filtered=filtered,
-        clipped=clipped,
         times=True,
-    )
-    # As the first fine pass: half the central frames, the data-sufficiency count scaled alike.
-    central = central_frames(stack.shape[0])
-    used = len(central[::_D_PASS_STEP]) / len(central)
-    fit = _fit_directions(
-        blocks,
-        region,
-        replace(params, accelerating_flow=False),
-        replace(model, min_samples=model.min_samples * used),
-        params.window_px,
-        pool=fit_pool,
         outputs=("d", "d_se"),
         affine_across=True,
-        upsample=False,
     )
     credible = _credible_divergence(fit, params)
     planes, variance = symmetric_gradient(fit["d"], fit["d_se"], credible, params.phis)
@@ -1539,6 +1522,61 @@ def _coarse_flow(
     return _upsample_flow(flow, height, width)
 
 
+def _first_fine_fit(
+    stack: np.ndarray,
+    params: DetectorParams,
+    model: _ErrorModel,
+    shift: np.ndarray,
+    flow: np.ndarray,
+    margin: int,
+    pool: int,
+    filtered: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    clipped: np.ndarray | None,
+    *,
+    commutator: bool | np.ndarray,
+    times: bool,
+    outputs: tuple[str, ...],
+    affine_across: bool,
+) -> tuple[dict[str, np.ndarray], int]:
+    """The fit of a first fine pass (steps 10 and 16) and its block size: every
+    ``_FINE_FLOW_STEP``-th central frame accumulated along ``shift`` and ``flow`` on 4 x 4-pixel
+    blocks when the fine pass's ``pool`` is 2 (on its own blocks otherwise), and fitted on the
+    block grid with the data-sufficiency count scaled to the frames used, so that a window has
+    enough data here where it would with all frames at the same density of samples.
+    ``commutator``, ``times``: as :func:`_accumulate`'s; ``outputs``, ``affine_across``: as
+    :func:`_fit_directions`'s."""
+    fit_pool = 4 if pool == 2 else pool
+    (blocks,), region = _accumulate(
+        stack,
+        params,
+        model.gradient_floor,
+        shift,
+        flow,
+        margin,
+        frame_step=_FINE_FLOW_STEP,
+        pool=fit_pool,
+        noise_gradient_sigma=model.sigma_grad,
+        commutator=commutator,
+        filtered=filtered,
+        clipped=clipped,
+        times=times,
+    )
+    central = central_frames(stack.shape[0])
+    used = len(central[::_FINE_FLOW_STEP]) / len(central)
+    fit = _fit_directions(
+        blocks,
+        region,
+        params,
+        replace(model, min_samples=model.min_samples * used),
+        params.window_px,
+        pool=fit_pool,
+        outputs=outputs,
+        affine_across=affine_across,
+        upsample=False,
+    )
+    return fit, fit_pool
+
+
 def _fine_flow(
     stack: np.ndarray,
     params: DetectorParams,
@@ -1557,35 +1595,20 @@ def _fine_flow(
     pass, then interpolated back to the pixels. ``stack`` ``(N, H, W)`` float32 at the working
     level; ``filtered``: its :func:`_filter_all`, if already made."""
     _, height, width = stack.shape
-    fit_pool = 4 if pool == 2 else pool
-    (blocks,), region = _accumulate(
+    fit, fit_pool = _first_fine_fit(
         stack,
         params,
-        model.gradient_floor,
+        model,
         shift,
         flow,
         margin,
-        frame_step=_FINE_FLOW_STEP,
-        pool=fit_pool,
-        noise_gradient_sigma=model.sigma_grad,
+        pool,
+        filtered,
+        clipped,
         commutator=_COMMUTATOR,
-        filtered=filtered,
-        clipped=clipped,
-    )
-    # Half the central frames: the data-sufficiency count scaled alike, so that a window has
-    # enough data here where it would with all frames at the same density of samples.
-    central = central_frames(stack.shape[0])
-    used = len(central[::_FINE_FLOW_STEP]) / len(central)
-    fit = _fit_directions(
-        blocks,
-        region,
-        params,
-        replace(model, min_samples=model.min_samples * used),
-        params.window_px,
-        pool=fit_pool,
+        times=False,
         outputs=("a", "a_se"),
         affine_across=False,
-        upsample=False,
     )
     refined = _fit.flow_from_offsets(
         fit["a"], fit["a_se"], _credible_offsets(fit, shift, params, fit_pool), params.phis,

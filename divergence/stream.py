@@ -406,25 +406,13 @@ class StreamingDetector:
                 shift = _resample.rounded_shift(flow)
                 too_fast = _masks.faster_than(flow, params.max_image_motion_px)
         if params.coarse_to_fine:
-            # As the batch: the flow of a first fine pass on this window (shift kept).
-            flow = _det._fine_flow(
-                stack,
-                params,
-                model,
-                shift,
-                flow,
-                self._margin,
-                clipped=self._clipped(range(first, first + n)),
-            )
+            # As the batch: the flow of a first fine pass on this window (shift kept), and the
+            # fine pass's commutator terms along it.
+            clipped = self._clipped(range(first, first + n))
+            flow = _det._fine_flow(stack, params, model, shift, flow, self._margin, clipped=clipped)
             if _det._COMMUTATOR:
                 commutator = _det.fine_commutator(
-                    stack,
-                    params,
-                    model,
-                    shift,
-                    flow,
-                    self._margin,
-                    clipped=self._clipped(range(first, first + n)),
+                    stack, params, model, shift, flow, self._margin, clipped=clipped
                 )
         self._params, self._model = params, model
         self._commutator = commutator
