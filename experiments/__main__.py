@@ -116,7 +116,9 @@ def _benchmark(results: Path, worker) -> str:
     from divergence import benchmark
 
     out = results / "benchmark" / "benchmark.json"
-    code = benchmark.main(["--out", str(out)])
+    # 9 timed rounds, as docs/detector.md's measurements (the module's default is 15): the
+    # pipeline keeps its 5-minute budget with the detector's D pass (step 16).
+    code = benchmark.main(["--out", str(out), "--repeats", "9"])
     _checked("benchmark", code if isinstance(code, int) else 0)  # it returns its result dict
     b = json.loads(out.read_text())
     return (
